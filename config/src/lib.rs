@@ -1,0 +1,302 @@
+//! The configuration of the whole Husky Carbon stack: one TOML schema, one validation.
+//!
+//! The defaults ship as `config/husky.toml` and are compiled into the binary ([`DEFAULT_TOML`]),
+//! so every process runs with no file. A user file is laid over the defaults key by key (tables
+//! merge, every other value, arrays included, replaces), then the result is deserialised with
+//! `deny_unknown_fields` everywhere and validated. Every problem becomes one line that names the
+//! key path and the value: `controller.observer.gain = 5000: K_O * Ts = 2.5 must be below 2`.
+
+#![warn(missing_docs)]
+
+mod schema;
+mod validate;
+
+use std::fmt;
+use std::path::Path;
+
+pub use schema::*;
+
+/// The shipped defaults, `config/husky.toml`, compiled in.
+pub const DEFAULT_TOML: &str = include_str!("../husky.toml");
+
+/// One problem with a configuration: the key path and what is wrong with its value.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ConfigIssue {
+    /// Dotted key path, e.g. `robot.mass_kg` or `can.drive[3].node_id`.
+    pub key: String,
+    /// What is wrong, including the value.
+    pub message: String,
+}
+
+impl fmt::Display for ConfigIssue {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        write!(f, "{}: {}", self.key, self.message)
+    }
+}
+
+/// Why a configuration could not be loaded.
+#[derive(Debug, Clone, PartialEq)]
+pub enum ConfigError {
+    /// The file could not be read.
+    Io {
+        /// The path.
+        path: String,
+        /// The OS error.
+        reason: String,
+    },
+    /// Not TOML.
+    Syntax {
+        /// Where it came from.
+        origin: String,
+        /// The parser's message (with line and column).
+        reason: String,
+    },
+    /// Valid TOML that does not fit the schema, or values that fail validation.
+    Invalid {
+        /// Where it came from.
+        origin: String,
+        /// One entry per problem.
+        issues: Vec<ConfigIssue>,
+    },
+}
+
+impl fmt::Display for ConfigError {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self {
+            Self::Io { path, reason } => write!(f, "cannot read {path}: {reason}"),
+            Self::Syntax { origin, reason } => {
+                write!(f, "{origin}: not valid TOML: {}", reason.trim_end())
+            }
+            Self::Invalid { origin, issues } => {
+                for (i, issue) in issues.iter().enumerate() {
+                    if i > 0 {
+                        writeln!(f)?;
+                    }
+                    write!(f, "{origin}: {issue}")?;
+                }
+                Ok(())
+            }
+        }
+    }
+}
+
+impl std::error::Error for ConfigError {}
+
+impl ConfigError {
+    /// The issues, for an `Invalid` error (empty otherwise).
+    pub fn issues(&self) -> &[ConfigIssue] {
+        match self {
+            Self::Invalid { issues, .. } => issues,
+            _ => &[],
+        }
+    }
+}
+
+fn merge(base: &mut toml::Table, over: toml::Table) {
+    for (k, v) in over {
+        match (base.get_mut(&k), v) {
+            (Some(toml::Value::Table(b)), toml::Value::Table(o)) => merge(b, o),
+            (_, v) => {
+                base.insert(k, v);
+            }
+        }
+    }
+}
+
+fn parse_table(text: &str, origin: &str) -> Result<toml::Table, ConfigError> {
+    text.parse::<toml::Table>()
+        .map_err(|e| ConfigError::Syntax {
+            origin: origin.to_string(),
+            reason: e.to_string(),
+        })
+}
+
+impl Config {
+    /// The compiled-in defaults. They are validated by the test suite, so this cannot fail.
+    pub fn defaults() -> Self {
+        match Self::from_toml_str("", "defaults") {
+            Ok(c) => c,
+            // The shipped file is checked by `shipped_defaults_are_valid`; reaching this is a build bug.
+            Err(e) => panic!("compiled-in config/husky.toml is invalid: {e}"),
+        }
+    }
+
+    /// Lays `text` over the defaults, deserialises and validates. `origin` names the source in errors.
+    pub fn from_toml_str(text: &str, origin: &str) -> Result<Self, ConfigError> {
+        let mut base = parse_table(DEFAULT_TOML, "compiled-in defaults")?;
+        let over = parse_table(text, origin)?;
+        merge(&mut base, over);
+        let value = toml::Value::Table(base);
+        let config: Config = serde_path_to_error::deserialize(value).map_err(|e| {
+            let key = e.path().to_string();
+            ConfigError::Invalid {
+                origin: origin.to_string(),
+                issues: vec![ConfigIssue {
+                    key: if key == "." { "(top level)".into() } else { key },
+                    // toml appends "in `table`" on further lines: the key path already says it.
+                    message: e
+                        .into_inner()
+                        .to_string()
+                        .lines()
+                        .next()
+                        .unwrap_or("")
+                        .to_string(),
+                }],
+            }
+        })?;
+        let issues = config.validate();
+        if issues.is_empty() {
+            Ok(config)
+        } else {
+            Err(ConfigError::Invalid {
+                origin: origin.to_string(),
+                issues,
+            })
+        }
+    }
+
+    /// Reads `path` and loads it over the defaults.
+    pub fn from_file(path: &Path) -> Result<Self, ConfigError> {
+        let text = std::fs::read_to_string(path).map_err(|e| ConfigError::Io {
+            path: path.display().to_string(),
+            reason: e.to_string(),
+        })?;
+        Self::from_toml_str(&text, &path.display().to_string())
+    }
+
+    /// Loads `path` if given, else the compiled-in defaults.
+    pub fn load(path: Option<&Path>) -> Result<Self, ConfigError> {
+        match path {
+            Some(p) => Self::from_file(p),
+            None => Self::from_toml_str("", "defaults"),
+        }
+    }
+
+    /// Every problem with the values (empty when valid).
+    pub fn validate(&self) -> Vec<ConfigIssue> {
+        validate::validate(self)
+    }
+
+    /// The controller's tick period, s.
+    pub fn controller_period_s(&self) -> f64 {
+        1.0 / self.controller.rate_hz
+    }
+
+    /// A one-line summary for `husky check-config`.
+    pub fn summary(&self) -> String {
+        format!(
+            "mass {} kg, controller {} Hz (K_O Ts = {:.2}), sim {} Hz x {} RK4 sub-steps, \
+             ground mu_c {} (controller believes {}), ERG {}, {} CAN buses / {} drives, \
+             MAVLink {} via {}, iceoryx2 prefix {:?}",
+            self.robot.mass_kg,
+            self.controller.rate_hz,
+            self.controller.observer.gain / self.controller.rate_hz,
+            self.sim.rate_hz,
+            self.sim.substeps,
+            self.ground.mu_coulomb,
+            self.controller.mu,
+            if self.controller.erg.enabled { "on" } else { "off" },
+            self.can.bus.len(),
+            self.can.drive.len(),
+            self.mavlink.backend.name(),
+            self.mavlink.url,
+            self.ipc.prefix,
+        )
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn shipped_defaults_are_valid() {
+        let c = Config::from_toml_str("", "defaults").unwrap();
+        assert_eq!(c.robot.mass_kg, 8.0);
+        assert_eq!(c.can.drive.len(), 12);
+        assert!(c.validate().is_empty());
+    }
+
+    fn issue_keys(text: &str) -> Vec<String> {
+        match Config::from_toml_str(text, "test.toml") {
+            Ok(_) => vec![],
+            Err(e) => e.issues().iter().map(|i| i.key.clone()).collect(),
+        }
+    }
+
+    #[test]
+    fn overlay_changes_only_given_keys() {
+        let c = Config::from_toml_str("[robot]\nmass_kg = 9.5\n", "t").unwrap();
+        assert_eq!(c.robot.mass_kg, 9.5);
+        assert_eq!(c.robot.thigh_m, 0.30);
+    }
+
+    #[test]
+    fn negative_mass_names_the_key() {
+        let e = Config::from_toml_str("[robot]\nmass_kg = -1.0\n", "t").unwrap_err();
+        let s = e.to_string();
+        assert!(s.contains("robot.mass_kg"), "{s}");
+        assert!(s.contains("-1"), "{s}");
+    }
+
+    #[test]
+    fn observer_gain_too_high_for_rate() {
+        assert_eq!(issue_keys("[controller.observer]\ngain = 4000.0\n"), ["controller.observer.gain"]);
+    }
+
+    #[test]
+    fn nonpositive_max_thrust() {
+        assert_eq!(issue_keys("[robot]\nmax_thrust_n = 0.0\n"), ["robot.max_thrust_n"]);
+    }
+
+    #[test]
+    fn leg_length_outside_reach() {
+        assert_eq!(issue_keys("[robot]\nleg_length_max_m = 0.7\n"), ["robot.leg_length_max_m"]);
+        assert_eq!(
+            issue_keys("[controller]\nbody_height_m = 0.65\n"),
+            ["controller.body_height_m"]
+        );
+    }
+
+    #[test]
+    fn unknown_key_and_wrong_type() {
+        let k = issue_keys("[robot]\nmas_kg = 8.0\n");
+        assert_eq!(k.len(), 1);
+        let e = Config::from_toml_str("[robot]\nmas_kg = 8.0\n", "t").unwrap_err().to_string();
+        assert!(e.contains("mas_kg"), "{e}");
+        let e = Config::from_toml_str("[robot]\nmass_kg = \"heavy\"\n", "t").unwrap_err().to_string();
+        assert!(e.contains("robot.mass_kg"), "{e}");
+        let e = Config::from_toml_str("[nonsense]\nx = 1\n", "t").unwrap_err().to_string();
+        assert!(e.contains("nonsense"), "{e}");
+    }
+
+    #[test]
+    fn syntax_error_is_reported() {
+        let e = Config::from_toml_str("[robot\n", "t").unwrap_err();
+        assert!(matches!(e, ConfigError::Syntax { .. }));
+    }
+
+    #[test]
+    fn several_bad_values_give_one_line_each() {
+        let e = Config::from_toml_str(
+            "[robot]\nmass_kg = 0.0\nmax_thrust_n = -2.0\n[ground]\nstiffness_n_m = -5.0\n",
+            "t",
+        )
+        .unwrap_err();
+        assert_eq!(e.issues().len(), 3, "{e}");
+        assert_eq!(e.to_string().lines().count(), 3);
+    }
+
+    #[test]
+    fn can_config_checks() {
+        let k = issue_keys("[[can.bus]]\ninterface = \"can0\"\nbitrate = 1000000\ncycle_hz = 500.0\n");
+        // One bus but drives on buses 1..3, and joints covered: drives reference missing buses.
+        assert!(k.iter().any(|k| k.starts_with("can.drive[")), "{k:?}");
+    }
+
+    #[test]
+    fn mavlink_calibration_must_be_monotone() {
+        let k = issue_keys("[mavlink]\ncalibration_command = [0.0, 0.3, 0.2, 0.5, 0.8, 1.0]\n");
+        assert_eq!(k, ["mavlink.calibration_command"]);
+    }
+}

@@ -1,0 +1,424 @@
+//! The schema: one struct per TOML table, `deny_unknown_fields` on every one.
+//! Field docs say the unit and where the default comes from; `config/husky.toml` has the values.
+
+use serde::{Deserialize, Serialize};
+
+/// The whole configuration.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Config {
+    /// Robot geometry and inertia.
+    pub robot: Robot,
+    /// The simulated ground.
+    pub ground: Ground,
+    /// The simulated plant.
+    pub sim: Sim,
+    /// The controller.
+    pub controller: Controller,
+    /// iceoryx2.
+    pub ipc: Ipc,
+    /// Real-time scheduling per process.
+    pub realtime: Realtime,
+    /// The CAN driver.
+    pub can: Can,
+    /// The MAVLink bridge.
+    pub mavlink: Mavlink,
+    /// Logging.
+    pub logging: Logging,
+}
+
+/// Robot parameters (MODEL.md section 2).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Robot {
+    /// Total mass, kg (legs massless).
+    pub mass_kg: f64,
+    /// Principal moments of inertia about the CoM (body x, y, z), kg m^2.
+    pub inertia_kg_m2: [f64; 3],
+    /// Gravitational acceleration magnitude, m/s^2.
+    pub gravity_m_s2: f64,
+    /// Hip positions in the body frame, FR, FL, BR, BL, m.
+    pub hip_position_m: [[f64; 3]; 4],
+    /// Thigh length l1, m.
+    pub thigh_m: f64,
+    /// Shank length l2, m.
+    pub shank_m: f64,
+    /// Nominal virtual leg length, m.
+    pub leg_length_nominal_m: f64,
+    /// Shortest virtual leg length used, m.
+    pub leg_length_min_m: f64,
+    /// Longest virtual leg length used, m.
+    pub leg_length_max_m: f64,
+    /// Hip-frontal joint range, rad.
+    pub hip_frontal_range_rad: [f64; 2],
+    /// Hip-sagittal joint range, rad.
+    pub hip_sagittal_range_rad: [f64; 2],
+    /// Knee joint range (0 = straight), rad.
+    pub knee_range_rad: [f64; 2],
+    /// Joint rate limit, rad/s.
+    pub max_joint_rate_rad_s: f64,
+    /// Thruster positions in the body frame, m.
+    pub thruster_position_m: [[f64; 3]; 4],
+    /// Maximum thrust per EDF, N.
+    pub max_thrust_n: f64,
+}
+
+/// Ground contact (paper eq. (7), MODEL.md section 6).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Ground {
+    /// Normal spring k_gz, N/m.
+    pub stiffness_n_m: f64,
+    /// Normal damper k_dz, N s/m.
+    pub damping_n_s_m: f64,
+    /// Coulomb coefficient mu_c.
+    pub mu_coulomb: f64,
+    /// Static coefficient mu_s.
+    pub mu_static: f64,
+    /// Viscous coefficient mu_v, N s/m.
+    pub mu_viscous_n_s_m: f64,
+    /// Stribeck velocity v_s, m/s.
+    pub stribeck_velocity_m_s: f64,
+    /// Smoothing of sgn(v) as tanh(v / eps), m/s.
+    pub sign_smoothing_m_s: f64,
+}
+
+/// The simulated plant.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Sim {
+    /// Publication rate, Hz (equal to the controller rate).
+    pub rate_hz: f64,
+    /// RK4 sub-steps per tick.
+    pub substeps: u32,
+    /// Joint drive loop bandwidth, Hz.
+    pub drive_bandwidth_hz: f64,
+    /// Joint drive loop damping ratio.
+    pub drive_damping_ratio: f64,
+    /// Command watchdog, ms.
+    pub command_timeout_ms: f64,
+    /// Seed for everything random in the plant.
+    pub seed: u64,
+}
+
+/// Where the controller takes the body's position and velocity from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum StateSource {
+    /// The plant's BodyState position and velocity (simulation only).
+    Truth,
+    /// The controller's own estimator.
+    Estimate,
+}
+
+/// The controller.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Controller {
+    /// Tick rate, Hz.
+    pub rate_hz: f64,
+    /// Believed friction coefficient.
+    pub mu: f64,
+    /// Nominal CoM height, m.
+    pub body_height_m: f64,
+    /// Stand-up ramp duration, s.
+    pub stand_up_time_s: f64,
+    /// Body state source.
+    pub state_source: StateSource,
+    /// Gait.
+    pub gait: Gait,
+    /// Explicit Reference Governor.
+    pub erg: Erg,
+    /// Attitude PD.
+    pub attitude: Attitude,
+    /// Thrust allocation.
+    pub allocation: Allocation,
+    /// Momentum observer.
+    pub observer: Observer,
+    /// Input supervision.
+    pub safety: Safety,
+}
+
+/// Gait (MODEL.md section 8.1-8.2).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Gait {
+    /// Duration of one swing of a diagonal pair, s.
+    pub step_time_s: f64,
+    /// Stance share of a leg's cycle.
+    pub duty: f64,
+    /// Swing apex height, m.
+    pub swing_height_m: f64,
+    /// Raibert velocity gain k_v, s.
+    pub raibert_gain_s: f64,
+    /// Lateral foot placement per rad of roll, m/rad.
+    pub roll_gain_m_per_rad: f64,
+    /// Largest touchdown offset from the hip projection, m.
+    pub max_step_m: f64,
+    /// Four-foot stance before the first step, s.
+    pub stand_phase_s: f64,
+}
+
+/// Explicit Reference Governor (MODEL.md section 9).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Erg {
+    /// Off: the raw reference is applied (for A/B comparisons).
+    pub enabled: bool,
+    /// Gain of the dynamic safety margin.
+    pub kappa: f64,
+    /// Smoothing of the attraction field, m/s.
+    pub eta: f64,
+    /// Influence margin of the box constraints, m/s.
+    pub zeta: f64,
+    /// Static safety margin of the box constraints, m/s.
+    pub delta_box: f64,
+    /// Safety margin on the friction constraints, N.
+    pub delta_n: f64,
+    /// Prediction horizon, s.
+    pub horizon_s: f64,
+    /// Prediction step, s.
+    pub prediction_step_s: f64,
+    /// Box limit on |v_w|, m/s.
+    pub v_max_m_s: f64,
+    /// Smallest normal force on a stance foot, N.
+    pub min_normal_force_n: f64,
+}
+
+/// Attitude PD (MODEL.md section 8.5).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Attitude {
+    /// Proportional gains, roll and pitch, N m/rad.
+    pub kp_n_m_per_rad: [f64; 2],
+    /// Damping gains, roll and pitch, N m s/rad.
+    pub kd_n_m_s_per_rad: [f64; 2],
+}
+
+/// Thrust allocation (MODEL.md section 8.6).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Allocation {
+    /// Bias thrust per EDF, N.
+    pub bias_thrust_n: f64,
+}
+
+/// Momentum observer (MODEL.md section 10).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Observer {
+    /// K_O, 1/s (the same on all six axes).
+    pub gain: f64,
+    /// Estimated f_z above which a foot counts as in contact, N.
+    pub contact_threshold_n: f64,
+}
+
+/// Input supervision (ARCHITECTURE.md, "Safety and the hot swap").
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Safety {
+    /// Age after which an input is stale, ms.
+    pub stale_after_ms: f64,
+    /// Fresh ticks required to leave Hold.
+    pub recover_ticks: u32,
+    /// Tilt beyond which the controller holds, rad.
+    pub max_tilt_rad: f64,
+}
+
+/// iceoryx2 settings.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Ipc {
+    /// Resource prefix; processes with different prefixes never see each other.
+    pub prefix: String,
+    /// NodeStatus publication rate, Hz.
+    pub status_rate_hz: f64,
+}
+
+/// Real-time settings of one process.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RtProcess {
+    /// SCHED_FIFO priority 1..99; 0 = normal scheduling.
+    pub priority: u32,
+    /// CPUs to pin to; empty = no affinity.
+    pub cpus: Vec<usize>,
+}
+
+/// Real-time settings.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Realtime {
+    /// mlockall(MCL_CURRENT | MCL_FUTURE) at start.
+    pub lock_memory: bool,
+    /// The controller.
+    pub controller: RtProcess,
+    /// The simulated plant.
+    pub plant: RtProcess,
+    /// The CAN driver.
+    pub can: RtProcess,
+    /// The MAVLink bridge.
+    pub mavlink: RtProcess,
+}
+
+/// One CAN bus.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct CanBus {
+    /// SocketCAN interface, e.g. `can0`.
+    pub interface: String,
+    /// Bit rate, bit/s.
+    pub bitrate: u32,
+    /// SYNC cycle, Hz.
+    pub cycle_hz: f64,
+}
+
+/// One drive. Fields left out take [`DriveDefaults`].
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct CanDrive {
+    /// CANopen node id, 1..127.
+    pub node_id: u8,
+    /// Index into `can.bus`.
+    pub bus: usize,
+    /// Joint index 0..11 (3 * leg + {HF, HS, K}).
+    pub joint: usize,
+    /// Encoder counts per motor revolution.
+    pub counts_per_rev: Option<u32>,
+    /// Motor revolutions per joint revolution.
+    pub gear_ratio: Option<f64>,
+    /// +1 or -1.
+    pub direction: Option<i32>,
+    /// Encoder count at joint angle 0.
+    pub zero_offset_counts: Option<i64>,
+    /// Rated torque 0x6076, mN m.
+    pub rated_torque_mnm: Option<u32>,
+}
+
+/// Defaults for the optional fields of [`CanDrive`].
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct DriveDefaults {
+    /// Encoder counts per motor revolution.
+    pub counts_per_rev: u32,
+    /// Motor revolutions per joint revolution.
+    pub gear_ratio: f64,
+    /// +1 or -1.
+    pub direction: i32,
+    /// Encoder count at joint angle 0.
+    pub zero_offset_counts: i64,
+    /// Rated torque, mN m.
+    pub rated_torque_mnm: u32,
+}
+
+/// The CAN driver.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Can {
+    /// Worst-case bus load limit, percent.
+    pub load_limit_pct: f64,
+    /// Reset a faulted drive automatically.
+    pub auto_fault_reset: bool,
+    /// Drive heartbeat producer time (0x1017), ms.
+    pub heartbeat_period_ms: u32,
+    /// SDO response timeout, ms.
+    pub sdo_timeout_ms: u32,
+    /// Boot attempts per drive.
+    pub boot_retries: u32,
+    /// Command watchdog: hold the last target after, ms.
+    pub command_hold_ms: f64,
+    /// Command watchdog: quick stop after, ms.
+    pub quick_stop_ms: f64,
+    /// Buses.
+    pub bus: Vec<CanBus>,
+    /// Drives.
+    pub drive: Vec<CanDrive>,
+    /// Defaults for drive fields.
+    pub drive_defaults: DriveDefaults,
+}
+
+/// Which autopilot firmware the bridge talks to.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum MavBackend {
+    /// PX4 v1.15+: COMMAND_LONG MAV_CMD_DO_SET_ACTUATOR.
+    Px4,
+    /// ArduPilot: RC_CHANNELS_OVERRIDE.
+    Ardupilot,
+}
+
+impl MavBackend {
+    /// Lower-case name.
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Px4 => "px4",
+            Self::Ardupilot => "ardupilot",
+        }
+    }
+}
+
+/// The MAVLink bridge.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Mavlink {
+    /// `udpin:HOST:PORT`, `udpout:HOST:PORT` or `serial:DEVICE:BAUD`.
+    pub url: String,
+    /// Autopilot back-end.
+    pub backend: MavBackend,
+    /// Our system id.
+    pub system_id: u8,
+    /// Our component id.
+    pub component_id: u8,
+    /// The autopilot's system id.
+    pub target_system: u8,
+    /// The autopilot's component id.
+    pub target_component: u8,
+    /// Thrust setpoint rate, Hz.
+    pub thrust_rate_hz: f64,
+    /// Our heartbeat rate, Hz.
+    pub heartbeat_rate_hz: f64,
+    /// ATTITUDE_QUATERNION rate requested, Hz.
+    pub attitude_rate_hz: f64,
+    /// HIGHRES_IMU rate requested, Hz.
+    pub imu_rate_hz: f64,
+    /// No ThrustCommand for this long: zero thrust, ms.
+    pub thrust_timeout_ms: f64,
+    /// No ThrustCommand for this long: disarm, ms.
+    pub disarm_timeout_ms: f64,
+    /// No autopilot heartbeat for this long: fault, ms.
+    pub heartbeat_timeout_ms: f64,
+    /// Signing key file (32 bytes); empty = signing off.
+    pub signing_key_file: String,
+    /// PX4 actuator index (1..6) per EDF.
+    pub actuator_index: [u8; 4],
+    /// ArduPilot RC channel (1..18) per EDF.
+    pub rc_channel: [u8; 4],
+    /// Calibration: thrust points, N (strictly increasing).
+    pub calibration_thrust_n: Vec<f64>,
+    /// Calibration: normalised actuator command at each point (px4), increasing.
+    pub calibration_command: Vec<f64>,
+    /// Calibration: PWM at each point (ardupilot), us, increasing.
+    pub calibration_pwm_us: Vec<f64>,
+}
+
+/// Log output format.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum LogFormat {
+    /// journald when run by systemd, terminal otherwise.
+    Auto,
+    /// Human-readable text on stderr.
+    Terminal,
+    /// The systemd journal.
+    Journald,
+}
+
+/// Logging.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Logging {
+    /// Default level filter (RUST_LOG overrides).
+    pub level: String,
+    /// Output format.
+    pub format: LogFormat,
+}
