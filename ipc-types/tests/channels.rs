@@ -1,12 +1,13 @@
 //! Every channel of the contract, opened by two nodes under an isolated iceoryx2 prefix.
 //!
 //! Each test makes its own prefix (`husky_test_<pid>_<n>_`), so tests running in parallel, and
-//! other processes on the machine, never share a service. At the end every node is dropped and
-//! the test checks what is left in /dev/shm and /tmp/iceoryx2 under its prefix.
+//! other processes on the machine, never share a service. Nodes are made the way every process
+//! makes them (husky-runtime's `create_node`: the prefix, no iceoryx2 signal handling). At the
+//! end every node is dropped and the test checks what is left in /dev/shm and /tmp/iceoryx2
+//! under its prefix.
 
 use std::sync::atomic::{AtomicU32, Ordering};
 
-use iceoryx2::config::Config as IoxConfig;
 use iceoryx2::prelude::*;
 use ipc_types::*;
 
@@ -19,61 +20,24 @@ fn unique_prefix() -> String {
     )
 }
 
+fn config(prefix: &str) -> husky_config::Config {
+    let mut c = husky_config::Config::defaults();
+    c.ipc.prefix = prefix.to_string();
+    c
+}
+
 fn node(prefix: &str, name: &str) -> Node<Ipc> {
-    let mut config = IoxConfig::default();
-    config.global.prefix = FileName::new(prefix.as_bytes()).expect("valid prefix");
-    NodeBuilder::new()
-        .name(&NodeName::new(name).expect("valid node name"))
-        .config(&config)
-        .signal_handling_mode(SignalHandlingMode::Disabled)
-        .create::<Ipc>()
-        .expect("node")
+    husky_runtime::create_node(&config(prefix), name).expect("node")
 }
 
-/// Files under /dev/shm and /tmp/iceoryx2 whose name starts with `prefix`.
-fn leftovers(prefix: &str) -> Vec<String> {
-    fn walk(dir: &std::path::Path, prefix: &str, out: &mut Vec<String>) {
-        let Ok(entries) = std::fs::read_dir(dir) else {
-            return;
-        };
-        for e in entries.flatten() {
-            let path = e.path();
-            if path.is_dir() {
-                walk(&path, prefix, out);
-            } else if e.file_name().to_string_lossy().starts_with(prefix) {
-                out.push(path.display().to_string());
-            }
-        }
-    }
-    let mut out = Vec::new();
-    walk(std::path::Path::new("/dev/shm"), prefix, &mut out);
-    walk(std::path::Path::new("/tmp/iceoryx2"), prefix, &mut out);
-    out.sort();
-    out
-}
-
-/// Checks that nothing of `prefix` is left but what iceoryx2 0.10 keeps by design, then removes
-/// that too. iceoryx2 keeps one 16-byte "global management segment" per prefix
-/// (`/dev/shm/<prefix><hash>_node.0_10_0.global_mgmt`, a persistent node counter that seeds unique
-/// node ids): it is never removed when the last node goes. Nothing else may stay.
+/// Checks that nothing of `prefix` is left in /dev/shm or /tmp/iceoryx2 but what iceoryx2 0.10
+/// keeps by design (the 16-byte global management segment per prefix, see husky-runtime's
+/// `shm` module), then removes that too: no other process uses this test's prefix.
 fn assert_only_the_persistent_segment_is_left(prefix: &str) {
-    let left = leftovers(prefix);
-    let (kept, unexpected): (Vec<_>, Vec<_>) = left
-        .iter()
-        .partition(|p| p.starts_with("/dev/shm/") && p.ends_with(".global_mgmt"));
-    assert!(
-        unexpected.is_empty(),
-        "left behind under {prefix}: {unexpected:#?}"
-    );
-    assert!(
-        kept.len() <= 1,
-        "more than one management segment: {kept:#?}"
-    );
-    for p in kept {
-        // No other process uses this test's prefix.
-        std::fs::remove_file(p).expect("remove the management segment");
+    if let Err(left) = husky_runtime::release_prefix(&config(prefix)) {
+        panic!("left behind under {prefix}: {left:#?}");
     }
-    assert!(leftovers(prefix).is_empty());
+    assert!(husky_runtime::prefix_leftovers(&config(prefix)).is_empty());
 }
 
 fn header(seq: u64) -> Header {

@@ -1,0 +1,383 @@
+//! Real-time set-up from `[realtime]`: memory locking, SCHED_FIFO, CPU affinity.
+//!
+//! Each step is tried on its own; one that is not permitted (a laptop, a container, a missing
+//! `LimitRTPRIO=`/`LimitMEMLOCK=` in the unit) logs one warning naming the step, the errno and
+//! the fix, and the process carries on without it. The report says what was applied.
+//!
+//! Scheduling and affinity apply to the calling thread (the tick thread) and are inherited by
+//! threads it creates afterwards: helper threads of this crate drop back to normal scheduling
+//! themselves ([`use_normal_scheduling`]).
+//!
+//! Memory: `mlockall(MCL_CURRENT | MCL_FUTURE)`. With `MCL_FUTURE` every later mapping (iceoryx2
+//! segments, thread stacks, heap growth) counts against `RLIMIT_MEMLOCK`, and fails once over
+//! it. Without `CAP_IPC_LOCK` and with a finite limit, locking is therefore not attempted: a
+//! process that locks its memory and then cannot open a channel is worse than one that pages.
+
+use std::fmt;
+
+use husky_config::RtProcess;
+
+/// What happened to one real-time setting.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum RtOutcome {
+    /// Not asked for in the configuration.
+    NotRequested,
+    /// Applied.
+    Applied,
+    /// Asked for and not applied.
+    Failed {
+        /// What failed and why, with the errno name where there is one.
+        reason: String,
+    },
+}
+
+impl RtOutcome {
+    /// True when applied.
+    pub fn is_applied(&self) -> bool {
+        matches!(self, Self::Applied)
+    }
+}
+
+impl fmt::Display for RtOutcome {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self {
+            Self::NotRequested => f.write_str("off"),
+            Self::Applied => f.write_str("applied"),
+            Self::Failed { reason } => write!(f, "FAILED ({reason})"),
+        }
+    }
+}
+
+/// What [`apply_realtime`] applied.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct RtReport {
+    /// `mlockall(MCL_CURRENT | MCL_FUTURE)`.
+    pub memory_lock: RtOutcome,
+    /// SCHED_FIFO at the configured priority.
+    pub scheduling: RtOutcome,
+    /// CPU affinity.
+    pub affinity: RtOutcome,
+}
+
+impl fmt::Display for RtReport {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        write!(
+            f,
+            "real-time: memory lock {}, SCHED_FIFO {}, CPU affinity {}",
+            self.memory_lock, self.scheduling, self.affinity
+        )
+    }
+}
+
+/// Applies `lock_memory` and one process's `[realtime.<process>]` settings to the calling
+/// thread. Never fails: what cannot be applied is warned about and reported.
+pub fn apply_realtime(lock_memory: bool, settings: &RtProcess) -> RtReport {
+    let memory_lock = if lock_memory {
+        lock_all_memory()
+    } else {
+        RtOutcome::NotRequested
+    };
+    let scheduling = if settings.priority == 0 {
+        RtOutcome::NotRequested
+    } else {
+        set_fifo(settings.priority)
+    };
+    let affinity = if settings.cpus.is_empty() {
+        RtOutcome::NotRequested
+    } else {
+        set_affinity(&settings.cpus)
+    };
+    RtReport {
+        memory_lock,
+        scheduling,
+        affinity,
+    }
+}
+
+/// Puts the calling thread back on normal (SCHED_OTHER) scheduling. Lowering is always permitted.
+pub fn use_normal_scheduling() {
+    let param = libc::sched_param { sched_priority: 0 };
+    // SAFETY: valid thread handle and parameter; the result only says whether it changed.
+    unsafe { libc::pthread_setschedparam(libc::pthread_self(), libc::SCHED_OTHER, &param) };
+}
+
+fn errno_text(code: i32) -> String {
+    let name = match code {
+        libc::EPERM => "EPERM",
+        libc::EINVAL => "EINVAL",
+        libc::ENOMEM => "ENOMEM",
+        libc::EAGAIN => "EAGAIN",
+        libc::ESRCH => "ESRCH",
+        libc::EFAULT => "EFAULT",
+        _ => "errno",
+    };
+    format!("{name}: {}", std::io::Error::from_raw_os_error(code))
+}
+
+fn last_errno() -> i32 {
+    std::io::Error::last_os_error().raw_os_error().unwrap_or(0)
+}
+
+fn failed(what: &str, reason: String, fix: &str) -> RtOutcome {
+    tracing::warn!("real-time: {what} not applied: {reason}; {fix}; carrying on without it");
+    RtOutcome::Failed { reason }
+}
+
+/// CAP_IPC_LOCK (capability number 14) in the effective set, from /proc/self/status.
+fn has_cap_ipc_lock() -> bool {
+    const CAP_IPC_LOCK: u32 = 14;
+    let Ok(status) = std::fs::read_to_string("/proc/self/status") else {
+        return false;
+    };
+    status
+        .lines()
+        .find_map(|l| l.strip_prefix("CapEff:"))
+        .and_then(|hex| u64::from_str_radix(hex.trim(), 16).ok())
+        .is_some_and(|caps| caps & (1 << CAP_IPC_LOCK) != 0)
+}
+
+fn lock_all_memory() -> RtOutcome {
+    let fix = "run with LimitMEMLOCK=infinity (systemd) or CAP_IPC_LOCK";
+    let mut lim = libc::rlimit {
+        rlim_cur: 0,
+        rlim_max: 0,
+    };
+    // SAFETY: `lim` is a valid, writable rlimit.
+    let have_limit = unsafe { libc::getrlimit(libc::RLIMIT_MEMLOCK, &mut lim) } == 0;
+    if have_limit && lim.rlim_cur != libc::RLIM_INFINITY && !has_cap_ipc_lock() {
+        return failed(
+            "mlockall(MCL_CURRENT|MCL_FUTURE)",
+            format!(
+                "RLIMIT_MEMLOCK is {} KiB and the process lacks CAP_IPC_LOCK, so every later \
+                 mapping (iceoryx2 segments, thread stacks) would fail once over it",
+                lim.rlim_cur / 1024
+            ),
+            fix,
+        );
+    }
+    // SAFETY: plain system call with constant flags.
+    if unsafe { libc::mlockall(libc::MCL_CURRENT | libc::MCL_FUTURE) } != 0 {
+        return failed(
+            "mlockall(MCL_CURRENT|MCL_FUTURE)",
+            errno_text(last_errno()),
+            fix,
+        );
+    }
+    prefault_stack();
+    RtOutcome::Applied
+}
+
+/// Touches the next 256 KiB of this thread's stack so that its pages are resident (and, with
+/// MCL_FUTURE, locked) before the first tick instead of faulting in during one.
+#[inline(never)]
+fn prefault_stack() {
+    const BYTES: usize = 256 * 1024;
+    let mut buf = [0u8; BYTES];
+    for i in (0..BYTES).step_by(4096) {
+        // SAFETY: in-bounds write to a local array; volatile so it is not optimised away.
+        unsafe { core::ptr::write_volatile(buf.as_mut_ptr().add(i), 1) };
+    }
+    std::hint::black_box(&buf);
+}
+
+fn set_fifo(priority: u32) -> RtOutcome {
+    let fix = "run with LimitRTPRIO=99 (systemd), CAP_SYS_NICE, or an rtprio limit in limits.conf";
+    // SAFETY: plain queries.
+    let (min, max) = unsafe {
+        (
+            libc::sched_get_priority_min(libc::SCHED_FIFO),
+            libc::sched_get_priority_max(libc::SCHED_FIFO),
+        )
+    };
+    let Ok(prio) = i32::try_from(priority) else {
+        return failed(
+            "SCHED_FIFO",
+            format!("priority {priority} out of range"),
+            "use 1..99",
+        );
+    };
+    if prio < min || prio > max {
+        return failed(
+            &format!("SCHED_FIFO priority {priority}"),
+            format!("outside {min}..{max}"),
+            "use a priority in that range",
+        );
+    }
+    let param = libc::sched_param {
+        sched_priority: prio,
+    };
+    // SAFETY: valid thread handle and parameter. Returns an error number.
+    let r = unsafe { libc::pthread_setschedparam(libc::pthread_self(), libc::SCHED_FIFO, &param) };
+    if r != 0 {
+        return failed(
+            &format!("SCHED_FIFO priority {priority}"),
+            errno_text(r),
+            fix,
+        );
+    }
+    RtOutcome::Applied
+}
+
+fn set_affinity(cpus: &[usize]) -> RtOutcome {
+    let max = libc::CPU_SETSIZE as usize;
+    if let Some(bad) = cpus.iter().find(|&&c| c >= max) {
+        return failed(
+            &format!("CPU affinity {cpus:?}"),
+            format!("CPU {bad} is beyond CPU_SETSIZE {max}"),
+            "list CPUs of this machine",
+        );
+    }
+    // SAFETY: cpu_set_t is plain data; zeroed is the empty set.
+    let mut set: libc::cpu_set_t = unsafe { core::mem::zeroed() };
+    for &c in cpus {
+        // SAFETY: c < CPU_SETSIZE, checked above.
+        unsafe { libc::CPU_SET(c, &mut set) };
+    }
+    // SAFETY: pid 0 = the calling thread; `set` is a valid cpu_set_t of the given size.
+    let r = unsafe { libc::sched_setaffinity(0, core::mem::size_of::<libc::cpu_set_t>(), &set) };
+    if r != 0 {
+        let online = std::thread::available_parallelism().map_or(0, |n| n.get());
+        return failed(
+            &format!("CPU affinity {cpus:?}"),
+            format!(
+                "{} ({online} CPUs available to this process)",
+                errno_text(last_errno())
+            ),
+            "list CPUs that exist and are allowed (cgroup cpuset, taskset)",
+        );
+    }
+    RtOutcome::Applied
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn current_policy() -> (i32, i32) {
+        let mut policy = 0;
+        let mut param = libc::sched_param { sched_priority: 0 };
+        // SAFETY: valid handle and out-pointers.
+        unsafe { libc::pthread_getschedparam(libc::pthread_self(), &mut policy, &mut param) };
+        (policy, param.sched_priority)
+    }
+
+    fn current_cpus() -> Vec<usize> {
+        // SAFETY: zeroed cpu_set_t is valid; pid 0 = calling thread.
+        let mut set: libc::cpu_set_t = unsafe { core::mem::zeroed() };
+        unsafe { libc::sched_getaffinity(0, core::mem::size_of::<libc::cpu_set_t>(), &mut set) };
+        (0..libc::CPU_SETSIZE as usize)
+            .filter(|&c| unsafe { libc::CPU_ISSET(c, &set) })
+            .collect()
+    }
+
+    #[test]
+    fn nothing_requested_changes_nothing() {
+        let before = (current_policy(), current_cpus());
+        let r = std::thread::spawn(|| {
+            apply_realtime(
+                false,
+                &RtProcess {
+                    priority: 0,
+                    cpus: vec![],
+                },
+            )
+        })
+        .join()
+        .expect("thread");
+        assert_eq!(r.memory_lock, RtOutcome::NotRequested);
+        assert_eq!(r.scheduling, RtOutcome::NotRequested);
+        assert_eq!(r.affinity, RtOutcome::NotRequested);
+        assert_eq!((current_policy(), current_cpus()), before);
+    }
+
+    #[test]
+    fn fifo_report_matches_the_threads_actual_policy() {
+        // On a thread of its own: the test harness's threads keep normal scheduling.
+        let (report, policy) = std::thread::spawn(|| {
+            let r = apply_realtime(
+                false,
+                &RtProcess {
+                    priority: 10,
+                    cpus: vec![],
+                },
+            );
+            let p = current_policy();
+            use_normal_scheduling();
+            (r, (p, current_policy()))
+        })
+        .join()
+        .expect("thread");
+        let ((applied_policy, applied_prio), after_reset) = policy;
+        match report.scheduling {
+            RtOutcome::Applied => {
+                assert_eq!(applied_policy, libc::SCHED_FIFO);
+                assert_eq!(applied_prio, 10);
+            }
+            RtOutcome::Failed { ref reason } => {
+                assert_ne!(applied_policy, libc::SCHED_FIFO);
+                assert!(reason.contains("EPERM"), "{reason}");
+            }
+            RtOutcome::NotRequested => panic!("priority 10 was requested"),
+        }
+        assert_eq!(after_reset.0, libc::SCHED_OTHER);
+    }
+
+    #[test]
+    fn out_of_range_priority_fails_with_the_range() {
+        let r = std::thread::spawn(|| {
+            apply_realtime(
+                false,
+                &RtProcess {
+                    priority: 150,
+                    cpus: vec![],
+                },
+            )
+        })
+        .join()
+        .expect("thread");
+        match r.scheduling {
+            RtOutcome::Failed { reason } => assert!(reason.contains("outside 1..99"), "{reason}"),
+            other => panic!("priority 150 accepted: {other:?}"),
+        }
+    }
+
+    #[test]
+    fn affinity_pins_the_calling_thread_only() {
+        let allowed = current_cpus();
+        let cpu = *allowed.last().expect("at least one CPU");
+        let (report, pinned) = std::thread::spawn(move || {
+            let r = apply_realtime(
+                false,
+                &RtProcess {
+                    priority: 0,
+                    cpus: vec![cpu],
+                },
+            );
+            (r, current_cpus())
+        })
+        .join()
+        .expect("thread");
+        assert_eq!(report.affinity, RtOutcome::Applied);
+        assert_eq!(pinned, vec![cpu]);
+        assert_eq!(current_cpus(), allowed, "the test thread was pinned too");
+    }
+
+    #[test]
+    fn affinity_to_a_missing_cpu_fails_with_einval() {
+        let r = std::thread::spawn(|| {
+            apply_realtime(
+                false,
+                &RtProcess {
+                    priority: 0,
+                    cpus: vec![1000],
+                },
+            )
+        })
+        .join()
+        .expect("thread");
+        match r.affinity {
+            RtOutcome::Failed { reason } => assert!(reason.contains("EINVAL"), "{reason}"),
+            other => panic!("CPU 1000 accepted: {other:?}"),
+        }
+    }
+}
