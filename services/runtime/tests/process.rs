@@ -28,6 +28,8 @@ fn child_entry_point() {
         "iceoryx2-default-signals" => iceoryx2_default_signal_handling(),
         "notify" => notify_from_env(),
         "lock-memory" => lock_memory(&prefix),
+        "tracing-auto" => tracing_child(husky_config::LogFormat::Auto, &prefix),
+        "tracing-terminal" => tracing_child(husky_config::LogFormat::Terminal, &prefix),
         other => {
             eprintln!("unknown child role {other}");
             2
@@ -144,6 +146,31 @@ fn notify_from_env() -> i32 {
     }
     drop(wd);
     notify.stopping().expect("stopping");
+    0
+}
+
+/// Initialises tracing with `logging.level = "warn"` and `format`, then logs at each level and
+/// makes iceoryx2 log a failure (opening a channel with the wrong message type).
+fn tracing_child(format: husky_config::LogFormat, prefix: &str) -> i32 {
+    let mut cfg = config(prefix);
+    cfg.logging.level = "warn".into();
+    cfg.logging.format = format;
+    let output = init_tracing(&cfg.logging).expect("init");
+    say(&format!("OUTPUT {output:?}"));
+    tracing::debug!("debug-line");
+    tracing::info!("info-line");
+    tracing::warn!("warn-line");
+    let node = create_node(&cfg, "logger").expect("node");
+    let _ch = ipc_types::joint_state(&node).expect("channel");
+    let wrong = ipc_types::open_channel_named::<ipc_types::JointCommand>(
+        &node,
+        <JointState as Message>::SERVICE,
+    );
+    assert!(wrong.is_err(), "a second type on one service was accepted");
+    drop((_ch, node));
+    if husky_runtime::release_prefix(&cfg).is_err() {
+        return 8;
+    }
     0
 }
 
@@ -337,6 +364,77 @@ fn memory_locking_is_applied_or_explained_and_iceoryx2_still_maps_afterwards() {
     }
     println!("memory locking in a child: {line}");
     assert_only_the_persistent_segment_is_left(&prefix);
+}
+
+#[test]
+fn rust_log_overrides_the_level_and_iceoryx2_logs_through_tracing() {
+    let out = run_child(
+        ENTRY,
+        "tracing-auto",
+        &[
+            (CHILD_PREFIX, &unique_prefix()),
+            ("RUST_LOG", "debug"),
+            // Run as a unit (stderr a pipe, not a TTY): "auto" picks the journal. There is
+            // no journal on this machine.
+            ("INVOCATION_ID", "0123456789abcdef"),
+        ],
+    );
+    let (stdout, stderr) = (
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr),
+    );
+    assert_eq!(out.status.code(), Some(0), "{stdout}\n{stderr}");
+    // Chose the journal, found none: says so and logs to stderr.
+    assert!(stdout.contains("OUTPUT Terminal"), "{stdout}");
+    assert!(
+        stderr.contains("cannot reach the systemd journal"),
+        "{stderr}"
+    );
+    // RUST_LOG=debug beats logging.level = "warn".
+    for line in ["debug-line", "info-line", "warn-line"] {
+        assert!(stderr.contains(line), "{line} missing:\n{stderr}");
+    }
+    // iceoryx2's own (debug-level) failure message came through tracing, under its target.
+    assert!(
+        stderr
+            .lines()
+            .any(|l| l.contains("DEBUG") && l.contains("iceoryx2:")),
+        "no iceoryx2 record:\n{stderr}"
+    );
+}
+
+#[test]
+fn without_rust_log_the_configured_level_applies_and_a_bad_rust_log_is_named() {
+    let out = run_child(
+        ENTRY,
+        "tracing-terminal",
+        &[(CHILD_PREFIX, &unique_prefix())],
+    );
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(0), "{stderr}");
+    assert!(stderr.contains("warn-line"), "{stderr}");
+    assert!(!stderr.contains("info-line"), "{stderr}");
+    assert!(!stderr.contains("debug-line"), "{stderr}");
+    assert!(
+        !stderr.contains("iceoryx2:"),
+        "iceoryx2 debug output at warn:\n{stderr}"
+    );
+
+    let out = run_child(
+        ENTRY,
+        "tracing-terminal",
+        &[(CHILD_PREFIX, &unique_prefix()), ("RUST_LOG", "husky=loud")],
+    );
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(0), "{stderr}");
+    assert!(
+        stderr.contains("ignoring RUST_LOG=\"husky=loud\""),
+        "{stderr}"
+    );
+    assert!(
+        stderr.contains("warn-line") && !stderr.contains("info-line"),
+        "{stderr}"
+    );
 }
 
 #[test]

@@ -62,6 +62,21 @@ pub fn spawn_child(entry: &str, role: &str, prefix: &str, env: &[(&str, &str)]) 
     cmd.spawn().expect("spawn child")
 }
 
+/// The test binary re-run as a child playing `role`, to completion, with stdout and stderr.
+pub fn run_child(entry: &str, role: &str, env: &[(&str, &str)]) -> std::process::Output {
+    let exe = std::env::current_exe().expect("test binary path");
+    let mut cmd = Command::new(exe);
+    cmd.args([entry, "--exact", "--nocapture", "--test-threads=1"])
+        .env(CHILD_ROLE, role)
+        .env_remove("RUST_LOG")
+        .env_remove("JOURNAL_STREAM")
+        .env_remove("INVOCATION_ID");
+    for (k, v) in env {
+        cmd.env(k, v);
+    }
+    cmd.output().expect("run child")
+}
+
 /// Reads the child's stdout until a line equal to `line`; false at end of output.
 pub fn wait_for_line(out: &mut BufReader<ChildStdout>, line: &str) -> bool {
     let mut buf = String::new();
