@@ -261,16 +261,59 @@ pub struct Realtime {
     pub mavlink: RtProcess,
 }
 
+/// How a CAN bus is reached.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum CanTransportKind {
+    /// Linux SocketCAN on `interface` (the robot).
+    #[default]
+    Socketcan,
+    /// python-can's `udp_multicast` format on `udp_group`:`udp_port` (simulation, Python tools).
+    UdpMulticast,
+}
+
+impl CanTransportKind {
+    /// The name used in the TOML.
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Socketcan => "socketcan",
+            Self::UdpMulticast => "udp_multicast",
+        }
+    }
+}
+
+/// python-can's default IPv4 group of the `udp_multicast` interface.
+pub const DEFAULT_UDP_GROUP: &str = "239.74.163.2";
+/// python-can's default port of the `udp_multicast` interface.
+pub const DEFAULT_UDP_PORT: u16 = 43113;
+
+fn default_udp_group() -> String {
+    DEFAULT_UDP_GROUP.to_string()
+}
+
+fn default_udp_port() -> u16 {
+    DEFAULT_UDP_PORT
+}
+
 /// One CAN bus.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct CanBus {
-    /// SocketCAN interface, e.g. `can0`.
+    /// SocketCAN interface, e.g. `can0` (a label in logs for `udp_multicast`).
     pub interface: String,
-    /// Bit rate, bit/s.
+    /// Bit rate, bit/s (the bus-load budget uses it for every transport).
     pub bitrate: u32,
     /// SYNC cycle, Hz.
     pub cycle_hz: f64,
+    /// `socketcan` (default) or `udp_multicast`.
+    #[serde(default)]
+    pub transport: CanTransportKind,
+    /// `udp_multicast` only: IPv4 multicast group (default python-can's 239.74.163.2).
+    #[serde(default = "default_udp_group")]
+    pub udp_group: String,
+    /// `udp_multicast` only: UDP port (default python-can's 43113); one per bus.
+    #[serde(default = "default_udp_port")]
+    pub udp_port: u16,
 }
 
 /// One drive. Fields left out take [`DriveDefaults`].
@@ -323,6 +366,8 @@ pub struct Can {
     pub heartbeat_period_ms: u32,
     /// SDO response timeout, ms.
     pub sdo_timeout_ms: u32,
+    /// Boot: longest wait for the boot-up message, and for the walk to Operation Enabled, ms.
+    pub boot_timeout_ms: u32,
     /// Boot attempts per drive.
     pub boot_retries: u32,
     /// Command watchdog: hold the last target after, ms.
