@@ -1,3 +1,32 @@
-//! CANopen CiA 402 master for the ELMO joint drives over SocketCAN, with simulated drives.
+//! CANopen CiA 402 master for the ELMO joint drives, with simulated drives to test against.
 //!
-//! Not built yet: this crate is a placeholder in the workspace layout.
+//! Standards: CiA 301 v4.2 (CANopen application layer: NMT, SYNC, EMCY, heartbeat, SDO, PDO)
+//! and CiA 402 / IEC 61800-7-201 (drive profile: power state machine, cyclic synchronous
+//! position mode). Facts and the bus-load arithmetic: `shared/design/DRIVERS.md`, CAN section.
+//!
+//! Shape (STYLE.md, "pure core, I/O at the edge"):
+//! - [`master::BusMaster`]: the sans-I/O master of one bus (frames and time in, frames out).
+//! - [`sim::SimDrive`]: a simulated ELMO drive, sans-I/O too.
+//! - [`transport`]: the [`transport::CanTransport`] trait and its three implementations:
+//!   an in-process bus, SocketCAN, and python-can's `udp_multicast` wire format.
+//! - [`runner`]: the loops a process runs, one thread per bus ([`runner::BusWorker`]) and the
+//!   simulated drives ([`runner::run_can_sim`]).
+
+#![warn(missing_docs)]
+
+pub mod boot;
+pub mod bus_config;
+pub mod busload;
+pub mod cia301;
+pub mod cia402;
+pub mod frame;
+pub mod master;
+pub mod runner;
+pub mod sdo;
+pub mod sim;
+pub mod transport;
+pub mod units;
+
+pub use bus_config::{BusConfig, DriveConfig, JointIndex, TransportSpec, bus_configs};
+pub use frame::{CanFrame, CobId, NodeId, ObjectIndex, Outbox};
+pub use master::{BusMaster, DrivePhase, DriveProblem, DriveStatus, Watchdog};

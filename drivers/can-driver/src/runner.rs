@@ -1,0 +1,321 @@
+//! The loops a process runs around the sans-I/O cores: one [`BusWorker`] thread per bus, and
+//! [`run_can_sim`] for simulated drives on any transport (`husky can-sim`).
+//!
+//! The process wrapper (iceoryx2, written elsewhere) stays thin: it puts each received
+//! JointCommand into every bus's [`BusShared`], and publishes the JointState it gets by merging
+//! the buses' [`BusSnapshot`]s with [`merge_joint_states`]. Commands and snapshots cross threads
+//! through a mutex each, held for a copy; nothing in the loop allocates.
+
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{Arc, Mutex, MutexGuard};
+use std::time::Duration;
+
+use ipc_types::{JOINTS, JointCommand, JointState, Message};
+
+use crate::bus_config::{BusConfig, TransportSpec};
+use crate::frame::Outbox;
+use crate::master::{BusCounters, BusMaster, DriveProblem, MasterError, Watchdog};
+use crate::sim::{SimDrive, SimDriveParams};
+use crate::transport::socketcan::SocketCanTransport;
+use crate::transport::udp_multicast::{UdpMulticastConfig, UdpMulticastTransport};
+use crate::transport::{CanTransport, TransportError};
+
+/// A source of CLOCK_MONOTONIC time, ns.
+pub trait Clock: Send + Sync {
+    /// Now, ns.
+    fn now_ns(&self) -> u64;
+}
+
+/// `CLOCK_MONOTONIC`, the clock every Header stamp uses (ARCHITECTURE.md).
+#[derive(Debug, Clone, Copy, Default)]
+pub struct MonotonicClock;
+
+impl Clock for MonotonicClock {
+    fn now_ns(&self) -> u64 {
+        let mut ts = libc::timespec {
+            tv_sec: 0,
+            tv_nsec: 0,
+        };
+        // SAFETY: `ts` is a valid, writable timespec; CLOCK_MONOTONIC always exists on Linux.
+        let rc = unsafe { libc::clock_gettime(libc::CLOCK_MONOTONIC, &mut ts) };
+        if rc != 0 {
+            return 0;
+        }
+        (ts.tv_sec as u64)
+            .saturating_mul(1_000_000_000)
+            .saturating_add(ts.tv_nsec as u64)
+    }
+}
+
+/// What a bus worker publishes after each cycle.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct BusSnapshot {
+    /// Positions, velocities, torques and flags of this bus's joints (others zero).
+    pub joint_state: JointState,
+    /// Bit j set for each joint on this bus.
+    pub joints: u16,
+    /// When the snapshot was taken, CLOCK_MONOTONIC ns.
+    pub stamp_ns: u64,
+    /// Counters.
+    pub counters: BusCounters,
+    /// The most important current drive problem.
+    pub problem: Option<DriveProblem>,
+    /// The command watchdog.
+    pub watchdog: Watchdog,
+    /// Every drive in Operation Enabled.
+    pub all_enabled: bool,
+    /// Transport errors since start.
+    pub transport_errors: u64,
+    /// Frames the transport dropped (not CAN 2.0A data).
+    pub transport_dropped: u64,
+}
+
+/// The slots one bus worker shares with the process.
+#[derive(Debug)]
+pub struct BusShared {
+    command: Mutex<Option<JointCommand>>,
+    snapshot: Mutex<BusSnapshot>,
+    stop: AtomicBool,
+    fault_reset: AtomicBool,
+}
+
+fn lock<T>(m: &Mutex<T>) -> MutexGuard<'_, T> {
+    // Every critical section is a plain copy: a poisoned lock still holds a whole value.
+    m.lock().unwrap_or_else(|p| p.into_inner())
+}
+
+impl Default for BusShared {
+    fn default() -> Self {
+        Self {
+            command: Mutex::new(None),
+            snapshot: Mutex::new(BusSnapshot {
+                joint_state: JointState::zeroed(),
+                joints: 0,
+                stamp_ns: 0,
+                counters: BusCounters::default(),
+                problem: None,
+                watchdog: Watchdog::Fresh,
+                all_enabled: false,
+                transport_errors: 0,
+                transport_dropped: 0,
+            }),
+            stop: AtomicBool::new(false),
+            fault_reset: AtomicBool::new(false),
+        }
+    }
+}
+
+impl BusShared {
+    /// New shared slots.
+    pub fn new() -> Arc<Self> {
+        Arc::new(Self::default())
+    }
+    /// Hands the newest JointCommand to the worker (an older one not yet taken is replaced).
+    pub fn put_command(&self, cmd: &JointCommand) {
+        *lock(&self.command) = Some(*cmd);
+    }
+    /// The newest snapshot.
+    pub fn snapshot(&self) -> BusSnapshot {
+        *lock(&self.snapshot)
+    }
+    /// Asks the worker to return.
+    pub fn request_stop(&self) {
+        self.stop.store(true, Ordering::Release);
+    }
+    /// Asks for a fault reset of faulted drives and a new boot of lost ones.
+    pub fn request_fault_reset(&self) {
+        self.fault_reset.store(true, Ordering::Release);
+    }
+    fn stopped(&self) -> bool {
+        self.stop.load(Ordering::Acquire)
+    }
+}
+
+/// Copies each bus's joints into `out` (position, velocity, torque, status); the header is the
+/// caller's.
+pub fn merge_joint_states(buses: &[BusSnapshot], out: &mut JointState) {
+    for b in buses {
+        for j in 0..JOINTS {
+            if b.joints & (1 << j) != 0 {
+                out.position[j] = b.joint_state.position[j];
+                out.velocity[j] = b.joint_state.velocity[j];
+                out.torque[j] = b.joint_state.torque[j];
+                out.status[j] = b.joint_state.status[j];
+            }
+        }
+    }
+}
+
+/// Opens the transport a bus is configured for.
+pub fn open_transport(cfg: &BusConfig) -> Result<Box<dyn CanTransport>, TransportError> {
+    Ok(match cfg.transport {
+        TransportSpec::SocketCan => Box::new(SocketCanTransport::open(&cfg.interface)?),
+        TransportSpec::UdpMulticast { group, port } => Box::new(UdpMulticastTransport::open(
+            &cfg.interface,
+            UdpMulticastConfig::loopback(group, port),
+        )?),
+    })
+}
+
+/// One bus: its master, its transport, its outbox.
+#[derive(Debug)]
+pub struct BusWorker<T: CanTransport> {
+    master: BusMaster,
+    transport: T,
+    out: Outbox,
+    joints: u16,
+    transport_errors: u64,
+    published_cycle: u64,
+}
+
+impl<T: CanTransport> BusWorker<T> {
+    /// A worker for `cfg` on `transport`; refuses what [`BusMaster::new`] refuses.
+    pub fn new(cfg: &BusConfig, transport: T) -> Result<Self, MasterError> {
+        let master = BusMaster::new(cfg)?;
+        let joints = cfg.drives.iter().fold(0u16, |m, d| m | 1 << d.joint.get());
+        Ok(Self {
+            master,
+            transport,
+            out: Outbox::new(),
+            joints,
+            transport_errors: 0,
+            published_cycle: u64::MAX,
+        })
+    }
+
+    /// The master (for status and tests).
+    pub fn master(&self) -> &BusMaster {
+        &self.master
+    }
+
+    fn flush(&mut self) {
+        for f in self.out.frames() {
+            if self.transport.send(f).is_err() {
+                self.transport_errors += 1;
+            }
+        }
+        self.out.clear();
+    }
+
+    fn publish(&mut self, now: u64, shared: &BusShared) {
+        let c = self.master.counters().cycles;
+        if c == self.published_cycle {
+            return;
+        }
+        self.published_cycle = c;
+        let mut s = lock(&shared.snapshot);
+        self.master.write_joint_state(&mut s.joint_state);
+        s.joints = self.joints;
+        s.stamp_ns = now;
+        s.counters = *self.master.counters();
+        s.problem = self.master.problem();
+        s.watchdog = self.master.watchdog();
+        s.all_enabled = self.master.all_enabled();
+        s.transport_errors = self.transport_errors;
+        s.transport_dropped = self.transport.dropped();
+    }
+
+    /// Runs until [`BusShared::request_stop`]. Send and receive errors are counted in the
+    /// snapshot and the loop goes on (a bus can recover); an in-process bus whose peers are gone
+    /// ends the loop with the error.
+    pub fn run(&mut self, clock: &dyn Clock, shared: &BusShared) -> Result<(), TransportError> {
+        while !shared.stopped() {
+            let now = clock.now_ns();
+            if let Some(cmd) = lock(&shared.command).take() {
+                // A refused command is counted by the master; the previous one stays in force.
+                let _ = self.master.set_command(&cmd, now);
+            }
+            if shared.fault_reset.swap(false, Ordering::AcqRel) {
+                self.master.request_fault_reset();
+            }
+            self.master.poll(now, &mut self.out);
+            self.flush();
+            self.publish(now, shared);
+            let deadline = self.master.next_deadline_ns().unwrap_or(now + 1_000_000);
+            loop {
+                let now = clock.now_ns();
+                if now >= deadline || shared.stopped() {
+                    break;
+                }
+                match self
+                    .transport
+                    .recv_timeout(Duration::from_nanos(deadline - now))
+                {
+                    Ok(Some(f)) => {
+                        self.master.handle_frame(&f, clock.now_ns(), &mut self.out);
+                        self.flush();
+                    }
+                    Ok(None) => {}
+                    Err(e @ TransportError::Closed { .. }) => return Err(e),
+                    Err(_) => {
+                        self.transport_errors += 1;
+                        std::thread::sleep(Duration::from_nanos((deadline - now).min(1_000_000)));
+                    }
+                }
+            }
+        }
+        Ok(())
+    }
+}
+
+/// Simulated drives for the nodes of `cfg`, each starting at joint angle 0 and reporting the
+/// configured rated torque.
+pub fn sim_drives(cfg: &BusConfig) -> Vec<SimDrive> {
+    cfg.drives
+        .iter()
+        .map(|d| {
+            SimDrive::new(
+                d.node,
+                SimDriveParams {
+                    initial_position_counts: d.scaling.rad_to_counts(0.0).unwrap_or(0),
+                    rated_torque_mnm: d.rated_torque_mnm,
+                    ..SimDriveParams::default()
+                },
+            )
+        })
+        .collect()
+}
+
+/// Runs simulated drives on `transport` until `stop`: frames in, answers out, and a poll of
+/// every drive at least every `tick` (heartbeats, motion, boot-up).
+pub fn run_can_sim(
+    transport: &mut dyn CanTransport,
+    drives: &mut [SimDrive],
+    clock: &dyn Clock,
+    stop: &AtomicBool,
+    tick: Duration,
+) -> Result<(), TransportError> {
+    let mut out = Outbox::new();
+    let flush = |t: &mut dyn CanTransport, out: &mut Outbox| -> Result<(), TransportError> {
+        for f in out.frames() {
+            match t.send(f) {
+                Ok(()) => {}
+                Err(e @ TransportError::Closed { .. }) => return Err(e),
+                // A lost frame is what a real bus does under errors; the master's timeouts cope.
+                Err(_) => {}
+            }
+        }
+        out.clear();
+        Ok(())
+    };
+    while !stop.load(Ordering::Acquire) {
+        let now = clock.now_ns();
+        for d in drives.iter_mut() {
+            d.poll(now, &mut out);
+        }
+        flush(transport, &mut out)?;
+        let mut next = transport.recv_timeout(tick);
+        while let Ok(Some(f)) = next {
+            let now = clock.now_ns();
+            for d in drives.iter_mut() {
+                d.handle_frame(&f, now, &mut out);
+            }
+            flush(transport, &mut out)?;
+            next = transport.try_recv();
+        }
+        if let Err(e @ TransportError::Closed { .. }) = next {
+            return Err(e);
+        }
+    }
+    Ok(())
+}

@@ -1,0 +1,719 @@
+//! A simulated ELMO joint drive: a CANopen slave (CiA 301) with the CiA 402 power state machine,
+//! sans-I/O like the master (frames and time in, frames out).
+//!
+//! What it models, and from where:
+//! - NMT slave (CiA 301 section 7.3.2.2, Figure 48): Initialisation -> boot-up message ->
+//!   Pre-operational; Start/Stop/Pre-operational/Reset node/Reset communication. SDO in
+//!   Pre-operational and Operational, PDO in Operational only; Stopped answers NMT only.
+//! - Heartbeat producer at 0x1017 ms (section 7.2.8.3.2).
+//! - An object dictionary with the CiA 301 communication objects and the CiA 402 objects the
+//!   master uses; an expedited SDO server (section 7.2.4.3) with the abort codes of Table 22 for
+//!   missing objects and sub-indices, access and length errors, and PDO changes out of the
+//!   bit-31 sequence of section 7.4.8 (a valid PDO's mapping, or a mapping entry while sub-index 0
+//!   is not 0, is refused with 0x06040043; a valid PDO's COB-ID cannot change: 0x06090030).
+//! - PDOs per mapping: synchronous RPDOs are actuated at the next SYNC, synchronous TPDOs are
+//!   sampled and sent at every n-th SYNC (section 7.2.2.2). Event-driven TPDO types (254, 255)
+//!   are not produced by the simulation. An RPDO shorter than its mapping is ignored and answered
+//!   with EMCY 0x8210 (Table 21).
+//! - The CiA 402 state machine (Figure 13, Table 28 commands, Table 30 statusword), quick-stop
+//!   option code 6 (stay in Quick Stop Active, transition 16 allowed), fault reset on the rising
+//!   edge of controlword bit 7.
+//! - Motion: in Operation Enabled the position follows the target with a first-order lag of time
+//!   constant `lag_s` (exact discretisation `1 - exp(-dt / lag)`); torque is proportional to the
+//!   following error. ELMO specifics: vendor id 0x9A, ELMO's default RPDO2/TPDO2 mapping of the
+//!   binary interpreter (0x2012/0x2013, DRIVERS.md).
+//! - Injection for tests: an EMCY, a fault (Fault Reaction Active -> Fault, with its EMCY), a
+//!   warning, silence of the heartbeat, or silence of everything.
+
+use crate::cia301::{
+    AbortCode, EMCY_FUNCTION, Emcy, HEARTBEAT_FUNCTION, NMT_COB, NmtCommand, NmtState,
+    PDO_COB_INVALID, RPDO_COMM_BASE, RPDO_FUNCTION, RPDO_MAP_BASE, SDO_RX_FUNCTION,
+    SDO_TX_FUNCTION, SYNC_COB, Sdo, TPDO_COMM_BASE, TPDO_FUNCTION, TPDO_MAP_BASE, heartbeat_frame,
+};
+use crate::cia402::{DriveState, STATUS_WARNING, controlword};
+use crate::frame::{CanFrame, CobId, NodeId, ObjectIndex, Outbox};
+
+/// ELMO Motion Control's CANopen vendor id (0x1018:01).
+pub const ELMO_VENDOR_ID: u32 = 0x0000_009A;
+/// Device type 0x1000 of a CiA 402 servo drive: profile 402 (0x0192), additional info 0x0002.
+pub const DEVICE_TYPE_SERVO: u32 = 0x0002_0192;
+/// Statusword bit 9: remote (the drive is controlled over the network).
+const STATUS_REMOTE: u16 = 1 << 9;
+/// Statusword bit 12 in CSP: the drive follows the target.
+const STATUS_CSP_FOLLOWING: u16 = 1 << 12;
+/// Statusword bit 10: target reached.
+const STATUS_TARGET_REACHED: u16 = 1 << 10;
+
+/// Parameters of a simulated drive.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct SimDriveParams {
+    /// Position at power-on, counts (the encoder is absolute).
+    pub initial_position_counts: i32,
+    /// Time constant of the position lag, s.
+    pub lag_s: f64,
+    /// From power-on or reset to the boot-up message, ns.
+    pub boot_delay_ns: u64,
+    /// Torque per count of following error, per mille.
+    pub torque_permille_per_count: f64,
+    /// Rated torque 0x6076, mN m.
+    pub rated_torque_mnm: u32,
+}
+
+impl Default for SimDriveParams {
+    fn default() -> Self {
+        Self {
+            initial_position_counts: 0,
+            lag_s: 0.005,
+            boot_delay_ns: 2_000_000,
+            torque_permille_per_count: 0.05,
+            rated_torque_mnm: 1000,
+        }
+    }
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Access {
+    Ro,
+    Rw,
+}
+
+#[derive(Debug, Clone, Copy)]
+struct Entry {
+    obj: ObjectIndex,
+    len: u8,
+    access: Access,
+    mappable: bool,
+    value: u32,
+}
+
+const fn e(index: u16, sub: u8, len: u8, access: Access, mappable: bool, value: u32) -> Entry {
+    Entry {
+        obj: ObjectIndex::new(index, sub),
+        len,
+        access,
+        mappable,
+        value,
+    }
+}
+
+fn default_od(node: NodeId, p: &SimDriveParams) -> Vec<Entry> {
+    use Access::{Ro, Rw};
+    let n = u32::from(node.get());
+    let mut od = vec![
+        e(0x1000, 0, 4, Ro, false, DEVICE_TYPE_SERVO),
+        e(0x1001, 0, 1, Ro, false, 0),
+        e(0x1017, 0, 2, Rw, false, 0),
+        e(0x1018, 0, 1, Ro, false, 4),
+        e(0x1018, 1, 4, Ro, false, ELMO_VENDOR_ID),
+        e(0x1018, 2, 4, Ro, false, 0x0001_0000),
+        e(0x1018, 3, 4, Ro, false, 0x0001_0001),
+        e(0x1018, 4, 4, Ro, false, 0x1000 + n),
+    ];
+    // PDO defaults: RPDO1/TPDO1 and ELMO's binary-interpreter RPDO2/TPDO2 valid, 3 and 4 not.
+    for k in 0..4u16 {
+        let invalid = if k >= 2 { PDO_COB_INVALID } else { 0 };
+        let rcob = u32::from(RPDO_FUNCTION[k as usize]) + n;
+        let tcob = u32::from(TPDO_FUNCTION[k as usize]) + n;
+        od.push(e(RPDO_COMM_BASE + k, 0, 1, Ro, false, 2));
+        od.push(e(RPDO_COMM_BASE + k, 1, 4, Rw, false, invalid | rcob));
+        od.push(e(RPDO_COMM_BASE + k, 2, 1, Rw, false, 255));
+        od.push(e(TPDO_COMM_BASE + k, 0, 1, Ro, false, 2));
+        od.push(e(TPDO_COMM_BASE + k, 1, 4, Rw, false, invalid | tcob));
+        od.push(e(TPDO_COMM_BASE + k, 2, 1, Rw, false, 255));
+        let (rmap, tmap) = match k {
+            0 => (0x6040_0010, 0x6041_0010),
+            1 => (0x2012_0040, 0x2013_0040),
+            _ => (0, 0),
+        };
+        od.push(e(RPDO_MAP_BASE + k, 0, 1, Rw, false, u32::from(k < 2)));
+        od.push(e(TPDO_MAP_BASE + k, 0, 1, Rw, false, u32::from(k < 2)));
+        for s in 1..=8u8 {
+            let (r, t) = if s == 1 { (rmap, tmap) } else { (0, 0) };
+            od.push(e(RPDO_MAP_BASE + k, s, 4, Rw, false, r));
+            od.push(e(TPDO_MAP_BASE + k, s, 4, Rw, false, t));
+        }
+    }
+    let pos = p.initial_position_counts as u32;
+    od.extend([
+        e(0x6040, 0, 2, Rw, true, 0),
+        e(0x6041, 0, 2, Ro, true, 0),
+        e(0x605A, 0, 2, Rw, false, 6),
+        e(0x6060, 0, 1, Rw, false, 1),
+        e(0x6061, 0, 1, Ro, false, 1),
+        e(0x6064, 0, 4, Ro, true, pos),
+        e(0x606C, 0, 4, Ro, true, 0),
+        e(0x6071, 0, 2, Rw, true, 0),
+        e(0x6075, 0, 4, Rw, false, 5000),
+        e(0x6076, 0, 4, Rw, false, p.rated_torque_mnm),
+        e(0x6077, 0, 2, Ro, true, 0),
+        e(0x6078, 0, 2, Ro, true, 0),
+        e(0x607A, 0, 4, Rw, true, pos),
+        e(0x60C2, 0, 1, Ro, false, 2),
+        e(0x60C2, 1, 1, Rw, false, 1),
+        e(0x60C2, 2, 1, Rw, false, (-3i8) as u8 as u32),
+        e(0x60FF, 0, 4, Rw, true, 0),
+    ]);
+    od.sort_by_key(|e| e.obj);
+    od
+}
+
+/// One simulated drive.
+#[derive(Debug, Clone)]
+pub struct SimDrive {
+    node: NodeId,
+    params: SimDriveParams,
+    od: Vec<Entry>,
+    /// `None` while initialising.
+    nmt: Option<NmtState>,
+    boot_at_ns: Option<u64>,
+    powered: bool,
+    state: DriveState,
+    controlword: u16,
+    position: f64,
+    velocity: f64,
+    torque: i16,
+    target: i32,
+    last_ns: Option<u64>,
+    next_heartbeat_ns: u64,
+    heartbeat_on: bool,
+    silent: bool,
+    warning: bool,
+    pending_rpdo: [Option<CanFrame>; 4],
+    sync_count: u32,
+    pending_emcy: Option<Emcy>,
+    fault_at_ns: Option<u64>,
+    rpdos_applied: u64,
+}
+
+impl SimDrive {
+    /// A powered-off drive; it boots at its first [`SimDrive::poll`].
+    pub fn new(node: NodeId, params: SimDriveParams) -> Self {
+        Self {
+            node,
+            params,
+            od: default_od(node, &params),
+            nmt: None,
+            boot_at_ns: None,
+            powered: false,
+            state: DriveState::NotReadyToSwitchOn,
+            controlword: 0,
+            position: f64::from(params.initial_position_counts),
+            velocity: 0.0,
+            torque: 0,
+            target: params.initial_position_counts,
+            last_ns: None,
+            next_heartbeat_ns: 0,
+            heartbeat_on: true,
+            silent: false,
+            warning: false,
+            pending_rpdo: [None; 4],
+            sync_count: 0,
+            pending_emcy: None,
+            fault_at_ns: None,
+            rpdos_applied: 0,
+        }
+    }
+
+    /// The node id.
+    pub fn node(&self) -> NodeId {
+        self.node
+    }
+    /// NMT state (`None` while initialising).
+    pub fn nmt(&self) -> Option<NmtState> {
+        self.nmt
+    }
+    /// CiA 402 state.
+    pub fn state(&self) -> DriveState {
+        self.state
+    }
+    /// Actual position, counts.
+    pub fn position_counts(&self) -> i32 {
+        self.position.round() as i32
+    }
+    /// The target being followed, counts.
+    pub fn target_counts(&self) -> i32 {
+        self.target
+    }
+    /// The last controlword applied.
+    pub fn controlword(&self) -> u16 {
+        self.controlword
+    }
+    /// RPDOs actuated so far.
+    pub fn rpdos_applied(&self) -> u64 {
+        self.rpdos_applied
+    }
+    /// A value of the object dictionary, as the SDO server would upload it.
+    pub fn od_value(&self, obj: ObjectIndex) -> Option<u32> {
+        let mut me = self.clone();
+        me.refresh_od();
+        me.find(obj).map(|i| me.od[i].value)
+    }
+
+    /// Sends an EMCY at the next poll.
+    pub fn inject_emcy(&mut self, code: u16, register: u8, vendor: [u8; 5]) {
+        self.pending_emcy = Some(Emcy {
+            node: self.node,
+            code,
+            register,
+            vendor,
+        });
+    }
+    /// A drive fault: Fault Reaction Active, then Fault at the next poll; sends the EMCY `code`.
+    pub fn inject_fault(&mut self, code: u16) {
+        self.state = DriveState::FaultReactionActive;
+        self.fault_at_ns = Some(0);
+        self.set(ObjectIndex::new(0x1001, 0), 0x01);
+        self.inject_emcy(code, 0x01, [0; 5]);
+    }
+    /// Sets or clears the statusword warning bit.
+    pub fn set_warning(&mut self, on: bool) {
+        self.warning = on;
+    }
+    /// Stops (or restarts) the heartbeat only; everything else goes on.
+    pub fn set_heartbeat_enabled(&mut self, on: bool) {
+        self.heartbeat_on = on;
+    }
+    /// Stops (or restarts) every transmission: a dead or unplugged drive.
+    pub fn set_silent(&mut self, silent: bool) {
+        self.silent = silent;
+    }
+
+    fn find(&self, obj: ObjectIndex) -> Option<usize> {
+        self.od.binary_search_by_key(&obj, |e| e.obj).ok()
+    }
+    fn get(&self, obj: ObjectIndex) -> u32 {
+        self.find(obj).map_or(0, |i| self.od[i].value)
+    }
+    fn set(&mut self, obj: ObjectIndex, v: u32) {
+        if let Some(i) = self.find(obj) {
+            self.od[i].value = v;
+        }
+    }
+
+    fn statusword(&self) -> u16 {
+        let mut sw = self.state.statusword_bits() | STATUS_REMOTE;
+        if self.state == DriveState::OperationEnabled {
+            sw |= STATUS_CSP_FOLLOWING;
+            if (self.position - f64::from(self.target)).abs() < 1.0 {
+                sw |= STATUS_TARGET_REACHED;
+            }
+        }
+        if self.warning {
+            sw |= STATUS_WARNING;
+        }
+        sw
+    }
+
+    fn refresh_od(&mut self) {
+        let sw = self.statusword();
+        self.set(ObjectIndex::new(0x6041, 0), u32::from(sw));
+        self.set(ObjectIndex::new(0x6064, 0), self.position_counts() as u32);
+        self.set(
+            ObjectIndex::new(0x606C, 0),
+            (self.velocity.round() as i32) as u32,
+        );
+        self.set(ObjectIndex::new(0x6077, 0), self.torque as u16 as u32);
+        self.set(ObjectIndex::new(0x6078, 0), self.torque as u16 as u32);
+        let mode = self.get(ObjectIndex::new(0x6060, 0));
+        self.set(ObjectIndex::new(0x6061, 0), mode);
+    }
+
+    fn reset_communication(&mut self, now: u64) {
+        let fresh = default_od(self.node, &self.params);
+        for e in &mut self.od {
+            if (0x1000..0x2000).contains(&e.obj.index)
+                && let Ok(i) = fresh.binary_search_by_key(&e.obj, |f| f.obj)
+            {
+                e.value = fresh[i].value;
+            }
+        }
+        self.nmt = None;
+        self.pending_rpdo = [None; 4];
+        self.sync_count = 0;
+        self.boot_at_ns = Some(now + self.params.boot_delay_ns);
+    }
+
+    fn reset_node(&mut self, now: u64) {
+        let pos = self.position;
+        self.od = default_od(self.node, &self.params);
+        self.position = pos;
+        self.target = self.position_counts();
+        self.state = DriveState::NotReadyToSwitchOn;
+        self.controlword = 0;
+        self.reset_communication(now);
+    }
+
+    fn integrate(&mut self, now: u64) {
+        let Some(last) = self.last_ns else {
+            self.last_ns = Some(now);
+            return;
+        };
+        if now <= last {
+            return;
+        }
+        let dt = (now - last) as f64 * 1e-9;
+        self.last_ns = Some(now);
+        let before = self.position;
+        if self.state == DriveState::OperationEnabled {
+            let a = 1.0 - (-dt / self.params.lag_s.max(1e-6)).exp();
+            self.position += (f64::from(self.target) - self.position) * a;
+        }
+        self.velocity = (self.position - before) / dt;
+        let err = f64::from(self.target) - self.position;
+        self.torque = if self.state == DriveState::OperationEnabled {
+            (err * self.params.torque_permille_per_count)
+                .round()
+                .clamp(-3000.0, 3000.0) as i16
+        } else {
+            0
+        };
+    }
+
+    /// CiA 402 Figure 13 transitions for controlword `cw` (commands per Table 28).
+    fn apply_controlword(&mut self, cw: u16) {
+        use DriveState::*;
+        let rising_reset =
+            cw & controlword::FAULT_RESET != 0 && self.controlword & controlword::FAULT_RESET == 0;
+        self.controlword = cw;
+        let shutdown = cw & 0x87 == 0x06;
+        let switch_on = cw & 0x8F == 0x07;
+        let enable = cw & 0x8F == 0x0F;
+        let disable_voltage = cw & 0x82 == 0x00;
+        let quick_stop = cw & 0x86 == 0x02;
+        self.state = match self.state {
+            Fault if rising_reset => SwitchOnDisabled,
+            SwitchOnDisabled if shutdown => ReadyToSwitchOn,
+            ReadyToSwitchOn | SwitchedOn if disable_voltage || quick_stop => SwitchOnDisabled,
+            ReadyToSwitchOn if switch_on => SwitchedOn,
+            ReadyToSwitchOn | SwitchedOn if enable => OperationEnabled,
+            SwitchedOn if shutdown => ReadyToSwitchOn,
+            OperationEnabled if disable_voltage => SwitchOnDisabled,
+            OperationEnabled if quick_stop => QuickStopActive,
+            OperationEnabled if shutdown => ReadyToSwitchOn,
+            OperationEnabled if switch_on => SwitchedOn,
+            QuickStopActive if disable_voltage => SwitchOnDisabled,
+            QuickStopActive if enable => OperationEnabled,
+            s => s,
+        };
+        if self.state != OperationEnabled {
+            // A disabled or stopping drive holds where it is.
+            self.target = self.position_counts();
+        }
+        if self.state == Fault && rising_reset {
+            self.set(ObjectIndex::new(0x1001, 0), 0);
+        }
+    }
+
+    /// Writes `v` to `obj` as an SDO download or an RPDO would, with the object's side effects.
+    fn write(
+        &mut self,
+        obj: ObjectIndex,
+        v: u32,
+        len: u8,
+        from_sdo: bool,
+    ) -> Result<(), AbortCode> {
+        let Some(i) = self.find(obj) else {
+            return Err(if self.od.iter().any(|e| e.obj.index == obj.index) {
+                AbortCode::NO_SUB
+            } else {
+                AbortCode::NO_OBJECT
+            });
+        };
+        let ent = self.od[i];
+        if ent.access == Access::Ro {
+            return Err(AbortCode::READ_ONLY);
+        }
+        if from_sdo && len != ent.len {
+            return Err(AbortCode::LENGTH_MISMATCH);
+        }
+        let mask = if ent.len >= 4 {
+            u32::MAX
+        } else {
+            (1u32 << (8 * ent.len)) - 1
+        };
+        let v = v & mask;
+        let idx = obj.index;
+        let pdo_comm = (RPDO_COMM_BASE..RPDO_COMM_BASE + 4).contains(&idx)
+            || (TPDO_COMM_BASE..TPDO_COMM_BASE + 4).contains(&idx);
+        let pdo_map = (RPDO_MAP_BASE..RPDO_MAP_BASE + 4).contains(&idx)
+            || (TPDO_MAP_BASE..TPDO_MAP_BASE + 4).contains(&idx);
+        if pdo_comm && obj.sub == 1 {
+            let valid_now = ent.value & PDO_COB_INVALID == 0;
+            let valid_new = v & PDO_COB_INVALID == 0;
+            if valid_now && valid_new && (ent.value & 0x7FF) != (v & 0x7FF) {
+                return Err(AbortCode::INVALID_VALUE);
+            }
+        }
+        if pdo_map {
+            let comm = if idx >= TPDO_MAP_BASE {
+                idx - TPDO_MAP_BASE + TPDO_COMM_BASE
+            } else {
+                idx - RPDO_MAP_BASE + RPDO_COMM_BASE
+            };
+            if self.get(ObjectIndex::new(comm, 1)) & PDO_COB_INVALID == 0 {
+                return Err(AbortCode::PARAMETER_INCOMPATIBLE);
+            }
+            if obj.sub == 0 {
+                if v > 8 {
+                    return Err(AbortCode::PDO_TOO_LONG);
+                }
+                let mut bits = 0u32;
+                for s in 1..=v as u8 {
+                    bits += self.get(ObjectIndex::new(idx, s)) & 0xFF;
+                }
+                if bits > 64 {
+                    return Err(AbortCode::PDO_TOO_LONG);
+                }
+            } else {
+                if self.get(ObjectIndex::new(idx, 0)) != 0 {
+                    return Err(AbortCode::PARAMETER_INCOMPATIBLE);
+                }
+                let target = ObjectIndex::new((v >> 16) as u16, (v >> 8) as u8);
+                let bits = (v & 0xFF) as u8;
+                match self.find(target) {
+                    Some(t) if self.od[t].mappable && self.od[t].len * 8 == bits => {}
+                    _ => return Err(AbortCode::NOT_MAPPABLE),
+                }
+            }
+        }
+        match (idx, obj.sub) {
+            (0x6040, 0) => self.apply_controlword(v as u16),
+            (0x607A, 0) if self.state == DriveState::OperationEnabled => self.target = v as i32,
+            // CSP, CSV and CST are the cyclic modes an ELMO drive offers over CANopen.
+            (0x6060, 0) if !matches!(v as u8 as i8, 8..=10) => {
+                return Err(AbortCode::INVALID_VALUE);
+            }
+            (0x1017, 0) => {
+                if let Some(t) = self.last_ns {
+                    self.next_heartbeat_ns = t + u64::from(v) * 1_000_000;
+                }
+            }
+            _ => {}
+        }
+        self.od[i].value = v;
+        Ok(())
+    }
+
+    fn upload(&mut self, obj: ObjectIndex) -> Result<(u32, u8), AbortCode> {
+        self.refresh_od();
+        match self.find(obj) {
+            Some(i) => Ok((self.od[i].value, self.od[i].len)),
+            None if self.od.iter().any(|e| e.obj.index == obj.index) => Err(AbortCode::NO_SUB),
+            None => Err(AbortCode::NO_OBJECT),
+        }
+    }
+
+    fn send(&self, out: &mut Outbox, f: CanFrame) {
+        if !self.silent {
+            out.push(f);
+        }
+    }
+
+    fn mapping(&self, map_index: u16) -> ([ObjectIndex; 8], [u8; 8], usize) {
+        let n = (self.get(ObjectIndex::new(map_index, 0)) as usize).min(8);
+        let mut objs = [ObjectIndex::new(0, 0); 8];
+        let mut bits = [0u8; 8];
+        for s in 0..n {
+            let m = self.get(ObjectIndex::new(map_index, s as u8 + 1));
+            objs[s] = ObjectIndex::new((m >> 16) as u16, (m >> 8) as u8);
+            bits[s] = m as u8;
+        }
+        (objs, bits, n)
+    }
+
+    fn actuate_rpdo(&mut self, k: usize, f: &CanFrame, out: &mut Outbox) {
+        let (objs, bits, n) = self.mapping(RPDO_MAP_BASE + k as u16);
+        let need: usize = bits[..n].iter().map(|b| *b as usize / 8).sum();
+        if f.dlc() < need {
+            self.send(
+                out,
+                Emcy {
+                    node: self.node,
+                    code: 0x8210,
+                    register: 0x10,
+                    vendor: [0; 5],
+                }
+                .frame(),
+            );
+            return;
+        }
+        let mut at = 0;
+        for s in 0..n {
+            let len = bits[s] / 8;
+            let mut b = [0u8; 4];
+            b[..len as usize].copy_from_slice(&f.data()[at..at + len as usize]);
+            at += len as usize;
+            // Objects of other PDO layouts (the binary interpreter) are not simulated.
+            let _ = self.write(objs[s], u32::from_le_bytes(b), len, false);
+        }
+        self.rpdos_applied += 1;
+    }
+
+    fn on_sync(&mut self, now: u64, out: &mut Outbox) {
+        self.integrate(now);
+        for k in 0..4 {
+            if let Some(f) = self.pending_rpdo[k].take() {
+                self.actuate_rpdo(k, &f, out);
+            }
+        }
+        self.sync_count = self.sync_count.wrapping_add(1);
+        self.refresh_od();
+        for k in 0..4u16 {
+            let cob = self.get(ObjectIndex::new(TPDO_COMM_BASE + k, 1));
+            let ty = self.get(ObjectIndex::new(TPDO_COMM_BASE + k, 2));
+            if cob & PDO_COB_INVALID != 0
+                || !(1..=240).contains(&ty)
+                || !self.sync_count.is_multiple_of(ty)
+            {
+                continue;
+            }
+            let (objs, bits, n) = self.mapping(TPDO_MAP_BASE + k);
+            let mut data = [0u8; 8];
+            let mut at = 0;
+            for s in 0..n {
+                let len = (bits[s] / 8) as usize;
+                if at + len > 8 {
+                    break;
+                }
+                let v = self.get(objs[s]).to_le_bytes();
+                data[at..at + len].copy_from_slice(&v[..len]);
+                at += len;
+            }
+            if let Some(id) = CobId::new((cob & 0x7FF) as u16)
+                && let Some(frame) = CanFrame::new(id, &data[..at])
+            {
+                self.send(out, frame);
+            }
+        }
+    }
+
+    /// Hands a bus frame to the drive; answers go into `out`.
+    pub fn handle_frame(&mut self, frame: &CanFrame, now: u64, out: &mut Outbox) {
+        if !self.powered {
+            return;
+        }
+        let id = frame.id();
+        let data = frame.data();
+        if id == NMT_COB {
+            if data.len() == 2
+                && (data[1] == 0 || data[1] == self.node.get())
+                && let Some(cmd) = NmtCommand::from_raw(data[0])
+            {
+                self.on_nmt(cmd, now);
+            }
+            return;
+        }
+        let Some(nmt) = self.nmt else { return };
+        if nmt == NmtState::Stopped {
+            return;
+        }
+        if id == SYNC_COB {
+            if nmt == NmtState::Operational {
+                self.on_sync(now, out);
+            }
+            return;
+        }
+        if id == CobId::for_node(SDO_RX_FUNCTION, self.node) {
+            self.on_sdo(data, out);
+            return;
+        }
+        if nmt != NmtState::Operational {
+            return;
+        }
+        for k in 0..4u16 {
+            let cob = self.get(ObjectIndex::new(RPDO_COMM_BASE + k, 1));
+            if cob & PDO_COB_INVALID == 0 && (cob & 0x7FF) as u16 == id.raw() {
+                let ty = self.get(ObjectIndex::new(RPDO_COMM_BASE + k, 2));
+                if ty <= 240 {
+                    self.pending_rpdo[k as usize] = Some(*frame);
+                } else {
+                    self.integrate(now);
+                    self.actuate_rpdo(k as usize, frame, out);
+                }
+            }
+        }
+    }
+
+    fn on_nmt(&mut self, cmd: NmtCommand, now: u64) {
+        match cmd {
+            NmtCommand::ResetCommunication => self.reset_communication(now),
+            NmtCommand::ResetNode => self.reset_node(now),
+            _ if self.nmt.is_none() => {}
+            NmtCommand::Start => self.nmt = Some(NmtState::Operational),
+            NmtCommand::Stop => self.nmt = Some(NmtState::Stopped),
+            NmtCommand::EnterPreOperational => self.nmt = Some(NmtState::PreOperational),
+        }
+    }
+
+    fn on_sdo(&mut self, data: &[u8], out: &mut Outbox) {
+        let cob = CobId::for_node(SDO_TX_FUNCTION, self.node);
+        let resp = match Sdo::decode_request(data) {
+            Ok(Sdo::DownloadRequest { object, data, len }) => {
+                match self.write(object, u32::from_le_bytes(data), len, true) {
+                    Ok(()) => Sdo::DownloadResponse { object },
+                    Err(code) => Sdo::Abort { object, code },
+                }
+            }
+            Ok(Sdo::UploadRequest { object }) => match self.upload(object) {
+                Ok((v, len)) => Sdo::UploadResponse {
+                    object,
+                    data: v.to_le_bytes(),
+                    len,
+                },
+                Err(code) => Sdo::Abort { object, code },
+            },
+            // The client gave up on a transfer: nothing to answer.
+            Ok(_) => return,
+            Err((object, code)) => Sdo::Abort { object, code },
+        };
+        self.send(out, resp.encode(cob));
+    }
+
+    /// Advances time: power-on and boot-up, faults, motion, heartbeat, injected EMCYs.
+    pub fn poll(&mut self, now: u64, out: &mut Outbox) {
+        if !self.powered {
+            self.powered = true;
+            self.boot_at_ns = Some(now + self.params.boot_delay_ns);
+        }
+        self.integrate(now);
+        if let Some(t) = self.boot_at_ns
+            && now >= t
+        {
+            self.boot_at_ns = None;
+            self.nmt = Some(NmtState::PreOperational);
+            if self.state == DriveState::NotReadyToSwitchOn {
+                self.state = DriveState::SwitchOnDisabled;
+            }
+            self.send(out, heartbeat_frame(self.node, NmtState::BootUp));
+            let hb = u64::from(self.get(ObjectIndex::new(0x1017, 0)));
+            self.next_heartbeat_ns = now + hb * 1_000_000;
+        }
+        if self.fault_at_ns.take().is_some() {
+            self.state = DriveState::Fault;
+            self.target = self.position_counts();
+        }
+        if let Some(e) = self.pending_emcy.take() {
+            self.send(out, e.frame());
+        }
+        let hb = u64::from(self.get(ObjectIndex::new(0x1017, 0)));
+        if let Some(nmt) = self.nmt
+            && hb > 0
+            && now >= self.next_heartbeat_ns
+        {
+            self.next_heartbeat_ns = now + hb * 1_000_000;
+            if self.heartbeat_on {
+                self.send(out, heartbeat_frame(self.node, nmt));
+            }
+        }
+    }
+}
+
+/// The EMCY COB-ID of `node` (for tests that watch the bus).
+pub fn emcy_cob(node: NodeId) -> CobId {
+    CobId::for_node(EMCY_FUNCTION, node)
+}
+
+/// The heartbeat COB-ID of `node`.
+pub fn heartbeat_cob(node: NodeId) -> CobId {
+    CobId::for_node(HEARTBEAT_FUNCTION, node)
+}

@@ -1,0 +1,68 @@
+//! Transports: how frames reach a bus. One trait, three implementations:
+//! - [`inproc`]: an in-process bus (several endpoints, deterministic), for tests and simulation;
+//! - [`socketcan`]: Linux SocketCAN (`can0`...), the robot;
+//! - [`udp_multicast`]: python-can's `udp_multicast` interface (one msgpack datagram per frame),
+//!   which the Python CAN tools and the `canopen` stack speak (DRIVERS.md).
+//!
+//! A transport carries CAN 2.0A data frames only (the CANopen traffic of this master); remote,
+//! error, extended and CAN FD frames are dropped on receive and counted by the transport.
+
+pub mod inproc;
+pub mod socketcan;
+pub mod udp_multicast;
+
+use std::sync::Arc;
+use std::time::Duration;
+
+use crate::frame::CanFrame;
+
+/// Send and receive CAN frames.
+pub trait CanTransport: Send {
+    /// Sends one frame.
+    fn send(&mut self, frame: &CanFrame) -> Result<(), TransportError>;
+    /// Receives one frame, waiting at most `timeout`; `Ok(None)` when none came.
+    fn recv_timeout(&mut self, timeout: Duration) -> Result<Option<CanFrame>, TransportError>;
+    /// Receives one frame if one is waiting, without blocking.
+    fn try_recv(&mut self) -> Result<Option<CanFrame>, TransportError> {
+        self.recv_timeout(Duration::ZERO)
+    }
+    /// The interface name, for errors and logs.
+    fn name(&self) -> &str;
+    /// Received frames dropped because they are not CAN 2.0A data frames (or not decodable).
+    fn dropped(&self) -> u64;
+}
+
+/// A transport that failed; every variant names the interface.
+#[derive(Debug, thiserror::Error)]
+pub enum TransportError {
+    /// SocketCAN could not be opened: no such interface, or no CAN support in the kernel.
+    #[error(
+        "{interface}: cannot open SocketCAN: {reason} (os error {code}); \
+         check `ip link show {interface}` (on a machine without CAN use transport = \"udp_multicast\")"
+    )]
+    NoCan {
+        /// The interface.
+        interface: Arc<str>,
+        /// errno.
+        code: i32,
+        /// What the errno means here.
+        reason: &'static str,
+    },
+    /// A socket operation failed.
+    #[error("{interface}: {op} failed: {source}")]
+    Io {
+        /// The interface.
+        interface: Arc<str>,
+        /// The operation (open, send, receive, join group...).
+        op: &'static str,
+        /// The OS error.
+        #[source]
+        source: std::io::Error,
+    },
+    /// Every other endpoint of an in-process bus is gone.
+    #[error("{interface}: in-process bus closed")]
+    Closed {
+        /// The bus name.
+        interface: Arc<str>,
+    },
+}

@@ -1,0 +1,420 @@
+//! python-can's `udp_multicast` interface (python-can 4.x, `can/interfaces/udp_multicast`):
+//! one UDP datagram per CAN frame, the frame a msgpack map (`utils.pack_message`) with the keys,
+//! in this order, `timestamp` (float 64), `arbitration_id`, `is_extended_id`, `is_remote_frame`,
+//! `is_error_frame`, `channel` (nil), `dlc`, `data` (bin), `is_fd`, `bitrate_switch`,
+//! `error_state_indicator`. Group 239.74.163.2, port 43113, TTL 1, SO_REUSEADDR (DRIVERS.md).
+//!
+//! The encoding is byte-for-byte what msgpack-python's `packb(..., use_bin_type=True)` writes:
+//! a fixmap, fixstr keys, integers in their shortest form, `True`/`False`/`None` as 0xC3/0xC2/0xC0,
+//! the data as bin 8. Decoding and encoding work on stack buffers: no allocation per frame.
+//!
+//! Loopback only by default: datagrams leave through, and the group is joined on, the interface
+//! with address [`UdpMulticastConfig::interface`] (127.0.0.1). python-can's own socket joins on
+//! INADDR_ANY and so uses the default route's interface: a peer on this machine sets
+//! IP_MULTICAST_IF and adds a membership on 127.0.0.1 (see the interoperability tests).
+//!
+//! Own datagrams come back through multicast loopback (which must stay on for peers on the same
+//! host to hear us). They are dropped by source address: this transport sends from its own socket
+//! bound to an ephemeral port, so every datagram from that address is our own.
+
+use std::io;
+use std::net::{Ipv4Addr, SocketAddr, SocketAddrV4, UdpSocket};
+use std::sync::Arc;
+use std::time::{Duration, SystemTime, UNIX_EPOCH};
+
+use rmp::Marker;
+use socket2::{Domain, Protocol, Socket, Type};
+
+use super::{CanTransport, TransportError};
+use crate::frame::{CanFrame, CobId};
+
+/// python-can's default IPv4 group (`UdpMulticastBus.DEFAULT_GROUP_IPv4`).
+pub const DEFAULT_GROUP: Ipv4Addr = Ipv4Addr::new(239, 74, 163, 2);
+/// python-can's default port.
+pub const DEFAULT_PORT: u16 = 43113;
+/// Largest datagram read; a packed CAN 2.0 frame is under 200 bytes, python-can reads 4096.
+const MAX_DATAGRAM: usize = 4096;
+/// Largest datagram written (11 keys, 8 data bytes: 198 bytes).
+const MAX_PACKED: usize = 256;
+
+/// Where the multicast bus is.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct UdpMulticastConfig {
+    /// IPv4 multicast group.
+    pub group: Ipv4Addr,
+    /// UDP port.
+    pub port: u16,
+    /// Address of the local interface to send from and join on.
+    pub interface: Ipv4Addr,
+    /// IP_MULTICAST_TTL (python-can's hop_limit, 1).
+    pub ttl: u32,
+}
+
+impl UdpMulticastConfig {
+    /// python-can's group on `port`, loopback interface, TTL 1.
+    pub fn loopback(group: Ipv4Addr, port: u16) -> Self {
+        Self {
+            group,
+            port,
+            interface: Ipv4Addr::LOCALHOST,
+            ttl: 1,
+        }
+    }
+}
+
+impl Default for UdpMulticastConfig {
+    fn default() -> Self {
+        Self::loopback(DEFAULT_GROUP, DEFAULT_PORT)
+    }
+}
+
+/// Why a datagram is not a frame this transport delivers.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, thiserror::Error)]
+pub enum UnpackError {
+    /// Not a msgpack map of the expected shape.
+    #[error("not a python-can msgpack frame")]
+    Malformed,
+    /// An extended, remote, error or CAN FD frame, or more than 8 bytes.
+    #[error("not a CAN 2.0A data frame")]
+    NotClassicData,
+}
+
+/// Packs `frame` as python-can's `pack_message` does, with `timestamp` in seconds. Returns the
+/// number of bytes written to `buf`.
+pub fn pack(frame: &CanFrame, timestamp: f64, buf: &mut [u8; MAX_PACKED]) -> usize {
+    let mut w: &mut [u8] = &mut buf[..];
+    let total = w.len();
+    // Writing at most 198 bytes into 256 cannot fail.
+    let _ = write_all(&mut w, frame, timestamp);
+    total - w.len()
+}
+
+fn write_all(w: &mut &mut [u8], frame: &CanFrame, timestamp: f64) -> Result<(), ()> {
+    use rmp::encode::*;
+    fn key(w: &mut &mut [u8], k: &str) -> Result<(), ()> {
+        write_str(w, k).map_err(|_| ())
+    }
+    write_map_len(w, 11).map_err(|_| ())?;
+    key(w, "timestamp")?;
+    write_f64(w, timestamp).map_err(|_| ())?;
+    key(w, "arbitration_id")?;
+    write_uint(w, u64::from(frame.id().raw())).map_err(|_| ())?;
+    for k in ["is_extended_id", "is_remote_frame", "is_error_frame"] {
+        key(w, k)?;
+        write_bool(w, false).map_err(|_| ())?;
+    }
+    key(w, "channel")?;
+    write_nil(w).map_err(|_| ())?;
+    key(w, "dlc")?;
+    write_uint(w, frame.dlc() as u64).map_err(|_| ())?;
+    key(w, "data")?;
+    write_bin(w, frame.data()).map_err(|_| ())?;
+    for k in ["is_fd", "bitrate_switch", "error_state_indicator"] {
+        key(w, k)?;
+        write_bool(w, false).map_err(|_| ())?;
+    }
+    Ok(())
+}
+
+/// A msgpack value of the kinds python-can writes.
+#[derive(Debug, Clone, Copy, PartialEq)]
+enum Value<'a> {
+    Nil,
+    Bool(bool),
+    Int(i128),
+    Float(f64),
+    Str(&'a [u8]),
+    Bin(&'a [u8]),
+}
+
+struct Reader<'a>(&'a [u8]);
+
+impl<'a> Reader<'a> {
+    fn take(&mut self, n: usize) -> Result<&'a [u8], UnpackError> {
+        if self.0.len() < n {
+            return Err(UnpackError::Malformed);
+        }
+        let (a, b) = self.0.split_at(n);
+        self.0 = b;
+        Ok(a)
+    }
+    fn be<const N: usize>(&mut self) -> Result<[u8; N], UnpackError> {
+        let s = self.take(N)?;
+        let mut a = [0u8; N];
+        a.copy_from_slice(s);
+        Ok(a)
+    }
+    fn len_of(&mut self, width: usize) -> Result<usize, UnpackError> {
+        Ok(match width {
+            1 => usize::from(self.be::<1>()?[0]),
+            2 => usize::from(u16::from_be_bytes(self.be()?)),
+            _ => u32::from_be_bytes(self.be()?) as usize,
+        })
+    }
+    fn marker(&mut self) -> Result<Marker, UnpackError> {
+        Ok(Marker::from_u8(self.be::<1>()?[0]))
+    }
+    fn value(&mut self) -> Result<Value<'a>, UnpackError> {
+        Ok(match self.marker()? {
+            Marker::Null => Value::Nil,
+            Marker::True => Value::Bool(true),
+            Marker::False => Value::Bool(false),
+            Marker::FixPos(v) => Value::Int(i128::from(v)),
+            Marker::FixNeg(v) => Value::Int(i128::from(v)),
+            Marker::U8 => Value::Int(i128::from(self.be::<1>()?[0])),
+            Marker::U16 => Value::Int(i128::from(u16::from_be_bytes(self.be()?))),
+            Marker::U32 => Value::Int(i128::from(u32::from_be_bytes(self.be()?))),
+            Marker::U64 => Value::Int(i128::from(u64::from_be_bytes(self.be()?))),
+            Marker::I8 => Value::Int(i128::from(i8::from_be_bytes(self.be()?))),
+            Marker::I16 => Value::Int(i128::from(i16::from_be_bytes(self.be()?))),
+            Marker::I32 => Value::Int(i128::from(i32::from_be_bytes(self.be()?))),
+            Marker::I64 => Value::Int(i128::from(i64::from_be_bytes(self.be()?))),
+            Marker::F32 => Value::Float(f64::from(f32::from_be_bytes(self.be()?))),
+            Marker::F64 => Value::Float(f64::from_be_bytes(self.be()?)),
+            Marker::FixStr(n) => Value::Str(self.take(usize::from(n))?),
+            Marker::Str8 => {
+                let n = self.len_of(1)?;
+                Value::Str(self.take(n)?)
+            }
+            Marker::Str16 => {
+                let n = self.len_of(2)?;
+                Value::Str(self.take(n)?)
+            }
+            Marker::Str32 => {
+                let n = self.len_of(4)?;
+                Value::Str(self.take(n)?)
+            }
+            Marker::Bin8 => {
+                let n = self.len_of(1)?;
+                Value::Bin(self.take(n)?)
+            }
+            Marker::Bin16 => {
+                let n = self.len_of(2)?;
+                Value::Bin(self.take(n)?)
+            }
+            Marker::Bin32 => {
+                let n = self.len_of(4)?;
+                Value::Bin(self.take(n)?)
+            }
+            _ => return Err(UnpackError::Malformed),
+        })
+    }
+}
+
+/// Unpacks a python-can datagram into a CAN 2.0A data frame.
+pub fn unpack(datagram: &[u8]) -> Result<CanFrame, UnpackError> {
+    let mut r = Reader(datagram);
+    let n = match r.marker()? {
+        Marker::FixMap(n) => usize::from(n),
+        Marker::Map16 => r.len_of(2)?,
+        Marker::Map32 => r.len_of(4)?,
+        _ => return Err(UnpackError::Malformed),
+    };
+    let mut id: Option<i128> = None;
+    let mut data: Option<&[u8]> = None;
+    // python-can's Message defaults: is_extended_id True, everything else False.
+    let mut extended = true;
+    let mut other = false;
+    for _ in 0..n {
+        let Value::Str(k) = r.value()? else {
+            return Err(UnpackError::Malformed);
+        };
+        let v = r.value()?;
+        match (k, v) {
+            (b"arbitration_id", Value::Int(i)) => id = Some(i),
+            (b"data", Value::Bin(d)) => data = Some(d),
+            (b"is_extended_id", Value::Bool(b)) => extended = b,
+            (b"is_remote_frame" | b"is_error_frame" | b"is_fd", Value::Bool(b)) => other |= b,
+            (
+                b"arbitration_id" | b"data" | b"is_extended_id" | b"is_remote_frame"
+                | b"is_error_frame" | b"is_fd",
+                _,
+            ) => {
+                return Err(UnpackError::Malformed);
+            }
+            _ => {}
+        }
+    }
+    let (Some(id), Some(data)) = (id, data) else {
+        return Err(UnpackError::Malformed);
+    };
+    if extended || other {
+        return Err(UnpackError::NotClassicData);
+    }
+    let id = u16::try_from(id)
+        .ok()
+        .and_then(CobId::new)
+        .ok_or(UnpackError::NotClassicData)?;
+    CanFrame::new(id, data).ok_or(UnpackError::NotClassicData)
+}
+
+/// A CAN bus carried by UDP multicast in python-can's format.
+#[derive(Debug)]
+pub struct UdpMulticastTransport {
+    rx: UdpSocket,
+    tx: UdpSocket,
+    own: SocketAddr,
+    dest: SocketAddrV4,
+    name: Arc<str>,
+    dropped: u64,
+    own_dropped: u64,
+    timeout: Option<Duration>,
+    buf: Box<[u8; MAX_DATAGRAM]>,
+}
+
+impl UdpMulticastTransport {
+    /// Joins `cfg.group` on `cfg.port`; `name` labels errors (the bus's interface name).
+    pub fn open(name: &str, cfg: UdpMulticastConfig) -> Result<Self, TransportError> {
+        let name: Arc<str> = Arc::from(name);
+        let io = |op: &'static str| {
+            let name = Arc::clone(&name);
+            move |source: io::Error| TransportError::Io {
+                interface: name,
+                op,
+                source,
+            }
+        };
+        let rx = Socket::new(Domain::IPV4, Type::DGRAM, Some(Protocol::UDP))
+            .map_err(io("open UDP socket"))?;
+        rx.set_reuse_address(true).map_err(io("set SO_REUSEADDR"))?;
+        rx.set_reuse_port(true).map_err(io("set SO_REUSEPORT"))?;
+        rx.bind(&SocketAddrV4::new(cfg.group, cfg.port).into())
+            .map_err(io("bind the multicast port"))?;
+        rx.join_multicast_v4(&cfg.group, &cfg.interface)
+            .map_err(io("join the multicast group"))?;
+        rx.set_multicast_loop_v4(true)
+            .map_err(io("set IP_MULTICAST_LOOP"))?;
+        let rx: UdpSocket = rx.into();
+
+        let tx = Socket::new(Domain::IPV4, Type::DGRAM, Some(Protocol::UDP))
+            .map_err(io("open UDP socket"))?;
+        tx.set_multicast_if_v4(&cfg.interface)
+            .map_err(io("set IP_MULTICAST_IF"))?;
+        tx.set_multicast_ttl_v4(cfg.ttl)
+            .map_err(io("set IP_MULTICAST_TTL"))?;
+        tx.set_multicast_loop_v4(true)
+            .map_err(io("set IP_MULTICAST_LOOP"))?;
+        tx.bind(&SocketAddrV4::new(cfg.interface, 0).into())
+            .map_err(io("bind the sending socket"))?;
+        let tx: UdpSocket = tx.into();
+        let own = tx.local_addr().map_err(io("read the sending address"))?;
+        Ok(Self {
+            rx,
+            tx,
+            own,
+            dest: SocketAddrV4::new(cfg.group, cfg.port),
+            name,
+            dropped: 0,
+            own_dropped: 0,
+            timeout: None,
+            buf: Box::new([0u8; MAX_DATAGRAM]),
+        })
+    }
+
+    /// Our own datagrams seen and dropped (multicast loopback).
+    pub fn own_dropped(&self) -> u64 {
+        self.own_dropped
+    }
+
+    fn io(&self, op: &'static str, source: io::Error) -> TransportError {
+        TransportError::Io {
+            interface: Arc::clone(&self.name),
+            op,
+            source,
+        }
+    }
+
+    fn read(&mut self, timeout: Duration) -> Result<Option<CanFrame>, TransportError> {
+        let t = timeout.max(Duration::from_micros(1));
+        if self.timeout != Some(t) {
+            self.rx
+                .set_read_timeout(Some(t))
+                .map_err(|e| self.io("set receive timeout", e))?;
+            self.timeout = Some(t);
+        }
+        loop {
+            match self.rx.recv_from(&mut self.buf[..]) {
+                Ok((n, from)) => {
+                    if from == self.own {
+                        self.own_dropped += 1;
+                        continue;
+                    }
+                    match unpack(&self.buf[..n]) {
+                        Ok(f) => return Ok(Some(f)),
+                        Err(_) => self.dropped += 1,
+                    }
+                }
+                Err(e)
+                    if matches!(
+                        e.kind(),
+                        io::ErrorKind::WouldBlock | io::ErrorKind::TimedOut
+                    ) =>
+                {
+                    return Ok(None);
+                }
+                Err(e) if e.kind() == io::ErrorKind::Interrupted => {}
+                Err(e) => return Err(self.io("receive", e)),
+            }
+        }
+    }
+}
+
+impl CanTransport for UdpMulticastTransport {
+    fn send(&mut self, frame: &CanFrame) -> Result<(), TransportError> {
+        let ts = SystemTime::now()
+            .duration_since(UNIX_EPOCH)
+            .map_or(0.0, |d| d.as_secs_f64());
+        let mut buf = [0u8; MAX_PACKED];
+        let n = pack(frame, ts, &mut buf);
+        self.tx
+            .send_to(&buf[..n], self.dest)
+            .map_err(|e| self.io("send", e))?;
+        Ok(())
+    }
+
+    fn recv_timeout(&mut self, timeout: Duration) -> Result<Option<CanFrame>, TransportError> {
+        self.read(timeout)
+    }
+
+    fn name(&self) -> &str {
+        &self.name
+    }
+
+    fn dropped(&self) -> u64 {
+        self.dropped
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn pack_then_unpack_is_identity() {
+        let f = CanFrame::new(
+            CobId::new(0x601).unwrap(),
+            &[0x40, 0x00, 0x10, 0, 0, 0, 0, 0],
+        )
+        .unwrap();
+        let mut b = [0u8; MAX_PACKED];
+        let n = pack(&f, 1.5, &mut b);
+        assert_eq!(unpack(&b[..n]), Ok(f));
+    }
+
+    #[test]
+    fn extended_and_fd_frames_are_refused() {
+        let f = CanFrame::new(CobId::new(0x80).unwrap(), &[]).unwrap();
+        let mut b = [0u8; MAX_PACKED];
+        let n = pack(&f, 0.0, &mut b);
+        // Flip is_extended_id (the key follows arbitration_id) from False (0xC2) to True.
+        let pos = b[..n]
+            .windows(14)
+            .position(|w| w == b"is_extended_id")
+            .unwrap()
+            + 14;
+        b[pos] = 0xC3;
+        assert_eq!(unpack(&b[..n]), Err(UnpackError::NotClassicData));
+        assert_eq!(unpack(&[0x91, 0x00]), Err(UnpackError::Malformed));
+        assert_eq!(unpack(&b[..n - 3]), Err(UnpackError::Malformed));
+    }
+}
