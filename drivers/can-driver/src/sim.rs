@@ -18,7 +18,9 @@
 //! - The CiA 402 state machine (Figure 13, Table 28 commands, Table 30 statusword), quick-stop
 //!   option code 6 (stay in Quick Stop Active, transition 16 allowed), fault reset on the rising
 //!   edge of controlword bit 7.
-//! - Motion: in Operation Enabled the position follows the target with a first-order lag of time
+//! - Motion: in CSP the drive interpolates linearly from the previous target to the new one over
+//!   the interpolation period 0x60C2 (CiA 402 section 9.3.2, linear interpolation); in Operation
+//!   Enabled the position follows that interpolated target with a first-order lag of time
 //!   constant `lag_s` (exact discretisation `1 - exp(-dt / lag)`); torque is proportional to the
 //!   following error. ELMO specifics: vendor id 0x9A, ELMO's default RPDO2/TPDO2 mapping of the
 //!   binary interpreter (0x2012/0x2013, DRIVERS.md).
@@ -173,6 +175,9 @@ pub struct SimDrive {
     velocity: f64,
     torque: i16,
     target: i32,
+    /// Interpolation: from this target, starting at `interp_start_ns`, to `target`.
+    interp_from: f64,
+    interp_start_ns: u64,
     last_ns: Option<u64>,
     next_heartbeat_ns: u64,
     heartbeat_on: bool,
@@ -201,6 +206,8 @@ impl SimDrive {
             velocity: 0.0,
             torque: 0,
             target: params.initial_position_counts,
+            interp_from: f64::from(params.initial_position_counts),
+            interp_start_ns: 0,
             last_ns: None,
             next_heartbeat_ns: 0,
             heartbeat_on: true,
@@ -337,7 +344,7 @@ impl SimDrive {
         let pos = self.position;
         self.od = default_od(self.node, &self.params);
         self.position = pos;
-        self.target = self.position_counts();
+        self.hold_position();
         self.state = DriveState::NotReadyToSwitchOn;
         self.controlword = 0;
         self.reset_communication(now);
@@ -354,12 +361,13 @@ impl SimDrive {
         let dt = (now - last) as f64 * 1e-9;
         self.last_ns = Some(now);
         let before = self.position;
+        let target = self.interpolated_target(now);
         if self.state == DriveState::OperationEnabled {
             let a = 1.0 - (-dt / self.params.lag_s.max(1e-6)).exp();
-            self.position += (f64::from(self.target) - self.position) * a;
+            self.position += (target - self.position) * a;
         }
         self.velocity = (self.position - before) / dt;
-        let err = f64::from(self.target) - self.position;
+        let err = target - self.position;
         self.torque = if self.state == DriveState::OperationEnabled {
             (err * self.params.torque_permille_per_count)
                 .round()
@@ -367,6 +375,34 @@ impl SimDrive {
         } else {
             0
         };
+    }
+
+    /// The interpolation period 0x60C2 in ns (value * 10^index s).
+    fn interpolation_ns(&self) -> f64 {
+        let v = f64::from(self.get(ObjectIndex::new(0x60C2, 1)) as u8);
+        let i = self.get(ObjectIndex::new(0x60C2, 2)) as u8 as i8;
+        v * 10f64.powi(i32::from(i)) * 1e9
+    }
+
+    fn interpolated_target(&self, now: u64) -> f64 {
+        let period = self.interpolation_ns();
+        let to = f64::from(self.target);
+        if period <= 0.0 {
+            return to;
+        }
+        let k = (now.saturating_sub(self.interp_start_ns) as f64 / period).min(1.0);
+        self.interp_from + (to - self.interp_from) * k
+    }
+
+    fn set_target(&mut self, t: i32, now: u64) {
+        self.interp_from = self.interpolated_target(now);
+        self.interp_start_ns = now;
+        self.target = t;
+    }
+
+    fn hold_position(&mut self) {
+        self.target = self.position_counts();
+        self.interp_from = f64::from(self.target);
     }
 
     /// CiA 402 Figure 13 transitions for controlword `cw` (commands per Table 28).
@@ -397,7 +433,7 @@ impl SimDrive {
         };
         if self.state != OperationEnabled {
             // A disabled or stopping drive holds where it is.
-            self.target = self.position_counts();
+            self.hold_position();
         }
         if self.state == Fault && rising_reset {
             self.set(ObjectIndex::new(0x1001, 0), 0);
@@ -478,7 +514,10 @@ impl SimDrive {
         }
         match (idx, obj.sub) {
             (0x6040, 0) => self.apply_controlword(v as u16),
-            (0x607A, 0) if self.state == DriveState::OperationEnabled => self.target = v as i32,
+            (0x607A, 0) if self.state == DriveState::OperationEnabled => {
+                let now = self.last_ns.unwrap_or(0);
+                self.set_target(v as i32, now);
+            }
             // CSP, CSV and CST are the cyclic modes an ELMO drive offers over CANopen.
             (0x6060, 0) if !matches!(v as u8 as i8, 8..=10) => {
                 return Err(AbortCode::INVALID_VALUE);
@@ -690,7 +729,7 @@ impl SimDrive {
         }
         if self.fault_at_ns.take().is_some() {
             self.state = DriveState::Fault;
-            self.target = self.position_counts();
+            self.hold_position();
         }
         if let Some(e) = self.pending_emcy.take() {
             self.send(out, e.frame());
