@@ -272,6 +272,12 @@ impl SimDrive {
         self.set(ObjectIndex::new(0x1001, 0), 0x01);
         self.inject_emcy(code, 0x01, [0; 5]);
     }
+    /// Removes an object-dictionary entry (a drive model without it): SDO access then aborts.
+    pub fn remove_object(&mut self, obj: ObjectIndex) {
+        if let Some(i) = self.find(obj) {
+            self.od.remove(i);
+        }
+    }
     /// Sets or clears the statusword warning bit.
     pub fn set_warning(&mut self, on: bool) {
         self.warning = on;
@@ -411,6 +417,7 @@ impl SimDrive {
         let rising_reset =
             cw & controlword::FAULT_RESET != 0 && self.controlword & controlword::FAULT_RESET == 0;
         self.controlword = cw;
+        let was_fault = self.state == DriveState::Fault;
         let shutdown = cw & 0x87 == 0x06;
         let switch_on = cw & 0x8F == 0x07;
         let enable = cw & 0x8F == 0x0F;
@@ -435,7 +442,7 @@ impl SimDrive {
             // A disabled or stopping drive holds where it is.
             self.hold_position();
         }
-        if self.state == Fault && rising_reset {
+        if was_fault && self.state == SwitchOnDisabled {
             self.set(ObjectIndex::new(0x1001, 0), 0);
         }
     }
