@@ -1,0 +1,189 @@
+//! Transports with real sockets and threads: SocketCAN where there is CAN (a clear error where
+//! there is none), UDP multicast on loopback, the bus worker and the simulated drives as threads.
+
+use std::sync::Arc;
+use std::sync::atomic::AtomicBool;
+use std::thread;
+use std::time::{Duration, Instant};
+
+use husky_can_driver::runner::{
+    BusShared, BusWorker, Clock, MonotonicClock, merge_joint_states, open_transport, run_can_sim,
+    sim_drives,
+};
+use husky_can_driver::transport::inproc::InProcBus;
+use husky_can_driver::transport::socketcan::SocketCanTransport;
+use husky_can_driver::transport::udp_multicast::{
+    DEFAULT_GROUP, UdpMulticastConfig, UdpMulticastTransport,
+};
+use husky_can_driver::transport::{CanTransport, TransportError};
+use husky_can_driver::{BusConfig, CanFrame, CobId, TransportSpec, bus_configs};
+use husky_config::Config;
+use ipc_types::{
+    Header, JOINTS, JointCommand, JointMode, JointState, Message, Source, drive_status,
+};
+
+/// Liveness bound for the threaded tests (not a performance assertion: CI machines are shared).
+const PATIENCE: Duration = Duration::from_secs(60);
+
+fn frame(id: u16, data: &[u8]) -> CanFrame {
+    CanFrame::new(CobId::new(id).unwrap(), data).unwrap()
+}
+
+#[test]
+fn socketcan_open_of_a_missing_interface_is_a_clear_error_naming_it() {
+    let e = SocketCanTransport::open("huskynocan0").unwrap_err();
+    let s = e.to_string();
+    assert!(
+        matches!(e, TransportError::NoCan { code: 19 | 97, .. }),
+        "{e:?}"
+    );
+    assert!(s.starts_with("huskynocan0: cannot open SocketCAN: "), "{s}");
+    assert!(
+        s.contains("(os error 19)") || s.contains("(os error 97)"),
+        "{s}"
+    );
+}
+
+#[test]
+fn socketcan_from_the_shipped_config_names_can0_or_skips_where_can0_exists() {
+    let buses = bus_configs(&Config::defaults()).unwrap();
+    assert_eq!(buses[0].transport, TransportSpec::SocketCan);
+    match open_transport(&buses[0]) {
+        Err(e) => {
+            let s = e.to_string();
+            assert!(s.starts_with("can0: cannot open SocketCAN"), "{s}");
+        }
+        Ok(_) => eprintln!("skipping: this machine has a can0 interface; nothing to check here"),
+    }
+}
+
+#[test]
+fn socketcan_vcan0_round_trip_or_skip_without_can() {
+    let (mut a, mut b) = match (
+        SocketCanTransport::open("vcan0"),
+        SocketCanTransport::open("vcan0"),
+    ) {
+        (Ok(a), Ok(b)) => (a, b),
+        (Err(e), _) | (_, Err(e)) => {
+            eprintln!("skipping SocketCAN round trip: {e}");
+            return;
+        }
+    };
+    let f = frame(0x605, &[0x40, 0x00, 0x10, 0, 0, 0, 0, 0]);
+    a.send(&f).unwrap();
+    assert_eq!(b.recv_timeout(Duration::from_secs(5)).unwrap(), Some(f));
+    // No echo of our own frame.
+    assert_eq!(a.recv_timeout(Duration::from_millis(50)).unwrap(), None);
+}
+
+#[test]
+fn udp_multicast_delivers_to_peers_and_drops_our_own_datagrams() {
+    let cfg = UdpMulticastConfig::loopback(DEFAULT_GROUP, 47311);
+    let mut a = UdpMulticastTransport::open("udp-a", cfg).unwrap();
+    let mut b = UdpMulticastTransport::open("udp-b", cfg).unwrap();
+    let f = frame(0x181, &[0x37, 0x02, 1, 2, 3, 4]);
+    a.send(&f).unwrap();
+    assert_eq!(b.recv_timeout(Duration::from_secs(10)).unwrap(), Some(f));
+    assert_eq!(a.recv_timeout(Duration::from_millis(200)).unwrap(), None);
+    assert!(a.own_dropped() >= 1);
+    let g = frame(0x000, &[0x01, 0x00]);
+    b.send(&g).unwrap();
+    assert_eq!(a.recv_timeout(Duration::from_secs(10)).unwrap(), Some(g));
+}
+
+fn one_bus(transport: &str) -> BusConfig {
+    let overlay = format!(
+        "[[can.bus]]\ninterface = \"sim0\"\nbitrate = 1000000\ncycle_hz = 500.0\n{transport}\n\
+         [[can.drive]]\nnode_id = 1\nbus = 0\njoint = 0\n[[can.drive]]\nnode_id = 2\nbus = 0\njoint = 1\n\
+         [[can.drive]]\nnode_id = 3\nbus = 0\njoint = 2\n"
+    );
+    let c = Config::from_toml_str(&overlay, "test").unwrap();
+    bus_configs(&c).unwrap().remove(0)
+}
+
+/// Runs a BusWorker and simulated drives as threads on the two transports until the drives are
+/// enabled and follow a command; returns the final snapshot's JointState.
+fn worker_and_sims<T: CanTransport + 'static>(
+    cfg: &BusConfig,
+    master_t: T,
+    mut sim_t: Box<dyn CanTransport>,
+) -> JointState {
+    let shared = BusShared::new();
+    let stop = Arc::new(AtomicBool::new(false));
+    let mut sims = sim_drives(cfg);
+    let sim_stop = Arc::clone(&stop);
+    let sim = thread::spawn(move || {
+        run_can_sim(
+            sim_t.as_mut(),
+            &mut sims,
+            &MonotonicClock,
+            &sim_stop,
+            Duration::from_millis(1),
+        )
+    });
+    let mut worker = BusWorker::new(cfg, master_t).unwrap();
+    let s2 = Arc::clone(&shared);
+    let w = thread::spawn(move || worker.run(&MonotonicClock, &s2));
+
+    let mut cmd = JointCommand::zeroed();
+    cmd.header = Header::new(Source::Software, 7, 0, 0);
+    cmd.mode = JointMode::Track as u32;
+    cmd.position[0] = 0.2;
+    cmd.position[1] = -0.1;
+    cmd.position[2] = 0.3;
+    let start = Instant::now();
+    let clock = MonotonicClock;
+    let mut done = false;
+    while start.elapsed() < PATIENCE {
+        shared.put_command(&cmd);
+        let s = shared.snapshot();
+        if s.all_enabled
+            && (0..3).all(|j| (s.joint_state.position[j] - cmd.position[j]).abs() < 1e-4)
+        {
+            done = true;
+            break;
+        }
+        thread::sleep(Duration::from_millis(1));
+    }
+    let snap = shared.snapshot();
+    shared.request_stop();
+    stop.store(true, std::sync::atomic::Ordering::Release);
+    w.join().unwrap().unwrap();
+    sim.join().unwrap().unwrap();
+    assert!(
+        done,
+        "not enabled and following: {:?} {:?}",
+        snap.problem, snap.joint_state.position
+    );
+    assert!(snap.stamp_ns > 0 && snap.stamp_ns <= clock.now_ns());
+    let mut js = JointState::zeroed();
+    js.header = Header::new(Source::Hardware, 1, 0, snap.stamp_ns);
+    merge_joint_states(&[snap], &mut js);
+    js.validate().unwrap();
+    for j in 0..3 {
+        assert_eq!(js.status[j], drive_status::ENABLED);
+    }
+    for j in 3..JOINTS {
+        assert_eq!(js.status[j], 0, "joints of other buses are untouched");
+    }
+    js
+}
+
+#[test]
+fn bus_worker_and_simulated_drives_as_threads_on_an_in_process_bus() {
+    let cfg = one_bus("");
+    let bus = InProcBus::new("sim0");
+    let m = bus.endpoint();
+    let s = bus.endpoint();
+    worker_and_sims(&cfg, m, Box::new(s));
+}
+
+#[test]
+fn bus_worker_and_simulated_drives_over_udp_multicast() {
+    let cfg = one_bus("transport = \"udp_multicast\"\nudp_port = 47312");
+    let master_t =
+        UdpMulticastTransport::open("sim0", UdpMulticastConfig::loopback(DEFAULT_GROUP, 47312))
+            .unwrap();
+    let sim_t = open_transport(&cfg).unwrap();
+    worker_and_sims(&cfg, master_t, sim_t);
+}
