@@ -283,7 +283,6 @@ struct Drive {
     target: i32,
     controlword: u16,
     command: Option<i32>,
-    hold_latched: bool,
     enabled_at_ns: u64,
     reset_edge: ResetEdge,
     reset_requested: bool,
@@ -422,7 +421,7 @@ impl BusMaster {
     }
     /// A snapshot of drive `i` (in configuration order).
     pub fn drive(&self, i: usize) -> Option<DriveStatus> {
-        self.drives.get(i).map(|d| d.status(self.p.tpdo2))
+        self.drives.get(i).map(Drive::status)
     }
     /// True when every drive is running in Operation Enabled.
     pub fn all_enabled(&self) -> bool {
@@ -641,7 +640,6 @@ impl Drive {
             target: 0,
             controlword: 0,
             command: None,
-            hold_latched: false,
             enabled_at_ns: 0,
             reset_edge: ResetEdge::Idle,
             reset_requested: false,
@@ -993,18 +991,14 @@ impl Drive {
                 (false, None) => controlword::DISABLE_VOLTAGE,
             }
         };
-        // Targets: follow the actual position unless enabled (enabling never jumps); when
-        // enabled take the command while fresh, keep the last target otherwise.
-        if state != Some(DriveState::OperationEnabled) || quick_stop {
+        // Targets: the actual position until the drive is enabled and booted (enabling never
+        // jumps); then the command while it is fresh; else the last target (watchdog Hold).
+        if state != Some(DriveState::OperationEnabled) || quick_stop || booting {
             self.target = self.position;
-            self.hold_latched = false;
-        } else if wd == Watchdog::Fresh || booting {
-            if let Some(t) = self.command {
-                self.target = t;
-            }
-            self.hold_latched = false;
-        } else {
-            self.hold_latched = true;
+        } else if wd == Watchdog::Fresh
+            && let Some(t) = self.command
+        {
+            self.target = t;
         }
         if booting && state == Some(DriveState::OperationEnabled) {
             self.phase = DrivePhase::Running;
@@ -1014,8 +1008,6 @@ impl Drive {
             self.attempt = 0;
             self.missed_cycles = 0;
         }
-        // Operation Enabled reached again after a fault reset or quick stop: restart the watchdog
-        // grace only for a fault recovery (commands decide about quick stops).
         self.controlword = cw;
         let t = self.target.to_le_bytes();
         let w = cw.to_le_bytes();
@@ -1055,7 +1047,7 @@ impl Drive {
         f
     }
 
-    fn status(&self, _tpdo2: bool) -> DriveStatus {
+    fn status(&self) -> DriveStatus {
         DriveStatus {
             config: self.cfg,
             phase: self.phase,

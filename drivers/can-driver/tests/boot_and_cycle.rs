@@ -151,3 +151,25 @@ fn enabling_never_moves_a_joint_away_from_where_it_is() {
         assert_eq!(rig.sim(j).target_counts(), want, "joint {j}");
     }
 }
+
+#[test]
+fn a_command_during_boot_is_not_applied_before_the_drive_is_enabled() {
+    let buses = husky_can_driver::bus_configs(&common::config("")).unwrap();
+    let mut rig = Rig::with_sims(&buses, |_, _| husky_can_driver::sim::SimDriveParams {
+        initial_position_counts: 5_000,
+        ..Default::default()
+    });
+    rig.streaming = Some(track([0.3; JOINTS]));
+    assert!(rig.run_until(5_000.0, Rig::all_enabled));
+    for j in 0..JOINTS {
+        assert_eq!(
+            rig.sim(j).position_counts(),
+            5_000,
+            "joint {j} moved during the walk"
+        );
+    }
+    // Once running, the command is followed.
+    rig.run_ms(100.0);
+    let want = expected_counts(0.3, 131_072.0, 9.0, 1.0, 0.0);
+    assert_eq!(rig.sim(0).target_counts(), want);
+}

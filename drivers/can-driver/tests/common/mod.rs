@@ -194,6 +194,22 @@ impl Rig {
     }
 }
 
+impl Rig {
+    /// The newest TPDO1, TPDO2 and heartbeat of every drive on `bus`: what the master receives
+    /// in one steady-state cycle (plus a heartbeat).
+    pub fn steady_frames(&self, bus: usize) -> Vec<CanFrame> {
+        let mut v = Vec::new();
+        for i in 0..self.masters[bus].drive_count() {
+            let n = u16::from(self.masters[bus].drive(i).expect("drive").config.node.get());
+            for id in [0x180 + n, 0x280 + n, 0x700 + n] {
+                let f = self.log[bus].iter().rev().find(|(_, f)| f.id().raw() == id);
+                v.push(f.expect("frame seen").1);
+            }
+        }
+        v
+    }
+}
+
 /// A Track command with `position` (rad).
 pub fn track(position: [f64; JOINTS]) -> JointCommand {
     let mut c = JointCommand::zeroed();
