@@ -10,7 +10,9 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex, MutexGuard};
 use std::time::Duration;
 
-use ipc_types::{JOINTS, JointCommand, JointState, Message};
+use core::fmt::Write as _;
+
+use ipc_types::{Counter, Health, JOINTS, JointCommand, JointState, Message, NodeStatus};
 
 use crate::bus_config::{BusConfig, TransportSpec};
 use crate::frame::Outbox;
@@ -144,6 +146,121 @@ pub fn merge_joint_states(buses: &[BusSnapshot], out: &mut JointState) {
             }
         }
     }
+}
+
+/// Fills the health, detail line and counters of the CAN driver's NodeStatus from the buses'
+/// snapshots (counters summed over the buses). No allocation: the detail is formatted into the
+/// message's own 96 bytes.
+pub fn write_node_status(buses: &[BusSnapshot], status: &mut NodeStatus) {
+    let mut sum = BusCounters::default();
+    let mut errors = 0;
+    for b in buses {
+        sum.add(&b.counters);
+        errors += b.transport_errors;
+    }
+    for (slot, (name, value)) in status.counters.iter_mut().zip(sum.status_counters()) {
+        *slot = Counter::new(name, value);
+    }
+    let problem = buses
+        .iter()
+        .enumerate()
+        .find_map(|(i, b)| b.problem.map(|p| (i, p)));
+    let quick_stop = buses.iter().any(|b| b.watchdog == Watchdog::QuickStop);
+    let health = if problem.is_some() {
+        Health::Fault
+    } else if quick_stop || errors > 0 {
+        Health::Warning
+    } else if buses.iter().all(|b| b.all_enabled) {
+        Health::Ok
+    } else {
+        Health::Starting
+    };
+    status.health = health as u32;
+    let mut line = Line::default();
+    let _ = match problem {
+        Some((bus, p)) => write!(line, "can.bus[{bus}]: {p}"),
+        None if quick_stop => write!(line, "no JointCommand: drives quick-stopped"),
+        None if errors > 0 => write!(line, "{errors} transport errors"),
+        None => Ok(()),
+    };
+    status.set_detail(line.as_str());
+}
+
+/// A 96-byte line that truncates (NodeStatus::detail is 96 bytes).
+#[derive(Debug)]
+struct Line {
+    buf: [u8; 96],
+    len: usize,
+}
+
+impl Default for Line {
+    fn default() -> Self {
+        Self {
+            buf: [0; 96],
+            len: 0,
+        }
+    }
+}
+
+impl Line {
+    fn as_str(&self) -> &str {
+        let mut n = self.len;
+        loop {
+            match core::str::from_utf8(&self.buf[..n]) {
+                Ok(s) => return s,
+                Err(e) => n = e.valid_up_to(),
+            }
+        }
+    }
+}
+
+impl core::fmt::Write for Line {
+    fn write_str(&mut self, s: &str) -> core::fmt::Result {
+        let n = s.len().min(self.buf.len() - self.len);
+        self.buf[self.len..self.len + n].copy_from_slice(&s.as_bytes()[..n]);
+        self.len += n;
+        Ok(())
+    }
+}
+
+/// Why a bus could not run.
+#[derive(Debug, thiserror::Error)]
+pub enum RunError {
+    /// The configuration is refused (bus load, interpolation period).
+    #[error(transparent)]
+    Master(#[from] MasterError),
+    /// The transport failed.
+    #[error(transparent)]
+    Transport(#[from] TransportError),
+}
+
+/// Opens the configured transport and runs the bus until [`BusShared::request_stop`]: the
+/// whole body of one bus thread of `husky can-driver`.
+pub fn run_bus(cfg: &BusConfig, shared: &BusShared, clock: &dyn Clock) -> Result<(), RunError> {
+    // Check the configuration before touching the bus.
+    BusMaster::new(cfg)?;
+    let transport = open_transport(cfg)?;
+    let mut worker = BusWorker::new(cfg, transport)?;
+    worker.run(clock, shared)?;
+    Ok(())
+}
+
+/// Simulated drives for every node of `cfg` on its configured transport, until `stop`: the
+/// body of one bus thread of `husky can-sim`.
+pub fn simulate_bus(
+    cfg: &BusConfig,
+    clock: &dyn Clock,
+    stop: &AtomicBool,
+) -> Result<(), TransportError> {
+    let mut transport = open_transport(cfg)?;
+    let mut drives = sim_drives(cfg);
+    run_can_sim(
+        transport.as_mut(),
+        &mut drives,
+        clock,
+        stop,
+        Duration::from_millis(1),
+    )
 }
 
 /// Opens the transport a bus is configured for.

@@ -187,3 +187,94 @@ fn bus_worker_and_simulated_drives_over_udp_multicast() {
     let sim_t = open_transport(&cfg).unwrap();
     worker_and_sims(&cfg, master_t, sim_t);
 }
+
+#[test]
+fn run_bus_and_simulate_bus_from_the_config_and_the_node_status_they_give() {
+    use husky_can_driver::runner::{run_bus, simulate_bus, write_node_status};
+    use ipc_types::{Health, NodeStatus};
+    let cfg = one_bus("transport = \"udp_multicast\"\nudp_port = 47313");
+    let stop = Arc::new(AtomicBool::new(false));
+    let (c2, s2) = (cfg.clone(), Arc::clone(&stop));
+    let sim = thread::spawn(move || simulate_bus(&c2, &MonotonicClock, &s2));
+    let shared = BusShared::new();
+    let (c3, sh) = (cfg.clone(), Arc::clone(&shared));
+    let w = thread::spawn(move || run_bus(&c3, &sh, &MonotonicClock));
+    let mut cmd = JointCommand::zeroed();
+    cmd.header = Header::new(Source::Software, 7, 0, 0);
+    cmd.mode = JointMode::Hold as u32;
+    let start = Instant::now();
+    while start.elapsed() < PATIENCE && !shared.snapshot().all_enabled {
+        shared.put_command(&cmd);
+        thread::sleep(Duration::from_millis(1));
+    }
+    let snap = shared.snapshot();
+    let mut st = NodeStatus::zeroed();
+    write_node_status(&[snap], &mut st);
+    shared.request_stop();
+    stop.store(true, std::sync::atomic::Ordering::Release);
+    w.join().unwrap().unwrap();
+    sim.join().unwrap().unwrap();
+    assert!(snap.all_enabled, "{:?}", snap.problem);
+    assert_eq!(st.health(), Some(Health::Ok), "{}", st.detail());
+    assert_eq!(st.counters[0].name(), "cycles");
+    assert!(st.counters[0].value > 0);
+    assert_eq!(st.detail(), "");
+}
+
+#[test]
+fn run_bus_on_a_machine_without_can_returns_the_error_naming_the_interface() {
+    use husky_can_driver::runner::run_bus;
+    let buses = bus_configs(&Config::defaults()).unwrap();
+    let shared = BusShared::new();
+    match run_bus(&buses[2], &shared, &MonotonicClock) {
+        Err(e) => assert!(
+            e.to_string().starts_with("can2: cannot open SocketCAN"),
+            "{e}"
+        ),
+        Ok(()) => eprintln!("skipping: this machine has can2"),
+    }
+}
+
+#[test]
+fn node_status_reports_the_first_problem_as_fault() {
+    use husky_can_driver::runner::{BusSnapshot, write_node_status};
+    use husky_can_driver::{DriveProblem, NodeId, Watchdog};
+    use ipc_types::{Health, NodeStatus};
+    let ok = BusSnapshot {
+        joint_state: JointState::zeroed(),
+        joints: 0b111,
+        stamp_ns: 1,
+        counters: Default::default(),
+        problem: None,
+        watchdog: Watchdog::Fresh,
+        all_enabled: true,
+        transport_errors: 0,
+        transport_dropped: 0,
+    };
+    let bad = BusSnapshot {
+        problem: Some(DriveProblem::HeartbeatLost {
+            node: NodeId::new(8).unwrap(),
+            timeout_ms: 200,
+        }),
+        ..ok
+    };
+    let mut st = NodeStatus::zeroed();
+    write_node_status(&[ok, bad], &mut st);
+    assert_eq!(st.health(), Some(Health::Fault));
+    assert_eq!(
+        st.detail(),
+        "can.bus[1]: node 8: heartbeat lost (none for 200 ms)"
+    );
+    write_node_status(
+        &[
+            ok,
+            BusSnapshot {
+                watchdog: Watchdog::QuickStop,
+                ..ok
+            },
+        ],
+        &mut st,
+    );
+    assert_eq!(st.health(), Some(Health::Warning));
+    assert_eq!(st.detail(), "no JointCommand: drives quick-stopped");
+}

@@ -66,3 +66,21 @@ pub enum TransportError {
         interface: Arc<str>,
     },
 }
+
+impl<T: CanTransport + ?Sized> CanTransport for Box<T> {
+    fn send(&mut self, frame: &CanFrame) -> Result<(), TransportError> {
+        (**self).send(frame)
+    }
+    fn recv_timeout(&mut self, timeout: Duration) -> Result<Option<CanFrame>, TransportError> {
+        (**self).recv_timeout(timeout)
+    }
+    fn try_recv(&mut self) -> Result<Option<CanFrame>, TransportError> {
+        (**self).try_recv()
+    }
+    fn name(&self) -> &str {
+        (**self).name()
+    }
+    fn dropped(&self) -> u64 {
+        (**self).dropped()
+    }
+}
