@@ -45,8 +45,8 @@ pub const STALE_AFTER_CYCLES: u32 = 3;
 /// Cycles the fault-reset bit is held high before the edge is tried again.
 const FAULT_RESET_HOLD_CYCLES: u32 = 10;
 
-/// What the command watchdog does now.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+/// What the command watchdog does now (ordered by severity).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord)]
 pub enum Watchdog {
     /// Commands are fresh: targets follow them.
     Fresh,
@@ -411,7 +411,8 @@ impl BusMaster {
     pub fn counters(&self) -> &BusCounters {
         &self.counters
     }
-    /// The command watchdog's state at the last cycle.
+    /// The command watchdog's state at the last cycle: the most severe one applied to a running
+    /// drive (Fresh while none runs).
     pub fn watchdog(&self) -> Watchdog {
         self.watchdog
     }
@@ -544,7 +545,18 @@ impl BusMaster {
     fn cycle(&mut self, now_ns: u64, started_ns: u64, out: &mut Outbox) {
         self.counters.cycles += 1;
         let since = self.last_command_ns.unwrap_or(started_ns);
-        let wd = self.p.watchdog(now_ns, since);
+        out.push(sync_frame());
+        let p = self.p;
+        // The bus reports the most severe watchdog state applied to a running drive.
+        let mut wd = Watchdog::Fresh;
+        for d in &mut self.drives {
+            // A freshly enabled drive gets the full watchdog time before a quick stop.
+            let dwd = p.watchdog(now_ns, since.max(d.enabled_at_ns));
+            if d.phase == DrivePhase::Running {
+                wd = wd.max(dwd);
+            }
+            d.cycle(now_ns, dwd, &p, &mut self.counters, out);
+        }
         if wd != self.watchdog {
             match wd {
                 Watchdog::Hold => self.counters.watchdog_holds += 1,
@@ -552,13 +564,6 @@ impl BusMaster {
                 Watchdog::Fresh => {}
             }
             self.watchdog = wd;
-        }
-        out.push(sync_frame());
-        let p = self.p;
-        for d in &mut self.drives {
-            // A freshly enabled drive gets the full watchdog time before a quick stop.
-            let dwd = p.watchdog(now_ns, since.max(d.enabled_at_ns));
-            d.cycle(now_ns, dwd, &p, &mut self.counters, out);
         }
     }
 

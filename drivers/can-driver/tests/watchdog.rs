@@ -37,7 +37,6 @@ fn hold_after_20_ms_and_quick_stop_after_200_ms_without_commands() {
     rig.run_ms(50.0);
     rig.streaming = None;
     let last = rig.now_ns - STEP_NS;
-    // (The bus watchdog also held while the drives booted, before any command.)
     let holds: Vec<u64> = rig
         .masters
         .iter()
