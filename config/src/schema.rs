@@ -387,8 +387,17 @@ pub struct Mavlink {
     pub disarm_timeout_ms: f64,
     /// No autopilot heartbeat for this long: fault, ms.
     pub heartbeat_timeout_ms: f64,
+    /// ATTITUDE_QUATERNION / HIGHRES_IMU older than this: their BodyState fields are invalid
+    /// (no fresh attitude: no BodyState at all), ms.
+    pub sample_timeout_ms: f64,
+    /// Wait this long for a COMMAND_ACK before sending a command again, ms.
+    pub ack_timeout_ms: f64,
+    /// Retransmissions of an unacknowledged command before it counts as failed.
+    pub command_retries: u8,
     /// Signing key file (32 bytes); empty = signing off.
     pub signing_key_file: String,
+    /// MAVLink 2 signing link id of our outgoing frames.
+    pub signing_link_id: u8,
     /// PX4 actuator index (1..6) per EDF.
     pub actuator_index: [u8; 4],
     /// ArduPilot RC channel (1..18) per EDF.

@@ -394,7 +394,8 @@ fn can(c: &Config, v: &mut V) {
 
 fn mavlink(c: &Config, v: &mut V) {
     let m = &c.mavlink;
-    let ok_url = ["udpin:", "udpout:", "udpbcast:", "serial:", "tcpin:", "tcpout:"]
+    // The bridge's link supports exactly these (husky-mavlink-bridge `LinkAddress`).
+    let ok_url = ["udpin:", "udpout:", "serial:"]
         .iter()
         .any(|p| m.url.starts_with(p) && m.url.len() > p.len());
     if !ok_url {
@@ -421,17 +422,27 @@ fn mavlink(c: &Config, v: &mut V) {
         );
     }
     v.positive("mavlink.heartbeat_timeout_ms", m.heartbeat_timeout_ms);
-    for (i, a) in m.actuator_index.iter().enumerate() {
-        if !(1..=6).contains(a) {
-            v.add(format!("mavlink.actuator_index[{i}]"), format!("= {a}: must be within [1, 6]"));
-        }
+    v.positive("mavlink.sample_timeout_ms", m.sample_timeout_ms);
+    v.positive("mavlink.ack_timeout_ms", m.ack_timeout_ms);
+    if m.command_retries > 10 {
+        v.add("mavlink.command_retries", format!("= {}: must be within [0, 10]", m.command_retries));
     }
-    for (i, a) in m.rc_channel.iter().enumerate() {
-        if !(1..=18).contains(a) {
-            v.add(format!("mavlink.rc_channel[{i}]"), format!("= {a}: must be within [1, 18]"));
+    for (key, xs, hi) in [
+        ("mavlink.actuator_index", &m.actuator_index, 6u8),
+        ("mavlink.rc_channel", &m.rc_channel, 18u8),
+    ] {
+        for (i, a) in xs.iter().enumerate() {
+            if !(1..=hi).contains(a) {
+                v.add(format!("{key}[{i}]"), format!("= {a}: must be within [1, {hi}]"));
+            } else if xs[..i].contains(a) {
+                v.add(format!("{key}[{i}]"), format!("= {a}: used by two EDFs"));
+            }
         }
     }
     let n = m.calibration_thrust_n.len();
+    if n > 16 {
+        v.add("mavlink.calibration_thrust_n", format!("has {n} points: at most 16"));
+    }
     let mono = |xs: &[f64], strict: bool| {
         xs.iter().all(|x| x.is_finite())
             && xs.windows(2).all(|w| if strict { w[1] > w[0] } else { w[1] >= w[0] })
