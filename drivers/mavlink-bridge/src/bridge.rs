@@ -630,32 +630,16 @@ impl Bridge {
             self.next_heartbeat_ns =
                 advance(self.next_heartbeat_ns, self.cfg.heartbeat_period_ns, now_ns);
         }
-        if self.interval.is_none() && self.interval_next < 2 {
-            let (id, us, what) = if self.interval_next == 0 {
-                (
-                    31.0,
-                    self.cfg.attitude_interval_us,
-                    "SET_MESSAGE_INTERVAL(ATTITUDE_QUATERNION)",
-                )
-            } else {
-                (
-                    105.0,
-                    self.cfg.imu_interval_us,
-                    "SET_MESSAGE_INTERVAL(HIGHRES_IMU)",
-                )
-            };
-            self.interval_next += 1;
-            // param7 = 0: send the stream to the requester's address (common.xml, response target).
-            self.interval = Some(Pending::new(
-                MavCmd::MAV_CMD_SET_MESSAGE_INTERVAL,
-                [id, us, 0.0, 0.0, 0.0, 0.0, 0.0],
-                what,
-            ));
-        }
         if let Some(m) = self.service(now_ns, true) {
             out.push(m);
         }
-        if let Some(m) = self.service(now_ns, false) {
+        let mut interval = self.service(now_ns, false);
+        if interval.is_none() && self.interval.is_none() && self.interval_next < 2 {
+            // The previous request is answered or given up: the next one goes out now.
+            self.start_next_interval();
+            interval = self.service(now_ns, false);
+        }
+        if let Some(m) = interval {
             out.push(m);
         }
         if now_ns >= self.next_thrust_ns {
@@ -664,6 +648,29 @@ impl Bridge {
             self.next_thrust_ns = advance(self.next_thrust_ns, self.cfg.thrust_period_ns, now_ns);
         }
         out
+    }
+
+    fn start_next_interval(&mut self) {
+        let (id, us, what) = if self.interval_next == 0 {
+            (
+                31.0,
+                self.cfg.attitude_interval_us,
+                "SET_MESSAGE_INTERVAL(ATTITUDE_QUATERNION)",
+            )
+        } else {
+            (
+                105.0,
+                self.cfg.imu_interval_us,
+                "SET_MESSAGE_INTERVAL(HIGHRES_IMU)",
+            )
+        };
+        self.interval_next += 1;
+        // param7 = 0: send the stream to the requester's address (common.xml, response target).
+        self.interval = Some(Pending::new(
+            MavCmd::MAV_CMD_SET_MESSAGE_INTERVAL,
+            [id, us, 0.0, 0.0, 0.0, 0.0, 0.0],
+            what,
+        ));
     }
 
     /// The earliest time at which [`Bridge::poll`] has something to send (a loop sleeps until then
