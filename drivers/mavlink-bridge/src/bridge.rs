@@ -364,7 +364,8 @@ pub struct Bridge {
     // message intervals: index of the next request; `intervals.len()` = done
     interval_next: usize,
     interval: Option<Pending>,
-    intervals_ok: bool,
+    /// A request of the current sequence was refused or never acknowledged.
+    intervals_failed: bool,
     // autopilot
     last_heartbeat_ns: Option<u64>,
     link_was_alive: bool,
@@ -398,7 +399,7 @@ impl Bridge {
             arm: None,
             interval_next: 0,
             interval: None,
-            intervals_ok: false,
+            intervals_failed: false,
             last_heartbeat_ns: None,
             link_was_alive: false,
             autopilot_armed: None,
@@ -497,12 +498,12 @@ impl Bridge {
             hb.base_mode
                 .contains(MavModeFlag::MAV_MODE_FLAG_SAFETY_ARMED),
         );
-        // (Re)acquired: ask for the streams again if they were never confirmed, or if the link was
-        // lost (the autopilot may have rebooted and forgotten them).
+        // (Re)acquired: ask for the streams again if a request failed (e.g. sent before the
+        // autopilot was up), or if the link was lost (it may have rebooted and forgotten them).
         let sequence_idle = self.interval.is_none() && self.interval_next >= 2;
-        if !was_alive && sequence_idle && (lost_before || !self.intervals_ok) {
+        if !was_alive && sequence_idle && (lost_before || self.intervals_failed) {
             self.interval_next = 0;
-            self.intervals_ok = true;
+            self.intervals_failed = false;
         }
     }
 
@@ -548,7 +549,7 @@ impl Bridge {
         if !ok {
             self.counters.cmd_refused += 1;
             if ack.command == MavCmd::MAV_CMD_SET_MESSAGE_INTERVAL {
-                self.intervals_ok = false;
+                self.intervals_failed = true;
             }
             self.fail(now_ns, format_args!("{what} refused: {:?}", ack.result));
         }
@@ -730,7 +731,7 @@ impl Bridge {
                 *slot = None;
                 self.counters.cmd_timeout += 1;
                 if !arm {
-                    self.intervals_ok = false;
+                    self.intervals_failed = true;
                 }
                 self.fail(
                     now_ns,

@@ -6,7 +6,7 @@
 //! `calculate_crc`. The [`Decoder`] keeps a fixed buffer, finds frames in any byte stream (UDP
 //! datagrams or a serial port) and drops, counting each:
 //! - bytes that do not start a frame (`garbage_bytes`) and candidates whose CRC fails (`bad_crc`);
-//! - frames cut short at the end of a datagram (`truncated`);
+//! - frames cut short at the end of a datagram (`truncated`, see [`Decoder::push_datagram`]);
 //! - MAVLink 1 frames with a valid CRC (`mavlink1`): we speak MAVLink 2 only (signing needs it);
 //! - frames with incompatibility flags other than "signed" (`garbage_bytes`: the spec says a
 //!   receiver must drop what it does not understand; mavlink 0.21 also accepts a non-standard
@@ -85,6 +85,8 @@ pub struct Decoder {
     expected_system: u8,
     verifier: Option<Verifier>,
     counters: DecodeCounters,
+    /// The buffer ends where a datagram ended: nothing incomplete in it will be completed.
+    datagram_end: bool,
 }
 
 impl core::fmt::Debug for Decoder {
@@ -114,6 +116,7 @@ impl Decoder {
             expected_system: config.expected_system,
             verifier: config.signing.map(Verifier::new),
             counters: DecodeCounters::default(),
+            datagram_end: false,
         }
     }
 
@@ -142,19 +145,13 @@ impl Decoder {
         n
     }
 
-    /// Discards an incomplete frame left at the end of a datagram: over UDP a frame never spans
-    /// two datagrams, so the rest will not come.
-    pub fn end_of_datagram(&mut self) {
-        let rest = &self.buf[self.start..self.end];
-        if !rest.is_empty() {
-            if rest[0] == STX_V2 || rest[0] == STX_V1 {
-                self.counters.truncated += 1;
-            } else {
-                self.counters.garbage_bytes += rest.len() as u64;
-            }
-        }
-        self.start = 0;
-        self.end = 0;
+    /// Appends one UDP datagram. Over UDP a frame never spans two datagrams, so whatever is left
+    /// incomplete at its end is not a frame: it is counted (`truncated`) and scanned past, and any
+    /// frame behind it is still found.
+    pub fn push_datagram(&mut self, bytes: &[u8]) -> usize {
+        let n = self.push(bytes);
+        self.datagram_end = true;
+        n
     }
 
     /// The next valid message in the buffer, or `None` when more bytes are needed.
@@ -162,7 +159,15 @@ impl Decoder {
     pub fn next_message(&mut self, signing_clock: u64) -> Option<(MavHeader, MavMessage)> {
         loop {
             match self.step() {
-                Step::NeedMore => return None,
+                Step::NeedMore if self.datagram_end && self.start < self.end => {
+                    // Incomplete at the end of a datagram: the rest will never come.
+                    self.counters.truncated += 1;
+                    self.start += 1;
+                }
+                Step::NeedMore => {
+                    self.datagram_end = false;
+                    return None;
+                }
                 Step::Skip(n) => self.start += n,
                 Step::Frame(len) => {
                     let at = self.start;
@@ -454,11 +459,15 @@ mod tests {
         let mut e = Encoder::new(1, 1, None);
         let good = e.encode(&attitude(1.0), CLOCK).to_vec();
         let mut d = decoder(None);
-        d.push(&good[..good.len() - 3]);
+        d.push_datagram(&good[..good.len() - 3]);
         assert!(drain(&mut d).is_empty());
-        d.end_of_datagram();
         assert_eq!(d.counters().truncated, 1);
-        d.push(&good);
+        d.push_datagram(&good);
+        assert_eq!(drain(&mut d).len(), 1);
+        // A stray marker whose length runs past the datagram does not hide the frame behind it.
+        let mut dgram = vec![STX_V2, 200, 0];
+        dgram.extend_from_slice(&good);
+        d.push_datagram(&dgram);
         assert_eq!(drain(&mut d).len(), 1);
     }
 

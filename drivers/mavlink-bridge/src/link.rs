@@ -166,7 +166,6 @@ pub struct Link {
     decoder: Decoder,
     encoder: Encoder,
     rx: Box<[u8; MAX_PUSH]>,
-    datagram_open: bool,
     tx_frames: u64,
     tx_errors: u64,
     tx_no_peer: u64,
@@ -257,7 +256,6 @@ impl Link {
             }),
             encoder: Encoder::new(settings.system_id, settings.component_id, settings.signing),
             rx: Box::new([0u8; MAX_PUSH]),
-            datagram_open: false,
             tx_frames: 0,
             tx_errors: 0,
             tx_no_peer: 0,
@@ -314,16 +312,12 @@ impl Link {
                 }
                 return Ok(Some(m));
             }
-            if self.datagram_open {
-                self.decoder.end_of_datagram();
-                self.datagram_open = false;
-            }
             let n = match &mut self.transport {
                 Transport::Udp { socket, from, .. } => match socket.recv_from(&mut self.rx[..]) {
                     Ok((n, addr)) => {
                         *from = Some(addr);
-                        self.datagram_open = true;
-                        n
+                        self.decoder.push_datagram(&self.rx[..n]);
+                        continue;
                     }
                     Err(e) if would_block(&e) => return Ok(None),
                     // ECONNREFUSED from an earlier send to a closed port: nothing to read, go on.

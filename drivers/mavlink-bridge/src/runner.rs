@@ -76,8 +76,12 @@ pub fn run_link_loop_with_status(
                 Err(e) => return LoopExit::LinkFailed(e),
             }
         }
+        // Stamped when taken, not at the top of the iteration: the failsafe timers count from when
+        // the bridge really had the command.
+        let mut now = now;
         for _ in 0..MAX_COMMANDS_PER_ITERATION {
             let Some(cmd) = thrust_source() else { break };
+            now = monotonic_ns();
             // Invalid commands are counted by the bridge; nothing else to do with them here.
             let _ = bridge.on_thrust_command(&cmd, now);
         }
