@@ -259,6 +259,13 @@ impl Decoder {
                 Ok(()) => {}
                 Err(Rejection::BadSignature | Rejection::StaleTimestamp) => {
                     self.counters.bad_signature += 1;
+                    // The CRC does not cover the signature: in a stream with lost bytes the 13
+                    // "signature" bytes may be the start of the next frame. If they hold a marker,
+                    // scan them again instead of swallowing that frame (found by the fuzz test).
+                    let tail = &frame[len - SIGNATURE_LEN..];
+                    if tail.iter().any(|&b| b == STX_V2 || b == STX_V1) {
+                        self.start = at + len - SIGNATURE_LEN;
+                    }
                     return None;
                 }
             }
@@ -530,6 +537,22 @@ mod tests {
         d.push(&frame);
         d.push(&frame);
         assert_eq!(drain(&mut d).len(), 1);
+        assert_eq!(d.counters().bad_signature, 1);
+    }
+
+    #[test]
+    fn signed_frame_cut_in_its_signature_does_not_swallow_the_next_frame() {
+        let key = SigningKey::from_bytes([9; 32]);
+        let mut e = Encoder::new(1, 1, Some((key.clone(), 0)));
+        let first = e.encode(&attitude(0.5), CLOCK).to_vec();
+        let second = e.encode(&attitude(1.0), CLOCK).to_vec();
+        let mut d = decoder(Some(key));
+        // A serial stream that lost the last 6 bytes of the first frame's signature.
+        d.push(&first[..first.len() - 6]);
+        d.push(&second);
+        let got = drain(&mut d);
+        assert_eq!(got.len(), 1);
+        assert_eq!(got[0].1, attitude(1.0));
         assert_eq!(d.counters().bad_signature, 1);
     }
 
