@@ -1,0 +1,102 @@
+//! The hot path allocates nothing (ARCHITECTURE.md, "no heap allocation inside a tick"): a
+//! counting global allocator watches thrust in, poll, encode, decode, telemetry in and BodyState
+//! out, signed, after a warm-up. This file is its own test binary, so the allocator sees only it.
+
+use std::alloc::{GlobalAlloc, Layout, System};
+use std::sync::atomic::{AtomicU64, Ordering};
+
+use husky_config::Config;
+use husky_mavlink_bridge::codec::DecoderConfig;
+use husky_mavlink_bridge::{Bridge, BridgeConfig, Decoder, Encoder, MavMessage, SigningKey};
+use ipc_types::{Header, Message, Source, ThrustCommand};
+use mavlink::dialects::common::*;
+
+struct Counting;
+static ALLOCATIONS: AtomicU64 = AtomicU64::new(0);
+
+// SAFETY: forwards to the system allocator unchanged; only counts.
+unsafe impl GlobalAlloc for Counting {
+    unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
+        ALLOCATIONS.fetch_add(1, Ordering::Relaxed);
+        // SAFETY: same contract as the caller's.
+        unsafe { System.alloc(layout) }
+    }
+    unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
+        // SAFETY: same contract as the caller's.
+        unsafe { System.dealloc(ptr, layout) }
+    }
+}
+
+#[global_allocator]
+static GLOBAL: Counting = Counting;
+
+#[test]
+fn bridge_and_codec_do_not_allocate_per_tick() {
+    let key = SigningKey::from_bytes([7; 32]);
+    let m = Config::defaults().mavlink;
+    let cfg = BridgeConfig::from_config(&m).unwrap();
+    let period = cfg.thrust_period_ns;
+    let mut bridge = Bridge::new(cfg, 1, 0);
+    let mut ours = Encoder::new(1, 191, Some((key.clone(), 0)));
+    let mut autopilot = Encoder::new(1, 1, Some((key.clone(), 1)));
+    let mut decoder = Decoder::new(DecoderConfig {
+        expected_system: 1,
+        signing: Some(key),
+    });
+    let mut cmd = ThrustCommand::zeroed();
+    cmd.header = Header::new(Source::Software, 1, 0, 0);
+    cmd.armed = 1;
+    let telemetry = [
+        MavMessage::HEARTBEAT(HEARTBEAT_DATA {
+            base_mode: MavModeFlag::MAV_MODE_FLAG_SAFETY_ARMED,
+            ..Default::default()
+        }),
+        MavMessage::ATTITUDE_QUATERNION(ATTITUDE_QUATERNION_DATA {
+            q1: 1.0,
+            ..Default::default()
+        }),
+        MavMessage::HIGHRES_IMU(HIGHRES_IMU_DATA {
+            zacc: -9.81,
+            fields_updated: HighresImuUpdatedFlags::all(),
+            ..Default::default()
+        }),
+        MavMessage::COMMAND_ACK(COMMAND_ACK_DATA {
+            command: MavCmd::MAV_CMD_DO_SET_ACTUATOR,
+            result: MavResult::MAV_RESULT_ACCEPTED,
+            ..Default::default()
+        }),
+    ];
+    let clock = 500_000_000_000u64;
+    let mut sink = 0usize;
+    let mut tick = |i: u64| {
+        let now = i * period;
+        cmd.thrust_n = [(i % 20) as f64, 1.0, 2.0, 3.0];
+        let _ = bridge.on_thrust_command(&cmd, now);
+        for m in bridge.poll(now).iter() {
+            sink += ours.encode(m, clock + i).len();
+        }
+        for m in &telemetry {
+            let frame = autopilot.encode(m, clock + i);
+            decoder.push_datagram(frame);
+            while let Some((h, msg)) = decoder.next_message(clock + i) {
+                bridge.on_mavlink(&h, &msg, now);
+            }
+        }
+        if let Some(b) = bridge.body_state(now) {
+            sink += b.header.seq as usize;
+        }
+    };
+    for i in 0..100 {
+        tick(i);
+    }
+    let before = ALLOCATIONS.load(Ordering::Relaxed);
+    for i in 100..2100 {
+        tick(i);
+    }
+    let during = ALLOCATIONS.load(Ordering::Relaxed) - before;
+    // The allocator does count (else this test could not fail).
+    let probe = std::hint::black_box(vec![0u8; 64]);
+    assert!(ALLOCATIONS.load(Ordering::Relaxed) > before + during && probe.len() == 64);
+    assert!(sink > 0);
+    assert_eq!(during, 0, "{during} allocations in 2000 ticks");
+}
