@@ -132,7 +132,11 @@ impl Config {
             ConfigError::Invalid {
                 origin: origin.to_string(),
                 issues: vec![ConfigIssue {
-                    key: if key == "." { "(top level)".into() } else { key },
+                    key: if key == "." {
+                        "(top level)".into()
+                    } else {
+                        key
+                    },
                     // toml appends "in `table`" on further lines: the key path already says it.
                     message: e
                         .into_inner()
@@ -195,7 +199,11 @@ impl Config {
             self.sim.substeps,
             self.ground.mu_coulomb,
             self.controller.mu,
-            if self.controller.erg.enabled { "on" } else { "off" },
+            if self.controller.erg.enabled {
+                "on"
+            } else {
+                "off"
+            },
             self.can.bus.len(),
             self.can.drive.len(),
             self.mavlink.backend.name(),
@@ -241,17 +249,26 @@ mod tests {
 
     #[test]
     fn observer_gain_too_high_for_rate() {
-        assert_eq!(issue_keys("[controller.observer]\ngain = 4000.0\n"), ["controller.observer.gain"]);
+        assert_eq!(
+            issue_keys("[controller.observer]\ngain = 4000.0\n"),
+            ["controller.observer.gain"]
+        );
     }
 
     #[test]
     fn nonpositive_max_thrust() {
-        assert_eq!(issue_keys("[robot]\nmax_thrust_n = 0.0\n"), ["robot.max_thrust_n"]);
+        assert_eq!(
+            issue_keys("[robot]\nmax_thrust_n = 0.0\n"),
+            ["robot.max_thrust_n"]
+        );
     }
 
     #[test]
     fn leg_length_outside_reach() {
-        assert_eq!(issue_keys("[robot]\nleg_length_max_m = 0.7\n"), ["robot.leg_length_max_m"]);
+        assert_eq!(
+            issue_keys("[robot]\nleg_length_max_m = 0.7\n"),
+            ["robot.leg_length_max_m"]
+        );
         assert_eq!(
             issue_keys("[controller]\nbody_height_m = 0.65\n"),
             ["controller.body_height_m"]
@@ -262,11 +279,17 @@ mod tests {
     fn unknown_key_and_wrong_type() {
         let k = issue_keys("[robot]\nmas_kg = 8.0\n");
         assert_eq!(k.len(), 1);
-        let e = Config::from_toml_str("[robot]\nmas_kg = 8.0\n", "t").unwrap_err().to_string();
+        let e = Config::from_toml_str("[robot]\nmas_kg = 8.0\n", "t")
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("mas_kg"), "{e}");
-        let e = Config::from_toml_str("[robot]\nmass_kg = \"heavy\"\n", "t").unwrap_err().to_string();
+        let e = Config::from_toml_str("[robot]\nmass_kg = \"heavy\"\n", "t")
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("robot.mass_kg"), "{e}");
-        let e = Config::from_toml_str("[nonsense]\nx = 1\n", "t").unwrap_err().to_string();
+        let e = Config::from_toml_str("[nonsense]\nx = 1\n", "t")
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("nonsense"), "{e}");
     }
 
@@ -289,7 +312,8 @@ mod tests {
 
     #[test]
     fn can_config_checks() {
-        let k = issue_keys("[[can.bus]]\ninterface = \"can0\"\nbitrate = 1000000\ncycle_hz = 500.0\n");
+        let k =
+            issue_keys("[[can.bus]]\ninterface = \"can0\"\nbitrate = 1000000\ncycle_hz = 500.0\n");
         // One bus but drives on buses 1..3, and joints covered: drives reference missing buses.
         assert!(k.iter().any(|k| k.starts_with("can.drive[")), "{k:?}");
     }

@@ -157,6 +157,12 @@ pub struct Gait {
     pub max_step_m: f64,
     /// Four-foot stance before the first step, s.
     pub stand_phase_s: f64,
+    /// Depth below the stance feet's level at which swing targets end, m.
+    pub touchdown_depth_m: f64,
+    /// Share of the swing spent in the slow vertical landing.
+    pub landing_share: f64,
+    /// Vertical touchdown speed, m/s.
+    pub landing_speed_m_s: f64,
 }
 
 /// Explicit Reference Governor (MODEL.md section 9).
@@ -183,6 +189,10 @@ pub struct Erg {
     pub v_max_m_s: f64,
     /// Smallest normal force on a stance foot, N.
     pub min_normal_force_n: f64,
+    /// Natural frequency of the body following its reference in the prediction model, Hz.
+    pub tracking_bandwidth_hz: f64,
+    /// Damping ratio of the same mode, (0, 1].
+    pub tracking_damping: f64,
 }
 
 /// Attitude PD (MODEL.md section 8.5).
@@ -223,6 +233,8 @@ pub struct Safety {
     pub recover_ticks: u32,
     /// Tilt beyond which the controller holds, rad.
     pub max_tilt_rad: f64,
+    /// Largest horizontal distance of the body reference from the measured body, m.
+    pub max_ref_error_m: f64,
 }
 
 /// iceoryx2 settings.

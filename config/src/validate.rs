@@ -59,7 +59,10 @@ fn robot(c: &Config, v: &mut V) {
     v.positive("robot.mass_kg", r.mass_kg);
     let i = r.inertia_kg_m2;
     if i.iter().any(|x| !(x.is_finite() && *x > 0.0)) {
-        v.add("robot.inertia_kg_m2", format!("= {i:?}: every moment must be positive"));
+        v.add(
+            "robot.inertia_kg_m2",
+            format!("= {i:?}: every moment must be positive"),
+        );
     } else if i[0] + i[1] < i[2] || i[1] + i[2] < i[0] || i[0] + i[2] < i[1] {
         v.add(
             "robot.inertia_kg_m2",
@@ -99,10 +102,14 @@ fn robot(c: &Config, v: &mut V) {
     if r.leg_length_min_m >= r.leg_length_max_m {
         v.add(
             "robot.leg_length_min_m",
-            format!("= {}: must be below leg_length_max_m = {}", r.leg_length_min_m, r.leg_length_max_m),
+            format!(
+                "= {}: must be below leg_length_max_m = {}",
+                r.leg_length_min_m, r.leg_length_max_m
+            ),
         );
     }
-    if !(r.leg_length_nominal_m > r.leg_length_min_m && r.leg_length_nominal_m < r.leg_length_max_m) {
+    if !(r.leg_length_nominal_m > r.leg_length_min_m && r.leg_length_nominal_m < r.leg_length_max_m)
+    {
         v.add(
             "robot.leg_length_nominal_m",
             format!(
@@ -117,7 +124,10 @@ fn robot(c: &Config, v: &mut V) {
     if r.knee_range_rad[0] < 0.0 {
         v.add(
             "robot.knee_range_rad",
-            format!("= {:?}: the knee bends one way only (min must be >= 0)", r.knee_range_rad),
+            format!(
+                "= {:?}: the knee bends one way only (min must be >= 0)",
+                r.knee_range_rad
+            ),
         );
     }
     v.positive("robot.max_joint_rate_rad_s", r.max_joint_rate_rad_s);
@@ -151,12 +161,18 @@ fn sim(c: &Config, v: &mut V) {
     let s = &c.sim;
     v.positive("sim.rate_hz", s.rate_hz);
     if s.substeps == 0 || s.substeps > 1000 {
-        v.add("sim.substeps", format!("= {}: must be within [1, 1000]", s.substeps));
+        v.add(
+            "sim.substeps",
+            format!("= {}: must be within [1, 1000]", s.substeps),
+        );
     }
     v.positive("sim.drive_bandwidth_hz", s.drive_bandwidth_hz);
     v.positive("sim.drive_damping_ratio", s.drive_damping_ratio);
     v.positive("sim.command_timeout_ms", s.command_timeout_ms);
-    if s.rate_hz.is_finite() && c.controller.rate_hz.is_finite() && s.rate_hz != c.controller.rate_hz {
+    if s.rate_hz.is_finite()
+        && c.controller.rate_hz.is_finite()
+        && s.rate_hz != c.controller.rate_hz
+    {
         v.add(
             "sim.rate_hz",
             format!(
@@ -189,8 +205,26 @@ fn controller(c: &Config, v: &mut V) {
     v.within("controller.gait.swing_height_m", g.swing_height_m, 0.0, 0.2);
     v.non_negative("controller.gait.raibert_gain_s", g.raibert_gain_s);
     v.non_negative("controller.gait.roll_gain_m_per_rad", g.roll_gain_m_per_rad);
-    v.within("controller.gait.max_step_m", g.max_step_m, 0.0, r.leg_length_max_m);
+    v.within(
+        "controller.gait.max_step_m",
+        g.max_step_m,
+        0.0,
+        r.leg_length_max_m,
+    );
     v.non_negative("controller.gait.stand_phase_s", g.stand_phase_s);
+    v.within(
+        "controller.gait.touchdown_depth_m",
+        g.touchdown_depth_m,
+        -0.01,
+        0.05,
+    );
+    v.within("controller.gait.landing_share", g.landing_share, 0.0, 0.8);
+    v.within(
+        "controller.gait.landing_speed_m_s",
+        g.landing_speed_m_s,
+        0.0,
+        1.0,
+    );
 
     let e = &k.erg;
     v.positive("controller.erg.kappa", e.kappa);
@@ -208,7 +242,10 @@ fn controller(c: &Config, v: &mut V) {
     if e.prediction_step_s > e.horizon_s {
         v.add(
             "controller.erg.prediction_step_s",
-            format!("= {}: longer than horizon_s = {}", e.prediction_step_s, e.horizon_s),
+            format!(
+                "= {}: longer than horizon_s = {}",
+                e.prediction_step_s, e.horizon_s
+            ),
         );
     } else if e.horizon_s / e.prediction_step_s > 1000.0 {
         v.add(
@@ -219,8 +256,25 @@ fn controller(c: &Config, v: &mut V) {
             ),
         );
     }
-    v.within("controller.erg.v_max_m_s", e.v_max_m_s, 0.0, ipc_types_max_speed());
+    v.within(
+        "controller.erg.v_max_m_s",
+        e.v_max_m_s,
+        0.0,
+        ipc_types_max_speed(),
+    );
     v.non_negative("controller.erg.min_normal_force_n", e.min_normal_force_n);
+    v.within(
+        "controller.erg.tracking_bandwidth_hz",
+        e.tracking_bandwidth_hz,
+        0.1,
+        1000.0,
+    );
+    v.within(
+        "controller.erg.tracking_damping",
+        e.tracking_damping,
+        0.01,
+        1.0,
+    );
 
     for (i, x) in k.attitude.kp_n_m_per_rad.iter().enumerate() {
         v.non_negative(&format!("controller.attitude.kp_n_m_per_rad[{i}]"), *x);
@@ -232,14 +286,20 @@ fn controller(c: &Config, v: &mut V) {
     if r.max_thrust_n > 0.0 && !(b.is_finite() && b >= 0.0 && b <= r.max_thrust_n) {
         v.add(
             "controller.allocation.bias_thrust_n",
-            format!("= {b}: must be within [0, robot.max_thrust_n = {}]", r.max_thrust_n),
+            format!(
+                "= {b}: must be within [0, robot.max_thrust_n = {}]",
+                r.max_thrust_n
+            ),
         );
     }
 
     let ko = k.observer.gain;
     let ts = 1.0 / k.rate_hz;
     if !(ko.is_finite() && ko > 0.0) {
-        v.add("controller.observer.gain", format!("= {ko}: must be positive"));
+        v.add(
+            "controller.observer.gain",
+            format!("= {ko}: must be positive"),
+        );
     } else if ko * ts >= 2.0 {
         v.add(
             "controller.observer.gain",
@@ -250,18 +310,35 @@ fn controller(c: &Config, v: &mut V) {
             ),
         );
     }
-    v.non_negative("controller.observer.contact_threshold_n", k.observer.contact_threshold_n);
+    v.non_negative(
+        "controller.observer.contact_threshold_n",
+        k.observer.contact_threshold_n,
+    );
     v.positive("controller.safety.stale_after_ms", k.safety.stale_after_ms);
     if k.safety.stale_after_ms.is_finite() && k.safety.stale_after_ms * 1e-3 < ts {
         v.add(
             "controller.safety.stale_after_ms",
-            format!("= {}: shorter than one controller tick", k.safety.stale_after_ms),
+            format!(
+                "= {}: shorter than one controller tick",
+                k.safety.stale_after_ms
+            ),
         );
     }
     if k.safety.recover_ticks == 0 {
         v.add("controller.safety.recover_ticks", "= 0: must be at least 1");
     }
-    v.within("controller.safety.max_tilt_rad", k.safety.max_tilt_rad, 0.05, 1.5);
+    v.within(
+        "controller.safety.max_tilt_rad",
+        k.safety.max_tilt_rad,
+        0.05,
+        1.5,
+    );
+    v.within(
+        "controller.safety.max_ref_error_m",
+        k.safety.max_ref_error_m,
+        0.001,
+        0.5,
+    );
 }
 
 /// The operator speed limit of the IPC contract (ipc-types `MAX_OPERATOR_SPEED`).
@@ -273,7 +350,9 @@ fn ipc(c: &Config, v: &mut V) {
     let p = &c.ipc.prefix;
     if p.is_empty()
         || p.len() > 32
-        || !p.chars().all(|ch| ch.is_ascii_alphanumeric() || ch == '_' || ch == '-' || ch == '.')
+        || !p
+            .chars()
+            .all(|ch| ch.is_ascii_alphanumeric() || ch == '_' || ch == '-' || ch == '.')
     {
         v.add(
             "ipc.prefix",
@@ -293,11 +372,17 @@ fn realtime(c: &Config, v: &mut V) {
         if p.priority > 99 {
             v.add(
                 format!("realtime.{name}.priority"),
-                format!("= {}: SCHED_FIFO priorities are 1..99 (0 = off)", p.priority),
+                format!(
+                    "= {}: SCHED_FIFO priorities are 1..99 (0 = off)",
+                    p.priority
+                ),
             );
         }
         if let Some(cpu) = p.cpus.iter().find(|&&c| c >= 1024) {
-            v.add(format!("realtime.{name}.cpus"), format!("= {cpu}: not a CPU number"));
+            v.add(
+                format!("realtime.{name}.cpus"),
+                format!("= {cpu}: not a CPU number"),
+            );
         }
     }
 }
@@ -308,7 +393,10 @@ fn can(c: &Config, v: &mut V) {
     if k.heartbeat_period_ms == 0 || k.heartbeat_period_ms > 65_535 {
         v.add(
             "can.heartbeat_period_ms",
-            format!("= {}: must be within [1, 65535] (0x1017 is a u16)", k.heartbeat_period_ms),
+            format!(
+                "= {}: must be within [1, 65535] (0x1017 is a u16)",
+                k.heartbeat_period_ms
+            ),
         );
     }
     if k.sdo_timeout_ms == 0 {
@@ -318,7 +406,10 @@ fn can(c: &Config, v: &mut V) {
     if !(k.quick_stop_ms.is_finite() && k.quick_stop_ms > k.command_hold_ms) {
         v.add(
             "can.quick_stop_ms",
-            format!("= {}: must exceed command_hold_ms = {}", k.quick_stop_ms, k.command_hold_ms),
+            format!(
+                "= {}: must exceed command_hold_ms = {}",
+                k.quick_stop_ms, k.command_hold_ms
+            ),
         );
     }
     const BITRATES: [u32; 4] = [125_000, 250_000, 500_000, 1_000_000];
@@ -331,7 +422,10 @@ fn can(c: &Config, v: &mut V) {
             );
         }
         if !ifaces.insert(b.interface.clone()) {
-            v.add(format!("can.bus[{i}].interface"), format!("= {:?}: used twice", b.interface));
+            v.add(
+                format!("can.bus[{i}].interface"),
+                format!("= {:?}: used twice", b.interface),
+            );
         }
         if !BITRATES.contains(&b.bitrate) {
             v.add(
@@ -345,12 +439,19 @@ fn can(c: &Config, v: &mut V) {
     let mut nodes = HashSet::new();
     for (i, d) in k.drive.iter().enumerate() {
         if d.node_id == 0 || d.node_id > 127 {
-            v.add(format!("can.drive[{i}].node_id"), format!("= {}: must be within [1, 127]", d.node_id));
+            v.add(
+                format!("can.drive[{i}].node_id"),
+                format!("= {}: must be within [1, 127]", d.node_id),
+            );
         }
         if d.bus >= k.bus.len() {
             v.add(
                 format!("can.drive[{i}].bus"),
-                format!("= {}: there are only {} buses (can.bus)", d.bus, k.bus.len()),
+                format!(
+                    "= {}: there are only {} buses (can.bus)",
+                    d.bus,
+                    k.bus.len()
+                ),
             );
         }
         if !nodes.insert((d.bus, d.node_id)) {
@@ -360,9 +461,15 @@ fn can(c: &Config, v: &mut V) {
             );
         }
         if d.joint >= 12 {
-            v.add(format!("can.drive[{i}].joint"), format!("= {}: must be within [0, 11]", d.joint));
+            v.add(
+                format!("can.drive[{i}].joint"),
+                format!("= {}: must be within [0, 11]", d.joint),
+            );
         } else if joints[d.joint] {
-            v.add(format!("can.drive[{i}].joint"), format!("= {}: driven twice", d.joint));
+            v.add(
+                format!("can.drive[{i}].joint"),
+                format!("= {}: driven twice", d.joint),
+            );
         } else {
             joints[d.joint] = true;
         }
@@ -370,13 +477,19 @@ fn can(c: &Config, v: &mut V) {
             v.positive(&format!("can.drive[{i}].gear_ratio"), g);
         }
         if d.counts_per_rev == Some(0) {
-            v.add(format!("can.drive[{i}].counts_per_rev"), "= 0: must be positive");
+            v.add(
+                format!("can.drive[{i}].counts_per_rev"),
+                "= 0: must be positive",
+            );
         }
         if let Some(dir) = d.direction
             && dir != 1
             && dir != -1
         {
-            v.add(format!("can.drive[{i}].direction"), format!("= {dir}: must be 1 or -1"));
+            v.add(
+                format!("can.drive[{i}].direction"),
+                format!("= {dir}: must be 1 or -1"),
+            );
         }
     }
     let dd = &k.drive_defaults;
@@ -385,22 +498,38 @@ fn can(c: &Config, v: &mut V) {
     }
     v.positive("can.drive_defaults.gear_ratio", dd.gear_ratio);
     if dd.direction != 1 && dd.direction != -1 {
-        v.add("can.drive_defaults.direction", format!("= {}: must be 1 or -1", dd.direction));
+        v.add(
+            "can.drive_defaults.direction",
+            format!("= {}: must be 1 or -1", dd.direction),
+        );
     }
     if dd.rated_torque_mnm == 0 {
-        v.add("can.drive_defaults.rated_torque_mnm", "= 0: must be positive");
+        v.add(
+            "can.drive_defaults.rated_torque_mnm",
+            "= 0: must be positive",
+        );
     }
 }
 
 fn mavlink(c: &Config, v: &mut V) {
     let m = &c.mavlink;
-    let ok_url = ["udpin:", "udpout:", "udpbcast:", "serial:", "tcpin:", "tcpout:"]
-        .iter()
-        .any(|p| m.url.starts_with(p) && m.url.len() > p.len());
+    let ok_url = [
+        "udpin:",
+        "udpout:",
+        "udpbcast:",
+        "serial:",
+        "tcpin:",
+        "tcpout:",
+    ]
+    .iter()
+    .any(|p| m.url.starts_with(p) && m.url.len() > p.len());
     if !ok_url {
         v.add(
             "mavlink.url",
-            format!("= {:?}: expected udpin:HOST:PORT, udpout:HOST:PORT or serial:DEVICE:BAUD", m.url),
+            format!(
+                "= {:?}: expected udpin:HOST:PORT, udpout:HOST:PORT or serial:DEVICE:BAUD",
+                m.url
+            ),
         );
     }
     if m.system_id == 0 {
@@ -417,24 +546,35 @@ fn mavlink(c: &Config, v: &mut V) {
     if !(m.disarm_timeout_ms.is_finite() && m.disarm_timeout_ms > m.thrust_timeout_ms) {
         v.add(
             "mavlink.disarm_timeout_ms",
-            format!("= {}: must exceed thrust_timeout_ms = {}", m.disarm_timeout_ms, m.thrust_timeout_ms),
+            format!(
+                "= {}: must exceed thrust_timeout_ms = {}",
+                m.disarm_timeout_ms, m.thrust_timeout_ms
+            ),
         );
     }
     v.positive("mavlink.heartbeat_timeout_ms", m.heartbeat_timeout_ms);
     for (i, a) in m.actuator_index.iter().enumerate() {
         if !(1..=6).contains(a) {
-            v.add(format!("mavlink.actuator_index[{i}]"), format!("= {a}: must be within [1, 6]"));
+            v.add(
+                format!("mavlink.actuator_index[{i}]"),
+                format!("= {a}: must be within [1, 6]"),
+            );
         }
     }
     for (i, a) in m.rc_channel.iter().enumerate() {
         if !(1..=18).contains(a) {
-            v.add(format!("mavlink.rc_channel[{i}]"), format!("= {a}: must be within [1, 18]"));
+            v.add(
+                format!("mavlink.rc_channel[{i}]"),
+                format!("= {a}: must be within [1, 18]"),
+            );
         }
     }
     let n = m.calibration_thrust_n.len();
     let mono = |xs: &[f64], strict: bool| {
         xs.iter().all(|x| x.is_finite())
-            && xs.windows(2).all(|w| if strict { w[1] > w[0] } else { w[1] >= w[0] })
+            && xs
+                .windows(2)
+                .all(|w| if strict { w[1] > w[0] } else { w[1] >= w[0] })
     };
     if n < 2 || !mono(&m.calibration_thrust_n, true) || m.calibration_thrust_n[0] < 0.0 {
         v.add(
@@ -446,13 +586,29 @@ fn mavlink(c: &Config, v: &mut V) {
         );
     }
     for (key, xs, lo, hi) in [
-        ("mavlink.calibration_command", &m.calibration_command, 0.0, 1.0),
-        ("mavlink.calibration_pwm_us", &m.calibration_pwm_us, 800.0, 2200.0),
+        (
+            "mavlink.calibration_command",
+            &m.calibration_command,
+            0.0,
+            1.0,
+        ),
+        (
+            "mavlink.calibration_pwm_us",
+            &m.calibration_pwm_us,
+            800.0,
+            2200.0,
+        ),
     ] {
         if xs.len() != n {
-            v.add(key, format!("has {} points but calibration_thrust_n has {n}", xs.len()));
+            v.add(
+                key,
+                format!("has {} points but calibration_thrust_n has {n}", xs.len()),
+            );
         } else if !mono(xs, false) || xs.iter().any(|x| *x < lo || *x > hi) {
-            v.add(key, format!("= {xs:?}: must be increasing and within [{lo}, {hi}]"));
+            v.add(
+                key,
+                format!("= {xs:?}: must be increasing and within [{lo}, {hi}]"),
+            );
         }
     }
     if let Some(last) = m.calibration_thrust_n.last()
@@ -473,7 +629,10 @@ fn logging(c: &Config, v: &mut V) {
     if !["error", "warn", "info", "debug", "trace", "off"].contains(&l.as_str()) {
         v.add(
             "logging.level",
-            format!("= {:?}: one of error, warn, info, debug, trace, off", c.logging.level),
+            format!(
+                "= {:?}: one of error, warn, info, debug, trace, off",
+                c.logging.level
+            ),
         );
     }
 }

@@ -88,7 +88,9 @@ pub enum ChannelError {
 impl fmt::Display for ChannelError {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
         match self {
-            Self::Name { service, reason } => write!(f, "invalid service name {service:?}: {reason}"),
+            Self::Name { service, reason } => {
+                write!(f, "invalid service name {service:?}: {reason}")
+            }
             Self::Open { service, reason } => write!(f, "cannot open service {service}: {reason}"),
             Self::Port {
                 service,
@@ -178,10 +180,7 @@ pub fn sim_truth(node: &Node<Ipc>) -> Result<Channel<SimTruth>, ChannelError> {
     open_channel(node)
 }
 /// `husky/status/<node_name>`.
-pub fn node_status(
-    node: &Node<Ipc>,
-    node_name: &str,
-) -> Result<Channel<NodeStatus>, ChannelError> {
+pub fn node_status(node: &Node<Ipc>, node_name: &str) -> Result<Channel<NodeStatus>, ChannelError> {
     open_channel_named::<NodeStatus>(node, &status_service_name(node_name))
 }
 

@@ -76,7 +76,11 @@ impl Header {
         Source::from_raw(self.source)
     }
     fn validate(&self) -> Result<(), ValidationError> {
-        check_enum("header.source", self.source, Source::from_raw(self.source).is_some())
+        check_enum(
+            "header.source",
+            self.source,
+            Source::from_raw(self.source).is_some(),
+        )
     }
 }
 
@@ -357,10 +361,13 @@ pub mod hold_reason {
     pub const DRIVE_FAULT: u32 = 1 << 4;
     /// Waiting for N fresh ticks after data came back.
     pub const RECOVERING: u32 = 1 << 5;
-    /// The estimator is not usable (state_source = estimate).
+    /// The body state lacks what the configured state source needs (e.g. no position and
+    /// velocity for `state_source = "truth"`, or `truth` on hardware).
     pub const ESTIMATOR: u32 = 1 << 6;
+    /// Roll or pitch beyond `max_tilt_rad`.
+    pub const TILT: u32 = 1 << 7;
     /// Every defined bit.
-    pub const ALL: u32 = 0x7F;
+    pub const ALL: u32 = 0xFF;
 }
 
 /// What the controller did this tick. Channel `husky/telemetry/controller`.
@@ -665,8 +672,16 @@ impl Message for BodyState {
         if self.valid & body_valid::ORIENTATION != 0 {
             check_unit_quat("body_state.orientation", &self.orientation)?;
         }
-        check_range_arr("body_state.angular_velocity", &self.angular_velocity, MAX_BODY_RATE)?;
-        check_range_arr("body_state.specific_force", &self.specific_force, MAX_SPECIFIC_FORCE)?;
+        check_range_arr(
+            "body_state.angular_velocity",
+            &self.angular_velocity,
+            MAX_BODY_RATE,
+        )?;
+        check_range_arr(
+            "body_state.specific_force",
+            &self.specific_force,
+            MAX_SPECIFIC_FORCE,
+        )?;
         check_range_arr("body_state.position", &self.position, MAX_POSITION)?;
         check_range_arr("body_state.velocity", &self.velocity, MAX_SPEED)?;
         Ok(())
@@ -753,7 +768,11 @@ impl Message for OperatorCommand {
     fn validate(&self) -> Result<(), ValidationError> {
         self.header.validate()?;
         check_enum("operator_command.mode", self.mode, self.mode().is_some())?;
-        check_range_arr("operator_command.velocity", &self.velocity, MAX_OPERATOR_SPEED)?;
+        check_range_arr(
+            "operator_command.velocity",
+            &self.velocity,
+            MAX_OPERATOR_SPEED,
+        )?;
         Ok(())
     }
     fn zeroed() -> Self {
@@ -784,7 +803,11 @@ impl Message for GrfEstimate {
         for f in &self.constrained_force {
             check_finite("grf_estimate.constrained_force", f)?;
         }
-        check_enum("grf_estimate.contact_mask", self.contact_mask, self.contact_mask < 16)?;
+        check_enum(
+            "grf_estimate.contact_mask",
+            self.contact_mask,
+            self.contact_mask < 16,
+        )?;
         Ok(())
     }
     fn zeroed() -> Self {
@@ -810,7 +833,11 @@ impl Message for ControllerTelemetry {
     }
     fn validate(&self) -> Result<(), ValidationError> {
         self.header.validate()?;
-        check_enum("controller_telemetry.mode", self.mode, self.mode().is_some())?;
+        check_enum(
+            "controller_telemetry.mode",
+            self.mode,
+            self.mode().is_some(),
+        )?;
         check_enum(
             "controller_telemetry.plant_source",
             self.plant_source,
@@ -821,8 +848,18 @@ impl Message for ControllerTelemetry {
             self.hold_reason,
             self.hold_reason & !hold_reason::ALL == 0,
         )?;
-        check_enum("controller_telemetry.stance_mask", self.stance_mask, self.stance_mask < 16)?;
-        check_range("controller_telemetry.gait_phase", None, self.gait_phase, 0.0, 1.0)?;
+        check_enum(
+            "controller_telemetry.stance_mask",
+            self.stance_mask,
+            self.stance_mask < 16,
+        )?;
+        check_range(
+            "controller_telemetry.gait_phase",
+            None,
+            self.gait_phase,
+            0.0,
+            1.0,
+        )?;
         check_finite("controller_telemetry.v_w", &self.v_w)?;
         check_finite("controller_telemetry.r", &self.r)?;
         // The margin may be +inf when no constraint is active (no stance foot predicted).
@@ -833,7 +870,10 @@ impl Message for ControllerTelemetry {
                 value: self.erg_margin,
             });
         }
-        check_finite("controller_telemetry.erg_delta", core::slice::from_ref(&self.erg_delta))?;
+        check_finite(
+            "controller_telemetry.erg_delta",
+            core::slice::from_ref(&self.erg_delta),
+        )?;
         check_finite("controller_telemetry.attitude_error", &self.attitude_error)?;
         check_finite("controller_telemetry.wrench", &self.wrench)?;
         check_finite("controller_telemetry.body_ref", &self.body_ref)?;
@@ -890,7 +930,11 @@ impl Message for SimTruth {
         }
         check_finite("sim_truth.slip_speed", &self.slip_speed)?;
         check_finite("sim_truth.energy", core::slice::from_ref(&self.energy))?;
-        check_enum("sim_truth.contact_mask", self.contact_mask, self.contact_mask < 16)?;
+        check_enum(
+            "sim_truth.contact_mask",
+            self.contact_mask,
+            self.contact_mask < 16,
+        )?;
         Ok(())
     }
     fn zeroed() -> Self {

@@ -88,11 +88,7 @@ impl fmt::Display for ValidationError {
                 value,
                 min,
                 max,
-            } => write!(
-                f,
-                "{field}{} = {value}: outside [{min}, {max}]",
-                Idx(index)
-            ),
+            } => write!(f, "{field}{} = {value}: outside [{min}, {max}]", Idx(index)),
             Self::NotUnitQuaternion { field, norm } => {
                 write!(f, "{field} has norm {norm}: not a unit quaternion")
             }
@@ -168,7 +164,11 @@ pub(crate) fn check_unit_quat(field: &'static str, q: &[f64; 4]) -> Result<(), V
     Ok(())
 }
 
-pub(crate) fn check_enum(field: &'static str, raw: u32, known: bool) -> Result<(), ValidationError> {
+pub(crate) fn check_enum(
+    field: &'static str,
+    raw: u32,
+    known: bool,
+) -> Result<(), ValidationError> {
     if known {
         Ok(())
     } else {

@@ -1,3 +1,880 @@
-//! The 2 kHz optimisation-free controller of Husky Carbon: gait, ERG, attitude PD, thrust allocation, momentum observer.
+//! The optimisation-free controller of Husky Carbon (paper Fig. 3; MODEL.md sections 8-11).
 //!
-//! Not built yet: this crate is a placeholder in the workspace layout.
+//! [`Controller::step`] is a pure function of its inputs and its own state: the newest
+//! JointState, BodyState and OperatorCommand and the tick time in; JointCommand, ThrustCommand,
+//! GrfEstimate and ControllerTelemetry out. No I/O, no clock, no allocation (proved by a counting
+//! allocator in the tests). The 2 kHz process around it lives in the `husky` binary.
+//!
+//! Per tick:
+//! 1. Supervision (ARCHITECTURE.md, "Safety and the hot swap"): an input older than
+//!    `stale_after_ms`, an invalid sample, disagreeing sources, a drive fault or a tilt beyond
+//!    `max_tilt_rad` put the controller in Hold (joints held, thrust zero, disarmed). Data must be
+//!    fresh for `recover_ticks` ticks before it leaves Hold or Idle, and it then stands up: the ERG
+//!    and the observer are re-initialised. A new (source, epoch) on a plant channel is a swap:
+//!    the same path, and the controller never resumes walking on its own (an operator Walk is an
+//!    event, acted on once, by its sequence number).
+//! 2. Gait ([`gait`]): the diagonal trot, Raibert placement, swing paths in the world frame.
+//! 3. Stance legs by inverse kinematics from one body reference pose (position advancing at v_w,
+//!    level, fixed yaw) for every stance foot, so the stance commands are one rigid motion of the
+//!    body over its feet (MODEL.md section 8.3); the reference is kept within `max_ref_error_m` of
+//!    the measured body. A foot's anchor at touchdown is taken in the reference frame from the
+//!    swing command, so the command is continuous through touchdown.
+//! 4. Attitude PD and thrust allocation ([`attitude`]).
+//! 5. The ERG on v_w ([`erg`]), with the thrust of this tick in its prediction.
+//! 6. The momentum observer ([`observer`]) and the constrained-model baseline ([`constrained`]).
+
+#![warn(missing_docs)]
+
+pub mod attitude;
+pub mod constrained;
+pub mod erg;
+pub mod gait;
+pub mod observer;
+pub mod split;
+
+use husky_config::{Config, StateSource};
+use husky_model::Params;
+use ipc_types::{
+    BodyState, ControllerMode, ControllerTelemetry, GrfEstimate, Header, JOINTS, JointCommand,
+    JointMode, JointState, LEGS, Message, OperatorCommand, OperatorMode, Source, ThrustCommand,
+    body_valid, drive_status, hold_reason,
+};
+use nalgebra::{UnitQuaternion, Vector3, Vector6};
+
+use attitude::{Allocator, AttitudePd};
+use constrained::ConstrainedModel;
+use erg::{Erg, ErgParams, PredFoot, PredState};
+use gait::{GaitTiming, Landing, LegPhase, Placement};
+use observer::{MomentumObserver, thrust_wrench};
+
+/// Why a controller could not be built from a configuration.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum ControllerError {
+    /// The thruster layout cannot make roll and pitch moments.
+    #[error("robot.thruster_position_m: the EDFs cannot make both roll and pitch moments")]
+    Thrusters,
+}
+
+/// What the controller reads in one tick.
+#[derive(Debug, Clone, Copy)]
+pub struct Inputs<'a> {
+    /// The tick's time, ns of CLOCK_MONOTONIC (simulated time in lockstep).
+    pub now_ns: u64,
+    /// Newest valid JointState, if one was ever received.
+    pub joint_state: Option<&'a JointState>,
+    /// Newest valid BodyState, if one was ever received.
+    pub body_state: Option<&'a BodyState>,
+    /// Newest valid OperatorCommand, if any.
+    pub operator: Option<&'a OperatorCommand>,
+    /// Samples rejected by validation since the last tick (any puts the controller in Hold).
+    pub rejected: u32,
+}
+
+/// What the controller writes in one tick.
+#[derive(Debug, Clone, Copy)]
+pub struct Outputs {
+    /// Joint targets.
+    pub joints: JointCommand,
+    /// EDF thrusts.
+    pub thrust: ThrustCommand,
+    /// Ground-force estimates.
+    pub grf: GrfEstimate,
+    /// Telemetry.
+    pub telemetry: ControllerTelemetry,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+struct PlantId {
+    joint: (u32, u64),
+    body: (u32, u64),
+}
+
+#[derive(Debug, Clone, Copy)]
+struct StandRamp {
+    t0: f64,
+    p0: Vector3<f64>,
+    q0: UnitQuaternion<f64>,
+    p1: Vector3<f64>,
+    q1: UnitQuaternion<f64>,
+}
+
+#[derive(Debug, Clone, Copy)]
+struct SwingLeg {
+    start: Vector3<f64>,
+    target: Vector3<f64>,
+}
+
+/// Measured quantities of one tick.
+#[derive(Debug, Clone, Copy)]
+struct Meas {
+    p: Vector3<f64>,
+    v: Vector3<f64>,
+    q: UnitQuaternion<f64>,
+    w: Vector3<f64>,
+    roll: f64,
+    pitch: f64,
+    yaw: f64,
+    joints: [f64; JOINTS],
+    r_body: [Vector3<f64>; LEGS],
+}
+
+/// The controller (module docs).
+#[derive(Debug, Clone)]
+pub struct Controller {
+    params: Params,
+    ts: f64,
+    body_height: f64,
+    stand_up_s: f64,
+    state_source: StateSource,
+    timing: GaitTiming,
+    placement: Placement,
+    swing_height: f64,
+    touchdown_depth: f64,
+    landing: Landing,
+    stale_after_ns: u64,
+    recover_ticks: u32,
+    max_tilt: f64,
+    max_ref_error: f64,
+    pd: AttitudePd,
+    allocator: Allocator,
+    erg: Erg,
+    observer: MomentumObserver,
+    constrained: ConstrainedModel,
+    epoch: u64,
+
+    mode: ControllerMode,
+    tick: u64,
+    plant: Option<PlantId>,
+    fresh_ticks: u32,
+    hold_reason: u32,
+    rejected_total: u64,
+    last_operator_seq: Option<u64>,
+    r: [f64; 2],
+    walk_pending: bool,
+
+    ramp: Option<StandRamp>,
+    p_ref: Vector3<f64>,
+    q_ref: UnitQuaternion<f64>,
+    ground_z: f64,
+    anchor: [Vector3<f64>; LEGS],
+    swing: [Option<SwingLeg>; LEGS],
+    t_walk: f64,
+    phase_prev: [LegPhase; LEGS],
+
+    q_cmd: [f64; JOINTS],
+    qd_cmd: [f64; JOINTS],
+    r_cmd: [Vector3<f64>; LEGS],
+    stance_mask: u32,
+    thrust_now: [f64; 4],
+    have_cmd: bool,
+    thrust_prev: [f64; 4],
+    erg_margin: f64,
+    erg_delta: f64,
+    wrench_req: Vector3<f64>,
+}
+
+fn yaw_only(yaw: f64) -> UnitQuaternion<f64> {
+    UnitQuaternion::from_euler_angles(0.0, 0.0, yaw)
+}
+
+fn smooth(x: f64) -> f64 {
+    gait::blend(x).0
+}
+
+impl Controller {
+    /// A controller in Idle, from a validated configuration.
+    pub fn new(config: &Config) -> Result<Self, ControllerError> {
+        let params = Params::from_config(config);
+        let c = &config.controller;
+        let ts = 1.0 / c.rate_hz;
+        let timing = GaitTiming {
+            swing_s: c.gait.step_time_s,
+            duty: c.gait.duty,
+            stand_phase_s: c.gait.stand_phase_s,
+        };
+        let allocator = Allocator::new(
+            &params.thruster,
+            params.max_thrust,
+            c.allocation.bias_thrust_n,
+        )
+        .ok_or(ControllerError::Thrusters)?;
+        let erg = Erg::new(
+            ErgParams {
+                kappa: c.erg.kappa,
+                eta: c.erg.eta,
+                zeta: c.erg.zeta,
+                delta_box: c.erg.delta_box,
+                delta_n: c.erg.delta_n,
+                horizon_s: c.erg.horizon_s,
+                step_s: c.erg.prediction_step_s,
+                v_max: c.erg.v_max_m_s,
+                mu: c.mu,
+                uz_min: c.erg.min_normal_force_n,
+                omega: 2.0 * core::f64::consts::PI * c.erg.tracking_bandwidth_hz,
+                zeta_t: c.erg.tracking_damping,
+                mass: params.mass,
+                gravity: params.gravity,
+                ts,
+            },
+            c.erg.enabled,
+        );
+        let observer = MomentumObserver::new(
+            c.observer.gain,
+            ts,
+            params.mass,
+            params.inertia,
+            params.gravity,
+        );
+        let constrained =
+            ConstrainedModel::new(params.mass, &Vector3::from(config.robot.inertia_kg_m2));
+        Ok(Self {
+            placement: Placement {
+                k_v: c.gait.raibert_gain_s,
+                k_roll: c.gait.roll_gain_m_per_rad,
+                max_step: c.gait.max_step_m,
+                stance_s: timing.stance_s(),
+            },
+            timing,
+            swing_height: c.gait.swing_height_m,
+            touchdown_depth: c.gait.touchdown_depth_m,
+            landing: Landing {
+                share: c.gait.landing_share,
+                speed: c.gait.landing_speed_m_s,
+            },
+            stale_after_ns: (c.safety.stale_after_ms * 1e6) as u64,
+            recover_ticks: c.safety.recover_ticks,
+            max_tilt: c.safety.max_tilt_rad,
+            max_ref_error: c.safety.max_ref_error_m,
+            pd: AttitudePd {
+                kp: c.attitude.kp_n_m_per_rad,
+                kd: c.attitude.kd_n_m_s_per_rad,
+            },
+            allocator,
+            erg,
+            observer,
+            constrained,
+            ts,
+            body_height: c.body_height_m,
+            stand_up_s: c.stand_up_time_s,
+            state_source: c.state_source,
+            params,
+            epoch: 1,
+            mode: ControllerMode::Idle,
+            tick: 0,
+            plant: None,
+            fresh_ticks: 0,
+            hold_reason: 0,
+            rejected_total: 0,
+            last_operator_seq: None,
+            r: [0.0; 2],
+            walk_pending: false,
+            ramp: None,
+            p_ref: Vector3::zeros(),
+            q_ref: UnitQuaternion::identity(),
+            ground_z: 0.0,
+            anchor: [Vector3::zeros(); LEGS],
+            swing: [None; LEGS],
+            t_walk: 0.0,
+            phase_prev: [LegPhase::Stance(0.0); LEGS],
+            q_cmd: [0.0; JOINTS],
+            qd_cmd: [0.0; JOINTS],
+            r_cmd: [Vector3::zeros(); LEGS],
+            stance_mask: 0,
+            thrust_now: [0.0; 4],
+            have_cmd: false,
+            thrust_prev: [0.0; 4],
+            erg_margin: f64::INFINITY,
+            erg_delta: 0.0,
+            wrench_req: Vector3::zeros(),
+        })
+    }
+
+    /// Sets the epoch stamped on every output (new for every start of the process).
+    pub fn set_epoch(&mut self, epoch: u64) {
+        self.epoch = epoch;
+    }
+
+    /// The current mode.
+    pub fn mode(&self) -> ControllerMode {
+        self.mode
+    }
+
+    /// The robot parameters the controller uses.
+    pub fn params(&self) -> &Params {
+        &self.params
+    }
+
+    /// The applied velocity reference v_w.
+    pub fn v_w(&self) -> [f64; 2] {
+        self.erg.v_w()
+    }
+
+    fn check_inputs(&self, inp: &Inputs) -> (u32, Option<PlantId>) {
+        let mut reason = 0;
+        if inp.rejected > 0 {
+            reason |= hold_reason::INVALID_INPUT;
+        }
+        let (Some(js), Some(bs)) = (inp.joint_state, inp.body_state) else {
+            if inp.joint_state.is_none() {
+                reason |= hold_reason::JOINT_STATE_STALE;
+            }
+            if inp.body_state.is_none() {
+                reason |= hold_reason::BODY_STATE_STALE;
+            }
+            return (reason, None);
+        };
+        let stale = |h: &Header| inp.now_ns.saturating_sub(h.stamp_ns) > self.stale_after_ns;
+        if stale(&js.header) {
+            reason |= hold_reason::JOINT_STATE_STALE;
+        }
+        if stale(&bs.header) {
+            reason |= hold_reason::BODY_STATE_STALE;
+        }
+        let src_ok = |s: Option<Source>| matches!(s, Some(Source::Sim) | Some(Source::Hardware));
+        if js.header.source != bs.header.source
+            || !src_ok(js.header.source())
+            || !src_ok(bs.header.source())
+        {
+            reason |= hold_reason::SOURCE_MISMATCH;
+        }
+        if js
+            .status
+            .iter()
+            .any(|s| s & drive_status::FAULT != 0 || s & drive_status::ENABLED == 0)
+        {
+            reason |= hold_reason::DRIVE_FAULT;
+        }
+        let need = match self.state_source {
+            StateSource::Truth => body_valid::ALL,
+            StateSource::Estimate => body_valid::IMU,
+        };
+        if bs.valid & need != need
+            || (self.state_source == StateSource::Truth
+                && bs.header.source() == Some(Source::Hardware))
+        {
+            reason |= hold_reason::ESTIMATOR;
+        }
+        let id = PlantId {
+            joint: (js.header.source, js.header.epoch),
+            body: (bs.header.source, bs.header.epoch),
+        };
+        (reason, Some(id))
+    }
+
+    fn measure(&self, js: &JointState, bs: &BodyState) -> Meas {
+        let o = bs.orientation;
+        let q = UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(o[0], o[1], o[2], o[3]));
+        let (roll, pitch, yaw) = q.euler_angles();
+        let mut r_body = [Vector3::zeros(); LEGS];
+        for (leg, r) in r_body.iter_mut().enumerate() {
+            let qi = [
+                js.position[3 * leg],
+                js.position[3 * leg + 1],
+                js.position[3 * leg + 2],
+            ];
+            *r = self.params.foot_in_body(leg, qi);
+        }
+        Meas {
+            p: Vector3::from(bs.position),
+            v: Vector3::from(bs.velocity),
+            q,
+            w: Vector3::from(bs.angular_velocity),
+            roll,
+            pitch,
+            yaw,
+            joints: js.position,
+            r_body,
+        }
+    }
+
+    fn enter_standing(&mut self, m: &Meas) {
+        for leg in 0..LEGS {
+            self.anchor[leg] = m.p + m.q * m.r_body[leg];
+        }
+        self.ground_z = self.anchor.iter().map(|a| a.z).sum::<f64>() / LEGS as f64;
+        let target_q = yaw_only(m.yaw);
+        let target_p = Vector3::new(m.p.x, m.p.y, self.ground_z + self.body_height);
+        self.ramp = Some(StandRamp {
+            t0: self.tick as f64 * self.ts,
+            p0: m.p,
+            q0: m.q,
+            p1: target_p,
+            q1: target_q,
+        });
+        self.p_ref = m.p;
+        self.q_ref = m.q;
+        self.swing = [None; LEGS];
+        self.phase_prev = [LegPhase::Stance(0.0); LEGS];
+        self.t_walk = 0.0;
+        self.walk_pending = false;
+        self.erg.reset([0.0, 0.0]);
+        self.observer.reset();
+        self.mode = ControllerMode::Standing;
+        if !self.have_cmd {
+            self.r_cmd = m.r_body;
+        }
+    }
+
+    fn hold_outputs(&mut self, js: Option<&JointState>) {
+        if !self.have_cmd
+            && let Some(js) = js
+        {
+            self.q_cmd = js.position;
+        }
+        self.thrust_prev = [0.0; 4];
+        self.wrench_req = Vector3::zeros();
+        self.erg_margin = f64::INFINITY;
+        self.erg_delta = 0.0;
+    }
+
+    fn header(&self, now_ns: u64) -> Header {
+        Header::new(Source::Software, self.epoch, self.tick, now_ns)
+    }
+
+    /// One tick (module docs). Allocation-free.
+    pub fn step(&mut self, inp: &Inputs) -> Outputs {
+        self.tick += 1;
+        self.rejected_total += u64::from(inp.rejected);
+        let (mut reason, id) = self.check_inputs(inp);
+
+        // A new (source, epoch) on a plant channel: a swap (or the first plant).
+        if let Some(id) = id
+            && self.plant != Some(id)
+        {
+            if self.plant.is_some() {
+                reason |= hold_reason::RECOVERING;
+            }
+            self.plant = Some(id);
+            self.fresh_ticks = 0;
+            self.observer.reset();
+            self.erg.reset([0.0, 0.0]);
+        }
+
+        let meas = match (inp.joint_state, inp.body_state) {
+            (Some(js), Some(bs)) if reason & !hold_reason::RECOVERING == 0 => {
+                let m = self.measure(js, bs);
+                if m.roll.abs() > self.max_tilt || m.pitch.abs() > self.max_tilt {
+                    reason |= hold_reason::TILT;
+                    None
+                } else {
+                    Some(m)
+                }
+            }
+            _ => None,
+        };
+
+        // Operator: the velocity is a level, a mode request is an event (acted on once).
+        if let Some(op) = inp.operator {
+            self.r = op.velocity;
+            if self.last_operator_seq != Some(op.header.seq) {
+                self.last_operator_seq = Some(op.header.seq);
+                match op.mode() {
+                    Some(OperatorMode::Walk) => {
+                        if matches!(
+                            self.mode,
+                            ControllerMode::Standing | ControllerMode::Stopping
+                        ) {
+                            self.walk_pending = true;
+                        }
+                    }
+                    Some(OperatorMode::Stand) | Some(OperatorMode::Stop) => {
+                        self.walk_pending = false;
+                        if self.mode == ControllerMode::Walking {
+                            self.mode = ControllerMode::Stopping;
+                        }
+                    }
+                    _ => {}
+                }
+            }
+        }
+
+        let active = match meas {
+            Some(m) if reason == 0 || reason == hold_reason::RECOVERING => {
+                self.fresh_ticks = self.fresh_ticks.saturating_add(1);
+                if matches!(self.mode, ControllerMode::Idle | ControllerMode::Hold) {
+                    if self.fresh_ticks >= self.recover_ticks {
+                        self.enter_standing(&m);
+                        self.hold_reason = 0;
+                        Some(m)
+                    } else {
+                        self.hold_reason = if self.mode == ControllerMode::Hold {
+                            hold_reason::RECOVERING
+                        } else {
+                            0
+                        };
+                        None
+                    }
+                } else if reason & hold_reason::RECOVERING != 0 {
+                    // Swap while running: hold until the new plant has been fresh long enough.
+                    self.mode = ControllerMode::Hold;
+                    self.hold_reason = hold_reason::RECOVERING;
+                    None
+                } else {
+                    Some(m)
+                }
+            }
+            _ => {
+                self.fresh_ticks = 0;
+                if self.mode != ControllerMode::Idle || self.plant.is_some() {
+                    self.mode = ControllerMode::Hold;
+                }
+                self.hold_reason = reason;
+                None
+            }
+        };
+
+        match active {
+            Some(m) => self.control(&m),
+            None => self.hold_outputs(inp.joint_state),
+        }
+        self.outputs(inp, active.as_ref())
+    }
+
+    /// Time from now until `leg` lifts off (infinite while not walking or when stopping ends it).
+    fn pred_foot(&self, leg: usize, walking: bool) -> PredFoot {
+        if !walking {
+            return PredFoot {
+                pos: self.anchor[leg],
+                from_s: 0.0,
+                until_s: f64::INFINITY,
+            };
+        }
+        let t = self.t_walk;
+        match self.timing.leg_phase(leg, t) {
+            LegPhase::Stance(prog) => {
+                let until = if t < self.timing.stand_phase_s {
+                    let off = if gait::PAIR_A & (1 << leg) != 0 {
+                        0.0
+                    } else {
+                        self.timing.stance_s()
+                    };
+                    self.timing.stand_phase_s - t + off
+                } else {
+                    (1.0 - prog) * self.timing.stance_s()
+                };
+                PredFoot {
+                    pos: self.anchor[leg],
+                    from_s: 0.0,
+                    until_s: until,
+                }
+            }
+            LegPhase::Swing(_) => {
+                let from = self.timing.time_to_touchdown(leg, t);
+                let pos = self.swing[leg]
+                    .map(|s| s.target)
+                    .unwrap_or(self.anchor[leg]);
+                PredFoot {
+                    pos,
+                    from_s: from,
+                    until_s: from + self.timing.stance_s(),
+                }
+            }
+        }
+    }
+
+    fn control(&mut self, m: &Meas) {
+        // Stance anchors settle to the stance level after touchdown (time constant, s).
+        const ANCHOR_SETTLE_S: f64 = 0.05;
+        let now = self.tick as f64 * self.ts;
+        let walking = matches!(
+            self.mode,
+            ControllerMode::Walking | ControllerMode::Stopping
+        );
+
+        // --- reference pose ---
+        if let Some(ramp) = self.ramp {
+            let s = ((now - ramp.t0) / self.stand_up_s).clamp(0.0, 1.0);
+            let b = smooth(s);
+            self.p_ref = ramp.p0 + (ramp.p1 - ramp.p0) * b;
+            self.q_ref = ramp.q0.slerp(&ramp.q1, b);
+            if s >= 1.0 {
+                self.ramp = None;
+            }
+        }
+        if self.mode == ControllerMode::Standing && self.ramp.is_none() && self.walk_pending {
+            self.walk_pending = false;
+            self.mode = ControllerMode::Walking;
+            self.t_walk = 0.0;
+            self.phase_prev = [LegPhase::Stance(0.0); LEGS];
+        }
+
+        // --- attitude PD and allocation (before the ERG: its prediction uses this thrust) ---
+        let mxy = self.pd.moments([-m.roll, -m.pitch], &m.w);
+        let req = Vector3::new(self.allocator.bias_collective(), mxy[0], mxy[1]);
+        let alloc = self.allocator.allocate(&req);
+        let thrust = alloc.thrust;
+        self.wrench_req = req;
+
+        // --- gait bookkeeping ---
+        let mut stance_mask = 0b1111u32;
+        if walking {
+            self.t_walk += self.ts;
+            let mut landed = false;
+            for leg in 0..LEGS {
+                let ph = self.timing.leg_phase(leg, self.t_walk);
+                match (self.phase_prev[leg], ph) {
+                    (LegPhase::Stance(_), LegPhase::Swing(_)) => {
+                        // The swing is planned in the world with the measured pose: start it
+                        // where the last (stance) command puts the foot in that frame.
+                        let start = m.p + m.q * self.r_cmd[leg];
+                        self.swing[leg] = Some(SwingLeg {
+                            start,
+                            target: start,
+                        });
+                    }
+                    (LegPhase::Swing(_), LegPhase::Stance(_)) => {
+                        // Anchor in the reference frame from the last swing command: continuous.
+                        self.anchor[leg] = self.p_ref + self.q_ref * self.r_cmd[leg];
+                        self.swing[leg] = None;
+                        landed = true;
+                    }
+                    (LegPhase::Stance(_), LegPhase::Stance(_)) => {
+                        let a = &mut self.anchor[leg];
+                        a.z += (self.ground_z - a.z) * (self.ts / ANCHOR_SETTLE_S).min(1.0);
+                    }
+                    _ => {}
+                }
+                self.phase_prev[leg] = ph;
+            }
+            let v_w = self.erg.v_w();
+            if self.mode == ControllerMode::Stopping
+                && landed
+                && v_w[0].abs() < 5e-3
+                && v_w[1].abs() < 5e-3
+            {
+                // The swinging pair has landed and the body has stopped: end the gait here,
+                // before the other pair lifts (it is at most one tick into its swing).
+                for leg in 0..LEGS {
+                    if let Some(sw) = self.swing[leg].take() {
+                        self.anchor[leg] = sw.start;
+                    }
+                }
+                self.erg.reset([0.0, 0.0]);
+                self.mode = ControllerMode::Standing;
+            } else {
+                stance_mask = 0;
+                for leg in 0..LEGS {
+                    if self.swing[leg].is_none() {
+                        stance_mask |= 1 << leg;
+                    }
+                }
+            }
+        }
+        let walking = matches!(
+            self.mode,
+            ControllerMode::Walking | ControllerMode::Stopping
+        );
+
+        // --- ERG ---
+        let v_w_prev = self.erg.v_w();
+        if walking {
+            let e = [self.p_ref.x - m.p.x, self.p_ref.y - m.p.y];
+            let tw = thrust_wrench(&m.q, &self.params.thruster, &thrust);
+            let pred = PredState {
+                p: m.p,
+                v: [m.v.x, m.v.y],
+                e,
+                thrust_force: Vector3::new(tw[0], tw[1], tw[2]),
+                thrust_moment: m.q * Vector3::new(tw[3], tw[4], tw[5]),
+                feet: core::array::from_fn(|leg| self.pred_foot(leg, true)),
+            };
+            let r = if self.mode == ControllerMode::Stopping
+                || self.t_walk < self.timing.stand_phase_s
+            {
+                [0.0, 0.0]
+            } else {
+                self.r
+            };
+            let out = self.erg.update(&pred, r);
+            self.erg_margin = out.margin;
+            self.erg_delta = out.delta;
+        } else {
+            self.erg.reset([0.0, 0.0]);
+            self.erg_margin = f64::INFINITY;
+            self.erg_delta = 0.0;
+        }
+        let v_w = self.erg.v_w();
+        if walking {
+            // Advance the body reference with the applied velocity (trapezoid over the tick).
+            self.p_ref.x += 0.5 * (v_w[0] + v_w_prev[0]) * self.ts;
+            self.p_ref.y += 0.5 * (v_w[1] + v_w_prev[1]) * self.ts;
+            self.p_ref.z = self.ground_z + self.body_height;
+        }
+        if self.ramp.is_none() {
+            // Keep the reference near the measured body so a slip does not wind up.
+            for ax in 0..2 {
+                let d = self.p_ref[ax] - m.p[ax];
+                self.p_ref[ax] = m.p[ax] + d.clamp(-self.max_ref_error, self.max_ref_error);
+            }
+        }
+
+        // --- legs ---
+        let v_ref = if walking {
+            Vector3::new(v_w[0], v_w[1], 0.0)
+        } else {
+            Vector3::zeros()
+        };
+        let q_ref_inv = self.q_ref.inverse();
+        let q_inv = m.q.inverse();
+        for leg in 0..LEGS {
+            let (r_cmd, rdot_cmd) = match (walking, self.swing[leg]) {
+                (true, Some(mut sw)) => {
+                    // A swing record exists only during the swing phase of the same schedule.
+                    let s = match self.timing.leg_phase(leg, self.t_walk) {
+                        LegPhase::Swing(s) => s,
+                        LegPhase::Stance(_) => 1.0,
+                    };
+                    if s < gait::TARGET_FREEZE * (1.0 - self.landing.share) {
+                        let ttd = self.timing.time_to_touchdown(leg, self.t_walk);
+                        let hip = self.p_ref
+                            + Vector3::new(v_w[0], v_w[1], 0.0) * ttd
+                            + self.q_ref * self.params.hip[leg];
+                        let off = self.placement.offset([m.v.x, m.v.y], v_w, m.roll);
+                        sw.target = Vector3::new(
+                            hip.x + off[0],
+                            hip.y + off[1],
+                            self.ground_z - self.touchdown_depth,
+                        );
+                        self.swing[leg] = Some(sw);
+                    }
+                    let (pw, vw) = gait::swing_point(
+                        &sw.start,
+                        &sw.target,
+                        s,
+                        self.swing_height,
+                        self.timing.swing_s,
+                        &self.landing,
+                    );
+                    let r = q_inv * (pw - m.p);
+                    let rdot = q_inv * (vw - m.v) - m.w.cross(&r);
+                    (r, rdot)
+                }
+                _ => {
+                    let r = q_ref_inv * (self.anchor[leg] - self.p_ref);
+                    let rdot = q_ref_inv * (-v_ref);
+                    (r, rdot)
+                }
+            };
+            self.r_cmd[leg] = r_cmd;
+            let prev = [
+                self.q_cmd[3 * leg],
+                self.q_cmd[3 * leg + 1],
+                self.q_cmd[3 * leg + 2],
+            ];
+            let q_leg = self
+                .params
+                .leg_ik_clamped(leg, &r_cmd)
+                .map(|(q, _)| q)
+                .unwrap_or(if self.have_cmd {
+                    prev
+                } else {
+                    [
+                        m.joints[3 * leg],
+                        m.joints[3 * leg + 1],
+                        m.joints[3 * leg + 2],
+                    ]
+                });
+            let qd = self
+                .params
+                .leg_jacobian(leg, q_leg)
+                .try_inverse()
+                .map(|ji| ji * rdot_cmd)
+                .unwrap_or_else(Vector3::zeros);
+            for j in 0..3 {
+                self.q_cmd[3 * leg + j] = q_leg[j];
+                self.qd_cmd[3 * leg + j] = qd[j];
+            }
+        }
+        self.have_cmd = true;
+        self.stance_mask = stance_mask;
+        self.thrust_now = thrust;
+    }
+
+    fn outputs(&mut self, inp: &Inputs, m: Option<&Meas>) -> Outputs {
+        let now_ns = inp.now_ns;
+        let hdr = self.header(now_ns);
+        let running = m.is_some();
+        let mut joints = JointCommand::zeroed();
+        joints.header = hdr;
+        joints.position = self.q_cmd;
+        if running {
+            joints.mode = JointMode::Track as u32;
+            joints.velocity = self.qd_cmd;
+        } else {
+            joints.mode = JointMode::Hold as u32;
+        }
+        let mut thrust = ThrustCommand::zeroed();
+        thrust.header = hdr;
+        if running {
+            thrust.thrust_n = self.thrust_now;
+            thrust.armed = 1;
+        }
+
+        let mut grf = GrfEstimate::zeroed();
+        grf.header = hdr;
+        if let Some(m) = m {
+            // Observer: the thrust applied since the last tick, the velocities now.
+            let u_t = thrust_wrench(&m.q, &self.params.thruster, &self.thrust_prev);
+            let r = self.observer.update(&m.v, &m.w, &u_t);
+            let mask = self.stance_mask;
+            let f_obs = self.observer.foot_forces(&m.q, &m.r_body, mask);
+            let h = self.observer.bias(&m.w);
+            let v6 = Vector6::new(m.v.x, m.v.y, m.v.z, m.w.x, m.w.y, m.w.z);
+            let f_con = self
+                .constrained
+                .estimate(&m.q, &m.r_body, mask, &u_t, &h, &v6);
+            grf.observer_wrench = [r[0], r[1], r[2], r[3], r[4], r[5]];
+            for i in 0..LEGS {
+                grf.observer_force[i] = [f_obs[i].x, f_obs[i].y, f_obs[i].z];
+                grf.constrained_force[i] = [f_con[i].x, f_con[i].y, f_con[i].z];
+            }
+            grf.contact_mask = mask;
+            self.thrust_prev = self.thrust_now;
+        } else {
+            self.observer.reset();
+            self.thrust_prev = [0.0; 4];
+        }
+
+        let mut t = ControllerTelemetry::zeroed();
+        t.header = hdr;
+        t.tick = self.tick;
+        t.mode = self.mode as u32;
+        if let Some(id) = self.plant {
+            t.plant_source = id.joint.0;
+            t.plant_epoch = id.joint.1;
+        }
+        t.hold_reason = if self.mode == ControllerMode::Hold {
+            self.hold_reason
+        } else {
+            0
+        };
+        t.stance_mask = if running { self.stance_mask } else { 0 };
+        t.gait_phase = if matches!(
+            self.mode,
+            ControllerMode::Walking | ControllerMode::Stopping
+        ) {
+            self.timing.phase(self.t_walk)
+        } else {
+            0.0
+        };
+        t.v_w = self.erg.v_w();
+        t.r = self.r;
+        t.erg_margin = self.erg_margin;
+        t.erg_delta = self.erg_delta;
+        if let Some(m) = m {
+            let (_, _, yaw_ref) = self.q_ref.euler_angles();
+            t.attitude_error = [-m.roll, -m.pitch, yaw_ref - m.yaw];
+            t.est_position = [m.p.x, m.p.y, m.p.z];
+            t.est_velocity = [m.v.x, m.v.y, m.v.z];
+        }
+        t.wrench = [self.wrench_req.x, self.wrench_req.y, self.wrench_req.z];
+        t.body_ref = [self.p_ref.x, self.p_ref.y, self.p_ref.z];
+        t.rejected_inputs = self.rejected_total;
+        Outputs {
+            joints,
+            thrust,
+            grf,
+            telemetry: t,
+        }
+    }
+}

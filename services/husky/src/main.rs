@@ -6,7 +6,10 @@
 use std::path::PathBuf;
 use std::process::ExitCode;
 
+use std::io::{IsTerminal, Write};
+
 use clap::{Parser, Subcommand};
+use husky::scenario::{self, Profile, Scenario};
 use husky_config::Config;
 
 /// Exit code for a configuration that does not validate (or cannot be read).
@@ -31,13 +34,212 @@ enum Command {
         #[arg(long)]
         print: bool,
     },
+    /// Closed loop in one process (controller + simulated plant, lockstep, no IPC).
+    ///
+    /// Default: the paper's scenario: stand, then 10 s at r = 0.2 m/s forward, mu = 0.25,
+    /// K_O = 1000. Writes one CSV row per tick (see --columns) and prints the summary table.
+    Sim(SimArgs),
+}
+
+#[derive(Debug, clap::Args)]
+struct SimArgs {
+    /// Configuration file laid over the compiled-in defaults.
+    #[arg(long, short)]
+    config: Option<PathBuf>,
+    /// Walking time, s.
+    #[arg(long, default_value_t = 10.0)]
+    duration: f64,
+    /// Standing time before the walk command (includes the 1 s stand-up), s.
+    #[arg(long, default_value_t = 1.5)]
+    stand: f64,
+    /// Desired forward velocity r, m/s.
+    #[arg(long, default_value_t = 0.2, allow_negative_numbers = true)]
+    vx: f64,
+    /// Desired lateral velocity r, m/s.
+    #[arg(long, default_value_t = 0.0, allow_negative_numbers = true)]
+    vy: f64,
+    /// Ground Coulomb friction (the plant's; the controller keeps its own belief).
+    #[arg(long)]
+    mu: Option<f64>,
+    /// Run with the raw reference (ERG off), for the A/B comparison.
+    #[arg(long)]
+    no_erg: bool,
+    /// Alternate the reference between r and 0 every PERIOD seconds (an aggressive reference).
+    #[arg(long, value_name = "PERIOD")]
+    square: Option<f64>,
+    /// CSV output file (default: runs/sim-<unix time>.csv).
+    #[arg(long)]
+    csv: Option<PathBuf>,
+    /// Do not write a CSV.
+    #[arg(long, conflicts_with = "csv")]
+    no_csv: bool,
+    /// Print the summary as JSON instead of a table.
+    #[arg(long)]
+    json: bool,
+    /// Print the CSV columns with their units and exit.
+    #[arg(long)]
+    columns: bool,
 }
 
 fn main() -> ExitCode {
     let cli = Cli::parse();
     match cli.command {
         Command::CheckConfig { file, print } => check_config(file, print),
+        Command::Sim(args) => match sim(args) {
+            Ok(code) => code,
+            Err(e) => {
+                eprintln!("husky sim: {e:#}");
+                ExitCode::FAILURE
+            }
+        },
     }
+}
+
+fn load_config(path: Option<&std::path::Path>) -> Result<Config, ExitCode> {
+    Config::load(path).map_err(|e| {
+        eprintln!("{e}");
+        ExitCode::from(EXIT_BAD_CONFIG)
+    })
+}
+
+fn sim(a: SimArgs) -> anyhow::Result<ExitCode> {
+    use anyhow::Context;
+    if a.columns {
+        for (name, doc) in scenario::COLUMNS {
+            println!("{name:<22} {doc}");
+        }
+        return Ok(ExitCode::SUCCESS);
+    }
+    let mut config = match load_config(a.config.as_deref()) {
+        Ok(c) => c,
+        Err(code) => return Ok(code),
+    };
+    if let Some(mu) = a.mu {
+        config.ground.mu_coulomb = mu;
+        config.ground.mu_static = config.ground.mu_static.max(mu);
+    }
+    if a.no_erg {
+        config.controller.erg.enabled = false;
+    }
+    let issues = config.validate();
+    if !issues.is_empty() {
+        for i in issues {
+            eprintln!("husky sim: {i}");
+        }
+        return Ok(ExitCode::from(EXIT_BAD_CONFIG));
+    }
+    if !(a.duration.is_finite() && a.duration > 0.0 && a.stand.is_finite() && a.stand >= 0.0) {
+        anyhow::bail!("--duration must be positive and --stand non-negative");
+    }
+    let sc = Scenario {
+        stand_s: a.stand,
+        walk_s: a.duration,
+        velocity: [a.vx, a.vy],
+        profile: match a.square {
+            Some(p) if p > 0.0 => Profile::Square { period_s: p },
+            Some(p) => anyhow::bail!("--square must be positive, got {p}"),
+            None => Profile::Step,
+        },
+    };
+    let csv_path = if a.no_csv {
+        None
+    } else {
+        Some(match a.csv {
+            Some(p) => p,
+            None => {
+                let secs = std::time::SystemTime::now()
+                    .duration_since(std::time::UNIX_EPOCH)
+                    .map(|d| d.as_secs())
+                    .unwrap_or(0);
+                PathBuf::from(format!("runs/sim-{secs}.csv"))
+            }
+        })
+    };
+    let mut csv = match &csv_path {
+        Some(p) => {
+            if let Some(dir) = p.parent().filter(|d| !d.as_os_str().is_empty()) {
+                std::fs::create_dir_all(dir)
+                    .with_context(|| format!("cannot create {}", dir.display()))?;
+            }
+            let f = std::fs::File::create(p)
+                .with_context(|| format!("cannot create {}", p.display()))?;
+            let mut w = std::io::BufWriter::new(f);
+            scenario::write_csv_header(&mut w)?;
+            Some(w)
+        }
+        None => None,
+    };
+    let tty = std::io::stderr().is_terminal();
+    let total = sc.duration_s();
+    let mut next_report = 0.0;
+    let mut io_err: Option<std::io::Error> = None;
+    let started = std::time::Instant::now();
+    let summary = scenario::run(&config, &sc, |row| {
+        if let Some(w) = csv.as_mut()
+            && io_err.is_none()
+            && let Err(e) = scenario::write_csv_row(w, row)
+        {
+            io_err = Some(e);
+        }
+        if row.t >= next_report {
+            next_report += 1.0;
+            let t = &row.out.telemetry;
+            let msg = format!(
+                "sim {:5.1}/{:.1} s  {:<8} x {:6.3} m  v_w {:5.3} m/s",
+                row.t,
+                total,
+                t.mode().map(|m| m.name()).unwrap_or("?"),
+                row.truth.position[0],
+                t.v_w[0]
+            );
+            if tty {
+                eprint!("\r{msg}");
+            } else {
+                eprintln!("{msg}");
+            }
+        }
+    })?;
+    if tty {
+        eprintln!();
+    }
+    if let Some(e) = io_err {
+        return Err(e).context("writing the CSV");
+    }
+    if let Some(mut w) = csv {
+        w.flush().context("writing the CSV")?;
+    }
+    eprintln!(
+        "simulated {:.1} s in {:.2} s of wall time",
+        total,
+        started.elapsed().as_secs_f64()
+    );
+    if a.json {
+        println!("{}", serde_json::to_string_pretty(&summary)?);
+    } else {
+        println!(
+            "Scenario: stand {:.1} s, walk {:.1} s at r = ({}, {}) m/s{}, ground mu = {}, ERG {}, K_O = {}",
+            sc.stand_s,
+            sc.walk_s,
+            a.vx,
+            a.vy,
+            match sc.profile {
+                Profile::Square { period_s } => format!(" (square, {period_s} s)"),
+                Profile::Step => String::new(),
+            },
+            config.ground.mu_coulomb,
+            if config.controller.erg.enabled {
+                "on"
+            } else {
+                "off"
+            },
+            config.controller.observer.gain
+        );
+        print!("{}", summary.table());
+    }
+    if let Some(p) = csv_path {
+        eprintln!("CSV: {} (columns: husky sim --columns)", p.display());
+    }
+    Ok(ExitCode::SUCCESS)
 }
 
 fn check_config(file: Option<PathBuf>, print: bool) -> ExitCode {

@@ -1,0 +1,7 @@
+//! The library half of the `husky` binary: what its subcommands share and what the tests drive
+//! directly (the in-process scenario runner, the summary).
+
+#![warn(missing_docs)]
+
+pub mod scenario;
+pub mod summary;

@@ -1,0 +1,297 @@
+//! The scenario summary: the paper's qualitative claims as numbers (issue "the paper's scenario,
+//! in numbers").
+//!
+//! Fed one [`TickRecord`] per controller tick, from the in-process runner (`husky sim`) or from
+//! what the processes published (`husky run`), so both report the same way.
+//!
+//! Definitions:
+//! - *walk window*: from the tick the controller first reports Walking to the end of the run.
+//! - *distance*: body x at the end minus body x at the start of the walk window.
+//! - *mean forward speed*: mean body x-velocity over the last 5 s of the run.
+//! - *stance sample*: one foot at one tick, in the walk window, that the controller's gait has in
+//!   stance and that carries at least [`LOADED_N`] of true normal force. A scheduled stance foot
+//!   with almost no load (the first millisecond of a touchdown, the last of a lift-off) has no
+//!   meaningful friction ratio.
+//! - *slip share*: stance samples whose tangential speed exceeds 1 cm/s, excluding the first
+//!   [`TOUCHDOWN_EXCLUSION_S`] (20 ms) after each touchdown; the start of walking, where the ERG
+//!   does its work, is included.
+//! - *cone share*: stance samples with max(|f_x|, |f_y|) > mu f_z (mu: the ground's Coulomb
+//!   coefficient, the paper's mu = 0.25), touchdowns included.
+//! - *estimation*: RMSE over the walk window of the total ground force (x, y, z) of the observer
+//!   and of the constrained model against the plant's truth (tick-averaged forces).
+
+/// Smallest true normal force for a stance foot to count, N.
+pub const LOADED_N: f64 = 2.0;
+/// Slip threshold, m/s.
+pub const SLIP_SPEED: f64 = 0.01;
+/// Window after a touchdown excluded from the slip share, s.
+pub const TOUCHDOWN_EXCLUSION_S: f64 = 0.020;
+/// Window of the mean forward speed, s.
+pub const SPEED_WINDOW_S: f64 = 5.0;
+
+/// What the summary needs from one tick.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct TickRecord {
+    /// Time, s.
+    pub t: f64,
+    /// Controller mode is Walking or Stopping.
+    pub walking: bool,
+    /// Body position (truth), m.
+    pub position: [f64; 3],
+    /// Body velocity (truth), m/s.
+    pub velocity: [f64; 3],
+    /// Roll, pitch (truth), rad.
+    pub roll_pitch: [f64; 2],
+    /// Controller's stance mask.
+    pub stance_mask: u32,
+    /// True foot forces (tick-averaged), N.
+    pub foot_force: [[f64; 3]; 4],
+    /// Tangential foot speeds, m/s.
+    pub slip_speed: [f64; 4],
+    /// Observer total ground force, N.
+    pub observer_total: [f64; 3],
+    /// Constrained-model total ground force, N.
+    pub constrained_total: [f64; 3],
+    /// Applied reference v_w (x), m/s.
+    pub v_w: f64,
+}
+
+/// The summary table.
+#[derive(Debug, Clone, Copy, Default, PartialEq, serde::Serialize)]
+pub struct Summary {
+    /// Ticks seen.
+    pub ticks: u64,
+    /// Ticks in the walk window.
+    pub walk_ticks: u64,
+    /// Distance walked along x, m.
+    pub distance_m: f64,
+    /// Mean forward speed over the last 5 s, m/s.
+    pub mean_speed_last_5s_m_s: f64,
+    /// Max |roll|, deg.
+    pub max_roll_deg: f64,
+    /// Max |pitch|, deg.
+    pub max_pitch_deg: f64,
+    /// Min body height, m.
+    pub min_height_m: f64,
+    /// Final v_w, m/s.
+    pub final_v_w_m_s: f64,
+    /// Stance samples counted for slip.
+    pub slip_samples: u64,
+    /// Share of stance samples slipping, %.
+    pub slip_pct: f64,
+    /// Stance samples counted for the cone.
+    pub cone_samples: u64,
+    /// Share of stance samples outside the cone, %.
+    pub cone_pct: f64,
+    /// Observer RMSE of the total ground force (x, y, z), N.
+    pub observer_rmse_n: [f64; 3],
+    /// Constrained-model RMSE of the total ground force (x, y, z), N.
+    pub constrained_rmse_n: [f64; 3],
+    /// Observer vertical RMSE as % of m g.
+    pub observer_rmse_z_pct_mg: f64,
+    /// Constrained-model vertical RMSE as % of m g.
+    pub constrained_rmse_z_pct_mg: f64,
+    /// Constrained / observer vertical RMSE.
+    pub rmse_ratio_z: f64,
+}
+
+/// Accumulates [`TickRecord`]s into a [`Summary`]. Fixed memory (the speed window is a ring).
+#[derive(Debug, Clone)]
+pub struct SummaryBuilder {
+    mu: f64,
+    weight: f64,
+    dt: f64,
+    s: Summary,
+    x0: Option<f64>,
+    x_last: f64,
+    speed_ring: Vec<f64>,
+    ring_pos: usize,
+    ring_len: usize,
+    since_td: [f64; 4],
+    prev_mask: u32,
+    slip_n: u64,
+    cone_n: u64,
+    se_obs: [f64; 3],
+    se_con: [f64; 3],
+}
+
+impl SummaryBuilder {
+    /// For ground mu, robot weight m g (N) and tick period dt (s).
+    pub fn new(mu: f64, weight: f64, dt: f64) -> Self {
+        let n = (SPEED_WINDOW_S / dt).round().max(1.0) as usize;
+        Self {
+            mu,
+            weight,
+            dt,
+            s: Summary {
+                min_height_m: f64::INFINITY,
+                ..Summary::default()
+            },
+            x0: None,
+            x_last: 0.0,
+            speed_ring: vec![0.0; n],
+            ring_pos: 0,
+            ring_len: 0,
+            since_td: [f64::INFINITY; 4],
+            prev_mask: 0b1111,
+            slip_n: 0,
+            cone_n: 0,
+            se_obs: [0.0; 3],
+            se_con: [0.0; 3],
+        }
+    }
+
+    /// Adds one tick.
+    pub fn push(&mut self, r: &TickRecord) {
+        let s = &mut self.s;
+        s.ticks += 1;
+        self.speed_ring[self.ring_pos] = r.velocity[0];
+        self.ring_pos = (self.ring_pos + 1) % self.speed_ring.len();
+        self.ring_len = (self.ring_len + 1).min(self.speed_ring.len());
+        s.max_roll_deg = s.max_roll_deg.max(r.roll_pitch[0].abs().to_degrees());
+        s.max_pitch_deg = s.max_pitch_deg.max(r.roll_pitch[1].abs().to_degrees());
+        s.min_height_m = s.min_height_m.min(r.position[2]);
+        s.final_v_w_m_s = r.v_w;
+        for leg in 0..4 {
+            let bit = 1 << leg;
+            if r.stance_mask & bit != 0 && self.prev_mask & bit == 0 {
+                self.since_td[leg] = 0.0;
+            } else {
+                self.since_td[leg] += self.dt;
+            }
+        }
+        self.prev_mask = r.stance_mask;
+        if !(r.walking || self.x0.is_some()) {
+            return;
+        }
+        if self.x0.is_none() {
+            self.x0 = Some(r.position[0]);
+        }
+        self.x_last = r.position[0];
+        s.walk_ticks += 1;
+        for leg in 0..4 {
+            let f = r.foot_force[leg];
+            if r.stance_mask & (1 << leg) == 0 || f[2] < LOADED_N {
+                continue;
+            }
+            s.cone_samples += 1;
+            if f[0].abs().max(f[1].abs()) > self.mu * f[2] {
+                self.cone_n += 1;
+            }
+            if self.since_td[leg] >= TOUCHDOWN_EXCLUSION_S {
+                s.slip_samples += 1;
+                if r.slip_speed[leg] > SLIP_SPEED {
+                    self.slip_n += 1;
+                }
+            }
+        }
+        let mut truth = [0.0; 3];
+        for f in &r.foot_force {
+            for ax in 0..3 {
+                truth[ax] += f[ax];
+            }
+        }
+        for ax in 0..3 {
+            self.se_obs[ax] += (r.observer_total[ax] - truth[ax]).powi(2);
+            self.se_con[ax] += (r.constrained_total[ax] - truth[ax]).powi(2);
+        }
+    }
+
+    /// The summary so far.
+    pub fn summary(&self) -> Summary {
+        let mut s = self.s;
+        s.distance_m = self.x0.map(|x0| self.x_last - x0).unwrap_or(0.0);
+        let n = self.ring_len.max(1);
+        s.mean_speed_last_5s_m_s = if self.ring_len == self.speed_ring.len() {
+            self.speed_ring.iter().sum::<f64>() / n as f64
+        } else {
+            // Shorter run than the window: the ring holds the run from its start.
+            self.speed_ring[..self.ring_len].iter().sum::<f64>() / n as f64
+        };
+        let pct = |a: u64, b: u64| {
+            if b == 0 {
+                0.0
+            } else {
+                100.0 * a as f64 / b as f64
+            }
+        };
+        s.slip_pct = pct(self.slip_n, s.slip_samples);
+        s.cone_pct = pct(self.cone_n, s.cone_samples);
+        let w = s.walk_ticks.max(1) as f64;
+        for ax in 0..3 {
+            s.observer_rmse_n[ax] = (self.se_obs[ax] / w).sqrt();
+            s.constrained_rmse_n[ax] = (self.se_con[ax] / w).sqrt();
+        }
+        s.observer_rmse_z_pct_mg = 100.0 * s.observer_rmse_n[2] / self.weight;
+        s.constrained_rmse_z_pct_mg = 100.0 * s.constrained_rmse_n[2] / self.weight;
+        s.rmse_ratio_z = if s.observer_rmse_n[2] > 0.0 {
+            s.constrained_rmse_n[2] / s.observer_rmse_n[2]
+        } else {
+            f64::INFINITY
+        };
+        if !s.min_height_m.is_finite() {
+            s.min_height_m = 0.0;
+        }
+        s
+    }
+}
+
+impl Summary {
+    /// The summary table as text.
+    pub fn table(&self) -> String {
+        let mut o = String::new();
+        let mut row = |k: &str, v: String| {
+            o.push_str(&format!("  {k:<44} {v}\n"));
+        };
+        row("distance walked (x)", format!("{:.3} m", self.distance_m));
+        row(
+            "mean forward speed, last 5 s",
+            format!("{:.3} m/s", self.mean_speed_last_5s_m_s),
+        );
+        row(
+            "final applied reference v_w",
+            format!("{:.3} m/s", self.final_v_w_m_s),
+        );
+        row(
+            "max |roll|, max |pitch|",
+            format!(
+                "{:.2} deg, {:.2} deg",
+                self.max_roll_deg, self.max_pitch_deg
+            ),
+        );
+        row("min body height", format!("{:.3} m", self.min_height_m));
+        row(
+            "slip: stance samples > 1 cm/s (20 ms after td excl.)",
+            format!("{:.3} % of {}", self.slip_pct, self.slip_samples),
+        );
+        row(
+            "cone: stance samples max(|fx|,|fy|) > mu fz",
+            format!("{:.3} % of {}", self.cone_pct, self.cone_samples),
+        );
+        row(
+            "observer RMSE total force x, y, z",
+            format!(
+                "{:.2}, {:.2}, {:.2} N ({:.2} % of m g in z)",
+                self.observer_rmse_n[0],
+                self.observer_rmse_n[1],
+                self.observer_rmse_n[2],
+                self.observer_rmse_z_pct_mg
+            ),
+        );
+        row(
+            "constrained-model RMSE total force x, y, z",
+            format!(
+                "{:.2}, {:.2}, {:.2} N ({:.2} % of m g in z)",
+                self.constrained_rmse_n[0],
+                self.constrained_rmse_n[1],
+                self.constrained_rmse_n[2],
+                self.constrained_rmse_z_pct_mg
+            ),
+        );
+        row(
+            "constrained / observer RMSE (z)",
+            format!("{:.2}", self.rmse_ratio_z),
+        );
+        o
+    }
+}

@@ -1,0 +1,80 @@
+//! `Controller::step` allocates nothing: a counting global allocator around a walking run.
+
+use std::alloc::{GlobalAlloc, Layout, System};
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+
+use husky_config::Config;
+use husky_controller::{Controller, Inputs};
+use husky_plant_sim::Plant;
+use ipc_types::{ControllerMode, Header, Message, OperatorCommand, OperatorMode, Source};
+
+struct Counting;
+static ARMED: AtomicBool = AtomicBool::new(false);
+static ALLOCS: AtomicU64 = AtomicU64::new(0);
+
+unsafe impl GlobalAlloc for Counting {
+    unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
+        if ARMED.load(Ordering::Relaxed) {
+            ALLOCS.fetch_add(1, Ordering::Relaxed);
+        }
+        unsafe { System.alloc(layout) }
+    }
+    unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
+        unsafe { System.dealloc(ptr, layout) }
+    }
+    unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
+        if ARMED.load(Ordering::Relaxed) {
+            ALLOCS.fetch_add(1, Ordering::Relaxed);
+        }
+        unsafe { System.realloc(ptr, layout, new_size) }
+    }
+}
+
+#[global_allocator]
+static GLOBAL: Counting = Counting;
+
+#[test]
+fn controller_step_allocates_nothing_while_standing_walking_and_holding() {
+    let config = Config::defaults();
+    let mut plant = Plant::new(&config).unwrap();
+    let mut ctrl = Controller::new(&config).unwrap();
+    let (mut js, mut bs, _) = plant.sample();
+    let mut op = OperatorCommand::zeroed();
+    let mut counted_ticks = 0u64;
+    let mut seen_walking = false;
+    for k in 0..8000u64 {
+        let now_ns = k * 500_000;
+        js.header.stamp_ns = now_ns;
+        bs.header.stamp_ns = now_ns;
+        let walk = k >= 3000;
+        op.header = Header::new(Source::Software, 1, if walk { 2 } else { 1 }, now_ns);
+        op.velocity = if walk { [0.2, 0.0] } else { [0.0, 0.0] };
+        op.mode = if walk {
+            OperatorMode::Walk
+        } else {
+            OperatorMode::Stand
+        } as u32;
+        // The last 200 ticks: stale inputs, so Hold is exercised too.
+        let stale = k >= 7800;
+        let inputs = Inputs {
+            now_ns: if stale { now_ns + 50_000_000 } else { now_ns },
+            joint_state: Some(&js),
+            body_state: Some(&bs),
+            operator: Some(&op),
+            rejected: 0,
+        };
+        ARMED.store(true, Ordering::SeqCst);
+        let out = ctrl.step(&inputs);
+        ARMED.store(false, Ordering::SeqCst);
+        counted_ticks += 1;
+        seen_walking |= ctrl.mode() == ControllerMode::Walking;
+        (js, bs, _) = plant.step(&out.joints, &out.thrust);
+    }
+    assert!(seen_walking, "the run must reach Walking");
+    assert_eq!(ctrl.mode(), ControllerMode::Hold);
+    assert_eq!(
+        ALLOCS.load(Ordering::SeqCst),
+        0,
+        "allocations in {counted_ticks} ticks"
+    );
+}
