@@ -213,6 +213,19 @@ fn controller(c: &Config, v: &mut V) {
         r.leg_length_max_m,
     );
     v.non_negative("controller.gait.stand_phase_s", g.stand_phase_s);
+    v.within(
+        "controller.gait.touchdown_depth_m",
+        g.touchdown_depth_m,
+        -0.01,
+        0.05,
+    );
+    v.within("controller.gait.landing_share", g.landing_share, 0.0, 0.8);
+    v.within(
+        "controller.gait.landing_speed_m_s",
+        g.landing_speed_m_s,
+        0.0,
+        1.0,
+    );
 
     let e = &k.erg;
     v.positive("controller.erg.kappa", e.kappa);
@@ -251,6 +264,18 @@ fn controller(c: &Config, v: &mut V) {
         ipc_types_max_speed(),
     );
     v.non_negative("controller.erg.min_normal_force_n", e.min_normal_force_n);
+    v.within(
+        "controller.erg.tracking_bandwidth_hz",
+        e.tracking_bandwidth_hz,
+        0.1,
+        1000.0,
+    );
+    v.within(
+        "controller.erg.tracking_damping",
+        e.tracking_damping,
+        0.01,
+        1.0,
+    );
 
     for (i, x) in k.attitude.kp_n_m_per_rad.iter().enumerate() {
         v.non_negative(&format!("controller.attitude.kp_n_m_per_rad[{i}]"), *x);
@@ -308,6 +333,12 @@ fn controller(c: &Config, v: &mut V) {
         k.safety.max_tilt_rad,
         0.05,
         1.5,
+    );
+    v.within(
+        "controller.safety.max_ref_error_m",
+        k.safety.max_ref_error_m,
+        0.001,
+        0.5,
     );
 }
 

@@ -361,10 +361,13 @@ pub mod hold_reason {
     pub const DRIVE_FAULT: u32 = 1 << 4;
     /// Waiting for N fresh ticks after data came back.
     pub const RECOVERING: u32 = 1 << 5;
-    /// The estimator is not usable (state_source = estimate).
+    /// The body state lacks what the configured state source needs (e.g. no position and
+    /// velocity for `state_source = "truth"`, or `truth` on hardware).
     pub const ESTIMATOR: u32 = 1 << 6;
+    /// Roll or pitch beyond `max_tilt_rad`.
+    pub const TILT: u32 = 1 << 7;
     /// Every defined bit.
-    pub const ALL: u32 = 0x7F;
+    pub const ALL: u32 = 0xFF;
 }
 
 /// What the controller did this tick. Channel `husky/telemetry/controller`.
