@@ -267,6 +267,33 @@ pub fn contact_eigenvalue(
     s.symmetric_eigenvalues().max()
 }
 
+/// Mobility of a foot at `r` (body frame): the largest eigenvalue of `J_i M^-1 J_i^T` (1/kg),
+/// i.e. one over the smallest effective mass a force on that foot meets. About 3.6 1/kg
+/// (0.28 kg) for a foot 0.48 m below its hip.
+pub fn foot_mobility(params: &Params, q: &UnitQuaternion<f64>, r: &Vector3<f64>) -> f64 {
+    let j: SMatrix<f64, 3, 6> = contact_jacobian(q, r);
+    let Some(minv) = params.mass_matrix().try_inverse() else {
+        return f64::NAN;
+    };
+    let g = j * minv * j.transpose();
+    let g = (g + g.transpose()) * 0.5;
+    g.symmetric_eigenvalues().max()
+}
+
+/// A cheap upper bound of [`contact_eigenvalue`]: `sum_i max(c_i, k_dz) mobility_i` over the
+/// loaded feet (Weyl's inequality, `lambda_max(sum A_i) <= sum lambda_max(A_i)`). Within a few
+/// percent of the exact value when all feet slide together (the limiting mode); the plant uses
+/// it every tick with mobilities precomputed at the standing pose.
+pub fn contact_eigenvalue_bound(params: &Params, mobility: &[f64; LEGS], f_z: &[f64; LEGS]) -> f64 {
+    let mut lambda = 0.0;
+    for (m, &fz) in mobility.iter().zip(f_z) {
+        if fz > 0.0 {
+            lambda += params.ground.friction_slope(fz).max(params.ground.d) * m;
+        }
+    }
+    lambda
+}
+
 /// The stance that limits the sub-step, with its bound.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct SubstepBound {

@@ -1,3 +1,781 @@
-//! The simulated Husky Carbon plant: the HROM with compliant ground and Stribeck friction, RK4.
+//! The simulated Husky Carbon plant: the HROM with compliant ground and Stribeck friction,
+//! integrated with RK4 (MODEL.md sections 4-7), standing in for all the hardware.
 //!
-//! Not built yet: this crate is a placeholder in the workspace layout.
+//! [`Plant::step`] takes the controller's [`JointCommand`] and [`ThrustCommand`] and advances one
+//! tick (`1 / sim.rate_hz`, 0.5 ms) in `sim.substeps` fixed RK4 sub-steps, then returns what the
+//! drives, the IMU and the truth channel publish. It is a pure core: no I/O, no clock, no
+//! allocation; the `husky plant-sim` process wires it to iceoryx2 and a timer.
+//!
+//! # State and integration
+//! The body (`p, v, q, w`, [`husky_model::BodyState`]) and the 12 motor angles and rates. The
+//! drives are ideal position loops on massless legs, a linear system independent of the body,
+//! advanced exactly (see `drive.rs`); RK4 integrates the body with the leg kinematics sampled at
+//! its stage times. Per stage and foot: the foot position and velocity (the leg's own motion
+//! included, `p_F_dot = v + R (w x r + d_dot)`), the ground force of paper eq. (7), and the sums
+//! `sum f_i` and `sum r_i x R^T f_i` into the Newton-Euler equations.
+//!
+//! # The sub-step
+//! The stiff part of this model is the smoothed friction (see `husky_model::ground`): at the
+//! default 0.48 m stance the largest eigenvalue of the friction loop is ~7.9e4 1/s, so RK4 is
+//! stable only below ~35 us (MODEL.md's ~70 us counts one foot; all stance feet slide together on
+//! the same ~0.3 kg roll-sway mode). [`Plant::new`] computes the bound from the parameters
+//! ([`husky_model::ground::stance_substep_bound`] at the standing height, static load) and
+//! refuses a sub-step above it ([`PlantError::SubstepTooLong`]). The shipped default is 20
+//! sub-steps (25 us): [`Plant::substep_margin`] = 1.4, so stance loads up to 1.4 m g (or legs up
+//! to 0.57 m) stay inside the region; 12 sub-steps (41.7 us), the first default, is past it.
+//!
+//! The bound scales with the total normal load, and touchdowns overshoot it: an open-loop trot
+//! with 1.5 cm steps reaches 1.25 times the limit for a few tens of ticks per second (the
+//! 20 and 40 sub-step runs still agree within 5e-6 m over 1 s), a 0.3 m/s touchdown several
+//! times. Every tick the plant evaluates `h lambda / 2.785` from its average foot loads
+//! ([`Plant::stiffness_ratio`]) and counts the ticks above 1 ([`Plant::stiff_ticks`]); a gait
+//! that keeps that counter climbing needs more sub-steps (or the semi-implicit friction step that
+//! MODEL.md section 7 names as the better answer). The process should warn when
+//! [`Plant::substep_margin`] is below 1.25 and publish the counter.
+//!
+//! Cost: about 80 rate evaluations per tick. The four feet are computed as arrays of four
+//! (structure of arrays) so that they vectorise, `exp`/`tanh` come from `husky_model::fmath`,
+//! the leg trig is advanced by increments (`trig.rs`), and on x86-64 CPUs with AVX2 the step runs
+//! a copy compiled for it. All paths give the same bits (tested).
+//!
+//! # Outputs
+//! - [`JointState`]: motor angles and rates at the end of the tick; `torque = J_leg^T (R^T f)`, the
+//!   torque the tick-averaged ground force `f` exerts about each joint (body-frame leg Jacobian
+//!   and R at the end of the tick). A drive holding the leg applies the opposite torque. Status:
+//!   `ENABLED`, plus `AT_LIMIT` on a joint at a position limit.
+//! - [`BodyState`]: orientation, body rates, truth position and velocity (`valid` = all flags),
+//!   and the IMU's specific force: the tick's mean acceleration minus gravity, in the body frame
+//!   at the end of the tick, `R^T ((v_k+1 - v_k) / Ts - g)`.
+//! - [`SimTruth`]: body state; per foot the position and velocity at the end of the tick, the
+//!   force averaged over the tick (impulse / Ts, the RK4 quadrature of the force, which is exactly
+//!   what the step applied to the momentum), the mean slip speed (tangential foot speed while in
+//!   contact, averaged over the tick the same way), `contact_mask` (bit i: foot i carried a
+//!   normal force during the tick) and the mechanical energy at the end of the tick
+//!   (kinetic + gravitational + `k z^2 / 2` of each penetrating foot; the drives do work on it).
+//! - Headers: source `Sim`, `seq` = tick index (0 for the initial state, +1 per step),
+//!   `stamp_ns` = simulated time (the process overwrites it with `CLOCK_MONOTONIC`), `epoch` from
+//!   [`Plant::set_epoch`] (default 1).
+//!
+//! Deterministic: the same configuration and the same commands give the same bits.
+
+#![warn(missing_docs)]
+
+mod drive;
+mod trig;
+
+use husky_config::Config;
+use husky_model::dynamics::{BodyRate, quaternion_rate, thrust_body};
+use husky_model::ground::{
+    GroundKernel, RK4_REAL_STABILITY_LIMIT, SubstepBound, contact_eigenvalue_bound, foot_mobility,
+    stance_substep_bound,
+};
+use husky_model::integrate::{RK4_NODES, RK4_WEIGHTS, rk4_step};
+use husky_model::kinematics::{LegTrig, leg_offset_jacobian};
+use husky_model::{JOINTS, LEGS, Params};
+use ipc_types::{
+    BodyState, Header, JointCommand, JointMode, JointState, Message, SimTruth, Source,
+    ThrustCommand, body_valid, drive_status,
+};
+use nalgebra::Vector3;
+
+use drive::{Drives, JointSample, Reference};
+
+pub use husky_model::BodyState as RigidBodyState;
+
+/// Switches for the physics tests: what a configuration cannot express.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct PlantOptions {
+    /// Gravity on (default). Off: a free body in space (the torque-free tests).
+    pub gravity: bool,
+    /// Ground contact on (default). Off: the feet pass through the ground.
+    pub contact: bool,
+    /// Accept a sub-step above the RK4 stiffness bound (default false: [`Plant::new`] refuses it).
+    /// Only for showing what breaks.
+    pub allow_unstable_substep: bool,
+    /// Use AVX2 where the CPU has it (default true). The results are the same bits either way
+    /// (no FMA, no reassociation); off exists to test exactly that.
+    pub avx2: bool,
+}
+
+impl Default for PlantOptions {
+    fn default() -> Self {
+        PlantOptions {
+            gravity: true,
+            contact: true,
+            allow_unstable_substep: false,
+            avx2: true,
+        }
+    }
+}
+
+/// Why a plant could not be built.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum PlantError {
+    /// The configuration fails its own validation.
+    #[error("invalid configuration: {0}")]
+    InvalidConfig(String),
+    /// The RK4 sub-step is above the friction stiffness bound.
+    #[error(
+        "sim.substeps = {substeps}: sub-step {h_us:.1} us exceeds the RK4 stability bound {bound_us:.1} us \
+         of the smoothed friction (stance mask {stance_mask:#06b}, lambda {lambda:.3e} 1/s); use at least {min_substeps}"
+    )]
+    SubstepTooLong {
+        /// Configured sub-steps per tick.
+        substeps: u32,
+        /// The resulting sub-step, us.
+        h_us: f64,
+        /// The largest stable sub-step, us.
+        bound_us: f64,
+        /// The stance that sets the bound.
+        stance_mask: u32,
+        /// Its eigenvalue, 1/s.
+        lambda: f64,
+        /// The fewest sub-steps per tick that satisfy the bound.
+        min_substeps: u32,
+    },
+}
+
+/// Leg kinematics sampled at one time, structure of arrays (`[axis][leg]`): feet in the body
+/// frame and their velocities relative to the body.
+#[derive(Debug, Clone, Copy, Default)]
+struct Kin {
+    r: [[f64; LEGS]; 3],
+    rd: [[f64; LEGS]; 3],
+}
+
+impl Kin {
+    #[inline(always)]
+    fn fill(&mut self, params: &Params, trig: &[LegTrig; LEGS], qd: &[f64; JOINTS]) {
+        for i in 0..LEGS {
+            let (d, j) = leg_offset_jacobian(params.l1, params.l2, &trig[i]);
+            let rd = j * Vector3::new(qd[3 * i], qd[3 * i + 1], qd[3 * i + 2]);
+            for a in 0..3 {
+                self.r[a][i] = params.hip[i][a] + d[a];
+                self.rd[a][i] = rd[a];
+            }
+        }
+    }
+
+    fn new(params: &Params, trig: &[LegTrig; LEGS], qd: &[f64; JOINTS]) -> Kin {
+        let mut k = Kin::default();
+        k.fill(params, trig, qd);
+        k
+    }
+
+    fn foot(&self, i: usize) -> Vector3<f64> {
+        Vector3::new(self.r[0][i], self.r[1][i], self.r[2][i])
+    }
+
+    fn foot_rate(&self, i: usize) -> Vector3<f64> {
+        Vector3::new(self.rd[0][i], self.rd[1][i], self.rd[2][i])
+    }
+}
+
+/// The joints at one time, with what the body's rate function needs of them.
+#[derive(Debug, Clone, Copy)]
+struct LegSample {
+    joints: JointSample,
+    trig: [LegTrig; LEGS],
+    kin: Kin,
+}
+
+impl LegSample {
+    fn exact(params: &Params, joints: JointSample) -> LegSample {
+        let trig = trig::exact(&joints.q);
+        let kin = Kin::new(params, &trig, &joints.qd);
+        LegSample { joints, trig, kin }
+    }
+}
+
+/// What one tick accumulates for the truth channel: impulses (`[axis][leg]`) and slip.
+#[derive(Debug, Clone, Copy, Default)]
+struct TickSums {
+    impulse: [[f64; LEGS]; 3],
+    slip: [f64; LEGS],
+}
+
+/// Per-tick constants of the rate function.
+#[derive(Debug, Clone, Copy)]
+struct TickInputs {
+    /// Total thrust along body z, N.
+    thrust: f64,
+    /// Thrust moment, body frame, N m.
+    thrust_m: Vector3<f64>,
+}
+
+/// The simulated plant. See the crate docs.
+#[derive(Debug, Clone)]
+pub struct Plant {
+    params: Params,
+    kernel: GroundKernel,
+    options: PlantOptions,
+    gravity: Vector3<f64>,
+    inv_mass: f64,
+    ts: f64,
+    h: f64,
+    substeps: u32,
+    period_ns: u64,
+    bound: SubstepBound,
+    /// Foot mobilities at the standing pose, for the per-tick stiffness check.
+    mobility: [f64; LEGS],
+    /// `h lambda / 2.785` of the last tick (from its average loads), and how many ticks exceeded 1.
+    stiffness_ratio: f64,
+    stiff_ticks: u64,
+    drives: Drives,
+    body: husky_model::BodyState,
+    /// The joints now, with exact trig and kinematics.
+    legs: LegSample,
+    holding: bool,
+    hold_target: [f64; JOINTS],
+    ext_force: Vector3<f64>,
+    tick: u64,
+    epoch: u64,
+    /// AVX2 present and allowed.
+    avx2: bool,
+    // Truth of the last tick (or of the current state after `new` / `set_*`).
+    foot_force: [Vector3<f64>; LEGS],
+    slip: [f64; LEGS],
+    specific_force: Vector3<f64>,
+}
+
+impl Plant {
+    /// A plant standing on four feet, settled, with default options.
+    pub fn new(config: &Config) -> Result<Plant, PlantError> {
+        Self::with_options(config, PlantOptions::default())
+    }
+
+    /// A plant standing on four feet, settled: body level at rest, legs straight down at
+    /// `controller.body_height_m`, the CoM at the height where the four ground springs carry `m g`
+    /// (each foot `m g / (4 k)` deep), drives holding. This is the equilibrium (computed, not
+    /// simulated): the forces balance and nothing moves until a command or a push says otherwise.
+    pub fn with_options(config: &Config, options: PlantOptions) -> Result<Plant, PlantError> {
+        let issues = config.validate();
+        if let Some(first) = issues.first() {
+            return Err(PlantError::InvalidConfig(first.to_string()));
+        }
+        let params = Params::from_config(config);
+        let ts = 1.0 / config.sim.rate_hz;
+        let substeps = config.sim.substeps;
+        let h = ts / f64::from(substeps);
+        let stand = config.controller.body_height_m;
+        let bound = stance_substep_bound(&params, stand, 1.0);
+        if options.contact && !options.allow_unstable_substep && h > bound.h_max {
+            return Err(PlantError::SubstepTooLong {
+                substeps,
+                h_us: h * 1e6,
+                bound_us: bound.h_max * 1e6,
+                stance_mask: bound.stance_mask,
+                lambda: bound.lambda,
+                min_substeps: (ts / bound.h_max).ceil() as u32,
+            });
+        }
+        let drives = Drives::new(
+            &params,
+            config.sim.drive_bandwidth_hz,
+            config.sim.drive_damping_ratio,
+            h,
+        );
+        let leg = params.vertical_leg(stand);
+        let mut q = [0.0; JOINTS];
+        for i in 0..LEGS {
+            q[3 * i..3 * i + 3].copy_from_slice(&leg);
+        }
+        let legs = LegSample::exact(
+            &params,
+            JointSample {
+                q,
+                qd: [0.0; JOINTS],
+            },
+        );
+        let level = nalgebra::UnitQuaternion::identity();
+        let mobility: [f64; LEGS] =
+            core::array::from_fn(|i| foot_mobility(&params, &level, &legs.kin.foot(i)));
+        let gravity = if options.gravity {
+            params.gravity
+        } else {
+            Vector3::zeros()
+        };
+        let mut plant = Plant {
+            kernel: params.ground.kernel(),
+            gravity,
+            inv_mass: 1.0 / params.mass,
+            ts,
+            h,
+            substeps,
+            period_ns: (ts * 1e9).round() as u64,
+            bound,
+            mobility,
+            stiffness_ratio: 0.0,
+            stiff_ticks: 0,
+            drives,
+            body: husky_model::BodyState::at_rest(Vector3::zeros()),
+            legs,
+            holding: true,
+            hold_target: q,
+            ext_force: Vector3::zeros(),
+            tick: 0,
+            epoch: 1,
+            avx2: options.avx2 && avx2_available(),
+            foot_force: [Vector3::zeros(); LEGS],
+            slip: [0.0; LEGS],
+            specific_force: -gravity,
+            options,
+            params,
+        };
+        plant.settle();
+        Ok(plant)
+    }
+
+    /// Puts the level body at rest at the height where the four springs carry the weight.
+    fn settle(&mut self) {
+        let kin = &self.legs.kin;
+        let depth = -kin.r[2].iter().sum::<f64>() / LEGS as f64;
+        let sink = if self.options.contact {
+            self.params.mass * -self.gravity.z / (LEGS as f64 * self.params.ground.k)
+        } else {
+            0.0
+        };
+        self.body = husky_model::BodyState::at_rest(Vector3::new(0.0, 0.0, depth - sink));
+        self.refresh_instantaneous();
+    }
+
+    /// Truth of the current state (forces not averaged), for the initial sample and after `set_*`.
+    fn refresh_instantaneous(&mut self) {
+        let kin = self.legs.kin;
+        for i in 0..LEGS {
+            let (r, rd) = (kin.foot(i), kin.foot_rate(i));
+            let pf = self.body.point_to_world(&r);
+            let vf = self.body.point_velocity(&r, &rd);
+            self.foot_force[i] = if self.options.contact {
+                self.params.ground.force(pf.z, &vf)
+            } else {
+                Vector3::zeros()
+            };
+            self.slip[i] = if self.foot_force[i].z > 0.0 {
+                vf.xy().norm()
+            } else {
+                0.0
+            };
+        }
+        let total: Vector3<f64> = self.foot_force.iter().sum::<Vector3<f64>>() + self.ext_force;
+        self.specific_force = self
+            .body
+            .q
+            .inverse_transform_vector(&(total * self.inv_mass));
+    }
+
+    /// Advances one tick under the given commands and returns the new sample.
+    ///
+    /// Joint commands in `Track` mode are followed (positions clamped into the joint ranges);
+    /// `Hold`, an unknown mode or a command with a non-finite value holds the joints where they
+    /// were when the hold began. Thrust is applied only when `armed == 1`, each EDF clamped to
+    /// `[0, max_thrust]` (non-finite: 0).
+    pub fn step(
+        &mut self,
+        joints: &JointCommand,
+        thrust: &ThrustCommand,
+    ) -> (JointState, BodyState, SimTruth) {
+        self.advance(joints, thrust);
+        self.sample()
+    }
+
+    /// [`Plant::step`] without building the outputs.
+    pub fn advance(&mut self, joints: &JointCommand, thrust: &ThrustCommand) {
+        #[cfg(target_arch = "x86_64")]
+        if self.avx2 {
+            // SAFETY: `avx2` was detected on this CPU when the plant was built.
+            unsafe { self.advance_avx2(joints, thrust) };
+            return;
+        }
+        self.advance_portable(joints, thrust);
+    }
+
+    /// The same code compiled for AVX2 (four lanes, three-operand instructions). No FMA: every
+    /// operation rounds exactly as in the portable build, so the results are the same bits.
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2")]
+    fn advance_avx2(&mut self, joints: &JointCommand, thrust: &ThrustCommand) {
+        self.advance_portable(joints, thrust);
+    }
+
+    #[inline(always)]
+    fn advance_portable(&mut self, joints: &JointCommand, thrust: &ThrustCommand) {
+        let reference = self.reference(joints);
+        let mut t_n = [0.0; LEGS];
+        if thrust.armed == 1 {
+            for (t, &c) in t_n.iter_mut().zip(&thrust.thrust_n) {
+                *t = if c.is_finite() {
+                    c.clamp(0.0, self.params.max_thrust)
+                } else {
+                    0.0
+                };
+            }
+        }
+        let (thrust_f, thrust_m) = thrust_body(&self.params, &t_n);
+        let inputs = TickInputs {
+            thrust: thrust_f.z,
+            thrust_m,
+        };
+
+        let v_start = self.body.v;
+        let mut sums = TickSums::default();
+        let h = self.h;
+        // Double buffer: `bufs[cur]` is the legs at the sub-step's start, `bufs[1 - cur]` its end.
+        let mut bufs = [self.legs, self.legs];
+        let mut mid = self.legs;
+        let mut cur = 0;
+        let mut body = self.body;
+        for k in 0..self.substeps {
+            let t = f64::from(k) * h;
+            let (a, b) = bufs.split_at_mut(1);
+            let (now, end) = if cur == 0 {
+                (&a[0], &mut b[0])
+            } else {
+                (&b[0], &mut a[0])
+            };
+            self.drives.advance(
+                &now.joints,
+                &reference,
+                t,
+                h,
+                &mut mid.joints,
+                &mut end.joints,
+            );
+            trig::advance_all(&now.trig, &now.joints.q, &mid.joints.q, &mut mid.trig);
+            trig::advance_all(&now.trig, &now.joints.q, &end.joints.q, &mut end.trig);
+            mid.kin.fill(&self.params, &mid.trig, &mid.joints.qd);
+            end.kin.fill(&self.params, &end.trig, &end.joints.qd);
+            let stages = [&now.kin, &mid.kin, &mid.kin, &end.kin];
+            body = rk4_step(
+                &body,
+                h,
+                #[inline(always)]
+                |stage, s| self.rate(s, stages[stage], &inputs, RK4_WEIGHTS[stage] * h, &mut sums),
+            );
+            cur = 1 - cur;
+        }
+        debug_assert_eq!(RK4_NODES, [0.0, 0.5, 0.5, 1.0]);
+        self.body = body;
+        // Exact trig again at the tick boundary: the increments' rounding never outlives a tick.
+        self.legs = LegSample::exact(&self.params, bufs[cur].joints);
+        self.tick += 1;
+        for i in 0..LEGS {
+            let imp = Vector3::new(sums.impulse[0][i], sums.impulse[1][i], sums.impulse[2][i]);
+            self.foot_force[i] = imp / self.ts;
+            self.slip[i] = sums.slip[i] / self.ts;
+        }
+        let accel = (self.body.v - v_start) / self.ts;
+        self.specific_force = self
+            .body
+            .q
+            .inverse_transform_vector(&(accel - self.gravity));
+        let f_z = self.foot_force.map(|f| f.z);
+        let lambda = contact_eigenvalue_bound(&self.params, &self.mobility, &f_z);
+        self.stiffness_ratio = self.h * lambda / RK4_REAL_STABILITY_LIMIT;
+        if self.stiffness_ratio > 1.0 {
+            self.stiff_ticks += 1;
+        }
+    }
+
+    /// The body's derivative at stage state `s` with the legs at `kin`; accumulates `weight *`
+    /// the foot forces (impulse) and slip speeds into `sums`. Plain scalars and arrays of four,
+    /// so that the per-foot work vectorises.
+    #[inline(always)]
+    fn rate(
+        &self,
+        s: &husky_model::BodyState,
+        kin: &Kin,
+        inputs: &TickInputs,
+        weight: f64,
+        sums: &mut TickSums,
+    ) -> BodyRate {
+        let p = &self.params;
+        let q = s.q.quaternion();
+        let (qx, qy, qz, qw) = (q.i, q.j, q.k, q.w);
+        let (xx, yy, zz) = (qx * qx, qy * qy, qz * qz);
+        let (xy, xz, yz) = (qx * qy, qx * qz, qy * qz);
+        let (wx, wy, wz) = (qw * qx, qw * qy, qw * qz);
+        let rm = [
+            [1.0 - 2.0 * (yy + zz), 2.0 * (xy - wz), 2.0 * (xz + wy)],
+            [2.0 * (xy + wz), 1.0 - 2.0 * (xx + zz), 2.0 * (yz - wx)],
+            [2.0 * (xz - wy), 2.0 * (yz + wx), 1.0 - 2.0 * (xx + yy)],
+        ];
+        let w = [s.w.x, s.w.y, s.w.z];
+        let v = [s.v.x, s.v.y, s.v.z];
+        // Thrust along body z is R's third column times the total.
+        let mut force = [
+            self.ext_force.x + rm[0][2] * inputs.thrust,
+            self.ext_force.y + rm[1][2] * inputs.thrust,
+            self.ext_force.z + rm[2][2] * inputs.thrust,
+        ];
+        let mut moment_w = [0.0; 3];
+        if self.options.contact {
+            let mut rw = [[0.0; LEGS]; 3];
+            let mut vf = [[0.0; LEGS]; 3];
+            let mut z = [0.0; LEGS];
+            for i in 0..LEGS {
+                let r = [kin.r[0][i], kin.r[1][i], kin.r[2][i]];
+                // u = w x r + r_dot (body), foot velocity v + R u (world).
+                let u = [
+                    w[1] * r[2] - w[2] * r[1] + kin.rd[0][i],
+                    w[2] * r[0] - w[0] * r[2] + kin.rd[1][i],
+                    w[0] * r[1] - w[1] * r[0] + kin.rd[2][i],
+                ];
+                for a in 0..3 {
+                    rw[a][i] = rm[a][0] * r[0] + rm[a][1] * r[1] + rm[a][2] * r[2];
+                    vf[a][i] = v[a] + (rm[a][0] * u[0] + rm[a][1] * u[1] + rm[a][2] * u[2]);
+                }
+                z[i] = s.p.z + rw[2][i];
+            }
+            let f = self.kernel.force4(&z, &vf[0], &vf[1], &vf[2]);
+            for i in 0..LEGS {
+                for a in 0..3 {
+                    force[a] += f[a][i];
+                    sums.impulse[a][i] += weight * f[a][i];
+                }
+                moment_w[0] += rw[1][i] * f[2][i] - rw[2][i] * f[1][i];
+                moment_w[1] += rw[2][i] * f[0][i] - rw[0][i] * f[2][i];
+                moment_w[2] += rw[0][i] * f[1][i] - rw[1][i] * f[0][i];
+                let slip = (vf[0][i] * vf[0][i] + vf[1][i] * vf[1][i]).sqrt();
+                sums.slip[i] += if f[2][i] > 0.0 { weight * slip } else { 0.0 };
+            }
+        }
+        // tau = R^T m_w + m_thrust - w x I w (body frame)
+        let iw = p.inertia * s.w;
+        let mut tau = [0.0; 3];
+        for (b, t) in tau.iter_mut().enumerate() {
+            *t = rm[0][b] * moment_w[0] + rm[1][b] * moment_w[1] + rm[2][b] * moment_w[2];
+        }
+        let tau = Vector3::new(tau[0], tau[1], tau[2]) + inputs.thrust_m - s.w.cross(&iw);
+        BodyRate {
+            p: s.v,
+            v: self.gravity + Vector3::new(force[0], force[1], force[2]) * self.inv_mass,
+            q: quaternion_rate(&s.q, &s.w),
+            w: p.inertia_inv * tau,
+        }
+    }
+
+    fn reference(&mut self, cmd: &JointCommand) -> Reference {
+        let finite = cmd
+            .position
+            .iter()
+            .chain(&cmd.velocity)
+            .all(|x| x.is_finite());
+        match cmd.mode() {
+            Some(JointMode::Track) if finite => {
+                self.holding = false;
+                self.drives.clamp_reference(&Reference {
+                    q0: cmd.position,
+                    qd: cmd.velocity,
+                })
+            }
+            _ => {
+                if !self.holding {
+                    self.holding = true;
+                    self.hold_target = self.legs.joints.q;
+                }
+                Reference {
+                    q0: self.hold_target,
+                    qd: [0.0; JOINTS],
+                }
+            }
+        }
+    }
+
+    /// The current sample (the state after the last step, or the initial state), without stepping.
+    pub fn sample(&self) -> (JointState, BodyState, SimTruth) {
+        let header = Header::new(
+            Source::Sim,
+            self.epoch,
+            self.tick,
+            self.tick * self.period_ns,
+        );
+        let b = &self.body;
+        let legs = &self.legs;
+
+        let mut js = JointState::zeroed();
+        js.header = header;
+        js.position = legs.joints.q;
+        js.velocity = legs.joints.qd;
+        for i in 0..LEGS {
+            let (_, j) = leg_offset_jacobian(self.params.l1, self.params.l2, &legs.trig[i]);
+            let tau = j.transpose() * b.q.inverse_transform_vector(&self.foot_force[i]);
+            js.torque[3 * i..3 * i + 3].copy_from_slice(tau.as_slice());
+        }
+        for (jn, st) in js.status.iter_mut().enumerate() {
+            *st = drive_status::ENABLED;
+            if self.drives.at_limit(jn, legs.joints.q[jn]) {
+                *st |= drive_status::AT_LIMIT;
+            }
+        }
+
+        let qc = b.q.quaternion();
+        let orientation = [qc.w, qc.i, qc.j, qc.k];
+        let mut bs = BodyState::zeroed();
+        bs.header = header;
+        bs.orientation = orientation;
+        bs.angular_velocity = b.w.into();
+        bs.specific_force = self.specific_force.into();
+        bs.position = b.p.into();
+        bs.velocity = b.v.into();
+        bs.valid = body_valid::ALL;
+
+        let mut st = SimTruth::zeroed();
+        st.header = header;
+        st.position = b.p.into();
+        st.orientation = orientation;
+        st.velocity = b.v.into();
+        st.angular_velocity = b.w.into();
+        let mut mask = 0;
+        for i in 0..LEGS {
+            let (r, rd) = (legs.kin.foot(i), legs.kin.foot_rate(i));
+            st.foot_position[i] = b.point_to_world(&r).into();
+            st.foot_velocity[i] = b.point_velocity(&r, &rd).into();
+            st.foot_force[i] = self.foot_force[i].into();
+            st.slip_speed[i] = self.slip[i];
+            if self.foot_force[i].z > 0.0 {
+                mask |= 1 << i;
+            }
+        }
+        st.contact_mask = mask;
+        st.energy = self.energy();
+        (js, bs, st)
+    }
+
+    /// Mechanical energy now: kinetic + gravitational (zero at z = 0) + ground springs, J.
+    /// The drives and the thrusters do work on it; the ground damper and friction take it away.
+    pub fn energy(&self) -> f64 {
+        let b = &self.body;
+        let mut e = self.params.kinetic_energy(b) - self.params.mass * self.gravity.dot(&b.p);
+        if self.options.contact {
+            for i in 0..LEGS {
+                let z = b.point_to_world(&self.legs.kin.foot(i)).z;
+                if z < 0.0 {
+                    e += 0.5 * self.params.ground.k * z * z;
+                }
+            }
+        }
+        e
+    }
+
+    /// The rigid-body state.
+    pub fn state(&self) -> &husky_model::BodyState {
+        &self.body
+    }
+
+    /// Replaces the rigid-body state (the quaternion is used as given: it is unit by type).
+    pub fn set_state(&mut self, state: husky_model::BodyState) {
+        self.body = state;
+        self.refresh_instantaneous();
+    }
+
+    /// Motor angles, rad (leg-major: FR HF, FR HS, FR K, FL HF, ...).
+    pub fn joint_positions(&self) -> &[f64; JOINTS] {
+        &self.legs.joints.q
+    }
+
+    /// Motor rates, rad/s.
+    pub fn joint_velocities(&self) -> &[f64; JOINTS] {
+        &self.legs.joints.qd
+    }
+
+    /// Replaces the joint state (clamped into the ranges and the rate limit); a following
+    /// `Hold` latches these positions.
+    pub fn set_joints(&mut self, q: &[f64; JOINTS], qd: &[f64; JOINTS]) {
+        let r = self.drives.clamp_reference(&Reference { q0: *q, qd: *qd });
+        self.legs = LegSample::exact(&self.params, JointSample { q: r.q0, qd: r.qd });
+        self.holding = false;
+        self.refresh_instantaneous();
+    }
+
+    /// A constant external force on the CoM, world frame, N (kept until changed).
+    pub fn set_external_force(&mut self, force: Vector3<f64>) {
+        self.ext_force = force;
+    }
+
+    /// The epoch written into every header.
+    pub fn set_epoch(&mut self, epoch: u64) {
+        self.epoch = epoch;
+    }
+
+    /// Simulated time since start, s.
+    pub fn time_s(&self) -> f64 {
+        self.tick as f64 * self.ts
+    }
+
+    /// Ticks since start.
+    pub fn tick(&self) -> u64 {
+        self.tick
+    }
+
+    /// The model parameters.
+    pub fn params(&self) -> &Params {
+        &self.params
+    }
+
+    /// The options it was built with.
+    pub fn options(&self) -> &PlantOptions {
+        &self.options
+    }
+
+    /// Tick period, s.
+    pub fn period_s(&self) -> f64 {
+        self.ts
+    }
+
+    /// RK4 sub-steps per tick.
+    pub fn substeps(&self) -> u32 {
+        self.substeps
+    }
+
+    /// The RK4 sub-step, s.
+    pub fn substep_s(&self) -> f64 {
+        self.h
+    }
+
+    /// The friction stiffness bound at the standing height and static load.
+    pub fn substep_bound(&self) -> &SubstepBound {
+        &self.bound
+    }
+
+    /// `h_max / h`: the factor by which the stance load may exceed `m g` before the configured
+    /// sub-step leaves the RK4 stability region (below 1 only with `allow_unstable_substep`).
+    pub fn substep_margin(&self) -> f64 {
+        self.bound.h_max / self.h
+    }
+
+    /// `h lambda / 2.785` over the last tick, from its average foot loads
+    /// ([`husky_model::ground::contact_eigenvalue_bound`]): above 1 the friction loop was outside
+    /// RK4's stability region (load peaks beyond [`Plant::substep_margin`] times `m g`, e.g. hard
+    /// touchdowns) and the feet chattered. Tick averages hide the first instants of an impact,
+    /// so this can read a little low during one.
+    pub fn stiffness_ratio(&self) -> f64 {
+        self.stiffness_ratio
+    }
+
+    /// Ticks since start whose [`Plant::stiffness_ratio`] exceeded 1 (a counter for status).
+    pub fn stiff_ticks(&self) -> u64 {
+        self.stiff_ticks
+    }
+
+    /// Foot positions, world frame, now.
+    pub fn foot_positions(&self) -> [Vector3<f64>; LEGS] {
+        core::array::from_fn(|i| self.body.point_to_world(&self.legs.kin.foot(i)))
+    }
+
+    /// Foot positions in the body frame now (`r_i = p_h,i + d_i`).
+    pub fn feet_in_body(&self) -> [Vector3<f64>; LEGS] {
+        core::array::from_fn(|i| self.legs.kin.foot(i))
+    }
+}
+
+fn avx2_available() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        std::arch::is_x86_feature_detected!("avx2")
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        false
+    }
+}

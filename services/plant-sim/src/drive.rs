@@ -1,0 +1,128 @@
+//! The joint drives of the simulated plant (MODEL.md section 5, paper eq. (6)).
+//!
+//! Each joint is an ideal position loop, `q_ddot = Kp (q_ref - q) + Kd (qd_ref - q_dot)`, with
+//! `Kp = w^2`, `Kd = 2 zeta w`, `w = 2 pi sim.drive_bandwidth_hz`, `zeta = sim.drive_damping_ratio`
+//! (critically damped at the defaults). The legs are massless, so the ground load never slows a
+//! drive: the 12 joints are a linear system of their own, independent of the body.
+//!
+//! - **Reference.** A command holds for one tick as a first-order hold: `q_ref(t) = q_cmd +
+//!   qd_cmd (t - t_k)`, `qd_ref = qd_cmd` (a drive's interpolated-position mode). A controller
+//!   that sends consistent (position, velocity) pairs is tracked without lag; with `qd_cmd = 0` it is
+//!   a plain step. `torque_ff` has no meaning for an ideal position loop on a massless leg and is
+//!   ignored. `JointMode::Hold` (and an unknown mode) holds the positions latched when the hold began.
+//! - **Integration.** The tracking error `e = q - q_ref` obeys `e_ddot = -Kp e - Kd e_dot`, so the
+//!   plant advances it exactly with the matrix exponential `exp(A tau)`, precomputed for the half
+//!   and the full sub-step. The body's RK4 samples the joints at its stage times from this exact
+//!   solution, which keeps the body integration fourth order (RK4 on a time-varying input).
+//! - **Limits.** Position (config joint ranges) and rate (`max_joint_rate_rad_s`) limits are
+//!   enforced by projection at every sample: a joint past a limit is put on it with its outward
+//!   velocity removed, and the rate is clamped. This is first order while a limit is active
+//!   (it is an inequality, not smooth dynamics); a reference outside the range is clamped into it
+//!   first, as a drive's software limits would.
+
+use husky_model::{JOINTS, JOINTS_PER_LEG, Params};
+use nalgebra::Matrix2;
+
+/// The 12 drive loops and their exact discretisation for one sub-step.
+#[derive(Debug, Clone)]
+pub(crate) struct Drives {
+    /// `exp(A h/2)`.
+    phi_half: Matrix2<f64>,
+    /// `exp(A h)`.
+    phi_full: Matrix2<f64>,
+    q_min: [f64; JOINTS],
+    q_max: [f64; JOINTS],
+    rate_max: f64,
+}
+
+/// Joint positions and rates.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub(crate) struct JointSample {
+    pub q: [f64; JOINTS],
+    pub qd: [f64; JOINTS],
+}
+
+/// The reference of one tick: `q_ref(t) = q0 + qd (t - t_k)`.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub(crate) struct Reference {
+    pub q0: [f64; JOINTS],
+    pub qd: [f64; JOINTS],
+}
+
+impl Drives {
+    pub(crate) fn new(params: &Params, bandwidth_hz: f64, damping_ratio: f64, h: f64) -> Drives {
+        let w = 2.0 * core::f64::consts::PI * bandwidth_hz;
+        let kp = w * w;
+        let kd = 2.0 * damping_ratio * w;
+        let a = Matrix2::new(0.0, 1.0, -kp, -kd);
+        let mut q_min = [0.0; JOINTS];
+        let mut q_max = [0.0; JOINTS];
+        for j in 0..JOINTS {
+            let [lo, hi] = params.joint_range[j % JOINTS_PER_LEG];
+            q_min[j] = lo;
+            q_max[j] = hi;
+        }
+        Drives {
+            phi_half: (a * (0.5 * h)).exp(),
+            phi_full: (a * h).exp(),
+            q_min,
+            q_max,
+            rate_max: params.max_joint_rate,
+        }
+    }
+
+    /// The reference clamped into the joint ranges and rate limit.
+    pub(crate) fn clamp_reference(&self, r: &Reference) -> Reference {
+        let mut out = *r;
+        for j in 0..JOINTS {
+            out.q0[j] = r.q0[j].clamp(self.q_min[j], self.q_max[j]);
+            out.qd[j] = r.qd[j].clamp(-self.rate_max, self.rate_max);
+        }
+        out
+    }
+
+    /// The joints `h/2` (into `mid`) and `h` (into `end`) after `x`, which is at time `t` since
+    /// the tick's command; both projected onto the limits.
+    #[inline(always)]
+    pub(crate) fn advance(
+        &self,
+        x: &JointSample,
+        r: &Reference,
+        t: f64,
+        h: f64,
+        mid: &mut JointSample,
+        end: &mut JointSample,
+    ) {
+        let (p, f) = (&self.phi_half, &self.phi_full);
+        let (p00, p01, p10, p11) = (p[(0, 0)], p[(0, 1)], p[(1, 0)], p[(1, 1)]);
+        let (f00, f01, f10, f11) = (f[(0, 0)], f[(0, 1)], f[(1, 0)], f[(1, 1)]);
+        let (tm, te) = (t + 0.5 * h, t + h);
+        for j in 0..JOINTS {
+            let e = x.q[j] - (r.q0[j] + r.qd[j] * t);
+            let ed = x.qd[j] - r.qd[j];
+            let qm = r.q0[j] + r.qd[j] * tm + (p00 * e + p01 * ed);
+            let qdm = r.qd[j] + (p10 * e + p11 * ed);
+            let qe = r.q0[j] + r.qd[j] * te + (f00 * e + f01 * ed);
+            let qde = r.qd[j] + (f10 * e + f11 * ed);
+            (mid.q[j], mid.qd[j]) = self.project(j, qm, qdm);
+            (end.q[j], end.qd[j]) = self.project(j, qe, qde);
+        }
+    }
+
+    #[inline(always)]
+    fn project(&self, j: usize, q: f64, qd: f64) -> (f64, f64) {
+        let qd = qd.clamp(-self.rate_max, self.rate_max);
+        if q >= self.q_max[j] {
+            (self.q_max[j], qd.min(0.0))
+        } else if q <= self.q_min[j] {
+            (self.q_min[j], qd.max(0.0))
+        } else {
+            (q, qd)
+        }
+    }
+
+    /// Whether joint `j` is at one of its position limits.
+    pub(crate) fn at_limit(&self, j: usize, q: f64) -> bool {
+        q <= self.q_min[j] || q >= self.q_max[j]
+    }
+}
