@@ -58,11 +58,30 @@ pub fn exp(x: f64) -> f64 {
     p * f64::from_bits(k_bits.wrapping_add(1023) << 52)
 }
 
+/// [`exp`] of every element, in place: a plain loop the compiler vectorises. Each element gets
+/// exactly the bits of the scalar [`exp`].
+#[inline(always)]
+pub fn exp_in_place<const N: usize>(x: &mut [f64; N]) {
+    for v in x.iter_mut() {
+        *v = exp(*v);
+    }
+}
+
 /// `tanh(x)` through one [`exp`]. See the module docs for the error.
 #[inline(always)]
 pub fn tanh(x: f64) -> f64 {
-    let a = x.abs().min(TANH_MAX_ARG);
-    let e = exp(-2.0 * a);
+    tanh_from_exp(x, exp(tanh_exp_arg(x)))
+}
+
+/// The argument of the exponential in [`tanh`]: `-2 min(|x|, 20)`.
+#[inline(always)]
+pub fn tanh_exp_arg(x: f64) -> f64 {
+    -2.0 * x.abs().min(TANH_MAX_ARG)
+}
+
+/// [`tanh`] from `e = exp(tanh_exp_arg(x))`, for callers that batch the exponentials.
+#[inline(always)]
+pub fn tanh_from_exp(x: f64, e: f64) -> f64 {
     ((1.0 - e) / (1.0 + e)).copysign(x)
 }
 

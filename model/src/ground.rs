@@ -183,15 +183,35 @@ impl GroundKernel {
         if z > 0.0 { 0.0 } else { n }
     }
 
+    /// The two exponential arguments of the tangential law at slip `v`: `tanh`'s and the
+    /// Stribeck term's `-min(v^2 / v_s^2, 40)`.
+    #[inline(always)]
+    fn exp_args(&self, v: f64) -> (f64, f64) {
+        let u = (v * v * self.inv_vs2).min(STRIBECK_MAX_ARG);
+        (fmath::tanh_exp_arg(v * self.inv_eps), -u)
+    }
+
+    #[inline(always)]
+    fn stribeck_from(&self, e: f64) -> f64 {
+        self.mu_c - self.dmu * e
+    }
+
     #[inline(always)]
     fn stribeck(&self, v: f64) -> f64 {
-        let u = (v * v * self.inv_vs2).min(STRIBECK_MAX_ARG);
-        self.mu_c - self.dmu * fmath::exp(-u)
+        self.stribeck_from(fmath::exp(self.exp_args(v).1))
+    }
+
+    /// The tangential law from its two exponentials (see [`GroundKernel::exp_args`]).
+    #[inline(always)]
+    fn tangential_from(&self, v: f64, u_z: f64, e_tanh: f64, e_stribeck: f64) -> f64 {
+        let t = fmath::tanh_from_exp(v * self.inv_eps, e_tanh);
+        -self.stribeck_from(e_stribeck) * u_z * t - self.mu_v * v
     }
 
     #[inline(always)]
     fn tangential(&self, v: f64, u_z: f64) -> f64 {
-        -self.stribeck(v) * u_z * fmath::tanh(v * self.inv_eps) - self.mu_v * v
+        let (a, b) = self.exp_args(v);
+        self.tangential_from(v, u_z, fmath::exp(a), fmath::exp(b))
     }
 
     /// Force `(f_x, f_y, f_z)` on a foot at height `z` with world velocity `(vx, vy, vz)`.
@@ -208,6 +228,8 @@ impl GroundKernel {
     }
 
     /// [`GroundKernel::force`] for four feet (structure of arrays): returns `[f_x, f_y, f_z]`.
+    /// The 16 exponentials are computed in one vectorisable batch; every lane does exactly the
+    /// operations of the scalar law (same bits, tested).
     #[inline(always)]
     pub fn force4(
         &self,
@@ -216,12 +238,22 @@ impl GroundKernel {
         vy: &[f64; LEGS],
         vz: &[f64; LEGS],
     ) -> [[f64; LEGS]; 3] {
+        // e = [tanh x; Stribeck x; tanh y; Stribeck y], four feet each.
+        let mut e = [0.0; 4 * LEGS];
+        for i in 0..LEGS {
+            (e[i], e[LEGS + i]) = self.exp_args(vx[i]);
+            (e[2 * LEGS + i], e[3 * LEGS + i]) = self.exp_args(vy[i]);
+        }
+        fmath::exp_in_place(&mut e);
         let mut f = [[0.0; LEGS]; 3];
         for i in 0..LEGS {
-            let (x, y, n) = self.force(z[i], vx[i], vy[i], vz[i]);
-            f[0][i] = x;
-            f[1][i] = y;
-            f[2][i] = n;
+            let u_z = self.normal(z[i], vz[i]);
+            let fx = self.tangential_from(vx[i], u_z, e[i], e[LEGS + i]);
+            let fy = self.tangential_from(vy[i], u_z, e[2 * LEGS + i], e[3 * LEGS + i]);
+            let off = z[i] > 0.0;
+            f[0][i] = if off { 0.0 } else { fx };
+            f[1][i] = if off { 0.0 } else { fy };
+            f[2][i] = if off { 0.0 } else { u_z };
         }
         f
     }

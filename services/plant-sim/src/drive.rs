@@ -100,24 +100,26 @@ impl Drives {
         for j in 0..JOINTS {
             let e = x.q[j] - (r.q0[j] + r.qd[j] * t);
             let ed = x.qd[j] - r.qd[j];
-            let qm = r.q0[j] + r.qd[j] * tm + (p00 * e + p01 * ed);
-            let qdm = r.qd[j] + (p10 * e + p11 * ed);
-            let qe = r.q0[j] + r.qd[j] * te + (f00 * e + f01 * ed);
-            let qde = r.qd[j] + (f10 * e + f11 * ed);
-            (mid.q[j], mid.qd[j]) = self.project(j, qm, qdm);
-            (end.q[j], end.qd[j]) = self.project(j, qe, qde);
+            mid.q[j] = r.q0[j] + r.qd[j] * tm + (p00 * e + p01 * ed);
+            mid.qd[j] = r.qd[j] + (p10 * e + p11 * ed);
+            end.q[j] = r.q0[j] + r.qd[j] * te + (f00 * e + f01 * ed);
+            end.qd[j] = r.qd[j] + (f10 * e + f11 * ed);
         }
+        self.project(mid);
+        self.project(end);
     }
 
+    /// Projection onto the limits, branch-free: a joint past a limit is put on it and loses its
+    /// outward rate; every rate is clamped to the rate limit.
     #[inline(always)]
-    fn project(&self, j: usize, q: f64, qd: f64) -> (f64, f64) {
-        let qd = qd.clamp(-self.rate_max, self.rate_max);
-        if q >= self.q_max[j] {
-            (self.q_max[j], qd.min(0.0))
-        } else if q <= self.q_min[j] {
-            (self.q_min[j], qd.max(0.0))
-        } else {
-            (q, qd)
+    fn project(&self, x: &mut JointSample) {
+        for j in 0..JOINTS {
+            let q = x.q[j];
+            let qd = x.qd[j].max(-self.rate_max).min(self.rate_max);
+            let qd = if q >= self.q_max[j] { qd.min(0.0) } else { qd };
+            let qd = if q <= self.q_min[j] { qd.max(0.0) } else { qd };
+            x.q[j] = q.max(self.q_min[j]).min(self.q_max[j]);
+            x.qd[j] = qd;
         }
     }
 

@@ -171,6 +171,9 @@ impl Kin {
     }
 }
 
+/// One value per leg.
+type Lanes = [f64; LEGS];
+
 /// The joints at one time, with what the body's rate function needs of them.
 #[derive(Debug, Clone, Copy)]
 struct LegSample {
@@ -510,35 +513,42 @@ impl Plant {
         ];
         let mut moment_w = [0.0; 3];
         if self.options.contact {
-            let mut rw = [[0.0; LEGS]; 3];
-            let mut vf = [[0.0; LEGS]; 3];
-            let mut z = [0.0; LEGS];
-            for i in 0..LEGS {
-                let r = [kin.r[0][i], kin.r[1][i], kin.r[2][i]];
-                // u = w x r + r_dot (body), foot velocity v + R u (world).
-                let u = [
-                    w[1] * r[2] - w[2] * r[1] + kin.rd[0][i],
-                    w[2] * r[0] - w[0] * r[2] + kin.rd[1][i],
-                    w[0] * r[1] - w[1] * r[0] + kin.rd[2][i],
-                ];
-                for a in 0..3 {
-                    rw[a][i] = rm[a][0] * r[0] + rm[a][1] * r[1] + rm[a][2] * r[2];
-                    vf[a][i] = v[a] + (rm[a][0] * u[0] + rm[a][1] * u[1] + rm[a][2] * u[2]);
-                }
-                z[i] = s.p.z + rw[2][i];
+            // Whole arrays of four feet at a time: four isomorphic lanes for the vectoriser.
+            let [rx, ry, rz] = &kin.r;
+            let [dx, dy, dz] = &kin.rd;
+            let rot = |a: usize, x: &Lanes, y: &Lanes, z: &Lanes| -> Lanes {
+                core::array::from_fn(|i| rm[a][0] * x[i] + rm[a][1] * y[i] + rm[a][2] * z[i])
+            };
+            // u = w x r + r_dot (body frame); foot velocity v + R u (world); foot offset R r.
+            let ux: Lanes = core::array::from_fn(|i| w[1] * rz[i] - w[2] * ry[i] + dx[i]);
+            let uy: Lanes = core::array::from_fn(|i| w[2] * rx[i] - w[0] * rz[i] + dy[i]);
+            let uz: Lanes = core::array::from_fn(|i| w[0] * ry[i] - w[1] * rx[i] + dz[i]);
+            let (rwx, rwy, rwz) = (rot(0, rx, ry, rz), rot(1, rx, ry, rz), rot(2, rx, ry, rz));
+            let (wux, wuy, wuz) = (
+                rot(0, &ux, &uy, &uz),
+                rot(1, &ux, &uy, &uz),
+                rot(2, &ux, &uy, &uz),
+            );
+            let vfx: Lanes = core::array::from_fn(|i| v[0] + wux[i]);
+            let vfy: Lanes = core::array::from_fn(|i| v[1] + wuy[i]);
+            let vfz: Lanes = core::array::from_fn(|i| v[2] + wuz[i]);
+            let z: Lanes = core::array::from_fn(|i| s.p.z + rwz[i]);
+            let [fx, fy, fz] = self.kernel.force4(&z, &vfx, &vfy, &vfz);
+            let sum = |l: &Lanes| (l[0] + l[1]) + (l[2] + l[3]);
+            force[0] += sum(&fx);
+            force[1] += sum(&fy);
+            force[2] += sum(&fz);
+            let mx: Lanes = core::array::from_fn(|i| rwy[i] * fz[i] - rwz[i] * fy[i]);
+            let my: Lanes = core::array::from_fn(|i| rwz[i] * fx[i] - rwx[i] * fz[i]);
+            let mz: Lanes = core::array::from_fn(|i| rwx[i] * fy[i] - rwy[i] * fx[i]);
+            moment_w = [sum(&mx), sum(&my), sum(&mz)];
+            for (acc, f) in sums.impulse.iter_mut().zip([&fx, &fy, &fz]) {
+                *acc = core::array::from_fn(|i| acc[i] + weight * f[i]);
             }
-            let f = self.kernel.force4(&z, &vf[0], &vf[1], &vf[2]);
-            for i in 0..LEGS {
-                for a in 0..3 {
-                    force[a] += f[a][i];
-                    sums.impulse[a][i] += weight * f[a][i];
-                }
-                moment_w[0] += rw[1][i] * f[2][i] - rw[2][i] * f[1][i];
-                moment_w[1] += rw[2][i] * f[0][i] - rw[0][i] * f[2][i];
-                moment_w[2] += rw[0][i] * f[1][i] - rw[1][i] * f[0][i];
-                let slip = (vf[0][i] * vf[0][i] + vf[1][i] * vf[1][i]).sqrt();
-                sums.slip[i] += if f[2][i] > 0.0 { weight * slip } else { 0.0 };
-            }
+            sums.slip = core::array::from_fn(|i| {
+                let slip = (vfx[i] * vfx[i] + vfy[i] * vfy[i]).sqrt();
+                sums.slip[i] + if fz[i] > 0.0 { weight * slip } else { 0.0 }
+            });
         }
         // tau = R^T m_w + m_thrust - w x I w (body frame)
         let iw = p.inertia * s.w;
@@ -777,5 +787,30 @@ fn avx2_available() -> bool {
     #[cfg(not(target_arch = "x86_64"))]
     {
         false
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn lane_kinematics_are_the_model_kinematics() {
+        let params = Params::from_config(&Config::defaults());
+        let mut q = [0.0; JOINTS];
+        let mut qd = [0.0; JOINTS];
+        for j in 0..JOINTS {
+            q[j] = [0.3, -0.6, 1.2][j % 3] + 0.05 * j as f64;
+            qd[j] = 1.5 - 0.3 * j as f64;
+        }
+        let kin = Kin::new(&params, &trig::exact(&q), &qd);
+        for i in 0..LEGS {
+            let ql = [q[3 * i], q[3 * i + 1], q[3 * i + 2]];
+            let qdl = [qd[3 * i], qd[3 * i + 1], qd[3 * i + 2]];
+            let r = params.foot_in_body(i, ql);
+            let rd = params.foot_velocity_in_body(i, ql, qdl);
+            assert!((kin.foot(i) - r).norm() < 1e-15, "{i}");
+            assert!((kin.foot_rate(i) - rd).norm() < 1e-14, "{i}");
+        }
     }
 }
