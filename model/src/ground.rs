@@ -32,8 +32,11 @@
 //! (rolling the body moves the foot sideways): `m_eff = 1 / (1/m + l^2 / I_xx) ~ 0.29 kg`. The
 //! largest eigenvalue of the linearised friction loop is `lambda = slope / m_eff`, and classical
 //! RK4 is stable on the negative real axis only for `h lambda < 2.785`
-//! ([`RK4_REAL_STABILITY_LIMIT`]); beyond it the feet chatter at the friction limit while the body
-//! looks fine. [`max_stable_substep`] is that single-mode bound.
+//! ([`RK4_REAL_STABILITY_LIMIT`]); beyond it the fast mode is integrated wrongly while the body
+//! looks fine. (Seen in the plant's tests: under a steady push the tick-averaged forces still
+//! balance, because RK4's amplification factor is positive on the real axis and the error does
+//! not alternate tick to tick, but the feet slip several times faster than the creep their forces
+//! need.) [`max_stable_substep`] is that single-mode bound.
 //!
 //! **MODEL.md section 7 counts one foot; the stiffest mode involves all stance feet.** When
 //! every stance foot slides sideways together (the body rolls over its feet), the frictional
@@ -42,8 +45,14 @@
 //! `lambda ~ 8e4 1/s`, twice the section's 4e4, so the bound is ~34 us, not 70 us.
 //! [`contact_eigenvalue`] computes the exact largest eigenvalue of `M^-1 J^T C J` for a given
 //! stance and load, and [`stance_substep_bound`] takes the worst of the standing, trotting
-//! (diagonal pair) and single-foot stances at a given leg length. The plant checks its sub-step
-//! against it at start-up.
+//! (diagonal pair) and single-foot stances at a given leg length (35 us at the 0.48 m stance).
+//! The plant checks its sub-step against it at start-up, and every tick evaluates the cheap
+//! upper bound [`contact_eigenvalue_bound`] from the feet's actual loads: the bound scales with
+//! the total normal load, so touchdown peaks above `m g` tighten it.
+//!
+//! The `exp` and `tanh` of the law are [`crate::fmath`]'s (branch-free, within 2 ulp of libm),
+//! so that [`GroundKernel::force4`] can batch the four feet's exponentials; the scalar
+//! [`GroundParams::force`] runs the same operations and gives the same bits.
 
 use husky_config::Config;
 use nalgebra::{Matrix3, Matrix6, SMatrix, UnitQuaternion, Vector3};
