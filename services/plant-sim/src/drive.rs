@@ -97,16 +97,25 @@ impl Drives {
         let (p00, p01, p10, p11) = (p[(0, 0)], p[(0, 1)], p[(1, 0)], p[(1, 1)]);
         let (f00, f01, f10, f11) = (f[(0, 0)], f[(0, 1)], f[(1, 0)], f[(1, 1)]);
         let (tm, te) = (t + 0.5 * h, t + h);
+        // Local arrays: nothing can alias them, so the loops vectorise.
+        let (x_q, x_qd, q0, qd0) = (x.q, x.qd, r.q0, r.qd);
+        let mut m = JointSample {
+            q: [0.0; JOINTS],
+            qd: [0.0; JOINTS],
+        };
+        let mut n = m;
         for j in 0..JOINTS {
-            let e = x.q[j] - (r.q0[j] + r.qd[j] * t);
-            let ed = x.qd[j] - r.qd[j];
-            mid.q[j] = r.q0[j] + r.qd[j] * tm + (p00 * e + p01 * ed);
-            mid.qd[j] = r.qd[j] + (p10 * e + p11 * ed);
-            end.q[j] = r.q0[j] + r.qd[j] * te + (f00 * e + f01 * ed);
-            end.qd[j] = r.qd[j] + (f10 * e + f11 * ed);
+            let e = x_q[j] - (q0[j] + qd0[j] * t);
+            let ed = x_qd[j] - qd0[j];
+            m.q[j] = q0[j] + qd0[j] * tm + (p00 * e + p01 * ed);
+            m.qd[j] = qd0[j] + (p10 * e + p11 * ed);
+            n.q[j] = q0[j] + qd0[j] * te + (f00 * e + f01 * ed);
+            n.qd[j] = qd0[j] + (f10 * e + f11 * ed);
         }
-        self.project(mid);
-        self.project(end);
+        self.project(&mut m);
+        self.project(&mut n);
+        *mid = m;
+        *end = n;
     }
 
     /// Projection onto the limits, branch-free: a joint past a limit is put on it and loses its
