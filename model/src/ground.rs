@@ -32,8 +32,11 @@
 //! (rolling the body moves the foot sideways): `m_eff = 1 / (1/m + l^2 / I_xx) ~ 0.29 kg`. The
 //! largest eigenvalue of the linearised friction loop is `lambda = slope / m_eff`, and classical
 //! RK4 is stable on the negative real axis only for `h lambda < 2.785`
-//! ([`RK4_REAL_STABILITY_LIMIT`]); beyond it the feet chatter at the friction limit while the body
-//! looks fine. [`max_stable_substep`] is that single-mode bound.
+//! ([`RK4_REAL_STABILITY_LIMIT`]); beyond it the fast mode is integrated wrongly while the body
+//! looks fine. (Seen in the plant's tests: under a steady push the tick-averaged forces still
+//! balance, because RK4's amplification factor is positive on the real axis and the error does
+//! not alternate tick to tick, but the feet slip several times faster than the creep their forces
+//! need.) [`max_stable_substep`] is that single-mode bound.
 //!
 //! **MODEL.md section 7 counts one foot; the stiffest mode involves all stance feet.** When
 //! every stance foot slides sideways together (the body rolls over its feet), the frictional
@@ -42,8 +45,14 @@
 //! `lambda ~ 8e4 1/s`, twice the section's 4e4, so the bound is ~34 us, not 70 us.
 //! [`contact_eigenvalue`] computes the exact largest eigenvalue of `M^-1 J^T C J` for a given
 //! stance and load, and [`stance_substep_bound`] takes the worst of the standing, trotting
-//! (diagonal pair) and single-foot stances at a given leg length. The plant checks its sub-step
-//! against it at start-up.
+//! (diagonal pair) and single-foot stances at a given leg length (35 us at the 0.48 m stance).
+//! The plant checks its sub-step against it at start-up, and every tick evaluates the cheap
+//! upper bound [`contact_eigenvalue_bound`] from the feet's actual loads: the bound scales with
+//! the total normal load, so touchdown peaks above `m g` tighten it.
+//!
+//! The `exp` and `tanh` of the law are [`crate::fmath`]'s (branch-free, within 2 ulp of libm),
+//! so that [`GroundKernel::force4`] can batch the four feet's exponentials; the scalar
+//! [`GroundParams::force`] runs the same operations and gives the same bits.
 
 use husky_config::Config;
 use nalgebra::{Matrix3, Matrix6, SMatrix, UnitQuaternion, Vector3};
@@ -183,15 +192,35 @@ impl GroundKernel {
         if z > 0.0 { 0.0 } else { n }
     }
 
+    /// The two exponential arguments of the tangential law at slip `v`: `tanh`'s and the
+    /// Stribeck term's `-min(v^2 / v_s^2, 40)`.
+    #[inline(always)]
+    fn exp_args(&self, v: f64) -> (f64, f64) {
+        let u = (v * v * self.inv_vs2).min(STRIBECK_MAX_ARG);
+        (fmath::tanh_exp_arg(v * self.inv_eps), -u)
+    }
+
+    #[inline(always)]
+    fn stribeck_from(&self, e: f64) -> f64 {
+        self.mu_c - self.dmu * e
+    }
+
     #[inline(always)]
     fn stribeck(&self, v: f64) -> f64 {
-        let u = (v * v * self.inv_vs2).min(STRIBECK_MAX_ARG);
-        self.mu_c - self.dmu * fmath::exp(-u)
+        self.stribeck_from(fmath::exp(self.exp_args(v).1))
+    }
+
+    /// The tangential law from its two exponentials (see [`GroundKernel::exp_args`]).
+    #[inline(always)]
+    fn tangential_from(&self, v: f64, u_z: f64, e_tanh: f64, e_stribeck: f64) -> f64 {
+        let t = fmath::tanh_from_exp(v * self.inv_eps, e_tanh);
+        -self.stribeck_from(e_stribeck) * u_z * t - self.mu_v * v
     }
 
     #[inline(always)]
     fn tangential(&self, v: f64, u_z: f64) -> f64 {
-        -self.stribeck(v) * u_z * fmath::tanh(v * self.inv_eps) - self.mu_v * v
+        let (a, b) = self.exp_args(v);
+        self.tangential_from(v, u_z, fmath::exp(a), fmath::exp(b))
     }
 
     /// Force `(f_x, f_y, f_z)` on a foot at height `z` with world velocity `(vx, vy, vz)`.
@@ -208,6 +237,8 @@ impl GroundKernel {
     }
 
     /// [`GroundKernel::force`] for four feet (structure of arrays): returns `[f_x, f_y, f_z]`.
+    /// The 16 exponentials are computed in one vectorisable batch; every lane does exactly the
+    /// operations of the scalar law (same bits, tested).
     #[inline(always)]
     pub fn force4(
         &self,
@@ -216,12 +247,22 @@ impl GroundKernel {
         vy: &[f64; LEGS],
         vz: &[f64; LEGS],
     ) -> [[f64; LEGS]; 3] {
+        // e = [tanh x; Stribeck x; tanh y; Stribeck y], four feet each.
+        let mut e = [0.0; 4 * LEGS];
+        for i in 0..LEGS {
+            (e[i], e[LEGS + i]) = self.exp_args(vx[i]);
+            (e[2 * LEGS + i], e[3 * LEGS + i]) = self.exp_args(vy[i]);
+        }
+        fmath::exp_in_place(&mut e);
         let mut f = [[0.0; LEGS]; 3];
         for i in 0..LEGS {
-            let (x, y, n) = self.force(z[i], vx[i], vy[i], vz[i]);
-            f[0][i] = x;
-            f[1][i] = y;
-            f[2][i] = n;
+            let u_z = self.normal(z[i], vz[i]);
+            let fx = self.tangential_from(vx[i], u_z, e[i], e[LEGS + i]);
+            let fy = self.tangential_from(vy[i], u_z, e[2 * LEGS + i], e[3 * LEGS + i]);
+            let off = z[i] > 0.0;
+            f[0][i] = if off { 0.0 } else { fx };
+            f[1][i] = if off { 0.0 } else { fy };
+            f[2][i] = if off { 0.0 } else { u_z };
         }
         f
     }
