@@ -11,6 +11,8 @@
 //!   an in-process bus, SocketCAN, and python-can's `udp_multicast` wire format.
 //! - [`runner`]: the loops a process runs, one thread per bus ([`runner::BusWorker`]) and the
 //!   simulated drives ([`runner::run_can_sim`]).
+//! - [`process`]: the `husky can-driver` and `husky can-sim` processes (iceoryx2, signals,
+//!   sd_notify, NodeStatus) around the runner.
 
 #![warn(missing_docs)]
 
@@ -21,6 +23,7 @@ pub mod cia301;
 pub mod cia402;
 pub mod frame;
 pub mod master;
+pub mod process;
 pub mod runner;
 pub mod sdo;
 pub mod sim;

@@ -1,7 +1,7 @@
 //! The loops a process runs around the sans-I/O cores: one [`BusWorker`] thread per bus, and
 //! [`run_can_sim`] for simulated drives on any transport (`husky can-sim`).
 //!
-//! The process wrapper (iceoryx2, written elsewhere) stays thin: it puts each received
+//! The process wrapper ([`crate::process`]) stays thin: it puts each received
 //! JointCommand into every bus's [`BusShared`], and publishes the JointState it gets by merging
 //! the buses' [`BusSnapshot`]s with [`merge_joint_states`]. Commands and snapshots cross threads
 //! through a mutex each, held for a copy; nothing in the loop allocates.

@@ -1,0 +1,511 @@
+//! The two processes around the master core: `husky can-driver` ([`run_driver`]) and
+//! `husky can-sim` ([`run_sim`]).
+//!
+//! `husky can-driver` is the hardware half of the plant (ARCHITECTURE.md, "Channels"): it takes
+//! JointCommand from `husky/cmd/joints` and publishes JointState (source Hardware, a new epoch
+//! per start) on `husky/plant/joint_state`, and its NodeStatus on `husky/status/can-driver`.
+//! One thread per bus runs a [`BusWorker`] (SYNC, PDOs, boot, watchdog); the main thread runs
+//! an absolute-deadline cycle at [`DriverOptions::loop_hz`] that validates the newest command,
+//! hands it to every bus, and merges the buses' snapshots into one JointState.
+//!
+//! Start-up refuses, with one line naming the cause and before anything is sent on a bus:
+//! a bus over its load limit (the numbers, from [`crate::busload`]), a JointState channel that
+//! already has a publisher (a simulated plant is running: two plants are impossible by
+//! construction), and a CAN interface that cannot be opened (named).
+
+use std::sync::Arc;
+use std::thread::JoinHandle;
+use std::time::Duration;
+
+use core::fmt::Write as _;
+
+use husky_config::Config;
+use husky_runtime::{
+    Cycle, RuntimeError, SdNotify, StatusPublisher, StatusUpdate, apply_realtime, create_node,
+    install_shutdown_handler, monotonic_ns, new_epoch, spawn_watchdog, start_loop_stats,
+    watchdog_interval,
+};
+use ipc_types::{
+    ChannelError, Counter, Header, Health, JointCommand, JointState, Message, NodeStatus,
+    REALTIME_BUFFER, Source,
+};
+
+use crate::bus_config::{BusConfig, BusConfigError, bus_configs};
+use crate::master::{BusMaster, MasterError};
+use crate::runner::{
+    BusShared, BusSnapshot, BusWorker, MonotonicClock, merge_joint_states, open_transport,
+    run_can_sim, sim_drives, write_node_status,
+};
+use crate::transport::{CanTransport, TransportError};
+
+/// The iceoryx2 node and status name of the driver.
+pub const DRIVER_NODE: &str = "can-driver";
+/// The iceoryx2 node name of the simulated drives (they publish nothing on iceoryx2).
+pub const SIM_NODE: &str = "can-sim";
+/// Default rate of the driver's main loop, Hz: twice the default 500 Hz SYNC, so a command
+/// waits at most half a bus cycle before a bus sees it.
+pub const DEFAULT_LOOP_HZ: f64 = 1000.0;
+/// How often `husky can-sim` checks for a stop request and for a failed bus thread.
+const SIM_SUPERVISE_PERIOD: Duration = Duration::from_millis(20);
+/// How often a simulated drive is polled at least (heartbeats, motion).
+const SIM_TICK: Duration = Duration::from_millis(1);
+
+/// Options of [`run_driver`].
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct DriverOptions {
+    /// Main loop rate, Hz; raised to the fastest bus's SYNC rate when lower.
+    pub loop_hz: f64,
+}
+
+impl Default for DriverOptions {
+    fn default() -> Self {
+        Self {
+            loop_hz: DEFAULT_LOOP_HZ,
+        }
+    }
+}
+
+/// Options of [`run_sim`] (none yet beyond the configuration; kept for a stable signature).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub struct SimOptions {}
+
+/// Why a CAN process could not start or could not go on.
+#[derive(Debug, thiserror::Error)]
+pub enum ProcessError {
+    /// The `can` section cannot be turned into buses.
+    #[error(transparent)]
+    BusConfig(#[from] BusConfigError),
+    /// A bus is refused (bus load over the limit, interpolation period).
+    #[error(transparent)]
+    Master(#[from] MasterError),
+    /// A bus's transport could not be opened or failed for good.
+    #[error(transparent)]
+    Transport(#[from] TransportError),
+    /// The node, a channel, signals, a thread.
+    #[error(transparent)]
+    Runtime(#[from] RuntimeError),
+    /// Another process already publishes JointState.
+    #[error(
+        "{service} already has a publisher: a simulated plant (husky plant-sim) or another \
+         can-driver is running under iceoryx2 prefix {prefix:?}; stop it first (two plants are refused)"
+    )]
+    PlantRunning {
+        /// The service.
+        service: String,
+        /// The prefix.
+        prefix: String,
+    },
+    /// A channel or port could not be opened.
+    #[error(transparent)]
+    Channel(ChannelError),
+    /// A bus thread could not be started.
+    #[error("cannot start the thread of can.bus[{bus}]: {reason}")]
+    Thread {
+        /// Bus index.
+        bus: usize,
+        /// The OS error.
+        reason: String,
+    },
+    /// A bus thread ended while the process was running.
+    #[error("can.bus[{bus}] ({interface}) stopped: {reason}")]
+    BusEnded {
+        /// Bus index.
+        bus: usize,
+        /// Interface.
+        interface: String,
+        /// Its error, or the panic.
+        reason: String,
+    },
+}
+
+/// A bus whose load is accepted, with its transport open.
+type OpenedBus = (BusMaster, Box<dyn CanTransport>);
+/// The handle of a bus thread.
+type BusJoin = JoinHandle<Result<(), TransportError>>;
+
+fn channel_error(e: ChannelError, prefix: &str) -> ProcessError {
+    match e {
+        ChannelError::PublisherTaken { service } => ProcessError::PlantRunning {
+            service,
+            prefix: prefix.to_string(),
+        },
+        e => ProcessError::Channel(e),
+    }
+}
+
+/// Checks every bus against its load limit (all of them first: a refused plan is refused
+/// whatever else is wrong), then opens every transport; nothing is sent yet.
+fn open_buses(buses: &[BusConfig]) -> Result<Vec<OpenedBus>, ProcessError> {
+    let masters = buses
+        .iter()
+        .map(BusMaster::new)
+        .collect::<Result<Vec<_>, _>>()?;
+    let mut out = Vec::with_capacity(buses.len());
+    for (m, cfg) in masters.into_iter().zip(buses) {
+        out.push((m, open_transport(cfg)?));
+    }
+    Ok(out)
+}
+
+/// The one-line summary of the bus plan (logged at start, NodeStatus detail while healthy).
+fn load_summary(opened: &[OpenedBus], limit_pct: f64) -> String {
+    let worst = opened
+        .iter()
+        .map(|(m, _)| m.load().load_pct)
+        .fold(0.0f64, f64::max);
+    let mut s = format!(
+        "{} buses, worst-case load max {worst:.1} % (limit {limit_pct} %)",
+        opened.len()
+    );
+    for (m, _) in opened {
+        let l = m.load();
+        let _ = write!(
+            s,
+            "; can.bus[{}] {} {:.1} %{}",
+            m.bus(),
+            m.interface(),
+            l.load_pct,
+            if l.tpdo2 { "" } else { " (no TPDO2)" }
+        );
+    }
+    s
+}
+
+struct BusThread {
+    bus: usize,
+    interface: String,
+    shared: Arc<BusShared>,
+    handle: Option<BusJoin>,
+}
+
+impl BusThread {
+    /// The error of a thread that has ended on its own, if it has.
+    fn ended(&mut self) -> Option<ProcessError> {
+        if !self.handle.as_ref().is_some_and(JoinHandle::is_finished) {
+            return None;
+        }
+        self.join(false)
+    }
+
+    fn stop_and_join(&mut self) -> Option<ProcessError> {
+        self.shared.request_stop();
+        self.join(true)
+    }
+
+    /// Joins the thread; its error, or (unless a stop was asked for) its early return.
+    fn join(&mut self, stopping: bool) -> Option<ProcessError> {
+        let reason = match self.handle.take()?.join() {
+            Ok(Ok(())) if stopping => return None,
+            Ok(Ok(())) => "the bus loop returned".to_string(),
+            Ok(Err(e)) => e.to_string(),
+            Err(_) => "the bus thread panicked".to_string(),
+        };
+        Some(ProcessError::BusEnded {
+            bus: self.bus,
+            interface: self.interface.clone(),
+            reason,
+        })
+    }
+}
+
+/// `husky can-driver`: runs every configured bus until SIGINT/SIGTERM, then stops the buses
+/// and returns `Ok`. Errors at start name their cause (see the module docs).
+pub fn run_driver(config: &Config, opts: &DriverOptions) -> Result<(), ProcessError> {
+    let shutdown = install_shutdown_handler()?;
+    let buses = bus_configs(config)?;
+    // Open every CAN interface before iceoryx2: a missing one is named, and nothing is sent
+    // (the bus threads start below, once the channels are ours).
+    let opened = open_buses(&buses)?;
+    let prefix = &config.ipc.prefix;
+    let node = create_node(config, DRIVER_NODE)?;
+    let state_channel = ipc_types::joint_state(&node).map_err(|e| channel_error(e, prefix))?;
+    let state_pub = ipc_types::publisher(&state_channel).map_err(|e| channel_error(e, prefix))?;
+    let cmd_channel = ipc_types::joint_command(&node).map_err(|e| channel_error(e, prefix))?;
+    let cmd_sub = ipc_types::subscriber(&cmd_channel, REALTIME_BUFFER)
+        .map_err(|e| channel_error(e, prefix))?;
+
+    let summary = load_summary(&opened, config.can.load_limit_pct);
+    tracing::info!("{summary}");
+
+    let fastest_hz = buses.iter().map(|b| b.cycle_hz).fold(0.0f64, f64::max);
+    let loop_hz = opts.loop_hz.max(fastest_hz).max(1.0);
+    let period = Duration::from_secs_f64(1.0 / loop_hz);
+    let stats = start_loop_stats(DRIVER_NODE, period)?;
+    let mut recorder = stats.recorder;
+    let epoch = new_epoch();
+    let mut status = StatusPublisher::new(
+        &node,
+        config,
+        DRIVER_NODE,
+        Source::Hardware,
+        epoch,
+        Some(stats.reader.clone()),
+    )?;
+
+    // Before the bus threads are spawned, so they inherit the scheduling.
+    let rt = apply_realtime(config.realtime.lock_memory, &config.realtime.can);
+    tracing::info!("{rt}");
+
+    let mut threads = Vec::with_capacity(buses.len());
+    for (cfg, (_, transport)) in buses.iter().zip(opened) {
+        let shared = BusShared::new();
+        let mut worker = BusWorker::new(cfg, transport)?;
+        let s = Arc::clone(&shared);
+        let handle = std::thread::Builder::new()
+            .name(format!("can-bus{}", cfg.bus))
+            .spawn(move || worker.run(&MonotonicClock, &s))
+            .map_err(|e| ProcessError::Thread {
+                bus: cfg.bus,
+                reason: e.to_string(),
+            });
+        let handle = match handle {
+            Ok(h) => h,
+            Err(e) => {
+                for t in &mut threads {
+                    let _ = BusThread::stop_and_join(t);
+                }
+                return Err(e);
+            }
+        };
+        threads.push(BusThread {
+            bus: cfg.bus,
+            interface: cfg.interface.clone(),
+            shared,
+            handle: Some(handle),
+        });
+    }
+
+    let notify = SdNotify::from_env();
+    if let Err(e) = notify.ready() {
+        tracing::warn!("{e}");
+    }
+    let _watchdog = match watchdog_interval() {
+        Some(every) => {
+            let r = stats.reader.clone();
+            Some(spawn_watchdog(notify.clone(), every, move || r.ticks())?)
+        }
+        None => None,
+    };
+    tracing::info!(
+        prefix = %prefix,
+        epoch,
+        "can-driver running: {} buses, main loop {loop_hz} Hz",
+        threads.len()
+    );
+
+    let result = drive_loop(
+        &shutdown,
+        &mut cycle_or(period)?,
+        &mut threads,
+        &cmd_sub,
+        &state_pub,
+        &mut status,
+        &mut recorder,
+        epoch,
+        &summary,
+    );
+
+    if let Err(e) = notify.stopping() {
+        tracing::warn!("{e}");
+    }
+    let stopping = StatusUpdate {
+        health: Health::Stopping,
+        mode: 0,
+        detail: "stopping",
+        counters: &[],
+    };
+    status.publish_now(monotonic_ns(), &stopping);
+    let mut first_err = result.err();
+    for t in &mut threads {
+        if let Some(e) = t.stop_and_join()
+            && first_err.is_none()
+        {
+            first_err = Some(e);
+        }
+    }
+    match first_err {
+        Some(e) => Err(e),
+        None => {
+            tracing::info!("can-driver stopped");
+            Ok(())
+        }
+    }
+}
+
+fn cycle_or(period: Duration) -> Result<Cycle, ProcessError> {
+    Ok(Cycle::new(period)?)
+}
+
+/// The driver's main loop; returns when a stop is requested or a bus thread ended.
+#[allow(clippy::too_many_arguments)]
+fn drive_loop(
+    shutdown: &husky_runtime::Shutdown,
+    cycle: &mut Cycle,
+    threads: &mut [BusThread],
+    cmd_sub: &ipc_types::Sub<JointCommand>,
+    state_pub: &ipc_types::Pub<JointState>,
+    status: &mut StatusPublisher,
+    recorder: &mut husky_runtime::TickRecorder,
+    epoch: u64,
+    summary: &str,
+) -> Result<(), ProcessError> {
+    let mut snaps: Vec<BusSnapshot> = threads.iter().map(|t| t.shared.snapshot()).collect();
+    let mut state = JointState::zeroed();
+    state.header = Header::new(Source::Hardware, epoch, 0, 0);
+    let mut node_status = NodeStatus::zeroed();
+    let mut last_stamp = 0u64;
+    let mut ipc_received = 0u64;
+    let mut ipc_rejected = 0u64;
+    let mut publish_failures = 0u64;
+    while !shutdown.requested() {
+        let tick = cycle.wait();
+        let mut newest = None;
+        let (drained, _) = ipc_types::drain_newest(cmd_sub, &mut newest);
+        ipc_received += u64::from(drained.received);
+        ipc_rejected += u64::from(drained.rejected);
+        if let Some(cmd) = newest {
+            for t in threads.iter() {
+                t.shared.put_command(&cmd);
+            }
+        }
+        let mut newest_stamp = 0;
+        for (s, t) in snaps.iter_mut().zip(threads.iter()) {
+            *s = t.shared.snapshot();
+            newest_stamp = newest_stamp.max(s.stamp_ns);
+        }
+        // One JointState per bus cycle (the buses' newest data), not one per loop tick.
+        if newest_stamp > last_stamp {
+            last_stamp = newest_stamp;
+            merge_joint_states(&snaps, &mut state);
+            state.header.stamp_ns = newest_stamp;
+            if ipc_types::send(state_pub, &state).is_ok() {
+                state.header.seq += 1;
+            } else {
+                publish_failures += 1;
+            }
+        }
+        write_node_status(&snaps, &mut node_status);
+        for c in node_status.counters.iter_mut() {
+            if c.name() == "rejected_commands" {
+                // Commands refused by validate() here never reach a bus: count them too.
+                *c = Counter::new("rejected_commands", c.value + ipc_rejected);
+            } else if c.name() == "frame_errors" {
+                let dropped: u64 = snaps.iter().map(|s| s.transport_dropped).sum();
+                *c = Counter::new("frame_errors", c.value + dropped);
+            }
+        }
+        let detail = if node_status.detail().is_empty() {
+            summary
+        } else {
+            node_status.detail()
+        };
+        let health = node_status.health().unwrap_or(Health::Fault);
+        let update = StatusUpdate {
+            health: if publish_failures > 0 && health == Health::Ok {
+                Health::Warning
+            } else {
+                health
+            },
+            mode: 0,
+            detail,
+            counters: &node_status.counters,
+        };
+        status.publish_if_due(tick.wake_ns, &update);
+        recorder.record(&tick, monotonic_ns().saturating_sub(tick.wake_ns));
+        for t in threads.iter_mut() {
+            if let Some(e) = t.ended() {
+                tracing::error!("{e}");
+                return Err(e);
+            }
+        }
+    }
+    tracing::info!(
+        commands_received = ipc_received,
+        commands_rejected = ipc_rejected,
+        joint_state_send_failures = publish_failures,
+        "can-driver: stop requested"
+    );
+    Ok(())
+}
+
+/// `husky can-sim`: simulated ELMO drives for every configured drive, on every configured bus's
+/// transport, until SIGINT/SIGTERM. A transport that cannot be opened is an error at start.
+pub fn run_sim(config: &Config, _opts: &SimOptions) -> Result<(), ProcessError> {
+    let shutdown = install_shutdown_handler()?;
+    let buses = bus_configs(config)?;
+    let mut transports = Vec::with_capacity(buses.len());
+    for b in &buses {
+        transports.push(open_transport(b)?);
+    }
+    let mut handles: Vec<(usize, String, BusJoin)> = Vec::with_capacity(buses.len());
+    let mut spawn_error = None;
+    for (cfg, mut transport) in buses.iter().zip(transports) {
+        let mut drives = sim_drives(cfg);
+        let stop = shutdown.flag();
+        let spawned = std::thread::Builder::new()
+            .name(format!("can-sim{}", cfg.bus))
+            .spawn(move || {
+                run_can_sim(
+                    transport.as_mut(),
+                    &mut drives,
+                    &MonotonicClock,
+                    &stop,
+                    SIM_TICK,
+                )
+            });
+        match spawned {
+            Ok(h) => handles.push((cfg.bus, cfg.interface.clone(), h)),
+            Err(e) => {
+                spawn_error = Some(ProcessError::Thread {
+                    bus: cfg.bus,
+                    reason: e.to_string(),
+                });
+                shutdown.request();
+                break;
+            }
+        }
+    }
+    let drives: usize = buses.iter().map(|b| b.drives.len()).sum();
+    let notify = SdNotify::from_env();
+    if spawn_error.is_none() {
+        if let Err(e) = notify.ready() {
+            tracing::warn!("{e}");
+        }
+        tracing::info!(
+            "can-sim running: {drives} simulated drives on {} buses",
+            buses.len()
+        );
+    }
+    let mut first_err = spawn_error;
+    while !shutdown.requested() {
+        std::thread::sleep(SIM_SUPERVISE_PERIOD);
+        if handles.iter().any(|(_, _, h)| h.is_finished()) {
+            // A bus of simulated drives is gone: the rest would be a half robot.
+            shutdown.request();
+        }
+    }
+    if let Err(e) = notify.stopping() {
+        tracing::warn!("{e}");
+    }
+    for (bus, interface, h) in handles {
+        let reason = match h.join() {
+            Ok(Ok(())) => continue,
+            Ok(Err(e)) => e.to_string(),
+            Err(_) => "the bus thread panicked".to_string(),
+        };
+        if first_err.is_none() {
+            first_err = Some(ProcessError::BusEnded {
+                bus,
+                interface,
+                reason,
+            });
+        }
+    }
+    match first_err {
+        Some(e) => Err(e),
+        None => {
+            tracing::info!("can-sim stopped");
+            Ok(())
+        }
+    }
+}
