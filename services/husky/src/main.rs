@@ -39,6 +39,30 @@ enum Command {
     /// Default: the paper's scenario: stand, then 10 s at r = 0.2 m/s forward, mu = 0.25,
     /// K_O = 1000. Writes one CSV row per tick (see --columns) and prints the summary table.
     Sim(SimArgs),
+    /// The CAN driver: CANopen CiA 402 on the configured buses, JointCommand in, JointState out.
+    ///
+    /// Exits non-zero with one line naming the cause when a bus is over its load limit, a CAN
+    /// interface is missing, or a simulated plant already publishes JointState.
+    CanDriver(CanDriverArgs),
+    /// Simulated ELMO drives for every configured drive, on the configured transports.
+    CanSim(CanSimArgs),
+}
+
+#[derive(Debug, clap::Args)]
+struct CanDriverArgs {
+    /// Configuration file laid over the compiled-in defaults.
+    #[arg(long, short)]
+    config: Option<PathBuf>,
+    /// iceoryx2 prefix (overrides ipc.prefix).
+    #[arg(long)]
+    prefix: Option<String>,
+}
+
+#[derive(Debug, clap::Args)]
+struct CanSimArgs {
+    /// Configuration file laid over the compiled-in defaults.
+    #[arg(long, short)]
+    config: Option<PathBuf>,
 }
 
 #[derive(Debug, clap::Args)]
@@ -92,6 +116,47 @@ fn main() -> ExitCode {
                 ExitCode::FAILURE
             }
         },
+        Command::CanDriver(a) => can_driver(a),
+        Command::CanSim(a) => can_sim(a),
+    }
+}
+
+fn can_driver(a: CanDriverArgs) -> ExitCode {
+    let mut config = match load_config(a.config.as_deref()) {
+        Ok(c) => c,
+        Err(code) => return code,
+    };
+    if let Some(p) = a.prefix {
+        config.ipc.prefix = p;
+    }
+    if let Err(e) = husky_runtime::init_tracing(&config.logging) {
+        eprintln!("husky can-driver: {e}");
+    }
+    let opts = husky_can_driver::process::DriverOptions::default();
+    match husky_can_driver::process::run_driver(&config, &opts) {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("husky can-driver: {e}");
+            ExitCode::FAILURE
+        }
+    }
+}
+
+fn can_sim(a: CanSimArgs) -> ExitCode {
+    let config = match load_config(a.config.as_deref()) {
+        Ok(c) => c,
+        Err(code) => return code,
+    };
+    if let Err(e) = husky_runtime::init_tracing(&config.logging) {
+        eprintln!("husky can-sim: {e}");
+    }
+    let opts = husky_can_driver::process::SimOptions::default();
+    match husky_can_driver::process::run_sim(&config, &opts) {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("husky can-sim: {e}");
+            ExitCode::FAILURE
+        }
     }
 }
 
