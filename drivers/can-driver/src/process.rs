@@ -14,6 +14,7 @@
 //! construction), and a CAN interface that cannot be opened (named).
 
 use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::thread::JoinHandle;
 use std::time::Duration;
 
@@ -275,6 +276,9 @@ pub fn run_driver(config: &Config, opts: &DriverOptions) -> Result<(), ProcessEr
         });
     }
 
+    let monitor_stop = Arc::new(AtomicBool::new(false));
+    let monitor = spawn_monitor(&threads, Arc::clone(&monitor_stop))?;
+
     let notify = SdNotify::from_env();
     if let Err(e) = notify.ready() {
         tracing::warn!("{e}");
@@ -315,6 +319,8 @@ pub fn run_driver(config: &Config, opts: &DriverOptions) -> Result<(), ProcessEr
         counters: &[],
     };
     status.publish_now(monotonic_ns(), &stopping);
+    monitor_stop.store(true, Ordering::Release);
+    let _ = monitor.join();
     let mut first_err = result.err();
     for t in &mut threads {
         if let Some(e) = t.stop_and_join()
@@ -330,6 +336,62 @@ pub fn run_driver(config: &Config, opts: &DriverOptions) -> Result<(), ProcessEr
             Ok(())
         }
     }
+}
+
+/// How often the monitor thread looks at the buses.
+const MONITOR_PERIOD: Duration = Duration::from_millis(100);
+
+/// The log side of the buses (nothing logs from the loop): a thread that logs each change of a
+/// bus's drive problem, of its all-enabled state and of its command watchdog.
+fn spawn_monitor(
+    threads: &[BusThread],
+    stop: Arc<AtomicBool>,
+) -> Result<JoinHandle<()>, ProcessError> {
+    let buses: Vec<(usize, String, Arc<BusShared>)> = threads
+        .iter()
+        .map(|t| (t.bus, t.interface.clone(), Arc::clone(&t.shared)))
+        .collect();
+    std::thread::Builder::new()
+        .name("can-monitor".into())
+        .spawn(move || {
+            let mut last: Vec<Option<BusSnapshot>> = vec![None; buses.len()];
+            while !stop.load(Ordering::Acquire) {
+                for ((bus, interface, shared), last) in buses.iter().zip(last.iter_mut()) {
+                    let s = shared.snapshot();
+                    if s.stamp_ns == 0 {
+                        continue;
+                    }
+                    let before = last.replace(s);
+                    if before.map(|b| b.problem) != Some(s.problem) {
+                        match s.problem {
+                            Some(p) => tracing::warn!("can.bus[{bus}] ({interface}): {p}"),
+                            None if before.is_some() => {
+                                tracing::info!("can.bus[{bus}] ({interface}): no drive problem")
+                            }
+                            None => {}
+                        }
+                    }
+                    if s.all_enabled && !before.is_some_and(|b| b.all_enabled) {
+                        tracing::info!(
+                            "can.bus[{bus}] ({interface}): every drive in Operation Enabled"
+                        );
+                    }
+                    if before.map(|b| b.watchdog) != Some(s.watchdog) && before.is_some() {
+                        tracing::info!(
+                            "can.bus[{bus}] ({interface}): command watchdog {:?}",
+                            s.watchdog
+                        );
+                    }
+                }
+                std::thread::sleep(MONITOR_PERIOD);
+            }
+        })
+        .map_err(|e| {
+            ProcessError::Runtime(RuntimeError::Thread {
+                name: "can-monitor".into(),
+                reason: e.to_string(),
+            })
+        })
 }
 
 fn cycle_or(period: Duration) -> Result<Cycle, ProcessError> {

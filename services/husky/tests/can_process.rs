@@ -43,8 +43,10 @@ impl Setup {
         let prefix = format!("husky_cd{pid}_{n}_");
         let dir = std::env::temp_dir().join(format!("husky_cd{pid}_{n}"));
         std::fs::create_dir_all(&dir).expect("temp dir");
-        // 20000..36000 + 4 per test: clear of python-can's 43113 and of the ephemeral range.
-        let base = 20000 + (pid % 4000) * 4 * 4 + n * 4;
+        // 24 ports per test binary (4 per test, at most 6 tests), 500 binaries side by side:
+        // 20000..32000, clear of python-can's 43113 and of the ephemeral range (32768..).
+        assert!(n < 6, "more tests than ports per binary");
+        let base = 20000 + (pid % 500) * 24 + n * 4;
         let udp: String = (0..4)
             .map(|i| {
                 format!(
@@ -429,7 +431,16 @@ fn driver_process_holds_then_quick_stops_when_joint_commands_stop() {
             } else if s.header.stamp_ns > last_ns + 40_000_000 {
                 // Past the 20 ms hold time: the drives hold the last target, still enabled.
                 assert!(follows(&s, &target), "not held: {s:?}");
-                assert!(all(&s, drive_status::ENABLED), "{s:?}");
+                if !all(&s, drive_status::ENABLED) {
+                    // The NodeStatus detail names the drive problem; give it time to arrive.
+                    std::thread::sleep(Duration::from_millis(300));
+                    let details: Vec<String> = ctl
+                        .statuses()
+                        .iter()
+                        .map(|x| x.detail().to_string())
+                        .collect();
+                    panic!("not enabled while held: {s:?}\nNodeStatus: {details:#?}");
+                }
                 held += 1;
             }
             if all(&s, drive_status::QUICK_STOP) {
