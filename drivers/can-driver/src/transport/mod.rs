@@ -11,8 +11,10 @@ pub mod inproc;
 pub mod socketcan;
 pub mod udp_multicast;
 
+use std::io;
+use std::os::fd::RawFd;
 use std::sync::Arc;
-use std::time::Duration;
+use std::time::{Duration, Instant};
 
 use crate::frame::CanFrame;
 
@@ -82,5 +84,40 @@ impl<T: CanTransport + ?Sized> CanTransport for Box<T> {
     }
     fn dropped(&self) -> u64 {
         (**self).dropped()
+    }
+}
+
+/// Waits until `fd` is readable or `deadline` passes; true when readable.
+///
+/// Why not `SO_RCVTIMEO`: the kernel rounds a socket receive timeout up to whole jiffies
+/// (measured here: 1 ms asked, 8 ms waited), which stretched a 2 ms SYNC cycle to ~8 ms.
+/// `ppoll` sleeps on a high-resolution timer.
+pub(crate) fn wait_readable(fd: RawFd, deadline: Instant) -> io::Result<bool> {
+    loop {
+        let left = deadline.saturating_duration_since(Instant::now());
+        if left.is_zero() {
+            return Ok(false);
+        }
+        let ts = libc::timespec {
+            tv_sec: left.as_secs() as libc::time_t,
+            tv_nsec: left.subsec_nanos() as libc::c_long,
+        };
+        let mut pfd = libc::pollfd {
+            fd,
+            events: libc::POLLIN,
+            revents: 0,
+        };
+        // SAFETY: one valid pollfd, a valid timespec, no signal mask.
+        let rc = unsafe { libc::ppoll(&mut pfd, 1, &ts, std::ptr::null()) };
+        match rc {
+            0 => return Ok(false),
+            n if n > 0 => return Ok(true),
+            _ => {
+                let e = io::Error::last_os_error();
+                if e.kind() != io::ErrorKind::Interrupted {
+                    return Err(e);
+                }
+            }
+        }
     }
 }

@@ -6,12 +6,13 @@
 //! which matches a real bus where a node does not receive what it sends.
 
 use std::io;
+use std::os::fd::AsRawFd;
 use std::sync::Arc;
-use std::time::Duration;
+use std::time::{Duration, Instant};
 
 use socketcan::{EmbeddedFrame, Id, Socket, StandardId};
 
-use super::{CanTransport, TransportError};
+use super::{CanTransport, TransportError, wait_readable};
 use crate::frame::{CanFrame, CobId};
 
 /// errno ENODEV: no such device.
@@ -27,7 +28,6 @@ pub struct SocketCanTransport {
     socket: socketcan::CanSocket,
     interface: Arc<str>,
     dropped: u64,
-    timeout: Option<Duration>,
 }
 
 impl SocketCanTransport {
@@ -36,11 +36,13 @@ impl SocketCanTransport {
     pub fn open(interface: &str) -> Result<Self, TransportError> {
         let name: Arc<str> = Arc::from(interface);
         let socket = socketcan::CanSocket::open(interface).map_err(|e| open_error(&name, e))?;
+        socket
+            .set_nonblocking(true)
+            .map_err(|e| open_error(&name, e))?;
         Ok(Self {
             socket,
             interface: name,
             dropped: 0,
-            timeout: None,
         })
     }
 
@@ -53,14 +55,7 @@ impl SocketCanTransport {
     }
 
     fn read(&mut self, timeout: Duration) -> Result<Option<CanFrame>, TransportError> {
-        // SO_RCVTIMEO has microsecond resolution; zero would mean "block forever".
-        let t = timeout.max(Duration::from_micros(1));
-        if self.timeout != Some(t) {
-            self.socket
-                .set_read_timeout(t)
-                .map_err(|e| self.io("set receive timeout", e))?;
-            self.timeout = Some(t);
-        }
+        let deadline = Instant::now() + timeout;
         loop {
             match self.socket.read_frame() {
                 Ok(socketcan::CanFrame::Data(f)) => {
@@ -70,13 +65,13 @@ impl SocketCanTransport {
                     }
                 }
                 Ok(_) => self.dropped += 1,
-                Err(e)
-                    if matches!(
-                        e.kind(),
-                        io::ErrorKind::WouldBlock | io::ErrorKind::TimedOut
-                    ) =>
-                {
-                    return Ok(None);
+                Err(e) if e.kind() == io::ErrorKind::WouldBlock => {
+                    // Non-blocking socket, high-resolution wait (see `wait_readable`).
+                    match wait_readable(self.socket.as_raw_fd(), deadline) {
+                        Ok(true) => {}
+                        Ok(false) => return Ok(None),
+                        Err(e) => return Err(self.io("wait for a frame", e)),
+                    }
                 }
                 Err(e) if e.kind() == io::ErrorKind::Interrupted => {}
                 Err(e) => return Err(self.io("receive", e)),

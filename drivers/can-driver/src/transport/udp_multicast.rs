@@ -19,13 +19,14 @@
 
 use std::io;
 use std::net::{Ipv4Addr, SocketAddr, SocketAddrV4, UdpSocket};
+use std::os::fd::AsRawFd;
 use std::sync::Arc;
-use std::time::{Duration, SystemTime, UNIX_EPOCH};
+use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
 use rmp::Marker;
 use socket2::{Domain, Protocol, Socket, Type};
 
-use super::{CanTransport, TransportError};
+use super::{CanTransport, TransportError, wait_readable};
 use crate::frame::{CanFrame, CobId};
 
 /// python-can's default IPv4 group (`UdpMulticastBus.DEFAULT_GROUP_IPv4`).
@@ -258,7 +259,6 @@ pub struct UdpMulticastTransport {
     name: Arc<str>,
     dropped: u64,
     own_dropped: u64,
-    timeout: Option<Duration>,
     buf: Box<[u8; MAX_DATAGRAM]>,
 }
 
@@ -284,6 +284,7 @@ impl UdpMulticastTransport {
             .map_err(io("join the multicast group"))?;
         rx.set_multicast_loop_v4(true)
             .map_err(io("set IP_MULTICAST_LOOP"))?;
+        rx.set_nonblocking(true).map_err(io("set O_NONBLOCK"))?;
         let rx: UdpSocket = rx.into();
 
         let tx = Socket::new(Domain::IPV4, Type::DGRAM, Some(Protocol::UDP))
@@ -306,7 +307,6 @@ impl UdpMulticastTransport {
             name,
             dropped: 0,
             own_dropped: 0,
-            timeout: None,
             buf: Box::new([0u8; MAX_DATAGRAM]),
         })
     }
@@ -325,13 +325,7 @@ impl UdpMulticastTransport {
     }
 
     fn read(&mut self, timeout: Duration) -> Result<Option<CanFrame>, TransportError> {
-        let t = timeout.max(Duration::from_micros(1));
-        if self.timeout != Some(t) {
-            self.rx
-                .set_read_timeout(Some(t))
-                .map_err(|e| self.io("set receive timeout", e))?;
-            self.timeout = Some(t);
-        }
+        let deadline = Instant::now() + timeout;
         loop {
             match self.rx.recv_from(&mut self.buf[..]) {
                 Ok((n, from)) => {
@@ -344,13 +338,13 @@ impl UdpMulticastTransport {
                         Err(_) => self.dropped += 1,
                     }
                 }
-                Err(e)
-                    if matches!(
-                        e.kind(),
-                        io::ErrorKind::WouldBlock | io::ErrorKind::TimedOut
-                    ) =>
-                {
-                    return Ok(None);
+                Err(e) if e.kind() == io::ErrorKind::WouldBlock => {
+                    // The socket is non-blocking; wait on a high-resolution timer.
+                    match wait_readable(self.rx.as_raw_fd(), deadline) {
+                        Ok(true) => {}
+                        Ok(false) => return Ok(None),
+                        Err(e) => return Err(self.io("wait for a datagram", e)),
+                    }
                 }
                 Err(e) if e.kind() == io::ErrorKind::Interrupted => {}
                 Err(e) => return Err(self.io("receive", e)),
