@@ -14,6 +14,7 @@
 //!   COMMAND_ACK tracking, failsafes, BodyState, counters for NodeStatus.
 //! - [`link`]: the I/O edge, a non-blocking UDP or serial [`Link`] built from the configured url.
 //! - [`runner`]: [`run_link_loop`], the loop a process wraps around a link and a bridge.
+//! - [`process`]: [`process::run`], the `husky mavlink-bridge` process (iceoryx2, systemd, signals).
 //!
 //! The codec is ours rather than `mavlink::connect`'s reader, on purpose: that reader drops frames
 //! with a bad CRC, MAVLink 1 frames and badly signed frames silently, so they could not be
@@ -28,6 +29,7 @@ pub mod calibration;
 pub mod codec;
 pub mod frames;
 pub mod link;
+pub mod process;
 pub mod runner;
 pub mod signing;
 

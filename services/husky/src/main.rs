@@ -39,6 +39,21 @@ enum Command {
     /// Default: the paper's scenario: stand, then 10 s at r = 0.2 m/s forward, mu = 0.25,
     /// K_O = 1000. Writes one CSV row per tick (see --columns) and prints the summary table.
     Sim(SimArgs),
+    /// The MAVLink bridge process: EDF thrust to the Pixhawk, its attitude back as BodyState.
+    MavlinkBridge(MavlinkBridgeArgs),
+}
+
+#[derive(Debug, clap::Args)]
+struct MavlinkBridgeArgs {
+    /// Configuration file laid over the compiled-in defaults.
+    #[arg(long, short)]
+    config: Option<PathBuf>,
+    /// iceoryx2 prefix (overrides ipc.prefix).
+    #[arg(long)]
+    prefix: Option<String>,
+    /// Link url (overrides mavlink.url): udpin:HOST:PORT, udpout:HOST:PORT, serial:DEVICE:BAUD.
+    #[arg(long)]
+    url: Option<String>,
 }
 
 #[derive(Debug, clap::Args)]
@@ -92,6 +107,23 @@ fn main() -> ExitCode {
                 ExitCode::FAILURE
             }
         },
+        Command::MavlinkBridge(a) => {
+            let config = match load_config(a.config.as_deref()) {
+                Ok(c) => c,
+                Err(code) => return code,
+            };
+            let opts = husky_mavlink_bridge::process::RunOptions {
+                prefix: a.prefix,
+                url: a.url,
+            };
+            match husky_mavlink_bridge::process::run(config, &opts) {
+                Ok(()) => ExitCode::SUCCESS,
+                Err(e) => {
+                    eprintln!("husky mavlink-bridge: {e:#}");
+                    ExitCode::FAILURE
+                }
+            }
+        }
     }
 }
 
