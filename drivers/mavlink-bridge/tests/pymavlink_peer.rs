@@ -10,10 +10,10 @@
 //! measured across the two processes. Tolerances are generous and stated where used (two shared
 //! cores, other builds running); no test asserts how long it runs.
 
-use std::io::{BufRead, BufReader, Write};
+mod peer;
+
 use std::os::unix::fs::PermissionsExt;
-use std::path::{Path, PathBuf};
-use std::process::{Child, ChildStdin, Command, Stdio};
+use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::mpsc::{Receiver, Sender, channel};
 use std::sync::{Arc, Mutex};
@@ -26,131 +26,8 @@ use husky_mavlink_bridge::{Bridge, BridgeConfig, Link, LoopExit, monotonic_ns};
 use ipc_types::{
     BodyState, Header, Health, Message, NodeStatus, Source, ThrustCommand, body_valid,
 };
+use peer::*;
 use serde_json::Value;
-
-const MS: u64 = 1_000_000;
-
-fn workspace_root() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("../..")
-}
-
-fn python() -> PathBuf {
-    if let Some(p) = std::env::var_os("HUSKY_PYTHON") {
-        return PathBuf::from(p);
-    }
-    let venv = workspace_root().join(".venv/bin/python");
-    assert!(
-        venv.exists(),
-        "no Python peer: HUSKY_PYTHON is unset and {} does not exist; run scripts/setup-python-peers",
-        venv.display()
-    );
-    venv
-}
-
-/// The fake Pixhawk process and what it reported.
-struct Peer {
-    child: Child,
-    stdin: ChildStdin,
-    lines: Receiver<Value>,
-    seen: Vec<Value>,
-    port: u16,
-}
-
-impl Peer {
-    fn start(args: &[&str]) -> Self {
-        let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/peer/fake_pixhawk.py");
-        let mut child = Command::new(python())
-            .arg(&script)
-            .args(args)
-            .env("MAVLINK20", "1")
-            .stdin(Stdio::piped())
-            .stdout(Stdio::piped())
-            .spawn()
-            .expect("start the Python peer (run scripts/setup-python-peers)");
-        let stdin = child.stdin.take().unwrap();
-        let stdout = child.stdout.take().unwrap();
-        let (tx, lines) = channel();
-        std::thread::spawn(move || {
-            for line in BufReader::new(stdout).lines().map_while(Result::ok) {
-                match serde_json::from_str::<Value>(&line) {
-                    Ok(v) => {
-                        if tx.send(v).is_err() {
-                            break;
-                        }
-                    }
-                    Err(e) => panic!("peer printed non-JSON {line:?}: {e}"),
-                }
-            }
-        });
-        let ready = lines
-            .recv_timeout(Duration::from_secs(60))
-            .expect("peer did not start (is pymavlink installed? run scripts/setup-python-peers)");
-        assert_eq!(ready["event"], "ready", "{ready}");
-        let port = ready["port"].as_u64().unwrap() as u16;
-        Self {
-            child,
-            stdin,
-            lines,
-            seen: Vec::new(),
-            port,
-        }
-    }
-
-    fn say(&mut self, line: &str) {
-        writeln!(self.stdin, "{line}").unwrap();
-        self.stdin.flush().unwrap();
-    }
-
-    /// Collects what arrives for `d`.
-    fn pump(&mut self, d: Duration) {
-        let end = std::time::Instant::now() + d;
-        while let Some(left) = end.checked_duration_since(std::time::Instant::now()) {
-            match self.lines.recv_timeout(left) {
-                Ok(v) => self.seen.push(v),
-                Err(_) => break,
-            }
-        }
-    }
-
-    /// Tells the peer to quit and returns its final statistics line.
-    fn finish(mut self) -> (Vec<Value>, Value) {
-        self.say("quit");
-        let mut stats = Value::Null;
-        while let Ok(v) = self.lines.recv_timeout(Duration::from_secs(30)) {
-            if v["event"] == "stats" {
-                stats = v;
-                break;
-            }
-            self.seen.push(v);
-        }
-        let _ = self.child.wait();
-        (self.seen, stats)
-    }
-}
-
-/// Frames of `kind` the peer received.
-fn frames<'a>(seen: &'a [Value], kind: &str) -> Vec<&'a Value> {
-    seen.iter().filter(|v| v["type"] == kind).collect()
-}
-
-fn commands(seen: &[Value], command: u64) -> Vec<&Value> {
-    frames(seen, "COMMAND_LONG")
-        .into_iter()
-        .filter(|v| v["fields"]["command"] == command)
-        .collect()
-}
-
-fn t_ns(v: &Value) -> u64 {
-    v["t_ns"].as_u64().unwrap()
-}
-
-fn f(v: &Value, field: &str) -> f64 {
-    v["fields"][field].as_f64().unwrap_or(f64::NAN)
-}
-
-const DO_SET_ACTUATOR: u64 = 187;
-const ARM_DISARM: u64 = 400;
-const SET_MESSAGE_INTERVAL: u64 = 511;
 
 /// The bridge running against a peer.
 struct Rig {
@@ -538,41 +415,7 @@ fn thrust_goes_to_zero_within_100_ms_and_disarm_follows_after_1_s() {
     rig.peer.pump(Duration::from_millis(1800));
     let s = rig.status();
     let (seen, ..) = rig.stop();
-    let act = commands(&seen, DO_SET_ACTUATOR);
-    let zero = -1.0; // 0 N -> command 0 -> 2 * 0 - 1
-    let first_zero = act
-        .iter()
-        .find(|c| t_ns(c) > last && f(c, "param1") == zero)
-        .map(|c| t_ns(c) - last)
-        .expect("zero thrust after the commands stopped");
-    let nonzero_after = act
-        .iter()
-        .filter(|c| t_ns(c) > last + first_zero && f(c, "param1") != zero)
-        .count();
-    let disarm = commands(&seen, ARM_DISARM)
-        .iter()
-        .find(|c| f(c, "param1") == 0.0)
-        .map(|c| t_ns(c) - last)
-        .expect("a disarm");
-    eprintln!(
-        "zero thrust {} ms, disarm {} ms after the last ThrustCommand",
-        first_zero / MS,
-        disarm / MS
-    );
-    // Zero thrust no earlier than 100 ms after the last command, and at most 100 ms + 150 ms
-    // (tolerance: one loop period for the command to be taken, one thrust slot, scheduling).
-    assert!(
-        (100 * MS..=250 * MS).contains(&first_zero),
-        "zero thrust after {} ms",
-        first_zero / MS
-    );
-    assert_eq!(nonzero_after, 0, "thrust came back without a command");
-    // Disarm no earlier than 1 s, at most 1 s + 300 ms (same reasons, plus the ACK round trip).
-    assert!(
-        (1000 * MS..=1300 * MS).contains(&disarm),
-        "disarm after {} ms",
-        disarm / MS
-    );
+    assert_failsafe_timing(&seen, last);
     assert_eq!(counter(&s, "failsafes"), 2, "zero thrust + disarm");
 }
 

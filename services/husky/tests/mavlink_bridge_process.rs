@@ -11,11 +11,14 @@
 //! bridge, so failsafe delays are measured across the processes. Tolerances are generous and
 //! stated where used (two shared cores, other builds running); no test asserts how long it runs.
 
-use std::io::{BufRead, BufReader, Read, Write};
+#[path = "../../../drivers/mavlink-bridge/tests/peer/mod.rs"]
+mod peer;
+
+use std::io::Read;
 use std::os::unix::fs::PermissionsExt;
 use std::os::unix::net::UnixDatagram;
-use std::path::{Path, PathBuf};
-use std::process::{Child, ChildStdin, Command, ExitStatus, Stdio};
+use std::path::PathBuf;
+use std::process::{Child, Command, ExitStatus, Stdio};
 use std::sync::atomic::{AtomicU32, Ordering};
 use std::sync::mpsc::{Receiver, channel};
 use std::time::{Duration, Instant};
@@ -24,28 +27,7 @@ use husky_mavlink_bridge::monotonic_ns;
 use ipc_types::{
     BodyState, Header, Message, NodeStatus, Pub, Source, Sub, ThrustCommand, body_valid,
 };
-use serde_json::Value;
-
-const MS: u64 = 1_000_000;
-const DO_SET_ACTUATOR: u64 = 187;
-const ARM_DISARM: u64 = 400;
-
-fn workspace_root() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("../..")
-}
-
-fn python() -> PathBuf {
-    if let Some(p) = std::env::var_os("HUSKY_PYTHON") {
-        return PathBuf::from(p);
-    }
-    let venv = workspace_root().join(".venv/bin/python");
-    assert!(
-        venv.exists(),
-        "no Python peer: HUSKY_PYTHON is unset and {} does not exist; run scripts/setup-python-peers",
-        venv.display()
-    );
-    venv
-}
+use peer::*;
 
 /// `husky_mb<pid>_<n>_`: no other test, here or in another process, shares it.
 fn unique_prefix() -> String {
@@ -67,94 +49,6 @@ fn temp_dir(tag: &str) -> PathBuf {
     let d = std::env::temp_dir().join(format!("husky-mb-{}-{tag}", std::process::id()));
     std::fs::create_dir_all(&d).unwrap();
     d
-}
-
-/// The fake Pixhawk and what it reported (one JSON line per frame received).
-struct Peer {
-    child: Child,
-    stdin: ChildStdin,
-    lines: Receiver<Value>,
-    seen: Vec<Value>,
-    port: u16,
-}
-
-impl Peer {
-    fn start() -> Self {
-        let script = workspace_root().join("drivers/mavlink-bridge/tests/peer/fake_pixhawk.py");
-        let mut child = Command::new(python())
-            .arg(&script)
-            .env("MAVLINK20", "1")
-            .stdin(Stdio::piped())
-            .stdout(Stdio::piped())
-            .spawn()
-            .expect("start the Python peer (run scripts/setup-python-peers)");
-        let stdin = child.stdin.take().unwrap();
-        let stdout = child.stdout.take().unwrap();
-        let (tx, lines) = channel();
-        std::thread::spawn(move || {
-            for line in BufReader::new(stdout).lines().map_while(Result::ok) {
-                let v: Value = serde_json::from_str(&line)
-                    .unwrap_or_else(|e| panic!("peer printed non-JSON {line:?}: {e}"));
-                if tx.send(v).is_err() {
-                    break;
-                }
-            }
-        });
-        let ready = lines
-            .recv_timeout(Duration::from_secs(60))
-            .expect("peer did not start (is pymavlink installed? run scripts/setup-python-peers)");
-        assert_eq!(ready["event"], "ready", "{ready}");
-        let port = ready["port"].as_u64().unwrap() as u16;
-        Self {
-            child,
-            stdin,
-            lines,
-            seen: Vec::new(),
-            port,
-        }
-    }
-
-    fn say(&mut self, line: &str) {
-        writeln!(self.stdin, "{line}").unwrap();
-        self.stdin.flush().unwrap();
-    }
-
-    /// Collects what arrives for `d`.
-    fn pump(&mut self, d: Duration) {
-        let end = Instant::now() + d;
-        while let Some(left) = end.checked_duration_since(Instant::now()) {
-            match self.lines.recv_timeout(left) {
-                Ok(v) => self.seen.push(v),
-                Err(_) => break,
-            }
-        }
-    }
-
-    fn finish(mut self) -> Vec<Value> {
-        self.say("quit");
-        while let Ok(v) = self.lines.recv_timeout(Duration::from_secs(30)) {
-            if v["event"] == "stats" {
-                break;
-            }
-            self.seen.push(v);
-        }
-        let _ = self.child.wait();
-        self.seen
-    }
-}
-
-fn commands(seen: &[Value], command: u64) -> Vec<&Value> {
-    seen.iter()
-        .filter(|v| v["type"] == "COMMAND_LONG" && v["fields"]["command"] == command)
-        .collect()
-}
-
-fn t_ns(v: &Value) -> u64 {
-    v["t_ns"].as_u64().unwrap()
-}
-
-fn f(v: &Value, field: &str) -> f64 {
-    v["fields"][field].as_f64().unwrap_or(f64::NAN)
 }
 
 /// The `husky mavlink-bridge` child, with a notify socket standing in for systemd.
@@ -332,7 +226,7 @@ impl Ipc {
 /// Peer, bridge process and the test's iceoryx2 ports, up and talking.
 fn rig() -> (Peer, BridgeProcess, Ipc, String) {
     let prefix = unique_prefix();
-    let peer = Peer::start();
+    let peer = Peer::start(&[]);
     let ipc = Ipc::open(&prefix);
     let bridge = BridgeProcess::start(&prefix, &format!("udpout:127.0.0.1:{}", peer.port));
     bridge.wait_notify("READY=1");
@@ -426,7 +320,7 @@ fn bridge_process_carries_thrust_out_attitude_back_counts_drops_and_exits_0_on_s
     assert_eq!(s.header.source(), Some(Source::Hardware));
 
     stop_and_release(bridge, libc::SIGTERM, ipc, &prefix);
-    let seen = peer.finish();
+    let (seen, _) = peer.finish();
     let act = commands(&seen, DO_SET_ACTUATOR);
     for (expect, from, to) in steps {
         let window: Vec<_> = act
@@ -471,48 +365,16 @@ fn bridge_process_zeroes_thrust_within_100_ms_and_disarms_after_1_s_when_command
     peer.pump(Duration::from_millis(1800));
     let failsafes = ipc.counter("failsafes");
     stop_and_release(bridge, libc::SIGINT, ipc, &prefix);
-    let seen = peer.finish();
+    let (seen, _) = peer.finish();
     let act = commands(&seen, DO_SET_ACTUATOR);
-    let zero = -1.0; // 0 N -> command 0 -> 2 * 0 - 1
     assert!(
         act.iter()
             .any(|c| t_ns(c) < last && (f(c, "param1") - 0.1).abs() < 1e-6),
         "10 N (command 0.55 -> 0.1) went out while commands flowed"
     );
-    let first_zero = act
-        .iter()
-        .find(|c| t_ns(c) > last && f(c, "param1") == zero)
-        .map(|c| t_ns(c) - last)
-        .expect("zero thrust after the commands stopped");
-    let nonzero_after = act
-        .iter()
-        .filter(|c| t_ns(c) > last + first_zero && f(c, "param1") != zero)
-        .count();
-    let disarm = commands(&seen, ARM_DISARM)
-        .iter()
-        .find(|c| f(c, "param1") == 0.0)
-        .map(|c| t_ns(c) - last)
-        .expect("a disarm");
-    eprintln!(
-        "zero thrust {} ms, disarm {} ms after the last ThrustCommand publish",
-        first_zero / MS,
-        disarm / MS
-    );
-    // Zero thrust no earlier than 100 ms after the last publish, at most 100 ms + 150 ms
-    // (tolerance: up to one 10 ms loop period for the bridge to take the command, one thrust slot,
-    // and scheduling of three processes on two shared cores).
-    assert!(
-        (100 * MS..=250 * MS).contains(&first_zero),
-        "zero thrust after {} ms",
-        first_zero / MS
-    );
-    assert_eq!(nonzero_after, 0, "thrust came back without a command");
-    // Disarm no earlier than 1 s, at most 1 s + 300 ms (the same reasons, plus the ACK round trip).
-    assert!(
-        (1000 * MS..=1300 * MS).contains(&disarm),
-        "disarm after {} ms",
-        disarm / MS
-    );
+    // Measured from the publish: the bridge takes the command up to one 10 ms loop period later,
+    // inside the tolerance of `assert_failsafe_timing`.
+    assert_failsafe_timing(&seen, last);
     assert_eq!(failsafes, 2, "zero thrust + disarm in NodeStatus");
 }
 
