@@ -45,10 +45,20 @@ fn config(prefix: &str) -> husky_config::Config {
     c
 }
 
+fn temp_dir_path(tag: &str) -> PathBuf {
+    std::env::temp_dir().join(format!("husky-mb-{}-{tag}", std::process::id()))
+}
+
 fn temp_dir(tag: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("husky-mb-{}-{tag}", std::process::id()));
+    let d = temp_dir_path(tag);
     std::fs::create_dir_all(&d).unwrap();
     d
+}
+
+/// Releases the prefix's iceoryx2 resources and the test's files.
+fn clean_up(prefix: &str) {
+    let _ = husky_runtime::release_prefix(&config(prefix));
+    let _ = std::fs::remove_dir_all(temp_dir_path(prefix));
 }
 
 /// The `husky mavlink-bridge` child, with a notify socket standing in for systemd.
@@ -247,7 +257,7 @@ fn stop_and_release(bridge: BridgeProcess, sig: i32, ipc: Ipc, prefix: &str) {
         "exit after signal {sig}: {status:?}"
     );
     drop(ipc);
-    let _ = husky_runtime::release_prefix(&config(prefix));
+    clean_up(prefix);
 }
 
 /// (thrust N, normalised command) hand-computed from the shipped table
@@ -454,7 +464,7 @@ fn bridge_process_refuses_a_world_readable_signing_key_file() {
     drop(bridge.wait_notify("READY=1"));
     bridge.signal(libc::SIGTERM);
     assert_eq!(bridge.wait().code(), Some(0));
-    let _ = husky_runtime::release_prefix(&config(&prefix));
+    clean_up(&prefix);
 }
 
 #[test]
@@ -473,7 +483,7 @@ fn bridge_process_refuses_to_start_while_a_simulated_plant_publishes_body_state(
     );
     drop(plant);
     drop(node);
-    let _ = husky_runtime::release_prefix(&config(&prefix));
+    clean_up(&prefix);
 }
 
 #[test]
@@ -487,5 +497,5 @@ fn bridge_process_refuses_a_bad_url_naming_it() {
         line.starts_with("husky mavlink-bridge: ") && line.contains("tcpout:127.0.0.1:5760"),
         "{line}"
     );
-    let _ = husky_runtime::release_prefix(&config(&prefix));
+    clean_up(&prefix);
 }
