@@ -46,6 +46,21 @@ enum Command {
     CanDriver(CanDriverArgs),
     /// Simulated ELMO drives for every configured drive, on the configured transports.
     CanSim(CanSimArgs),
+    /// The MAVLink bridge process: EDF thrust to the Pixhawk, its attitude back as BodyState.
+    MavlinkBridge(MavlinkBridgeArgs),
+}
+
+#[derive(Debug, clap::Args)]
+struct MavlinkBridgeArgs {
+    /// Configuration file laid over the compiled-in defaults.
+    #[arg(long, short)]
+    config: Option<PathBuf>,
+    /// iceoryx2 prefix (overrides ipc.prefix).
+    #[arg(long)]
+    prefix: Option<String>,
+    /// Link url (overrides mavlink.url): udpin:HOST:PORT, udpout:HOST:PORT, serial:DEVICE:BAUD.
+    #[arg(long)]
+    url: Option<String>,
 }
 
 #[derive(Debug, clap::Args)]
@@ -118,6 +133,23 @@ fn main() -> ExitCode {
         },
         Command::CanDriver(a) => can_driver(a),
         Command::CanSim(a) => can_sim(a),
+        Command::MavlinkBridge(a) => {
+            let config = match load_config(a.config.as_deref()) {
+                Ok(c) => c,
+                Err(code) => return code,
+            };
+            let opts = husky_mavlink_bridge::process::RunOptions {
+                prefix: a.prefix,
+                url: a.url,
+            };
+            match husky_mavlink_bridge::process::run(config, &opts) {
+                Ok(()) => ExitCode::SUCCESS,
+                Err(e) => {
+                    eprintln!("husky mavlink-bridge: {e:#}");
+                    ExitCode::FAILURE
+                }
+            }
+        }
     }
 }
 
