@@ -338,10 +338,22 @@ mod tests {
 
     #[test]
     fn mavlink_outputs_must_be_distinct_and_urls_supported() {
-        assert_eq!(issue_keys("[mavlink]\nactuator_index = [1, 2, 2, 4]\n"), ["mavlink.actuator_index[2]"]);
-        assert_eq!(issue_keys("[mavlink]\nrc_channel = [5, 6, 7, 19]\n"), ["mavlink.rc_channel[3]"]);
-        assert_eq!(issue_keys("[mavlink]\nurl = \"tcpout:127.0.0.1:5760\"\n"), ["mavlink.url"]);
-        assert_eq!(issue_keys("[mavlink]\nack_timeout_ms = 0.0\n"), ["mavlink.ack_timeout_ms"]);
+        assert_eq!(
+            issue_keys("[mavlink]\nactuator_index = [1, 2, 2, 4]\n"),
+            ["mavlink.actuator_index[2]"]
+        );
+        assert_eq!(
+            issue_keys("[mavlink]\nrc_channel = [5, 6, 7, 19]\n"),
+            ["mavlink.rc_channel[3]"]
+        );
+        assert_eq!(
+            issue_keys("[mavlink]\nurl = \"tcpout:127.0.0.1:5760\"\n"),
+            ["mavlink.url"]
+        );
+        assert_eq!(
+            issue_keys("[mavlink]\nack_timeout_ms = 0.0\n"),
+            ["mavlink.ack_timeout_ms"]
+        );
     }
 
     #[test]

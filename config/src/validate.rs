@@ -582,7 +582,10 @@ fn mavlink(c: &Config, v: &mut V) {
     v.positive("mavlink.sample_timeout_ms", m.sample_timeout_ms);
     v.positive("mavlink.ack_timeout_ms", m.ack_timeout_ms);
     if m.command_retries > 10 {
-        v.add("mavlink.command_retries", format!("= {}: must be within [0, 10]", m.command_retries));
+        v.add(
+            "mavlink.command_retries",
+            format!("= {}: must be within [0, 10]", m.command_retries),
+        );
     }
     for (key, xs, hi) in [
         ("mavlink.actuator_index", &m.actuator_index, 6u8),
@@ -590,7 +593,10 @@ fn mavlink(c: &Config, v: &mut V) {
     ] {
         for (i, a) in xs.iter().enumerate() {
             if !(1..=hi).contains(a) {
-                v.add(format!("{key}[{i}]"), format!("= {a}: must be within [1, {hi}]"));
+                v.add(
+                    format!("{key}[{i}]"),
+                    format!("= {a}: must be within [1, {hi}]"),
+                );
             } else if xs[..i].contains(a) {
                 v.add(format!("{key}[{i}]"), format!("= {a}: used by two EDFs"));
             }
@@ -598,7 +604,10 @@ fn mavlink(c: &Config, v: &mut V) {
     }
     let n = m.calibration_thrust_n.len();
     if n > 16 {
-        v.add("mavlink.calibration_thrust_n", format!("has {n} points: at most 16"));
+        v.add(
+            "mavlink.calibration_thrust_n",
+            format!("has {n} points: at most 16"),
+        );
     }
     let mono = |xs: &[f64], strict: bool| {
         xs.iter().all(|x| x.is_finite())

@@ -30,6 +30,7 @@ pub mod constrained;
 pub mod erg;
 pub mod gait;
 pub mod observer;
+pub mod process;
 pub mod split;
 
 use husky_config::{Config, StateSource};

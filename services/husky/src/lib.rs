@@ -3,5 +3,8 @@
 
 #![warn(missing_docs)]
 
+pub mod ops;
+pub mod procs;
+pub mod run;
 pub mod scenario;
 pub mod summary;

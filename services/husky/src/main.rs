@@ -39,6 +39,32 @@ enum Command {
     /// Default: the paper's scenario: stand, then 10 s at r = 0.2 m/s forward, mu = 0.25,
     /// K_O = 1000. Writes one CSV row per tick (see --columns) and prints the summary table.
     Sim(SimArgs),
+    /// The 2 kHz controller process (real-time, or --lockstep with the plant).
+    Controller(husky::procs::ProcessArgs),
+    /// The simulated plant process: JointState, BodyState, SimTruth at 2 kHz; command watchdog.
+    PlantSim(husky::procs::ProcessArgs),
+    /// Bring up plant-sim and controller as child processes, stand, walk, print the summary.
+    ///
+    /// With no arguments: the compiled-in config, 1.5 s stand, 10 s walk at 0.2 m/s in real time.
+    Run(husky::run::RunArgs),
+    /// Print the status of every live node (health, mode, loop statistics, counters, age).
+    Status(husky::ops::StatusArgs),
+    /// `husky status`, refreshed every second until Ctrl-C.
+    Top(husky::ops::StatusArgs),
+    /// Send one operator command (velocity and/or mode) to the controller.
+    Cmd(husky::ops::CmdArgs),
+    /// Off the robot: stop (--to none) or start (--to sim) the simulated plant; the controller runs on.
+    Swap(husky::ops::SwapArgs),
+}
+
+fn report(name: &str, r: anyhow::Result<()>) -> ExitCode {
+    match r {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("husky {name}: {e:#}");
+            ExitCode::FAILURE
+        }
+    }
 }
 
 #[derive(Debug, clap::Args)]
@@ -92,6 +118,16 @@ fn main() -> ExitCode {
                 ExitCode::FAILURE
             }
         },
+        Command::Controller(a) => husky::procs::controller(&a),
+        Command::PlantSim(a) => husky::procs::plant_sim(&a),
+        Command::Run(a) => husky::run::run(&a).unwrap_or_else(|e| {
+            eprintln!("husky run: {e:#}");
+            ExitCode::FAILURE
+        }),
+        Command::Status(a) => report("status", husky::ops::status(&a)),
+        Command::Top(a) => report("top", husky::ops::top(&a)),
+        Command::Cmd(a) => report("cmd", husky::ops::cmd(&a)),
+        Command::Swap(a) => report("swap", husky::ops::swap(&a)),
     }
 }
 

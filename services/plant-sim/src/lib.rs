@@ -61,6 +61,7 @@
 #![warn(missing_docs)]
 
 mod drive;
+pub mod process;
 mod trig;
 
 use husky_config::Config;

@@ -1,0 +1,313 @@
+//! `husky controller`: [`Controller::step`] at `controller.rate_hz` on the iceoryx2 channels
+//! (ARCHITECTURE.md, "Channels" and "Time").
+//!
+//! Real-time mode (default): an absolute-deadline [`Cycle`]; every tick takes the newest valid
+//! sample of each input ([`ipc_types::drain_newest`], rejected samples counted and passed to the
+//! controller, which holds on them), steps with `now = CLOCK_MONOTONIC`, and publishes
+//! JointCommand, ThrustCommand, GrfEstimate and ControllerTelemetry (with `compute_ns`).
+//!
+//! Lockstep mode (`--lockstep`): wait on [`LOCKSTEP_STATE_EVENT`] (or a 100 ms timeout, so a
+//! missed event or a stop request is noticed), and step once for every new plant state (a new
+//! (epoch, seq) on both plant channels), with `now` = the state's stamp (the plant's simulated
+//! clock); then publish and notify [`LOCKSTEP_COMMAND_EVENT`]. Lockstep runs at normal scheduling.
+//!
+//! Operator commands take effect at their stamp: a command stamped in the future (on the plant's
+//! clock in lockstep, which is how `husky run --lockstep` schedules the walk) waits until `now`
+//! reaches it. In real-time mode every command is stamped with `CLOCK_MONOTONIC` when sent and
+//! so applies at the next tick.
+//!
+//! Inside the loop nothing allocates (other than the small `Arc` iceoryx2 0.10 allocates per
+//! published sample, documented by husky-runtime's tests), logs or blocks other than the
+//! cycle's sleep or the lockstep wait. Loop statistics are logged at 1 Hz by husky-runtime's
+//! collector thread; NodeStatus goes out at `ipc.status_rate_hz`.
+
+use std::time::Duration;
+
+use husky_config::Config;
+use husky_runtime::{
+    Cycle, RuntimeError, SdNotify, StatusPublisher, StatusUpdate, apply_realtime, create_node,
+    create_waitset, install_shutdown_handler, monotonic_ns, new_epoch, spawn_watchdog,
+    start_loop_stats, watchdog_interval,
+};
+use iceoryx2::prelude::CallbackProgression;
+use ipc_types::{
+    BodyState, ChannelError, ControllerMode, Counter, Health, JointState, LOCKSTEP_COMMAND_EVENT,
+    LOCKSTEP_STATE_EVENT, OperatorCommand, REALTIME_BUFFER, Source, Sub,
+};
+
+use crate::{Controller, ControllerError, Inputs, Outputs};
+
+/// The node name (and `husky/status/controller`).
+pub const NODE_NAME: &str = "controller";
+/// Longest lockstep wait before the loop looks at its subscribers and the stop flag again.
+pub const LOCKSTEP_POLL: Duration = Duration::from_millis(100);
+
+/// How the process runs.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct Options {
+    /// Lockstep with the plant instead of the real-time cycle.
+    pub lockstep: bool,
+}
+
+/// Why the process could not start or stopped with an error.
+#[derive(Debug, thiserror::Error)]
+pub enum ProcessError {
+    /// Set-up of a runtime facility.
+    #[error(transparent)]
+    Runtime(#[from] RuntimeError),
+    /// A channel or port.
+    #[error(transparent)]
+    Channel(#[from] ChannelError),
+    /// The controller refused the configuration.
+    #[error(transparent)]
+    Controller(#[from] ControllerError),
+    /// An event port or the lockstep wait.
+    #[error("lockstep: {0}")]
+    Lockstep(String),
+}
+
+struct Ports {
+    js: Sub<JointState>,
+    bs: Sub<BodyState>,
+    op: Sub<OperatorCommand>,
+    jc: ipc_types::Pub<ipc_types::JointCommand>,
+    tc: ipc_types::Pub<ipc_types::ThrustCommand>,
+    grf: ipc_types::Pub<ipc_types::GrfEstimate>,
+    tel: ipc_types::Pub<ipc_types::ControllerTelemetry>,
+}
+
+/// The newest inputs and the counters of the loop.
+struct Loop {
+    ctrl: Controller,
+    js: Option<JointState>,
+    bs: Option<BodyState>,
+    op_pending: Option<OperatorCommand>,
+    op: Option<OperatorCommand>,
+    received: u64,
+    rejected: u64,
+    send_failures: u64,
+}
+
+impl Loop {
+    /// Drains every input; returns the samples rejected in this drain.
+    fn drain(&mut self, p: &Ports) -> u32 {
+        let (dj, _) = ipc_types::drain_newest(&p.js, &mut self.js);
+        let (db, _) = ipc_types::drain_newest(&p.bs, &mut self.bs);
+        let (dop, _) = ipc_types::drain_newest(&p.op, &mut self.op_pending);
+        let rejected = dj.rejected + db.rejected + dop.rejected;
+        self.received += u64::from(dj.received + db.received + dop.received);
+        self.rejected += u64::from(rejected);
+        rejected
+    }
+
+    fn step(&mut self, p: &Ports, now_ns: u64, rejected: u32, started_ns: u64) -> Outputs {
+        if let Some(o) = self.op_pending
+            && o.header.stamp_ns <= now_ns
+        {
+            self.op = Some(o);
+            self.op_pending = None;
+        }
+        let mut out = self.ctrl.step(&Inputs {
+            now_ns,
+            joint_state: self.js.as_ref(),
+            body_state: self.bs.as_ref(),
+            operator: self.op.as_ref(),
+            rejected,
+        });
+        out.telemetry.compute_ns = monotonic_ns().saturating_sub(started_ns);
+        let sent = [
+            ipc_types::send(&p.jc, &out.joints),
+            ipc_types::send(&p.tc, &out.thrust),
+            ipc_types::send(&p.grf, &out.grf),
+            ipc_types::send(&p.tel, &out.telemetry),
+        ];
+        self.send_failures += sent.iter().filter(|r| r.is_err()).count() as u64;
+        out
+    }
+
+    fn counters(&self, out: Option<&Outputs>) -> [Counter; 5] {
+        let (hold, plant) = out.map_or((0, 0), |o| {
+            (o.telemetry.hold_reason, o.telemetry.plant_epoch)
+        });
+        [
+            Counter::new("received", self.received),
+            Counter::new("rejected", self.rejected),
+            Counter::new("send_failures", self.send_failures),
+            Counter::new("hold_reason", u64::from(hold)),
+            Counter::new("plant_epoch", plant),
+        ]
+    }
+}
+
+fn health(out: Option<&Outputs>) -> (Health, &'static str, u32) {
+    let Some(out) = out else {
+        return (Health::Starting, "no tick yet", ControllerMode::Idle as u32);
+    };
+    let (h, d) = match out.telemetry.mode() {
+        Some(ControllerMode::Hold) => (Health::Warning, "hold (see hold_reason)"),
+        Some(ControllerMode::Idle) => (Health::Ok, "idle: no plant"),
+        _ => (Health::Ok, ""),
+    };
+    (h, d, out.telemetry.mode)
+}
+
+/// Runs the controller process until SIGINT/SIGTERM. Call with tracing already initialised.
+pub fn run(config: &Config, opts: Options) -> Result<(), ProcessError> {
+    let shutdown = install_shutdown_handler()?;
+    let node = create_node(config, NODE_NAME)?;
+    let mut ctrl = Controller::new(config)?;
+    let epoch = new_epoch();
+    ctrl.set_epoch(epoch);
+    let ports = Ports {
+        js: ipc_types::subscriber(&ipc_types::joint_state(&node)?, REALTIME_BUFFER)?,
+        bs: ipc_types::subscriber(&ipc_types::body_state(&node)?, REALTIME_BUFFER)?,
+        op: ipc_types::subscriber(&ipc_types::operator_command(&node)?, REALTIME_BUFFER)?,
+        jc: ipc_types::publisher(&ipc_types::joint_command(&node)?)?,
+        tc: ipc_types::publisher(&ipc_types::thrust_command(&node)?)?,
+        grf: ipc_types::publisher(&ipc_types::grf_estimate(&node)?)?,
+        tel: ipc_types::publisher(&ipc_types::controller_telemetry(&node)?)?,
+    };
+    let period = Duration::from_secs_f64(config.controller_period_s());
+    let stats = start_loop_stats(NODE_NAME, period)?;
+    let mut recorder = stats.recorder;
+    let mut status = StatusPublisher::new(
+        &node,
+        config,
+        NODE_NAME,
+        Source::Software,
+        epoch,
+        Some(stats.reader.clone()),
+    )?;
+    let mut lp = Loop {
+        ctrl,
+        js: None,
+        bs: None,
+        op_pending: None,
+        op: None,
+        received: 0,
+        rejected: 0,
+        send_failures: 0,
+    };
+    let notify = SdNotify::from_env();
+    let _watchdog = match watchdog_interval() {
+        Some(every) => {
+            let r = stats.reader.clone();
+            Some(spawn_watchdog(notify.clone(), every, move || r.ticks())?)
+        }
+        None => None,
+    };
+    let mut last: Option<Outputs> = None;
+    if opts.lockstep {
+        husky_runtime::use_normal_scheduling();
+        let state_ev = ipc_types::lockstep_event(&node, LOCKSTEP_STATE_EVENT)?;
+        let cmd_ev = ipc_types::lockstep_event(&node, LOCKSTEP_COMMAND_EVENT)?;
+        let listener = state_ev
+            .listener_builder()
+            .create()
+            .map_err(|e| ProcessError::Lockstep(format!("state listener: {e:?}")))?;
+        let notifier = cmd_ev
+            .notifier_builder()
+            .create()
+            .map_err(|e| ProcessError::Lockstep(format!("command notifier: {e:?}")))?;
+        let waitset = create_waitset()?;
+        let _guard = waitset
+            .attach_notification(&listener)
+            .map_err(|e| ProcessError::Lockstep(format!("attach: {e:?}")))?;
+        tracing::info!(epoch, "controller ready (lockstep)");
+        notify.ready()?;
+        let mut stepped: Option<(u64, u64)> = None;
+        let mut last_step_ns = 0u64;
+        while !shutdown.requested() {
+            waitset
+                .wait_and_process_once_with_timeout(
+                    |_| {
+                        // Consume the wake-ups; the samples say what is new.
+                        let _ = listener.try_wait(|_| {});
+                        CallbackProgression::Continue
+                    },
+                    LOCKSTEP_POLL,
+                )
+                .map_err(|e| ProcessError::Lockstep(format!("wait: {e:?}")))?;
+            let rejected = lp.drain(&ports);
+            let now_mono = monotonic_ns();
+            let state = match (&lp.js, &lp.bs) {
+                (Some(js), Some(bs))
+                    if js.header.seq == bs.header.seq && js.header.epoch == bs.header.epoch =>
+                {
+                    Some((js.header.epoch, js.header.seq, js.header.stamp_ns))
+                }
+                _ => None,
+            };
+            if let Some((e, s, stamp)) = state
+                && stepped != Some((e, s))
+            {
+                stepped = Some((e, s));
+                last = Some(lp.step(&ports, stamp, rejected, now_mono));
+                // Sample from ipc_types: a failed notify means the plant is gone; it re-reads.
+                let _ = notifier.notify();
+                let period_ns = if last_step_ns == 0 {
+                    0
+                } else {
+                    now_mono - last_step_ns
+                };
+                last_step_ns = now_mono;
+                recorder.record_sample(period_ns, monotonic_ns().saturating_sub(now_mono), 0);
+            } else if rejected > 0 {
+                // An invalid sample with no new state: the controller holds on it now.
+                last = Some(lp.step(&ports, monotonic_ns(), rejected, now_mono));
+            }
+            let (h, detail, mode) = health(last.as_ref());
+            let counters = lp.counters(last.as_ref());
+            status.publish_if_due(
+                now_mono,
+                &StatusUpdate {
+                    health: h,
+                    mode,
+                    detail,
+                    counters: &counters,
+                },
+            );
+        }
+    } else {
+        let rt = apply_realtime(config.realtime.lock_memory, &config.realtime.controller);
+        tracing::info!(epoch, "controller ready (real-time, {period:?}); {rt}");
+        notify.ready()?;
+        let mut cycle = Cycle::new(period)?;
+        while !shutdown.requested() {
+            let tick = cycle.wait();
+            let rejected = lp.drain(&ports);
+            last = Some(lp.step(&ports, tick.wake_ns, rejected, tick.wake_ns));
+            recorder.record(&tick, monotonic_ns().saturating_sub(tick.wake_ns));
+            let (h, detail, mode) = health(last.as_ref());
+            let counters = lp.counters(last.as_ref());
+            status.publish_if_due(
+                tick.wake_ns,
+                &StatusUpdate {
+                    health: h,
+                    mode,
+                    detail,
+                    counters: &counters,
+                },
+            );
+        }
+    }
+    let counters = lp.counters(last.as_ref());
+    let (_, _, mode) = health(last.as_ref());
+    status.publish_now(
+        monotonic_ns(),
+        &StatusUpdate {
+            health: Health::Stopping,
+            mode,
+            detail: "stopping",
+            counters: &counters,
+        },
+    );
+    notify.stopping()?;
+    tracing::info!(
+        received = lp.received,
+        rejected = lp.rejected,
+        send_failures = lp.send_failures,
+        "controller stopped"
+    );
+    Ok(())
+}

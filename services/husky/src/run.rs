@@ -1,0 +1,479 @@
+//! `husky run`: the stack on the simulated plant as child processes of this binary.
+//!
+//! Starts `husky controller`, waits for its NodeStatus, starts `husky plant-sim`, drives the
+//! scenario (stand, then walk at `--vx`) by publishing OperatorCommand, shows a live line, stops
+//! the children after the walk (SIGTERM, then SIGKILL after [`STOP_TIMEOUT`]) and prints the
+//! summary table ([`crate::summary`]) computed from what was published: ControllerTelemetry,
+//! GrfEstimate and SimTruth of every tick. Exit 1 when a child failed.
+//!
+//! Real-time: the Walk command is sent when the controller's telemetry has run `--stand` s since
+//! the first plant sample, stamped with `CLOCK_MONOTONIC`. Lockstep: the Walk command is sent
+//! before the children start, stamped `--stand` s on the plant's simulated clock; the controller
+//! applies it when its clock reaches the stamp, which makes the run the same as `husky sim`.
+//! Telemetry is paired with the SimTruth of the plant state the controller stepped on (equal
+//! stamps in lockstep; the newest not later in real time) and with the GrfEstimate of the same
+//! tick (same seq).
+//!
+//! `husky run` owns the operator channel (one publisher) for the whole run: `husky cmd` is
+//! refused meanwhile, with a message that says so.
+
+use std::collections::VecDeque;
+use std::io::IsTerminal;
+use std::process::{Child, Command, ExitStatus, Stdio};
+use std::time::{Duration, Instant};
+
+use anyhow::{Context, bail};
+use husky_controller::Outputs;
+use iceoryx2::port::update_connections::UpdateConnections;
+use ipc_types::{
+    ChannelError, ControllerMode, ControllerTelemetry, GrfEstimate, Header, JointCommand, Message,
+    NodeStatus, OperatorCommand, OperatorMode, SUBSCRIBER_MAX_BUFFER, SimTruth, Source,
+    ThrustCommand,
+};
+
+use crate::procs::Common;
+use crate::scenario::Row;
+use crate::summary::{Summary, SummaryBuilder};
+
+/// SIGTERM to SIGKILL.
+pub const STOP_TIMEOUT: Duration = Duration::from_secs(3);
+/// Longest wait for a child's first NodeStatus.
+pub const START_TIMEOUT: Duration = Duration::from_secs(30);
+
+/// Arguments of `husky run`.
+#[derive(Debug, Clone, clap::Args)]
+pub struct RunArgs {
+    #[command(flatten)]
+    /// `--config` and `--prefix`.
+    pub common: Common,
+    /// Walking time, s (after the stand).
+    #[arg(long, default_value_t = 10.0)]
+    pub duration: f64,
+    /// Standing time before the Walk command (includes the 1 s stand-up), s.
+    #[arg(long, default_value_t = 1.5)]
+    pub stand: f64,
+    /// Forward velocity r, m/s.
+    #[arg(long, default_value_t = 0.2, allow_negative_numbers = true)]
+    pub vx: f64,
+    /// Lockstep: the processes step together as fast as they can (same result as `husky sim`).
+    #[arg(long)]
+    pub lockstep: bool,
+    /// Print the summary as JSON (and the telemetry hash) instead of a table.
+    #[arg(long)]
+    pub json: bool,
+}
+
+/// FNV-1a over the deterministic fields of the telemetry (everything but epochs and
+/// `compute_ns`): equal for two lockstep runs of the same config.
+#[derive(Debug, Clone, Copy)]
+pub struct TelemetryHash(u64);
+
+impl Default for TelemetryHash {
+    fn default() -> Self {
+        Self(0xcbf2_9ce4_8422_2325)
+    }
+}
+
+impl TelemetryHash {
+    fn word(&mut self, w: u64) {
+        for b in w.to_le_bytes() {
+            self.0 ^= u64::from(b);
+            self.0 = self.0.wrapping_mul(0x0100_0000_01b3);
+        }
+    }
+    /// Adds one message.
+    pub fn push(&mut self, t: &ControllerTelemetry) {
+        for w in [
+            t.header.seq,
+            t.header.stamp_ns,
+            t.tick,
+            u64::from(t.plant_source),
+            u64::from(t.mode),
+            u64::from(t.hold_reason),
+            u64::from(t.stance_mask),
+            t.rejected_inputs,
+        ] {
+            self.word(w);
+        }
+        let floats = [t.gait_phase, t.erg_margin, t.erg_delta]
+            .into_iter()
+            .chain(t.v_w)
+            .chain(t.r)
+            .chain(t.attitude_error)
+            .chain(t.wrench)
+            .chain(t.body_ref)
+            .chain(t.est_position)
+            .chain(t.est_velocity)
+            .chain(t.est_covariance);
+        for f in floats {
+            self.word(f.to_bits());
+        }
+    }
+    /// The hash.
+    pub fn value(&self) -> u64 {
+        self.0
+    }
+}
+
+/// A child process of the run.
+#[derive(Debug)]
+struct Proc {
+    name: &'static str,
+    child: Child,
+    status: Option<ExitStatus>,
+}
+
+impl Proc {
+    fn spawn(name: &'static str, common: &Common, lockstep: bool) -> anyhow::Result<Self> {
+        let exe = std::env::current_exe().context("cannot find this executable")?;
+        let mut cmd = Command::new(exe);
+        cmd.arg(name).args(common.to_args());
+        if lockstep {
+            cmd.arg("--lockstep");
+        }
+        // The children are ours, not systemd's.
+        cmd.env_remove("NOTIFY_SOCKET")
+            .env_remove("WATCHDOG_USEC")
+            .env_remove("WATCHDOG_PID")
+            .stdin(Stdio::null())
+            .stdout(Stdio::null())
+            .stderr(Stdio::inherit());
+        if std::env::var_os("RUST_LOG").is_none() {
+            cmd.env("RUST_LOG", "warn");
+        }
+        let child = cmd
+            .spawn()
+            .with_context(|| format!("cannot start husky {name}"))?;
+        Ok(Self {
+            name,
+            child,
+            status: None,
+        })
+    }
+
+    /// The exit status once it has exited.
+    fn poll(&mut self) -> Option<ExitStatus> {
+        if self.status.is_none() {
+            self.status = self.child.try_wait().ok().flatten();
+        }
+        self.status
+    }
+
+    /// SIGTERM, wait, SIGKILL after [`STOP_TIMEOUT`]. True when it exited 0 on SIGTERM.
+    fn stop(&mut self) -> bool {
+        if let Some(s) = self.poll() {
+            return s.success();
+        }
+        // SAFETY: a plain kill(2) on our own child, which has not been reaped (poll is None).
+        unsafe { libc::kill(self.child.id() as libc::pid_t, libc::SIGTERM) };
+        let until = Instant::now() + STOP_TIMEOUT;
+        while Instant::now() < until {
+            if let Some(s) = self.poll() {
+                return s.success();
+            }
+            std::thread::sleep(Duration::from_millis(5));
+        }
+        eprintln!(
+            "husky run: {} did not stop within {STOP_TIMEOUT:?}: SIGKILL",
+            self.name
+        );
+        let _ = self.child.kill();
+        self.status = self.child.wait().ok();
+        false
+    }
+}
+
+/// Pairs telemetry with the truth and the estimate of the same tick.
+#[derive(Debug, Default)]
+struct Pairing {
+    truth: VecDeque<SimTruth>,
+    grf: VecDeque<GrfEstimate>,
+    last_seq: Option<u64>,
+    missed: u64,
+}
+
+impl Pairing {
+    fn pair(&mut self, tel: &ControllerTelemetry) -> Option<(SimTruth, GrfEstimate)> {
+        if let Some(s) = self.last_seq
+            && tel.header.seq > s + 1
+        {
+            self.missed += tel.header.seq - s - 1;
+        }
+        self.last_seq = Some(tel.header.seq);
+        let stamp = tel.header.stamp_ns;
+        while self.truth.len() > 1 && self.truth[1].header.stamp_ns <= stamp {
+            self.truth.pop_front();
+        }
+        while self
+            .grf
+            .front()
+            .is_some_and(|g| g.header.seq < tel.header.seq)
+        {
+            self.grf.pop_front();
+        }
+        let truth = *self.truth.front().filter(|t| t.header.stamp_ns <= stamp)?;
+        let grf = *self
+            .grf
+            .front()
+            .filter(|g| g.header.seq == tel.header.seq)?;
+        Some((truth, grf))
+    }
+}
+
+fn operator(mode: OperatorMode, vx: f64, seq: u64, stamp_ns: u64) -> OperatorCommand {
+    let mut op = OperatorCommand::zeroed();
+    op.header = Header::new(Source::Software, husky_runtime::new_epoch(), seq, stamp_ns);
+    op.velocity = [vx, 0.0];
+    op.mode = mode as u32;
+    op
+}
+
+fn wait_for_status(
+    sub: &ipc_types::Sub<NodeStatus>,
+    proc_: &mut Proc,
+    shutdown: &husky_runtime::Shutdown,
+) -> anyhow::Result<()> {
+    let until = Instant::now() + START_TIMEOUT;
+    let mut newest = None;
+    while Instant::now() < until && !shutdown.requested() {
+        ipc_types::drain_newest(sub, &mut newest);
+        if newest.is_some() {
+            return Ok(());
+        }
+        if let Some(s) = proc_.poll() {
+            bail!("husky {} exited at start ({s})", proc_.name);
+        }
+        std::thread::sleep(Duration::from_millis(10));
+    }
+    bail!(
+        "husky {} did not publish its status within {START_TIMEOUT:?}",
+        proc_.name
+    )
+}
+
+/// `husky run`. Returns the exit code (0 when every child stopped cleanly).
+pub fn run(a: &RunArgs) -> anyhow::Result<std::process::ExitCode> {
+    let config = a.common.load().map_err(anyhow::Error::msg)?;
+    if !(a.duration.is_finite() && a.duration > 0.0 && a.stand.is_finite() && a.stand >= 0.0) {
+        bail!("--duration must be positive and --stand non-negative");
+    }
+    let shutdown = husky_runtime::install_shutdown_handler()?;
+    let node = husky_runtime::create_node(&config, &format!("husky-run-{}", std::process::id()))?;
+    let op_pub = ipc_types::publisher(&ipc_types::operator_command(&node)?).map_err(|e| match e {
+        ChannelError::PublisherTaken { .. } => anyhow::anyhow!(
+            "the operator channel is taken: another `husky run` or `husky cmd` is running under prefix {:?}",
+            config.ipc.prefix
+        ),
+        other => other.into(),
+    })?;
+    let big = SUBSCRIBER_MAX_BUFFER;
+    let tel_sub = ipc_types::subscriber(&ipc_types::controller_telemetry(&node)?, big)?;
+    let grf_sub = ipc_types::subscriber(&ipc_types::grf_estimate(&node)?, big)?;
+    let truth_sub = ipc_types::subscriber(&ipc_types::sim_truth(&node)?, big)?;
+    let ctrl_status = ipc_types::subscriber(&ipc_types::node_status(&node, "controller")?, 4)?;
+    let plant_status = ipc_types::subscriber(&ipc_types::node_status(&node, "plant-sim")?, 4)?;
+    // Not starved by the children under load (a lost telemetry sample is a hole in the summary).
+    let _ = husky_runtime::apply_realtime(
+        false,
+        &husky_config::RtProcess {
+            priority: config.realtime.controller.priority.saturating_sub(20),
+            cpus: Vec::new(),
+        },
+    );
+
+    let dt = config.controller_period_s();
+    let total_ns = ((a.stand + a.duration) / dt).round() as u64 * (dt * 1e9).round() as u64;
+    let mut seq = 1u64;
+    if a.lockstep {
+        let stamp = (a.stand * 1e9).round() as u64;
+        ipc_types::send(&op_pub, &operator(OperatorMode::Walk, a.vx, seq, stamp))?;
+    } else {
+        let now = husky_runtime::monotonic_ns();
+        ipc_types::send(&op_pub, &operator(OperatorMode::Stand, 0.0, seq, now))?;
+    }
+
+    let mut procs = vec![Proc::spawn("controller", &a.common, a.lockstep)?];
+    let started = (|| -> anyhow::Result<()> {
+        wait_for_status(&ctrl_status, &mut procs[0], &shutdown)?;
+        procs.push(Proc::spawn("plant-sim", &a.common, a.lockstep)?);
+        Ok(())
+    })();
+    if let Err(e) = started {
+        for p in &mut procs {
+            p.stop();
+        }
+        return Err(e);
+    }
+
+    let weight = husky_plant_sim::Plant::new(&config)
+        .map(|p| p.params().weight())
+        .context("plant parameters")?;
+    let mut summary = SummaryBuilder::new(config.ground.mu_coulomb, weight, dt);
+    let mut hash = TelemetryHash::default();
+    let mut pairing = Pairing::default();
+    let mut tel_buf: Vec<ControllerTelemetry> = Vec::with_capacity(big);
+    let mut t0_ns: Option<u64> = None;
+    let mut walk_sent = a.lockstep;
+    let mut done = false;
+    let mut failed = false;
+    let mut ctrl_st: Option<NodeStatus> = None;
+    let mut plant_st: Option<NodeStatus> = None;
+    let tty = std::io::stderr().is_terminal();
+    let mut next_line = Instant::now();
+    let wall = Instant::now();
+    let mut last_row: Option<(f64, ControllerTelemetry, SimTruth)> = None;
+    while !done && !shutdown.requested() {
+        for p in &mut procs {
+            if let Some(s) = p.poll()
+                && !s.success()
+            {
+                eprintln!("husky run: {} failed ({s})", p.name);
+                failed = true;
+            }
+        }
+        if failed || procs.iter_mut().all(|p| p.poll().is_some()) {
+            break;
+        }
+        // Delivers the history (the scheduled Walk) to a subscriber that connected after it.
+        let _ = op_pub.update_connections();
+        // Telemetry first: its partners were published before it.
+        tel_buf.clear();
+        while tel_buf.len() < tel_buf.capacity() {
+            match tel_sub.receive() {
+                Ok(Some(s)) => tel_buf.push(*s.payload()),
+                _ => break,
+            }
+        }
+        while let Ok(Some(s)) = grf_sub.receive() {
+            pairing.grf.push_back(*s.payload());
+        }
+        while let Ok(Some(s)) = truth_sub.receive() {
+            let tr = *s.payload();
+            if t0_ns.is_none() {
+                t0_ns = Some(if a.lockstep { 0 } else { tr.header.stamp_ns });
+            }
+            pairing.truth.push_back(tr);
+        }
+        for tel in &tel_buf {
+            let Some(t0) = t0_ns else { continue };
+            if tel.header.stamp_ns < t0 {
+                continue;
+            }
+            let rel_ns = tel.header.stamp_ns - t0;
+            if rel_ns >= total_ns {
+                done = true;
+                break;
+            }
+            let Some((truth, grf)) = pairing.pair(tel) else {
+                continue;
+            };
+            if tel.mode() == Some(ControllerMode::Idle) && !a.lockstep {
+                continue;
+            }
+            hash.push(tel);
+            let t = rel_ns as f64 * 1e-9;
+            let row = Row {
+                t,
+                truth,
+                out: Outputs {
+                    joints: JointCommand::zeroed(),
+                    thrust: ThrustCommand::zeroed(),
+                    grf,
+                    telemetry: *tel,
+                },
+            };
+            summary.push(&row.record());
+            last_row = Some((t, *tel, truth));
+            if !walk_sent && t >= a.stand {
+                seq += 1;
+                let now = husky_runtime::monotonic_ns();
+                ipc_types::send(&op_pub, &operator(OperatorMode::Walk, a.vx, seq, now))?;
+                walk_sent = true;
+            }
+        }
+        ipc_types::drain_newest(&ctrl_status, &mut ctrl_st);
+        ipc_types::drain_newest(&plant_status, &mut plant_st);
+        if Instant::now() >= next_line
+            && let Some((t, tel, truth)) = &last_row
+        {
+            next_line += Duration::from_millis(500);
+            let p99 = |s: &Option<NodeStatus>| {
+                s.map_or("-".to_string(), |s| {
+                    format!("{:.0}", s.period_ns[1] as f64 / 1e3)
+                })
+            };
+            let line = format!(
+                "t {:6.2} s  {:<8}  speed {:6.3} m/s  v_w {:5.3} m/s  loop p99 us: controller {} plant {}",
+                t,
+                tel.mode().map_or("?", |m| m.name()),
+                truth.velocity[0],
+                tel.v_w[0],
+                p99(&ctrl_st),
+                p99(&plant_st)
+            );
+            if tty {
+                eprint!("\r{line}   ");
+            } else {
+                eprintln!("{line}");
+            }
+        }
+        if tel_buf.is_empty() {
+            std::thread::sleep(Duration::from_millis(1));
+        }
+    }
+    if tty {
+        eprintln!();
+    }
+    let mut clean = !failed;
+    for p in procs.iter_mut().rev() {
+        if !p.stop() {
+            eprintln!(
+                "husky run: {} did not stop cleanly ({:?})",
+                p.name, p.status
+            );
+            clean = false;
+        }
+    }
+    drop((
+        tel_sub,
+        grf_sub,
+        truth_sub,
+        ctrl_status,
+        plant_status,
+        op_pub,
+        node,
+    ));
+    let s: Summary = summary.summary();
+    eprintln!(
+        "ran {:.1} s of the scenario in {:.2} s of wall time{}",
+        s.ticks as f64 * dt,
+        wall.elapsed().as_secs_f64(),
+        if a.lockstep { " (lockstep)" } else { "" }
+    );
+    if pairing.missed > 0 {
+        eprintln!(
+            "husky run: warning: {} telemetry samples were missed (the summary has holes)",
+            pairing.missed
+        );
+    }
+    if a.json {
+        let v = serde_json::json!({
+            "summary": s,
+            "telemetry_hash": format!("{:016x}", hash.value()),
+            "missed": pairing.missed,
+        });
+        println!("{}", serde_json::to_string_pretty(&v)?);
+    } else {
+        println!(
+            "Scenario over IPC: stand {:.1} s, walk {:.1} s at r = {} m/s, ground mu = {}",
+            a.stand, a.duration, a.vx, config.ground.mu_coulomb
+        );
+        print!("{}", s.table());
+        println!("telemetry hash {:016x}", hash.value());
+    }
+    Ok(if clean {
+        std::process::ExitCode::SUCCESS
+    } else {
+        std::process::ExitCode::FAILURE
+    })
+}

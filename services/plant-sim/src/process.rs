@@ -1,0 +1,349 @@
+//! `husky plant-sim`: [`Plant::step`] on the channels the drivers use (ARCHITECTURE.md,
+//! "Channels", "Time", "Safety and the hot swap").
+//!
+//! - Publishes JointState, BodyState (source Sim, a new epoch per start) and SimTruth. The
+//!   channels take one publisher each: a second plant (or a CAN driver) while one runs is
+//!   refused at start with [`ProcessError::AnotherPlant`].
+//! - Command watchdog: no JointCommand for `sim.command_timeout_ms` holds the joints
+//!   (`JointMode::Hold`: where they were when the hold began); no ThrustCommand for as long
+//!   zeroes and disarms the thrust. Counted (`watchdog_trips`) and shown in NodeStatus.
+//! - Real-time mode (default): an absolute-deadline [`Cycle`] at `sim.rate_hz`; each tick takes
+//!   the newest commands, steps, and publishes with `stamp_ns = CLOCK_MONOTONIC` (the plant's own
+//!   stamps are simulated time).
+//! - Lockstep (`--lockstep`): publish state k (stamped with simulated time), notify
+//!   [`LOCKSTEP_STATE_EVENT`], wait for a new JointCommand and ThrustCommand (woken by
+//!   [`LOCKSTEP_COMMAND_EVENT`]), step. A controller that does not answer within
+//!   [`LOCKSTEP_COMMAND_TIMEOUT`] does not hang the plant: it steps with the watchdog's hold
+//!   commands and publishes the next state (so simulated time crawls at one tick per timeout
+//!   until a controller answers again).
+
+use std::time::Duration;
+
+use husky_config::Config;
+use husky_runtime::{
+    Cycle, RuntimeError, SdNotify, StatusPublisher, StatusUpdate, apply_realtime, create_node,
+    create_waitset, install_shutdown_handler, monotonic_ns, new_epoch, spawn_watchdog,
+    start_loop_stats, watchdog_interval,
+};
+use iceoryx2::prelude::CallbackProgression;
+use ipc_types::{
+    BodyState, ChannelError, Counter, Health, JointCommand, JointMode, JointState,
+    LOCKSTEP_COMMAND_EVENT, LOCKSTEP_STATE_EVENT, Message, Pub, REALTIME_BUFFER, SimTruth, Source,
+    Sub, ThrustCommand,
+};
+
+use crate::{Plant, PlantError};
+
+/// The node name (and `husky/status/plant-sim`).
+pub const NODE_NAME: &str = "plant-sim";
+/// Lockstep: longest wait for the controller's command k before stepping with hold commands.
+pub const LOCKSTEP_COMMAND_TIMEOUT: Duration = Duration::from_secs(1);
+/// Lockstep: the wait is sliced so that a stop request is seen at least this often.
+const LOCKSTEP_POLL: Duration = Duration::from_millis(100);
+
+/// How the process runs.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct Options {
+    /// Lockstep with the controller instead of the real-time cycle.
+    pub lockstep: bool,
+}
+
+/// Why the process could not start or stopped with an error.
+#[derive(Debug, thiserror::Error)]
+pub enum ProcessError {
+    /// Another plant (or a hardware driver) publishes the plant channels.
+    #[error("another plant is running: {0} (stop it first, e.g. `husky swap --to none`)")]
+    AnotherPlant(ChannelError),
+    /// Set-up of a runtime facility.
+    #[error(transparent)]
+    Runtime(#[from] RuntimeError),
+    /// A channel or port.
+    #[error(transparent)]
+    Channel(#[from] ChannelError),
+    /// The plant refused the configuration.
+    #[error(transparent)]
+    Plant(#[from] PlantError),
+    /// An event port or the lockstep wait.
+    #[error("lockstep: {0}")]
+    Lockstep(String),
+}
+
+fn plant_publisher<T: Message>(ch: &ipc_types::Channel<T>) -> Result<Pub<T>, ProcessError> {
+    ipc_types::publisher(ch).map_err(|e| match e {
+        ChannelError::PublisherTaken { .. } => ProcessError::AnotherPlant(e),
+        other => ProcessError::Channel(other),
+    })
+}
+
+/// The command side: newest commands and the watchdog.
+#[derive(Debug)]
+struct Commands {
+    jc_sub: Sub<JointCommand>,
+    tc_sub: Sub<ThrustCommand>,
+    jc: Option<JointCommand>,
+    tc: Option<ThrustCommand>,
+    jc_at_ns: Option<u64>,
+    tc_at_ns: Option<u64>,
+    timeout_ns: u64,
+    hold_joints: JointCommand,
+    zero_thrust: ThrustCommand,
+    holding: bool,
+    trips: u64,
+    rejected: u64,
+}
+
+impl Commands {
+    /// Drains both channels at `now_ns`; returns (new joint command, new thrust command).
+    fn drain(&mut self, now_ns: u64) -> (bool, bool) {
+        let (dj, _) = ipc_types::drain_newest(&self.jc_sub, &mut self.jc);
+        let (dt, _) = ipc_types::drain_newest(&self.tc_sub, &mut self.tc);
+        self.rejected += u64::from(dj.rejected + dt.rejected);
+        let new_j = dj.received > dj.rejected;
+        let new_t = dt.received > dt.rejected;
+        if new_j {
+            self.jc_at_ns = Some(now_ns);
+        }
+        if new_t {
+            self.tc_at_ns = Some(now_ns);
+        }
+        (new_j, new_t)
+    }
+
+    /// The commands to step with at `now_ns`: the newest, or the watchdog's.
+    fn current(&mut self, now_ns: u64) -> (&JointCommand, &ThrustCommand) {
+        let fresh =
+            |at: Option<u64>| at.is_some_and(|t| now_ns.saturating_sub(t) <= self.timeout_ns);
+        let (jf, tf) = (fresh(self.jc_at_ns), fresh(self.tc_at_ns));
+        let holding = !(jf && tf);
+        if holding && !self.holding {
+            self.trips += 1;
+        }
+        self.holding = holding;
+        let j = match (&self.jc, jf) {
+            (Some(j), true) => j,
+            _ => &self.hold_joints,
+        };
+        let t = match (&self.tc, tf) {
+            (Some(t), true) => t,
+            _ => &self.zero_thrust,
+        };
+        (j, t)
+    }
+
+    fn counters(&self, ticks: u64, epoch: u64) -> [Counter; 5] {
+        [
+            Counter::new("watchdog_trips", self.trips),
+            Counter::new("holding", u64::from(self.holding)),
+            Counter::new("rejected", self.rejected),
+            Counter::new("sim_ticks", ticks),
+            Counter::new("epoch", epoch),
+        ]
+    }
+}
+
+struct Outputs {
+    js: Pub<JointState>,
+    bs: Pub<BodyState>,
+    truth: Pub<SimTruth>,
+    failures: u64,
+}
+
+impl Outputs {
+    fn publish(&mut self, s: &(JointState, BodyState, SimTruth), stamp_ns: Option<u64>) {
+        let (mut js, mut bs, mut tr) = *s;
+        if let Some(t) = stamp_ns {
+            js.header.stamp_ns = t;
+            bs.header.stamp_ns = t;
+            tr.header.stamp_ns = t;
+        }
+        let r = [
+            ipc_types::send(&self.js, &js),
+            ipc_types::send(&self.bs, &bs),
+            ipc_types::send(&self.truth, &tr),
+        ];
+        self.failures += r.iter().filter(|r| r.is_err()).count() as u64;
+    }
+}
+
+fn update<'a>(c: &Commands, counters: &'a [Counter]) -> StatusUpdate<'a> {
+    if c.holding {
+        StatusUpdate {
+            health: Health::Warning,
+            mode: 0,
+            detail: "no command within sim.command_timeout_ms: joints held, thrust zero",
+            counters,
+        }
+    } else {
+        StatusUpdate {
+            health: Health::Ok,
+            mode: 0,
+            detail: "",
+            counters,
+        }
+    }
+}
+
+/// Runs the plant process until SIGINT/SIGTERM. Call with tracing already initialised.
+pub fn run(config: &Config, opts: Options) -> Result<(), ProcessError> {
+    run_with(config, opts, || {})
+}
+
+/// [`run`], calling `on_ready` once the plant owns its channels (before the loop starts).
+pub fn run_with(
+    config: &Config,
+    opts: Options,
+    on_ready: impl FnOnce(),
+) -> Result<(), ProcessError> {
+    let shutdown = install_shutdown_handler()?;
+    let node = create_node(config, NODE_NAME)?;
+    let mut plant = Plant::new(config)?;
+    let epoch = new_epoch();
+    plant.set_epoch(epoch);
+    let mut out = Outputs {
+        js: plant_publisher(&ipc_types::joint_state(&node)?)?,
+        bs: plant_publisher(&ipc_types::body_state(&node)?)?,
+        truth: plant_publisher(&ipc_types::sim_truth(&node)?)?,
+        failures: 0,
+    };
+    let mut hold_joints = JointCommand::zeroed();
+    hold_joints.header.source = Source::Sim as u32;
+    hold_joints.mode = JointMode::Hold as u32;
+    let mut cmd = Commands {
+        jc_sub: ipc_types::subscriber(&ipc_types::joint_command(&node)?, REALTIME_BUFFER)?,
+        tc_sub: ipc_types::subscriber(&ipc_types::thrust_command(&node)?, REALTIME_BUFFER)?,
+        jc: None,
+        tc: None,
+        jc_at_ns: None,
+        tc_at_ns: None,
+        timeout_ns: (config.sim.command_timeout_ms * 1e6) as u64,
+        hold_joints,
+        zero_thrust: ThrustCommand::zeroed(),
+        holding: true,
+        trips: 0,
+        rejected: 0,
+    };
+    on_ready();
+    let period = Duration::from_secs_f64(1.0 / config.sim.rate_hz);
+    let stats = start_loop_stats(NODE_NAME, period)?;
+    let mut recorder = stats.recorder;
+    let mut status = StatusPublisher::new(
+        &node,
+        config,
+        NODE_NAME,
+        Source::Sim,
+        epoch,
+        Some(stats.reader.clone()),
+    )?;
+    let notify = SdNotify::from_env();
+    let _watchdog = match watchdog_interval() {
+        Some(every) => {
+            let r = stats.reader.clone();
+            Some(spawn_watchdog(notify.clone(), every, move || r.ticks())?)
+        }
+        None => None,
+    };
+    if opts.lockstep {
+        let state_ev = ipc_types::lockstep_event(&node, LOCKSTEP_STATE_EVENT)?;
+        let cmd_ev = ipc_types::lockstep_event(&node, LOCKSTEP_COMMAND_EVENT)?;
+        let notifier = state_ev
+            .notifier_builder()
+            .create()
+            .map_err(|e| ProcessError::Lockstep(format!("state notifier: {e:?}")))?;
+        let listener = cmd_ev
+            .listener_builder()
+            .create()
+            .map_err(|e| ProcessError::Lockstep(format!("command listener: {e:?}")))?;
+        let waitset = create_waitset()?;
+        let _guard = waitset
+            .attach_notification(&listener)
+            .map_err(|e| ProcessError::Lockstep(format!("attach: {e:?}")))?;
+        tracing::info!(epoch, "plant-sim ready (lockstep)");
+        notify.ready()?;
+        let mut sample = plant.sample();
+        let mut last_step_ns = 0u64;
+        'run: while !shutdown.requested() {
+            out.publish(&sample, None);
+            let _ = notifier.notify();
+            let waited_from = monotonic_ns();
+            let (mut got_j, mut got_t) = (false, false);
+            // Lockstep time is the plant's: the watchdog judges commands by simulated time.
+            let sim_now = sample.0.header.stamp_ns;
+            while !(got_j && got_t) {
+                if shutdown.requested() {
+                    break 'run;
+                }
+                let now = monotonic_ns();
+                if now.saturating_sub(waited_from) >= LOCKSTEP_COMMAND_TIMEOUT.as_nanos() as u64 {
+                    break;
+                }
+                waitset
+                    .wait_and_process_once_with_timeout(
+                        |_| {
+                            let _ = listener.try_wait(|_| {});
+                            CallbackProgression::Continue
+                        },
+                        LOCKSTEP_POLL,
+                    )
+                    .map_err(|e| ProcessError::Lockstep(format!("wait: {e:?}")))?;
+                let (j, t) = cmd.drain(sim_now);
+                got_j |= j;
+                got_t |= t;
+            }
+            let t0 = monotonic_ns();
+            if !(got_j && got_t) {
+                // The controller did not answer: its commands count as stale from now on.
+                cmd.jc_at_ns = None;
+                cmd.tc_at_ns = None;
+            }
+            let (j, t) = cmd.current(sim_now);
+            let (j, t) = (*j, *t);
+            sample = plant.step(&j, &t);
+            let now = monotonic_ns();
+            let period_ns = if last_step_ns == 0 {
+                0
+            } else {
+                now - last_step_ns
+            };
+            last_step_ns = now;
+            recorder.record_sample(period_ns, now.saturating_sub(t0), 0);
+            let counters = cmd.counters(plant.tick(), epoch);
+            status.publish_if_due(now, &update(&cmd, &counters));
+        }
+    } else {
+        let rt = apply_realtime(config.realtime.lock_memory, &config.realtime.plant);
+        tracing::info!(epoch, "plant-sim ready (real-time, {period:?}); {rt}");
+        notify.ready()?;
+        let mut cycle = Cycle::new(period)?;
+        // The initial state at once, so a controller sees the plant from the first tick.
+        out.publish(&plant.sample(), Some(monotonic_ns()));
+        while !shutdown.requested() {
+            let tick = cycle.wait();
+            cmd.drain(tick.wake_ns);
+            let (j, t) = cmd.current(tick.wake_ns);
+            let (j, t) = (*j, *t);
+            let sample = plant.step(&j, &t);
+            out.publish(&sample, Some(monotonic_ns()));
+            recorder.record(&tick, monotonic_ns().saturating_sub(tick.wake_ns));
+            let counters = cmd.counters(plant.tick(), epoch);
+            status.publish_if_due(tick.wake_ns, &update(&cmd, &counters));
+        }
+    }
+    let counters = cmd.counters(plant.tick(), epoch);
+    status.publish_now(
+        monotonic_ns(),
+        &StatusUpdate {
+            health: Health::Stopping,
+            mode: 0,
+            detail: "stopping",
+            counters: &counters,
+        },
+    );
+    notify.stopping()?;
+    tracing::info!(
+        ticks = plant.tick(),
+        watchdog_trips = cmd.trips,
+        send_failures = out.failures,
+        "plant-sim stopped"
+    );
+    Ok(())
+}
