@@ -1,0 +1,404 @@
+//! The processes as processes (issue 4): the built `husky` binary in child processes, one
+//! iceoryx2 prefix per test (`husky_t<pid>_<n>_`), killed and restarted; every test checks at
+//! the end that nothing of its prefix is left in /dev/shm but the segment iceoryx2 keeps.
+//!
+//! Lockstep where the check allows it (deterministic under load); the hot-swap and watchdog
+//! checks need the real-time loops and judge by the processes' own stamps, never by wall time.
+
+use std::process::{Child, Command, Stdio};
+use std::sync::atomic::{AtomicU32, Ordering};
+use std::time::{Duration, Instant};
+
+use husky::scenario::{self, Scenario};
+use ipc_types::{
+    ControllerMode, ControllerTelemetry, Header, JointState, Message, NodeStatus, OperatorCommand,
+    OperatorMode, Source, Sub, ThrustCommand,
+};
+
+const EXE: &str = env!("CARGO_BIN_EXE_husky");
+/// Generous: only to stop a hung test, never a performance bound.
+const PATIENCE: Duration = Duration::from_secs(60);
+
+fn prefix() -> String {
+    static N: AtomicU32 = AtomicU32::new(0);
+    format!(
+        "husky_t{}_{}_",
+        std::process::id(),
+        N.fetch_add(1, Ordering::Relaxed)
+    )
+}
+
+fn config(prefix: &str) -> husky_config::Config {
+    let mut c = husky_config::Config::defaults();
+    c.ipc.prefix = prefix.into();
+    c
+}
+
+fn husky(prefix: &str, args: &[&str]) -> Command {
+    let mut c = Command::new(EXE);
+    c.args(args)
+        .args(["--prefix", prefix])
+        .env_remove("NOTIFY_SOCKET")
+        .env("RUST_LOG", "warn")
+        .stdin(Stdio::null());
+    c
+}
+
+/// A child that is SIGKILLed if the test panics.
+struct Proc(Child);
+
+impl Proc {
+    fn start(prefix: &str, args: &[&str]) -> Self {
+        let child = husky(prefix, args)
+            .stdout(Stdio::null())
+            .stderr(Stdio::inherit())
+            .spawn()
+            .expect("spawn husky");
+        Self(child)
+    }
+    fn signal(&self, sig: i32) {
+        // SAFETY: kill(2) on our own, unreaped child.
+        assert_eq!(unsafe { libc::kill(self.0.id() as i32, sig) }, 0);
+    }
+    fn running(&mut self) -> bool {
+        self.0.try_wait().expect("try_wait").is_none()
+    }
+    /// SIGTERM and the exit status (waits at most PATIENCE).
+    fn terminate(&mut self) -> std::process::ExitStatus {
+        self.signal(libc::SIGTERM);
+        self.wait()
+    }
+    fn wait(&mut self) -> std::process::ExitStatus {
+        let until = Instant::now() + PATIENCE;
+        while Instant::now() < until {
+            if let Some(s) = self.0.try_wait().expect("try_wait") {
+                return s;
+            }
+            std::thread::sleep(Duration::from_millis(5));
+        }
+        panic!("child {} did not exit", self.0.id());
+    }
+}
+
+impl Drop for Proc {
+    fn drop(&mut self) {
+        if self.0.try_wait().ok().flatten().is_none() {
+            let _ = self.0.kill();
+            let _ = self.0.wait();
+        }
+    }
+}
+
+fn assert_clean(prefix: &str) {
+    if let Err(left) = husky_runtime::release_prefix(&config(prefix)) {
+        panic!("left behind under {prefix}: {left:#?}");
+    }
+}
+
+/// The test's own view of the channels.
+struct Probe {
+    node: iceoryx2::node::Node<ipc_types::Ipc>,
+    tel: Sub<ControllerTelemetry>,
+    thrust: Sub<ThrustCommand>,
+    js: Sub<JointState>,
+    ctrl_status: Sub<NodeStatus>,
+    plant_status: Sub<NodeStatus>,
+}
+
+impl Probe {
+    fn new(prefix: &str) -> Self {
+        let c = config(prefix);
+        let node = husky_runtime::create_node(&c, "probe").expect("node");
+        let big = ipc_types::SUBSCRIBER_MAX_BUFFER;
+        Self {
+            tel: ipc_types::subscriber(&ipc_types::controller_telemetry(&node).unwrap(), big)
+                .unwrap(),
+            thrust: ipc_types::subscriber(&ipc_types::thrust_command(&node).unwrap(), big).unwrap(),
+            js: ipc_types::subscriber(&ipc_types::joint_state(&node).unwrap(), big).unwrap(),
+            ctrl_status: ipc_types::subscriber(
+                &ipc_types::node_status(&node, "controller").unwrap(),
+                4,
+            )
+            .unwrap(),
+            plant_status: ipc_types::subscriber(
+                &ipc_types::node_status(&node, "plant-sim").unwrap(),
+                4,
+            )
+            .unwrap(),
+            node,
+        }
+    }
+
+    /// Telemetry until `pred` holds; returns that sample.
+    fn telemetry_until(
+        &self,
+        mut pred: impl FnMut(&ControllerTelemetry) -> bool,
+    ) -> ControllerTelemetry {
+        let until = Instant::now() + PATIENCE;
+        while Instant::now() < until {
+            while let Ok(Some(s)) = self.tel.receive() {
+                if pred(s.payload()) {
+                    return *s.payload();
+                }
+            }
+            std::thread::sleep(Duration::from_millis(1));
+        }
+        panic!("telemetry never satisfied the condition");
+    }
+
+    fn status_until(
+        sub: &Sub<NodeStatus>,
+        mut pred: impl FnMut(&NodeStatus) -> bool,
+    ) -> NodeStatus {
+        let until = Instant::now() + PATIENCE;
+        while Instant::now() < until {
+            while let Ok(Some(s)) = sub.receive() {
+                if pred(s.payload()) {
+                    return *s.payload();
+                }
+            }
+            std::thread::sleep(Duration::from_millis(5));
+        }
+        panic!("status never satisfied the condition");
+    }
+}
+
+fn counter(s: &NodeStatus, name: &str) -> u64 {
+    s.counters
+        .iter()
+        .find(|c| c.name() == name)
+        .map(|c| c.value)
+        .unwrap_or_else(|| panic!("no counter {name}"))
+}
+
+fn operator(mode: OperatorMode, vx: f64, seq: u64) -> OperatorCommand {
+    let mut op = OperatorCommand::zeroed();
+    op.header = Header::new(Source::Software, 7, seq, husky_runtime::monotonic_ns());
+    op.velocity = [vx, 0.0];
+    op.mode = mode as u32;
+    op
+}
+
+fn run_lockstep_json(prefix: &str, duration: &str) -> serde_json::Value {
+    let out = husky(
+        prefix,
+        &["run", "--lockstep", "--duration", duration, "--json"],
+    )
+    .stderr(Stdio::inherit())
+    .output()
+    .expect("husky run");
+    assert!(out.status.success(), "husky run failed: {:?}", out.status);
+    serde_json::from_slice(&out.stdout).expect("JSON summary")
+}
+
+#[test]
+fn lockstep_walk_over_ipc_matches_in_process_sim_and_repeats_bit_for_bit() {
+    let p = prefix();
+    let a = run_lockstep_json(&p, "2");
+    let b = run_lockstep_json(&p, "2");
+    assert_clean(&p);
+    assert_eq!(a["missed"], 0, "telemetry samples lost");
+    assert_eq!(
+        a["telemetry_hash"], b["telemetry_hash"],
+        "two lockstep runs differ"
+    );
+    let sc = Scenario {
+        stand_s: 1.5,
+        walk_s: 2.0,
+        ..Scenario::default()
+    };
+    let local = scenario::run(&husky_config::Config::defaults(), &sc, |_| {}).expect("sim");
+    let local = serde_json::to_value(local).expect("json");
+    // Tolerance: 1e-9 relative (the same inputs in the same order give the same floats; the
+    // margin only covers JSON's decimal round trip).
+    for (k, v) in local.as_object().expect("object") {
+        let ipc = &a["summary"][k];
+        let flat = |x: &serde_json::Value| -> Vec<f64> {
+            match x {
+                serde_json::Value::Array(v) => v.iter().filter_map(|e| e.as_f64()).collect(),
+                other => other.as_f64().into_iter().collect(),
+            }
+        };
+        let (l, r) = (flat(v), flat(ipc));
+        assert_eq!(l.len(), r.len(), "{k}: {v} vs {ipc}");
+        for (x, y) in l.iter().zip(&r) {
+            assert!(
+                (x - y).abs() <= 1e-9 * x.abs().max(1.0) || (x.is_infinite() && x == y),
+                "{k}: in-process {x} vs over IPC {y}"
+            );
+        }
+    }
+    assert!(
+        a["summary"]["distance_m"].as_f64().unwrap() > 0.1,
+        "did not walk"
+    );
+}
+
+#[test]
+fn run_lockstep_for_5_s_exits_0_and_prints_the_summary() {
+    let p = prefix();
+    let out = husky(&p, &["run", "--lockstep", "--duration", "5"])
+        .stderr(Stdio::inherit())
+        .output()
+        .expect("husky run");
+    assert!(out.status.success(), "{:?}", out.status);
+    let text = String::from_utf8_lossy(&out.stdout);
+    assert!(text.contains("distance walked (x)"), "{text}");
+    assert!(text.contains("observer RMSE"), "{text}");
+    assert_clean(&p);
+}
+
+#[test]
+fn a_second_plant_is_refused_and_the_first_runs_on_and_sigterm_leaves_nothing() {
+    let p = prefix();
+    let probe = Probe::new(&p);
+    let mut ctrl = Proc::start(&p, &["controller"]);
+    let mut plant = Proc::start(&p, &["plant-sim"]);
+    let first = Probe::status_until(&probe.plant_status, |s| s.ticks > 0);
+    let out = husky(&p, &["plant-sim"]).output().expect("second plant");
+    assert!(!out.status.success(), "a second plant started");
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("another plant is running"), "{err}");
+    assert!(plant.running(), "the first plant stopped");
+    let later = Probe::status_until(&probe.plant_status, |s| s.ticks > first.ticks + 100);
+    assert_eq!(counter(&later, "epoch"), counter(&first, "epoch"));
+    drop(probe);
+    assert!(
+        plant.terminate().success(),
+        "plant did not exit 0 on SIGTERM"
+    );
+    assert!(
+        ctrl.terminate().success(),
+        "controller did not exit 0 on SIGTERM"
+    );
+    assert_clean(&p);
+}
+
+#[test]
+fn pulled_plant_holds_within_10_ms_and_a_new_plant_stands_without_walking() {
+    let p = prefix();
+    let probe = Probe::new(&p);
+    let op_pub = ipc_types::publisher(&ipc_types::operator_command(&probe.node).unwrap()).unwrap();
+    let mut ctrl = Proc::start(&p, &["controller"]);
+    let mut plant = Proc::start(&p, &["plant-sim"]);
+    let standing = probe.telemetry_until(|t| t.mode() == Some(ControllerMode::Standing));
+    // Past the stand-up ramp, then walk.
+    probe.telemetry_until(|t| t.header.stamp_ns > standing.header.stamp_ns + 1_500_000_000);
+    ipc_types::send(&op_pub, &operator(OperatorMode::Walk, 0.2, 1)).unwrap();
+    let walking = probe.telemetry_until(|t| t.mode() == Some(ControllerMode::Walking));
+    let old_epoch = walking.plant_epoch;
+    probe.telemetry_until(|t| t.header.stamp_ns > walking.header.stamp_ns + 200_000_000);
+    plant.signal(libc::SIGKILL);
+    plant.wait();
+    let mut last_js = 0u64;
+    let hold = {
+        let until = Instant::now() + PATIENCE;
+        loop {
+            assert!(Instant::now() < until, "never held");
+            while let Ok(Some(s)) = probe.js.receive() {
+                last_js = last_js.max(s.payload().header.stamp_ns);
+            }
+            let mut found = None;
+            while let Ok(Some(s)) = probe.tel.receive() {
+                if s.payload().mode() == Some(ControllerMode::Hold) && found.is_none() {
+                    found = Some(*s.payload());
+                }
+            }
+            if let Some(h) = found {
+                while let Ok(Some(s)) = probe.js.receive() {
+                    last_js = last_js.max(s.payload().header.stamp_ns);
+                }
+                break h;
+            }
+            std::thread::sleep(Duration::from_millis(1));
+        }
+    };
+    let lag_ns = hold.header.stamp_ns.saturating_sub(last_js);
+    assert!(
+        lag_ns <= 10_000_000,
+        "Hold {lag_ns} ns after the last plant sample"
+    );
+    // Every thrust command from the Hold tick on is zero and disarmed.
+    let mut checked = 0;
+    let until = Instant::now() + PATIENCE;
+    while checked < 20 && Instant::now() < until {
+        while let Ok(Some(s)) = probe.thrust.receive() {
+            let t = s.payload();
+            if t.header.stamp_ns >= hold.header.stamp_ns {
+                assert!(t.thrust_n.iter().all(|f| *f == 0.0), "{:?}", t.thrust_n);
+                assert_eq!(t.armed, 0);
+                checked += 1;
+            }
+        }
+        std::thread::sleep(Duration::from_millis(1));
+    }
+    assert!(checked >= 20);
+
+    let mut plant2 = Proc::start(&p, &["plant-sim"]);
+    let back = probe.telemetry_until(|t| {
+        t.plant_epoch != old_epoch && t.mode() == Some(ControllerMode::Standing)
+    });
+    assert_ne!(back.plant_epoch, 0);
+    // It stays standing: no Walk without a new command (2 s of its own telemetry).
+    probe.telemetry_until(|t| {
+        assert_ne!(t.mode(), Some(ControllerMode::Walking), "walked on its own");
+        t.header.stamp_ns > back.header.stamp_ns + 2_000_000_000
+    });
+    assert!(ctrl.running(), "the controller restarted or died");
+    drop((op_pub, probe));
+    assert!(plant2.terminate().success());
+    assert!(ctrl.terminate().success());
+    assert_clean(&p);
+}
+
+#[test]
+fn a_joint_state_with_nan_is_rejected_counted_and_the_controller_holds() {
+    let p = prefix();
+    let probe = Probe::new(&p);
+    let mut ctrl = Proc::start(&p, &["controller"]);
+    let mut plant = Proc::start(&p, &["plant-sim"]);
+    probe.telemetry_until(|t| t.mode() == Some(ControllerMode::Standing));
+    let mut good = None;
+    while good.is_none() {
+        ipc_types::drain_newest(&probe.js, &mut good);
+    }
+    assert!(plant.terminate().success());
+    let before = probe.telemetry_until(|t| t.mode() == Some(ControllerMode::Hold));
+    let js_pub = ipc_types::publisher(&ipc_types::joint_state(&probe.node).unwrap()).unwrap();
+    let mut bad: JointState = good.expect("a joint state");
+    bad.position[4] = f64::NAN;
+    bad.header.stamp_ns = husky_runtime::monotonic_ns();
+    ipc_types::send(&js_pub, &bad).unwrap();
+    let after = probe.telemetry_until(|t| t.rejected_inputs > before.rejected_inputs);
+    assert_eq!(after.rejected_inputs, before.rejected_inputs + 1);
+    assert_eq!(after.mode(), Some(ControllerMode::Hold));
+    assert_ne!(after.hold_reason & ipc_types::hold_reason::INVALID_INPUT, 0);
+    let st = Probe::status_until(&probe.ctrl_status, |s| counter(s, "rejected") >= 1);
+    assert_eq!(st.mode, ControllerMode::Hold as u32);
+    drop((js_pub, probe));
+    assert!(ctrl.terminate().success());
+    assert_clean(&p);
+}
+
+#[test]
+fn killed_controller_the_plant_holds_and_a_new_controller_takes_over() {
+    let p = prefix();
+    let probe = Probe::new(&p);
+    let mut ctrl = Proc::start(&p, &["controller"]);
+    let mut plant = Proc::start(&p, &["plant-sim"]);
+    probe.telemetry_until(|t| t.mode() == Some(ControllerMode::Standing));
+    Probe::status_until(&probe.plant_status, |s| counter(s, "holding") == 0);
+    ctrl.signal(libc::SIGKILL);
+    ctrl.wait();
+    let held = Probe::status_until(&probe.plant_status, |s| counter(s, "holding") == 1);
+    assert!(counter(&held, "watchdog_trips") >= 1);
+    assert!(held.detail().contains("thrust zero"), "{}", held.detail());
+    // No clean-up by hand: the new controller removes the dead one's resources and publishes.
+    let mut ctrl2 = Proc::start(&p, &["controller"]);
+    Probe::status_until(&probe.plant_status, |s| counter(s, "holding") == 0);
+    probe.telemetry_until(|t| t.mode() == Some(ControllerMode::Standing));
+    drop(probe);
+    assert!(ctrl2.terminate().success());
+    assert!(plant.terminate().success());
+    assert_clean(&p);
+}
