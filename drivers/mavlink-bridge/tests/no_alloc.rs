@@ -3,6 +3,7 @@
 //! out, signed, after a warm-up. This file is its own test binary, so the allocator sees only it.
 
 use std::alloc::{GlobalAlloc, Layout, System};
+use std::cell::Cell;
 use std::sync::atomic::{AtomicU64, Ordering};
 
 use husky_config::Config;
@@ -14,10 +15,17 @@ use mavlink::dialects::common::*;
 struct Counting;
 static ALLOCATIONS: AtomicU64 = AtomicU64::new(0);
 
+thread_local! {
+    // Only the test's own thread is counted: the test harness allocates on its other threads.
+    static COUNTING: Cell<bool> = const { Cell::new(false) };
+}
+
 // SAFETY: forwards to the system allocator unchanged; only counts.
 unsafe impl GlobalAlloc for Counting {
     unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
-        ALLOCATIONS.fetch_add(1, Ordering::Relaxed);
+        if COUNTING.try_with(Cell::get).unwrap_or(false) {
+            ALLOCATIONS.fetch_add(1, Ordering::Relaxed);
+        }
         // SAFETY: same contract as the caller's.
         unsafe { System.alloc(layout) }
     }
@@ -89,6 +97,7 @@ fn bridge_and_codec_do_not_allocate_per_tick() {
     for i in 0..100 {
         tick(i);
     }
+    COUNTING.with(|c| c.set(true));
     let before = ALLOCATIONS.load(Ordering::Relaxed);
     for i in 100..2100 {
         tick(i);
@@ -97,6 +106,7 @@ fn bridge_and_codec_do_not_allocate_per_tick() {
     // The allocator does count (else this test could not fail).
     let probe = std::hint::black_box(vec![0u8; 64]);
     assert!(ALLOCATIONS.load(Ordering::Relaxed) > before + during && probe.len() == 64);
+    COUNTING.with(|c| c.set(false));
     assert!(sink > 0);
     assert_eq!(during, 0, "{during} allocations in 2000 ticks");
 }

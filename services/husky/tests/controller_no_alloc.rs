@@ -1,7 +1,8 @@
 //! `Controller::step` allocates nothing: a counting global allocator around a walking run.
 
 use std::alloc::{GlobalAlloc, Layout, System};
-use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::cell::Cell;
+use std::sync::atomic::{AtomicU64, Ordering};
 
 use husky_config::Config;
 use husky_controller::{Controller, Inputs};
@@ -9,12 +10,15 @@ use husky_plant_sim::Plant;
 use ipc_types::{ControllerMode, Header, Message, OperatorCommand, OperatorMode, Source};
 
 struct Counting;
-static ARMED: AtomicBool = AtomicBool::new(false);
+thread_local! {
+    // Only the test's own thread is counted: the test harness allocates on its other threads.
+    static ARMED: Cell<bool> = const { Cell::new(false) };
+}
 static ALLOCS: AtomicU64 = AtomicU64::new(0);
 
 unsafe impl GlobalAlloc for Counting {
     unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
-        if ARMED.load(Ordering::Relaxed) {
+        if ARMED.try_with(Cell::get).unwrap_or(false) {
             ALLOCS.fetch_add(1, Ordering::Relaxed);
         }
         unsafe { System.alloc(layout) }
@@ -23,7 +27,7 @@ unsafe impl GlobalAlloc for Counting {
         unsafe { System.dealloc(ptr, layout) }
     }
     unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
-        if ARMED.load(Ordering::Relaxed) {
+        if ARMED.try_with(Cell::get).unwrap_or(false) {
             ALLOCS.fetch_add(1, Ordering::Relaxed);
         }
         unsafe { System.realloc(ptr, layout, new_size) }
@@ -63,9 +67,9 @@ fn controller_step_allocates_nothing_while_standing_walking_and_holding() {
             operator: Some(&op),
             rejected: 0,
         };
-        ARMED.store(true, Ordering::SeqCst);
+        ARMED.with(|a| a.set(true));
         let out = ctrl.step(&inputs);
-        ARMED.store(false, Ordering::SeqCst);
+        ARMED.with(|a| a.set(false));
         counted_ticks += 1;
         seen_walking |= ctrl.mode() == ControllerMode::Walking;
         (js, bs, _) = plant.step(&out.joints, &out.thrust);
