@@ -198,6 +198,48 @@ pub fn lockstep_event(node: &Node<Ipc>, name: &str) -> Result<EventChannel, Chan
         })
 }
 
+/// The lockstep ports of one side: it waits on `listener` and wakes the other side with `notifier`.
+#[derive(Debug)]
+pub struct LockstepPorts {
+    /// Wakes when the other side has published.
+    pub listener: Listen,
+    /// Wakes the other side after this side has published.
+    pub notifier: Notify,
+}
+
+/// Opens both lockstep event services and the ports of one side: the plant listens on
+/// [`LOCKSTEP_COMMAND_EVENT`] and notifies on [`LOCKSTEP_STATE_EVENT`], the controller the reverse.
+pub fn lockstep_ports(
+    node: &Node<Ipc>,
+    listen_on: &str,
+    notify_on: &str,
+) -> Result<LockstepPorts, ChannelError> {
+    // Both sides open the services in the same order.
+    let state = lockstep_event(node, LOCKSTEP_STATE_EVENT)?;
+    let command = lockstep_event(node, LOCKSTEP_COMMAND_EVENT)?;
+    let pick = |name: &str| {
+        if name == LOCKSTEP_STATE_EVENT {
+            &state
+        } else {
+            &command
+        }
+    };
+    let port_err = |service: &str, port: &'static str, e: String| ChannelError::Port {
+        service: service.to_string(),
+        port,
+        reason: e,
+    };
+    let listener = pick(listen_on)
+        .listener_builder()
+        .create()
+        .map_err(|e| port_err(listen_on, "listener", format!("{e:?}")))?;
+    let notifier = pick(notify_on)
+        .notifier_builder()
+        .create()
+        .map_err(|e| port_err(notify_on, "notifier", format!("{e:?}")))?;
+    Ok(LockstepPorts { listener, notifier })
+}
+
 /// Creates the one publisher of a channel. A second one anywhere is refused with
 /// [`ChannelError::PublisherTaken`].
 pub fn publisher<T: Message>(channel: &Channel<T>) -> Result<Pub<T>, ChannelError> {

@@ -199,16 +199,8 @@ pub fn run(config: &Config, opts: Options) -> Result<(), ProcessError> {
     let mut last: Option<Outputs> = None;
     if opts.lockstep {
         husky_runtime::use_normal_scheduling();
-        let state_ev = ipc_types::lockstep_event(&node, LOCKSTEP_STATE_EVENT)?;
-        let cmd_ev = ipc_types::lockstep_event(&node, LOCKSTEP_COMMAND_EVENT)?;
-        let listener = state_ev
-            .listener_builder()
-            .create()
-            .map_err(|e| ProcessError::Lockstep(format!("state listener: {e:?}")))?;
-        let notifier = cmd_ev
-            .notifier_builder()
-            .create()
-            .map_err(|e| ProcessError::Lockstep(format!("command notifier: {e:?}")))?;
+        let ipc_types::LockstepPorts { listener, notifier } =
+            ipc_types::lockstep_ports(&node, LOCKSTEP_STATE_EVENT, LOCKSTEP_COMMAND_EVENT)?;
         let waitset = create_waitset()?;
         let _guard = waitset
             .attach_notification(&listener)

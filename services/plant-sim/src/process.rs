@@ -243,16 +243,8 @@ pub fn run_with(
         None => None,
     };
     if opts.lockstep {
-        let state_ev = ipc_types::lockstep_event(&node, LOCKSTEP_STATE_EVENT)?;
-        let cmd_ev = ipc_types::lockstep_event(&node, LOCKSTEP_COMMAND_EVENT)?;
-        let notifier = state_ev
-            .notifier_builder()
-            .create()
-            .map_err(|e| ProcessError::Lockstep(format!("state notifier: {e:?}")))?;
-        let listener = cmd_ev
-            .listener_builder()
-            .create()
-            .map_err(|e| ProcessError::Lockstep(format!("command listener: {e:?}")))?;
+        let ipc_types::LockstepPorts { listener, notifier } =
+            ipc_types::lockstep_ports(&node, LOCKSTEP_COMMAND_EVENT, LOCKSTEP_STATE_EVENT)?;
         let waitset = create_waitset()?;
         let _guard = waitset
             .attach_notification(&listener)
