@@ -245,7 +245,21 @@ fn read_pid(path: &std::path::Path) -> Option<i32> {
 
 fn alive(pid: i32) -> bool {
     // SAFETY: signal 0 only checks that the process exists.
-    unsafe { libc::kill(pid, 0) == 0 }
+    let exists = unsafe { libc::kill(pid, 0) == 0 };
+    // An exited child its parent (`husky run`, a test, a supervisor) has not reaped yet is a
+    // zombie: it still exists for kill(2) but has stopped.
+    exists && !zombie(pid)
+}
+
+fn zombie(pid: i32) -> bool {
+    // /proc/PID/stat: "pid (comm) S ...": the state follows the last ')'.
+    std::fs::read_to_string(format!("/proc/{pid}/stat"))
+        .ok()
+        .and_then(|s| {
+            s.rfind(')')
+                .and_then(|i| s[i + 1..].trim_start().chars().next())
+        })
+        == Some('Z')
 }
 
 /// `husky swap`.
