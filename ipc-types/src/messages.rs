@@ -5,6 +5,7 @@
 //! Sizes are asserted at compile time at the bottom of this file: changing one is a new `.vN`.
 
 use iceoryx2::prelude::ZeroCopySend;
+use serde::{Deserialize, Serialize};
 
 use crate::validate::{
     ValidationError, check_enum, check_finite, check_range, check_range_arr, check_unit_quat,
@@ -44,7 +45,7 @@ impl Source {
 }
 
 /// The header every message starts with.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, ZeroCopySend)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, ZeroCopySend, Serialize, Deserialize)]
 #[repr(C)]
 #[type_name("husky.Header.v1")]
 pub struct Header {
@@ -85,7 +86,9 @@ impl Header {
 }
 
 /// Common interface of every payload.
-pub trait Message: Copy + core::fmt::Debug + ZeroCopySend + 'static {
+pub trait Message:
+    Copy + core::fmt::Debug + ZeroCopySend + Serialize + serde::de::DeserializeOwned + 'static
+{
     /// The iceoryx2 service name of the channel that carries this message.
     const SERVICE: &'static str;
     /// Short name for logs, status and recordings.
@@ -119,7 +122,7 @@ pub mod drive_status {
 }
 
 /// Joint positions, velocities and torques of the 12 drives. Channel `husky/plant/joint_state`.
-#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
+#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend, Serialize, Deserialize)]
 #[repr(C)]
 #[type_name("husky.JointState.v1")]
 pub struct JointState {
@@ -155,7 +158,7 @@ pub mod body_valid {
 
 /// Body attitude, rates and IMU data; position and velocity where known.
 /// Channel `husky/plant/body_state`.
-#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
+#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend, Serialize, Deserialize)]
 #[repr(C)]
 #[type_name("husky.BodyState.v1")]
 pub struct BodyState {
@@ -199,7 +202,7 @@ impl JointMode {
 }
 
 /// Joint targets for the 12 drives. Channel `husky/cmd/joints`.
-#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
+#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend, Serialize, Deserialize)]
 #[repr(C)]
 #[type_name("husky.JointCommand.v1")]
 pub struct JointCommand {
@@ -225,7 +228,7 @@ impl JointCommand {
 }
 
 /// Thrust setpoints of the four EDFs. Channel `husky/cmd/thrust`.
-#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
+#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend, Serialize, Deserialize)]
 #[repr(C)]
 #[type_name("husky.ThrustCommand.v1")]
 pub struct ThrustCommand {
@@ -267,7 +270,7 @@ impl OperatorMode {
 }
 
 /// The operator's velocity reference and mode request. Channel `husky/cmd/operator`.
-#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
+#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend, Serialize, Deserialize)]
 #[repr(C)]
 #[type_name("husky.OperatorCommand.v1")]
 pub struct OperatorCommand {
@@ -289,7 +292,7 @@ impl OperatorCommand {
 }
 
 /// Ground-force estimates. Channel `husky/est/grf`.
-#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
+#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend, Serialize, Deserialize)]
 #[repr(C)]
 #[type_name("husky.GrfEstimate.v1")]
 pub struct GrfEstimate {
@@ -371,7 +374,7 @@ pub mod hold_reason {
 }
 
 /// What the controller did this tick. Channel `husky/telemetry/controller`.
-#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
+#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend, Serialize, Deserialize)]
 #[repr(C)]
 #[type_name("husky.ControllerTelemetry.v1")]
 pub struct ControllerTelemetry {
@@ -425,7 +428,7 @@ impl ControllerTelemetry {
 }
 
 /// Ground truth from the simulated plant. Channel `husky/sim/truth`.
-#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
+#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend, Serialize, Deserialize)]
 #[repr(C)]
 #[type_name("husky.SimTruth.v1")]
 pub struct SimTruth {
@@ -496,11 +499,12 @@ impl Health {
 }
 
 /// A named counter in a [`NodeStatus`].
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, ZeroCopySend)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, ZeroCopySend, Serialize, Deserialize)]
 #[repr(C)]
 #[type_name("husky.Counter.v1")]
 pub struct Counter {
     /// NUL-padded ASCII name; empty = unused slot.
+    #[serde(with = "text")]
     pub name: [u8; 24],
     /// Value.
     pub value: u64,
@@ -526,15 +530,17 @@ impl Counter {
 pub const STATUS_COUNTERS: usize = 12;
 
 /// Health, loop statistics and counters of one process, at 1-10 Hz. Channel `husky/status/<node>`.
-#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
+#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend, Serialize, Deserialize)]
 #[repr(C)]
 #[type_name("husky.NodeStatus.v1")]
 pub struct NodeStatus {
     /// Header; source of the node.
     pub header: Header,
     /// NUL-padded node name (`controller`, `plant-sim`, ...).
+    #[serde(with = "text")]
     pub node: [u8; 24],
     /// NUL-padded one-line detail (the current fault, or empty).
+    #[serde(with = "text")]
     pub detail: [u8; 96],
     /// Raw [`Health`].
     pub health: u32,
@@ -1006,3 +1012,28 @@ const _: () = assert!(core::mem::size_of::<SimTruth>() == 32 + 8 * 54 + 8);
 const _: () = assert!(core::mem::size_of::<Counter>() == 32);
 const _: () = assert!(core::mem::size_of::<NodeStatus>() == 32 + 120 + 8 + 64 + 16 + 32 * 12);
 const _: () = assert!(core::mem::align_of::<JointState>() == 8);
+
+/// Serde for the NUL-padded text fields: a JSON string (the recorder's encoding), not an array
+/// of bytes. Deserializing a string longer than the field is an error, never a truncation.
+mod text {
+    use serde::{Deserialize, Deserializer, Serializer, de::Error};
+
+    pub fn serialize<S: Serializer, const N: usize>(v: &[u8; N], s: S) -> Result<S::Ok, S::Error> {
+        s.serialize_str(super::read_name(v))
+    }
+
+    pub fn deserialize<'de, D: Deserializer<'de>, const N: usize>(
+        d: D,
+    ) -> Result<[u8; N], D::Error> {
+        let s = <std::borrow::Cow<'de, str>>::deserialize(d)?;
+        if s.len() > N {
+            return Err(D::Error::custom(format_args!(
+                "text of {} bytes does not fit a {N}-byte field",
+                s.len()
+            )));
+        }
+        let mut out = [0u8; N];
+        out[..s.len()].copy_from_slice(s.as_bytes());
+        Ok(out)
+    }
+}
