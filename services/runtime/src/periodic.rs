@@ -45,6 +45,11 @@ pub(crate) fn spawn_periodic(
                     continue;
                 }
                 next += interval;
+                if next <= now {
+                    // Starved for more than an interval (a stopped or overloaded process): one
+                    // run now and the cadence from here, not a burst that catches up.
+                    next = now + interval;
+                }
                 job();
             }
         })
@@ -56,4 +61,44 @@ pub(crate) fn spawn_periodic(
         stop,
         handle: Some(handle),
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::sync::Mutex;
+
+    /// A job that overruns many intervals (a stalled process) is not followed by a burst of
+    /// catch-up runs: a watchdog would otherwise ping, or warn, dozens of times in a row.
+    #[test]
+    fn a_long_stall_is_followed_by_the_cadence_not_a_burst() {
+        let starts = Arc::new(Mutex::new(Vec::<Instant>::new()));
+        let s = Arc::clone(&starts);
+        let interval = Duration::from_millis(10);
+        let t = spawn_periodic("test-periodic", interval, move || {
+            let mut v = s.lock().expect("lock");
+            v.push(Instant::now());
+            let first = v.len() == 1;
+            drop(v);
+            if first {
+                // Ten intervals in one run.
+                std::thread::sleep(interval * 10);
+            }
+        })
+        .expect("spawn");
+        while starts.lock().expect("lock").len() < 4 {
+            std::thread::sleep(Duration::from_millis(5));
+        }
+        drop(t);
+        let v = starts.lock().expect("lock").clone();
+        // After the stall, consecutive runs are an interval apart (a burst would start them
+        // back to back); a loaded machine only makes the gaps longer.
+        for w in v[1..].windows(2) {
+            assert!(
+                w[1] - w[0] >= interval / 2,
+                "runs {:?} apart after a stall",
+                w[1] - w[0]
+            );
+        }
+    }
 }
