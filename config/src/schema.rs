@@ -227,8 +227,12 @@ pub struct Observer {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct Safety {
-    /// Age after which an input is stale, ms.
+    /// Age after which a JointState (or any input but the BodyState) is stale, ms.
     pub stale_after_ms: f64,
+    /// Age after which a BodyState is stale, ms. Apart from `stale_after_ms`: on the robot the
+    /// Pixhawk streams attitude at 250 Hz over a serial link (4 ms apart, bunched by the UART),
+    /// so 5 ms would hold on every late frame.
+    pub body_stale_after_ms: f64,
     /// Fresh ticks required to leave Hold.
     pub recover_ticks: u32,
     /// Tilt beyond which the controller holds, rad.

@@ -325,6 +325,19 @@ fn controller(c: &Config, v: &mut V) {
             ),
         );
     }
+    v.positive(
+        "controller.safety.body_stale_after_ms",
+        k.safety.body_stale_after_ms,
+    );
+    if k.safety.body_stale_after_ms.is_finite() && k.safety.body_stale_after_ms * 1e-3 < ts {
+        v.add(
+            "controller.safety.body_stale_after_ms",
+            format!(
+                "= {}: shorter than one controller tick",
+                k.safety.body_stale_after_ms
+            ),
+        );
+    }
     if k.safety.recover_ticks == 0 {
         v.add("controller.safety.recover_ticks", "= 0: must be at least 1");
     }

@@ -354,7 +354,7 @@ impl ControllerMode {
 pub mod hold_reason {
     /// JointState older than `stale_after`.
     pub const JOINT_STATE_STALE: u32 = 1 << 0;
-    /// BodyState older than `stale_after`.
+    /// BodyState older than `body_stale_after`.
     pub const BODY_STATE_STALE: u32 = 1 << 1;
     /// An invalid sample was received.
     pub const INVALID_INPUT: u32 = 1 << 2;

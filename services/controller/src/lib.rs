@@ -7,7 +7,7 @@
 //!
 //! Per tick:
 //! 1. Supervision (ARCHITECTURE.md, "Safety and the hot swap"): an input older than
-//!    `stale_after_ms`, an invalid sample, disagreeing sources, a drive fault or a tilt beyond
+//!    `stale_after_ms` (a BodyState: `body_stale_after_ms`), an invalid sample, disagreeing sources, a drive fault or a tilt beyond
 //!    `max_tilt_rad` put the controller in Hold (joints held, thrust zero, disarmed). Data must be
 //!    fresh for `recover_ticks` ticks before it leaves Hold or Idle, and it then stands up: the ERG
 //!    and the observer are re-initialised. A new (source, epoch) on a plant channel is a swap:
@@ -133,6 +133,7 @@ pub struct Controller {
     touchdown_depth: f64,
     landing: Landing,
     stale_after_ns: u64,
+    body_stale_after_ns: u64,
     recover_ticks: u32,
     max_tilt: f64,
     max_ref_error: f64,
@@ -243,6 +244,7 @@ impl Controller {
                 speed: c.gait.landing_speed_m_s,
             },
             stale_after_ns: (c.safety.stale_after_ms * 1e6) as u64,
+            body_stale_after_ns: (c.safety.body_stale_after_ms * 1e6) as u64,
             recover_ticks: c.safety.recover_ticks,
             max_tilt: c.safety.max_tilt_rad,
             max_ref_error: c.safety.max_ref_error_m,
@@ -324,11 +326,11 @@ impl Controller {
             }
             return (reason, None);
         };
-        let stale = |h: &Header| inp.now_ns.saturating_sub(h.stamp_ns) > self.stale_after_ns;
-        if stale(&js.header) {
+        let age = |h: &Header| inp.now_ns.saturating_sub(h.stamp_ns);
+        if age(&js.header) > self.stale_after_ns {
             reason |= hold_reason::JOINT_STATE_STALE;
         }
-        if stale(&bs.header) {
+        if age(&bs.header) > self.body_stale_after_ns {
             reason |= hold_reason::BODY_STATE_STALE;
         }
         let src_ok = |s: Option<Source>| matches!(s, Some(Source::Sim) | Some(Source::Hardware));

@@ -40,10 +40,14 @@ impl Loop {
     }
     /// One lockstep tick; `age_ns` makes the plant data look that old.
     fn tick(&mut self, age_ns: u64, rejected: u32) -> Outputs {
+        self.tick_aged(age_ns, age_ns, rejected)
+    }
+    /// One lockstep tick with the JointState `joint_age_ns` and the BodyState `body_age_ns` old.
+    fn tick_aged(&mut self, joint_age_ns: u64, body_age_ns: u64, rejected: u32) -> Outputs {
         let now = self.k * 500_000 + 1_000_000_000;
         self.k += 1;
-        self.js.header.stamp_ns = now - age_ns;
-        self.bs.header.stamp_ns = now - age_ns;
+        self.js.header.stamp_ns = now - joint_age_ns;
+        self.bs.header.stamp_ns = now - body_age_ns;
         self.op.header.stamp_ns = now;
         let out = self.ctrl.step(&Inputs {
             now_ns: now,
@@ -116,4 +120,28 @@ fn stale_inputs_hold_and_a_new_epoch_stands_up_without_walking() {
     l.operator(OperatorMode::Walk, 0.2);
     l.run(1.0);
     assert_eq!(l.ctrl.mode(), ControllerMode::Walking);
+}
+
+#[test]
+fn a_body_state_is_stale_after_its_own_longer_limit() {
+    // The shipped limits: JointState 5 ms, BodyState 20 ms (hardware attitude at 250 Hz).
+    let mut l = Loop::new();
+    l.run(1.2);
+    assert_eq!(l.ctrl.mode(), ControllerMode::Standing);
+    // A BodyState 12 ms old (three late 250 Hz frames) with fresh joints: still standing.
+    for _ in 0..10 {
+        let out = l.tick_aged(0, 12_000_000, 0);
+        assert_eq!(l.ctrl.mode(), ControllerMode::Standing);
+        assert_eq!(out.telemetry.hold_reason, 0);
+    }
+    // 21 ms old: Hold, naming the body state alone.
+    let out = l.tick_aged(0, 21_000_000, 0);
+    assert_eq!(l.ctrl.mode(), ControllerMode::Hold);
+    assert_eq!(out.telemetry.hold_reason, hold_reason::BODY_STATE_STALE);
+    // Joints 6 ms old with a fresh body: Hold, naming the joints alone.
+    let mut l = Loop::new();
+    l.run(1.2);
+    let out = l.tick_aged(6_000_000, 0, 0);
+    assert_eq!(l.ctrl.mode(), ControllerMode::Hold);
+    assert_eq!(out.telemetry.hold_reason, hold_reason::JOINT_STATE_STALE);
 }
