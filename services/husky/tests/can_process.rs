@@ -4,6 +4,8 @@
 //!
 //! Each test has its own iceoryx2 prefix (`husky_cd<pid>_<n>_`) and its own four UDP ports.
 
+mod common;
+
 use std::io::Read;
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, ExitStatus, Stdio};
@@ -47,15 +49,7 @@ impl Setup {
         // 20000..32000, clear of python-can's 43113 and of the ephemeral range (32768..).
         assert!(n < 6, "more tests than ports per binary");
         let base = 20000 + (pid % 500) * 24 + n * 4;
-        let udp: String = (0..4)
-            .map(|i| {
-                format!(
-                    "[[can.bus]]\ninterface = \"sim{i}\"\nbitrate = 1000000\ncycle_hz = 500.0\n\
-                     transport = \"udp_multicast\"\nudp_port = {}\n",
-                    base + i
-                )
-            })
-            .collect();
+        let udp = common::udp_can_buses(base);
         let toml = format!(
             "[ipc]\nprefix = \"{prefix}\"\n\
              [realtime]\nlock_memory = false\ncan = {{ priority = 0, cpus = [] }}\n\
