@@ -50,7 +50,7 @@ fn systemd_analyze_verify_accepts_every_unit_and_target() {
         std::fs::write(&out, text.replace("@BINDIR@", &bindir)).unwrap();
         paths.push(out);
     }
-    assert_eq!(paths.len(), 6, "4 services and 2 targets: {paths:?}");
+    assert_eq!(paths.len(), 7, "5 services and 2 targets: {paths:?}");
     let o = Command::new("systemd-analyze")
         .arg("verify")
         .args(&paths)
@@ -74,6 +74,19 @@ fn targets_conflict_and_the_controller_survives_a_swap() {
     assert!(read("husky-can-driver.service").contains("PartOf=husky-hw.target"));
     assert!(read("husky-mavlink-bridge.service").contains("PartOf=husky-hw.target"));
     assert!(!read("husky-controller.service").contains("PartOf="));
+    // The recorder, like the controller, is in both targets and part of neither: a swap goes
+    // into the same recording.
+    assert!(!read("husky-record.service").contains("PartOf="));
+    for target in ["husky-sim.target", "husky-hw.target"] {
+        for unit in ["husky-controller.service", "husky-record.service"] {
+            assert!(
+                read(target)
+                    .lines()
+                    .any(|l| l.starts_with("Wants=") && l.contains(unit)),
+                "{target} does not want {unit}"
+            );
+        }
+    }
     for f in unit_files()
         .iter()
         .filter(|f| f.extension().unwrap() == "service")
@@ -93,6 +106,9 @@ fn targets_conflict_and_the_controller_survives_a_swap() {
         ] {
             assert!(t.contains(key), "{f:?} lacks {key}");
         }
+        // Real-time priorities for the 2 kHz loops and the drivers only.
+        let rt = !f.ends_with("husky-record.service");
+        assert_eq!(t.contains("LimitRTPRIO=99"), rt, "{f:?}");
     }
 }
 
