@@ -4,6 +4,7 @@
 #![warn(missing_docs)]
 
 pub mod ops;
+pub mod plot;
 pub mod procs;
 pub mod run;
 pub mod scenario;

@@ -64,6 +64,8 @@ enum Command {
     Cmd(husky::ops::CmdArgs),
     /// Off the robot: stop (--to none) or start (--to sim) the simulated plant; the controller runs on.
     Swap(husky::ops::SwapArgs),
+    /// Draw the paper's figures 5-10 of a recorded run as PNG (RUN_DIR/recording.mcap).
+    Plot(husky::plot::PlotArgs),
 }
 
 fn report(name: &str, r: anyhow::Result<()>) -> ExitCode {
@@ -169,6 +171,7 @@ fn main() -> ExitCode {
         Command::Top(a) => report("top", husky::ops::top(&a)),
         Command::Cmd(a) => report("cmd", husky::ops::cmd(&a)),
         Command::Swap(a) => report("swap", husky::ops::swap(&a)),
+        Command::Plot(a) => husky::plot::cli(&a),
         Command::MavlinkBridge(a) => {
             let config = match load_config(a.config.as_deref()) {
                 Ok(c) => c,

@@ -12,7 +12,10 @@ use std::io::Write;
 use husky_config::Config;
 use husky_controller::{Controller, Inputs, Outputs};
 use husky_plant_sim::Plant;
-use ipc_types::{ControllerMode, Header, Message, OperatorCommand, OperatorMode, SimTruth, Source};
+use ipc_types::{
+    BodyState, ControllerMode, Header, JointState, Message, OperatorCommand, OperatorMode,
+    SimTruth, Source,
+};
 
 use crate::summary::{Summary, SummaryBuilder, TickRecord};
 
@@ -296,6 +299,16 @@ pub fn run(
     scenario: &Scenario,
     mut sink: impl FnMut(&Row),
 ) -> Result<Summary, RunError> {
+    run_with_plant_samples(config, scenario, |row, _, _| sink(row))
+}
+
+/// [`run`], with the sink also given the plant's JointState and BodyState of each tick (what the
+/// controller read at that tick), e.g. to write every channel of the run into a recording.
+pub fn run_with_plant_samples(
+    config: &Config,
+    scenario: &Scenario,
+    mut sink: impl FnMut(&Row, &JointState, &BodyState),
+) -> Result<Summary, RunError> {
     let mut plant = Plant::new(config).map_err(|e| RunError::Plant(e.to_string()))?;
     let mut ctrl = Controller::new(config).map_err(|e| RunError::Controller(e.to_string()))?;
     let dt = 1.0 / config.controller.rate_hz;
@@ -328,7 +341,7 @@ pub fn run(
         });
         let row = Row { t, truth, out };
         summary.push(&row.record());
-        sink(&row);
+        sink(&row, &js, &bs);
         (js, bs, truth) = plant.step(&out.joints, &out.thrust);
     }
     Ok(summary.summary())

@@ -1,0 +1,223 @@
+//! [`RunData`]: the messages of one run, per channel, sorted by stamp; read from a recording or
+//! filled in process.
+
+use std::path::Path;
+
+use ipc_types::{BodyState, ControllerTelemetry, GrfEstimate, JointState, Message, SimTruth};
+
+/// Why a recording could not be read at all.
+#[derive(Debug, thiserror::Error)]
+pub enum LoadError {
+    /// The file could not be opened or read.
+    #[error("cannot read {path}: {source}")]
+    Io {
+        /// The file.
+        path: String,
+        /// The OS error.
+        source: std::io::Error,
+    },
+    /// Not an MCAP file, or broken before the first message.
+    #[error("{path} is not a readable MCAP recording: {reason}")]
+    Mcap {
+        /// The file.
+        path: String,
+        /// What the reader said.
+        reason: String,
+    },
+}
+
+/// The channels `husky plot` draws, as recorded. Each vector is sorted by `header.stamp_ns`.
+///
+/// Build it with [`RunData::from_mcap`] or fill the vectors directly (tests, in-process runs)
+/// and call [`RunData::sort`].
+#[derive(Debug, Clone, Default)]
+pub struct RunData {
+    /// `husky/plant/joint_state`.
+    pub joint_state: Vec<JointState>,
+    /// `husky/plant/body_state`.
+    pub body_state: Vec<BodyState>,
+    /// `husky/est/grf`.
+    pub grf: Vec<GrfEstimate>,
+    /// `husky/telemetry/controller`.
+    pub telemetry: Vec<ControllerTelemetry>,
+    /// `husky/sim/truth` (empty on a hardware run).
+    pub truth: Vec<SimTruth>,
+    /// What was odd in the recording but did not stop the reading (undecodable messages, a
+    /// truncated end).
+    pub warnings: Vec<String>,
+}
+
+impl RunData {
+    /// Reads every message of the channels above from an MCAP recording (message encoding
+    /// `json`, data = the serde JSON of the ipc-types struct). Other channels are ignored.
+    ///
+    /// A file that breaks after some messages (a recorder that was killed) gives the messages
+    /// before the break and a warning; undecodable messages are counted in a warning per channel.
+    pub fn from_mcap(path: &Path) -> Result<RunData, LoadError> {
+        let shown = path.display().to_string();
+        let buf = std::fs::read(path).map_err(|source| LoadError::Io {
+            path: shown.clone(),
+            source,
+        })?;
+        let stream = mcap::MessageStream::new(&buf).map_err(|e| LoadError::Mcap {
+            path: shown.clone(),
+            reason: e.to_string(),
+        })?;
+        let mut data = RunData::default();
+        let mut bad = std::collections::BTreeMap::<String, (u64, String)>::new();
+        for (messages, item) in stream.enumerate() {
+            let msg = match item {
+                Ok(m) => m,
+                Err(e) if messages == 0 => {
+                    return Err(LoadError::Mcap {
+                        path: shown,
+                        reason: e.to_string(),
+                    });
+                }
+                Err(e) => {
+                    data.warnings.push(format!(
+                        "{shown}: reading stopped after {messages} messages: {e}"
+                    ));
+                    break;
+                }
+            };
+            let topic = msg.channel.topic.as_str();
+            let r = match topic {
+                JointState::SERVICE => decode(&msg.data, &mut data.joint_state),
+                BodyState::SERVICE => decode(&msg.data, &mut data.body_state),
+                GrfEstimate::SERVICE => decode(&msg.data, &mut data.grf),
+                ControllerTelemetry::SERVICE => decode_telemetry(&msg.data, &mut data.telemetry),
+                SimTruth::SERVICE => decode(&msg.data, &mut data.truth),
+                _ => Ok(()),
+            };
+            if let Err(e) = r {
+                let entry = bad.entry(topic.to_string()).or_insert((0, e.to_string()));
+                entry.0 += 1;
+            }
+        }
+        for (topic, (n, first)) in bad {
+            data.warnings.push(format!(
+                "{topic}: {n} message(s) not decodable and skipped (first: {first})"
+            ));
+        }
+        data.sort();
+        Ok(data)
+    }
+
+    /// Sorts every channel by stamp (a recording is in log-time order per chunk, not always
+    /// overall).
+    pub fn sort(&mut self) {
+        self.joint_state.sort_by_key(|m| m.header.stamp_ns);
+        self.body_state.sort_by_key(|m| m.header.stamp_ns);
+        self.grf.sort_by_key(|m| m.header.stamp_ns);
+        self.telemetry.sort_by_key(|m| m.header.stamp_ns);
+        self.truth.sort_by_key(|m| m.header.stamp_ns);
+    }
+
+    /// The first and the last stamp over every channel, ns; `None` when the run is empty.
+    pub fn stamp_range(&self) -> Option<(u64, u64)> {
+        [
+            ends(&self.joint_state),
+            ends(&self.body_state),
+            ends(&self.grf),
+            ends(&self.telemetry),
+            ends(&self.truth),
+        ]
+        .into_iter()
+        .flatten()
+        .reduce(|a, b| (a.0.min(b.0), a.1.max(b.1)))
+    }
+
+    /// True when the run has ground truth (a simulated plant).
+    pub fn has_truth(&self) -> bool {
+        !self.truth.is_empty()
+    }
+}
+
+fn ends<T: Message>(v: &[T]) -> Option<(u64, u64)> {
+    Some((v.first()?.header().stamp_ns, v.last()?.header().stamp_ns))
+}
+
+fn decode<T: Message>(data: &[u8], out: &mut Vec<T>) -> Result<(), serde_json::Error> {
+    out.push(serde_json::from_slice::<T>(data)?);
+    Ok(())
+}
+
+/// ControllerTelemetry, whose `erg_margin` is +inf when no constraint is active: serde_json
+/// writes a non-finite float as `null`, which is read back here as +inf.
+fn decode_telemetry(
+    data: &[u8],
+    out: &mut Vec<ControllerTelemetry>,
+) -> Result<(), serde_json::Error> {
+    let first = match decode(data, out) {
+        Ok(()) => return Ok(()),
+        Err(e) => e,
+    };
+    let mut v: serde_json::Value = serde_json::from_slice(data)?;
+    match v.get_mut("erg_margin") {
+        Some(m) if m.is_null() => *m = serde_json::Value::from(0.0),
+        _ => return Err(first),
+    }
+    let mut t: ControllerTelemetry = serde_json::from_value(v)?;
+    t.erg_margin = f64::INFINITY;
+    out.push(t);
+    Ok(())
+}
+
+/// The latest message of `v` (sorted by stamp) stamped at or before `stamp_ns`; the first one
+/// when all are later. `None` only for an empty `v`.
+pub(crate) fn at_or_before<T: Message>(v: &[T], stamp_ns: u64) -> Option<&T> {
+    let i = v.partition_point(|m| m.header().stamp_ns <= stamp_ns);
+    v.get(i.saturating_sub(1))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn tel(stamp: u64) -> ControllerTelemetry {
+        let mut t = ControllerTelemetry::zeroed();
+        t.header.stamp_ns = stamp;
+        t
+    }
+
+    #[test]
+    fn at_or_before_picks_the_latest_not_after() {
+        let v = [tel(10), tel(20), tel(30)];
+        assert_eq!(at_or_before(&v, 5).map(|m| m.header.stamp_ns), Some(10));
+        assert_eq!(at_or_before(&v, 20).map(|m| m.header.stamp_ns), Some(20));
+        assert_eq!(at_or_before(&v, 29).map(|m| m.header.stamp_ns), Some(20));
+        assert_eq!(at_or_before(&v, 99).map(|m| m.header.stamp_ns), Some(30));
+        assert!(at_or_before::<ControllerTelemetry>(&[], 1).is_none());
+    }
+
+    #[test]
+    fn an_infinite_erg_margin_survives_the_json_round_trip() {
+        let mut t = tel(5);
+        t.erg_margin = f64::INFINITY;
+        let json = serde_json::to_vec(&t).unwrap();
+        let mut out = Vec::new();
+        decode_telemetry(&json, &mut out).unwrap();
+        assert_eq!(out, [t]);
+        t.erg_margin = 3.5;
+        decode_telemetry(&serde_json::to_vec(&t).unwrap(), &mut out).unwrap();
+        assert_eq!(out[1], t);
+        assert!(decode_telemetry(b"{\"erg_margin\": null}", &mut out).is_err());
+        assert_eq!(out.len(), 2);
+    }
+
+    #[test]
+    fn a_file_that_is_not_mcap_is_a_clear_error() {
+        let dir = std::env::temp_dir().join(format!("husky-plot-data-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let p = dir.join("recording.mcap");
+        std::fs::write(&p, b"not an mcap file at all").unwrap();
+        let e = RunData::from_mcap(&p).unwrap_err().to_string();
+        assert!(e.contains("not a readable MCAP"), "{e}");
+        let e = RunData::from_mcap(&dir.join("absent.mcap"))
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("cannot read"), "{e}");
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+}
