@@ -7,7 +7,6 @@
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::process::Command;
-use std::sync::OnceLock;
 
 use husky::plot::{PlotOptions, plot_run};
 use husky::scenario::{self, Profile, Scenario};
@@ -104,14 +103,11 @@ fn tmp(name: &str) -> PathBuf {
     std::env::temp_dir().join(format!("husky-plot-{}-{name}", std::process::id()))
 }
 
-/// One recorded run (with truth) shared by the tests of this binary.
-fn sim_run() -> &'static Path {
-    static DIR: OnceLock<PathBuf> = OnceLock::new();
-    DIR.get_or_init(|| {
-        let d = tmp("sim");
-        record_run(&d, true);
-        d
-    })
+/// A recorded run with truth in its own directory (tests run as separate processes).
+fn sim_run(name: &str) -> PathBuf {
+    let d = tmp(name);
+    record_run(&d, true);
+    d
 }
 
 /// Width, height, pixel variance (grey level) and the number of distinct colours.
@@ -156,8 +152,9 @@ fn assert_figures(out: &Path, written: &[PathBuf]) {
 
 #[test]
 fn every_figure_of_a_simulated_run_is_drawn() {
-    let out = tmp("out-sim");
-    let report = plot_run(sim_run(), &out, &PlotOptions::default()).unwrap();
+    let dir = sim_run("sim");
+    let out = dir.join("figures");
+    let report = plot_run(&dir, &out, &PlotOptions::default()).unwrap();
     assert!(report.skipped.is_empty(), "{:?}", report.skipped);
     assert_figures(&out, &report.figures);
     assert!(
@@ -165,6 +162,7 @@ fn every_figure_of_a_simulated_run_is_drawn() {
         "config should come from summary.json: {:?}",
         report.notes
     );
+    std::fs::remove_dir_all(&dir).unwrap();
 }
 
 #[test]
@@ -231,10 +229,11 @@ fn a_recording_without_a_channel_skips_its_figures_with_the_reason() {
 
 #[test]
 fn husky_plot_on_the_command_line() {
-    let out = tmp("out-cli");
+    let dir = sim_run("cli");
+    let out = dir.join("figures");
     let o = Command::new(env!("CARGO_BIN_EXE_husky"))
         .arg("plot")
-        .arg(sim_run())
+        .arg(&dir)
         .arg("--out")
         .arg(&out)
         .output()
@@ -246,6 +245,7 @@ fn husky_plot_on_the_command_line() {
         assert!(out.join(name).is_file(), "{name}");
         assert!(stdout.contains(name), "{stdout}");
     }
+    std::fs::remove_dir_all(&dir).unwrap();
     let bad = tmp("no-such-run");
     let o = Command::new(env!("CARGO_BIN_EXE_husky"))
         .arg("plot")
