@@ -400,7 +400,9 @@ pub struct ControllerTelemetry {
     pub v_w: [f64; 2],
     /// Desired velocity reference r (x, y), m/s.
     pub r: [f64; 2],
-    /// Smallest predicted constraint margin over the horizon, N (the ERG's min h).
+    /// Smallest predicted constraint margin over the horizon, N (the ERG's min h); `+inf` when
+    /// no constraint is active (standing, Hold). JSON has no infinity: it is `null` there.
+    #[serde(with = "margin")]
     pub erg_margin: f64,
     /// The ERG's dynamic safety margin Delta.
     pub erg_delta: f64,
@@ -1035,5 +1037,23 @@ mod text {
         let mut out = [0u8; N];
         out[..s.len()].copy_from_slice(s.as_bytes());
         Ok(out)
+    }
+}
+
+/// Serde for a margin that is `+inf` when nothing constrains it: JSON `null` stands for `+inf`
+/// (serde_json would write `null` for any non-finite number and then refuse to read it back).
+mod margin {
+    use serde::{Deserialize, Deserializer, Serializer};
+
+    pub fn serialize<S: Serializer>(v: &f64, s: S) -> Result<S::Ok, S::Error> {
+        if *v == f64::INFINITY {
+            s.serialize_none()
+        } else {
+            s.serialize_f64(*v)
+        }
+    }
+
+    pub fn deserialize<'de, D: Deserializer<'de>>(d: D) -> Result<f64, D::Error> {
+        Ok(Option::<f64>::deserialize(d)?.unwrap_or(f64::INFINITY))
     }
 }

@@ -41,7 +41,15 @@ fn every_message_round_trips_through_json() {
     g.observer_force[3] = [1.0, 2.0, 3.0];
     let v = round_trip(g);
     assert_eq!(v["observer_force"][3][2], 3.0, "nested arrays stay nested");
-    round_trip(ControllerTelemetry::zeroed());
+    let mut t = ControllerTelemetry::zeroed();
+    t.erg_margin = f64::INFINITY;
+    let v = round_trip(t);
+    assert!(
+        v["erg_margin"].is_null(),
+        "no active constraint: null in JSON"
+    );
+    t.erg_margin = -2.5;
+    assert_eq!(round_trip(t)["erg_margin"], -2.5);
     round_trip(SimTruth::zeroed());
 }
 

@@ -86,7 +86,7 @@ impl RunData {
                 JointState::SERVICE => decode(&msg.data, &mut data.joint_state),
                 BodyState::SERVICE => decode(&msg.data, &mut data.body_state),
                 GrfEstimate::SERVICE => decode(&msg.data, &mut data.grf),
-                ControllerTelemetry::SERVICE => decode_telemetry(&msg.data, &mut data.telemetry),
+                ControllerTelemetry::SERVICE => decode(&msg.data, &mut data.telemetry),
                 SimTruth::SERVICE => decode(&msg.data, &mut data.truth),
                 _ => Ok(()),
             };
@@ -143,27 +143,6 @@ fn decode<T: Message>(data: &[u8], out: &mut Vec<T>) -> Result<(), serde_json::E
     Ok(())
 }
 
-/// ControllerTelemetry, whose `erg_margin` is +inf when no constraint is active: serde_json
-/// writes a non-finite float as `null`, which is read back here as +inf.
-fn decode_telemetry(
-    data: &[u8],
-    out: &mut Vec<ControllerTelemetry>,
-) -> Result<(), serde_json::Error> {
-    let first = match decode(data, out) {
-        Ok(()) => return Ok(()),
-        Err(e) => e,
-    };
-    let mut v: serde_json::Value = serde_json::from_slice(data)?;
-    match v.get_mut("erg_margin") {
-        Some(m) if m.is_null() => *m = serde_json::Value::from(0.0),
-        _ => return Err(first),
-    }
-    let mut t: ControllerTelemetry = serde_json::from_value(v)?;
-    t.erg_margin = f64::INFINITY;
-    out.push(t);
-    Ok(())
-}
-
 /// The latest message of `v` (sorted by stamp) stamped at or before `stamp_ns`; the first one
 /// when all are later. `None` only for an empty `v`.
 pub(crate) fn at_or_before<T: Message>(v: &[T], stamp_ns: u64) -> Option<&T> {
@@ -189,21 +168,6 @@ mod tests {
         assert_eq!(at_or_before(&v, 29).map(|m| m.header.stamp_ns), Some(20));
         assert_eq!(at_or_before(&v, 99).map(|m| m.header.stamp_ns), Some(30));
         assert!(at_or_before::<ControllerTelemetry>(&[], 1).is_none());
-    }
-
-    #[test]
-    fn an_infinite_erg_margin_survives_the_json_round_trip() {
-        let mut t = tel(5);
-        t.erg_margin = f64::INFINITY;
-        let json = serde_json::to_vec(&t).unwrap();
-        let mut out = Vec::new();
-        decode_telemetry(&json, &mut out).unwrap();
-        assert_eq!(out, [t]);
-        t.erg_margin = 3.5;
-        decode_telemetry(&serde_json::to_vec(&t).unwrap(), &mut out).unwrap();
-        assert_eq!(out[1], t);
-        assert!(decode_telemetry(b"{\"erg_margin\": null}", &mut out).is_err());
-        assert_eq!(out.len(), 2);
     }
 
     #[test]
