@@ -5,6 +5,7 @@
 
 pub mod ops;
 pub mod procs;
+pub mod record;
 pub mod run;
 pub mod scenario;
 pub mod summary;

@@ -52,6 +52,16 @@ enum Command {
     Controller(husky::procs::ProcessArgs),
     /// The simulated plant process: JointState, BodyState, SimTruth at 2 kHz; command watchdog.
     PlantSim(husky::procs::ProcessArgs),
+    /// Record every channel into DIR/recording.mcap (and CSV; --live: a Foxglove WebSocket view).
+    ///
+    /// Subscribes to every channel of the stack (plant, commands, estimates, telemetry, simulated
+    /// truth, the status of every node) and writes DIR/recording.mcap: one MCAP channel per
+    /// iceoryx2 service, JSON messages with a JSON schema each (opens in Foxglove and
+    /// PlotJuggler). --csv adds DIR/csv/<channel>.csv; --live serves the Foxglove WebSocket
+    /// protocol for a ground station (default 127.0.0.1:8765). Stops on SIGINT/SIGTERM (or after
+    /// --duration): takes what is pending, writes the MCAP summary and exits 0. Samples lost to a
+    /// full subscriber buffer (gaps in header.seq) are counted and reported.
+    Record(husky::record::RecordArgs),
     /// Bring up plant-sim and controller as child processes, stand, walk, print the summary.
     ///
     /// With no arguments: the compiled-in config, 1.5 s stand, 10 s walk at 0.2 m/s in real time.
@@ -161,6 +171,7 @@ fn main() -> ExitCode {
         Command::CanSim(a) => can_sim(a),
         Command::Controller(a) => husky::procs::controller(&a),
         Command::PlantSim(a) => husky::procs::plant_sim(&a),
+        Command::Record(a) => husky::record::main(&a),
         Command::Run(a) => husky::run::run(&a).unwrap_or_else(|e| {
             eprintln!("husky run: {e:#}");
             ExitCode::FAILURE

@@ -14,6 +14,12 @@
 //! stamps in lockstep; the newest not later in real time) and with the GrfEstimate of the same
 //! tick (same seq).
 //!
+//! Recording (unless `--no-record`): `husky record --out DIR` starts first, and the stack only
+//! once the recorder's status shows its subscriptions are set up, so it has every tick; it stops
+//! last, after the children, and writes the summary of its MCAP. `DIR` (default
+//! `runs/<UTC time>/`) then holds `recording.mcap` and `summary.json` (the summary table's
+//! values, the effective config, the version, the scenario).
+//!
 //! `husky run` owns the operator channel (one publisher) for the whole run: `husky cmd` is
 //! refused meanwhile, with a message that says so.
 
@@ -37,6 +43,9 @@ use crate::summary::{Summary, SummaryBuilder};
 
 /// SIGTERM to SIGKILL.
 pub const STOP_TIMEOUT: Duration = Duration::from_secs(3);
+/// SIGTERM to SIGKILL for the recorder: it writes out its queue (up to
+/// [`crate::record::QUEUE_DEPTH`] samples) and the MCAP summary first.
+pub const RECORD_STOP_TIMEOUT: Duration = Duration::from_secs(60);
 /// Longest wait for a child's first NodeStatus.
 pub const START_TIMEOUT: Duration = Duration::from_secs(30);
 
@@ -61,6 +70,12 @@ pub struct RunArgs {
     /// Print the summary as JSON (and the telemetry hash) instead of a table.
     #[arg(long)]
     pub json: bool,
+    /// Do not record (no `husky record`, no run directory).
+    #[arg(long)]
+    pub no_record: bool,
+    /// The run directory (default: runs/<UTC time>): recording.mcap, summary.json.
+    #[arg(long, value_name = "DIR", conflicts_with = "no_record")]
+    pub out: Option<std::path::PathBuf>,
 }
 
 /// FNV-1a over the deterministic fields of the telemetry (everything but epochs and
@@ -124,13 +139,10 @@ struct Proc {
 }
 
 impl Proc {
-    fn spawn(name: &'static str, common: &Common, lockstep: bool) -> anyhow::Result<Self> {
+    fn spawn(name: &'static str, common: &Common, extra: &[String]) -> anyhow::Result<Self> {
         let exe = std::env::current_exe().context("cannot find this executable")?;
         let mut cmd = Command::new(exe);
-        cmd.arg(name).args(common.to_args());
-        if lockstep {
-            cmd.arg("--lockstep");
-        }
+        cmd.arg(name).args(common.to_args()).args(extra);
         // The children are ours, not systemd's.
         cmd.env_remove("NOTIFY_SOCKET")
             .env_remove("WATCHDOG_USEC")
@@ -161,12 +173,17 @@ impl Proc {
 
     /// SIGTERM, wait, SIGKILL after [`STOP_TIMEOUT`]. True when it exited 0 on SIGTERM.
     fn stop(&mut self) -> bool {
+        self.stop_within(STOP_TIMEOUT)
+    }
+
+    /// SIGTERM, wait, SIGKILL after `timeout`. True when it exited 0 on SIGTERM.
+    fn stop_within(&mut self, timeout: Duration) -> bool {
         if let Some(s) = self.poll() {
             return s.success();
         }
         // SAFETY: a plain kill(2) on our own child, which has not been reaped (poll is None).
         unsafe { libc::kill(self.child.id() as libc::pid_t, libc::SIGTERM) };
-        let until = Instant::now() + STOP_TIMEOUT;
+        let until = Instant::now() + timeout;
         while Instant::now() < until {
             if let Some(s) = self.poll() {
                 return s.success();
@@ -174,7 +191,7 @@ impl Proc {
             std::thread::sleep(Duration::from_millis(5));
         }
         eprintln!(
-            "husky run: {} did not stop within {STOP_TIMEOUT:?}: SIGKILL",
+            "husky run: {} did not stop within {timeout:?}: SIGKILL",
             self.name
         );
         let _ = self.child.kill();
@@ -292,14 +309,44 @@ pub fn run(a: &RunArgs) -> anyhow::Result<std::process::ExitCode> {
         ipc_types::send(&op_pub, &operator(OperatorMode::Stand, 0.0, seq, now))?;
     }
 
-    let mut procs = vec![Proc::spawn("controller", &a.common, a.lockstep)?];
+    let run_dir = if a.no_record {
+        None
+    } else {
+        let dir = a.out.clone().unwrap_or_else(crate::record::default_run_dir);
+        std::fs::create_dir_all(&dir)
+            .with_context(|| format!("cannot create {}", dir.display()))?;
+        Some(dir)
+    };
+    let mut recorder = match &run_dir {
+        Some(dir) => {
+            let rec_status = ipc_types::subscriber(
+                &ipc_types::node_status(&node, crate::record::NODE_NAME)?,
+                4,
+            )?;
+            let out = vec!["--out".to_string(), dir.display().to_string()];
+            let mut r = Proc::spawn("record", &a.common, &out)?;
+            if let Err(e) = wait_for_status(&rec_status, &mut r, &shutdown) {
+                r.stop();
+                return Err(e);
+            }
+            Some(r)
+        }
+        None => None,
+    };
+    let step_args: Vec<String> = if a.lockstep {
+        vec!["--lockstep".into()]
+    } else {
+        Vec::new()
+    };
+    let mut procs = Vec::new();
     let started = (|| -> anyhow::Result<()> {
+        procs.push(Proc::spawn("controller", &a.common, &step_args)?);
         wait_for_status(&ctrl_status, &mut procs[0], &shutdown)?;
-        procs.push(Proc::spawn("plant-sim", &a.common, a.lockstep)?);
+        procs.push(Proc::spawn("plant-sim", &a.common, &step_args)?);
         Ok(())
     })();
     if let Err(e) = started {
-        for p in &mut procs {
+        for p in procs.iter_mut().chain(recorder.as_mut()) {
             p.stop();
         }
         return Err(e);
@@ -434,6 +481,13 @@ pub fn run(a: &RunArgs) -> anyhow::Result<std::process::ExitCode> {
             clean = false;
         }
     }
+    // Last: the recorder takes what the children published before they stopped.
+    if let Some(r) = recorder.as_mut()
+        && !r.stop_within(RECORD_STOP_TIMEOUT)
+    {
+        eprintln!("husky run: record did not stop cleanly ({:?})", r.status);
+        clean = false;
+    }
     drop((
         tel_sub,
         grf_sub,
@@ -455,6 +509,26 @@ pub fn run(a: &RunArgs) -> anyhow::Result<std::process::ExitCode> {
             "husky run: warning: {} telemetry samples were missed (the summary has holes)",
             pairing.missed
         );
+    }
+    if let Some(dir) = &run_dir {
+        let path = dir.join("summary.json");
+        let v = serde_json::json!({
+            "summary": s,
+            "config": config,
+            "version": env!("CARGO_PKG_VERSION"),
+            "scenario": {
+                "stand_s": a.stand,
+                "walk_s": a.duration,
+                "vx_m_s": a.vx,
+                "lockstep": a.lockstep,
+            },
+            "telemetry_hash": format!("{:016x}", hash.value()),
+            "missed": pairing.missed,
+            "recording": crate::record::MCAP_FILE,
+        });
+        std::fs::write(&path, serde_json::to_string_pretty(&v)? + "\n")
+            .with_context(|| format!("cannot write {}", path.display()))?;
+        eprintln!("husky run: recorded into {}", dir.display());
     }
     if a.json {
         let v = serde_json::json!({

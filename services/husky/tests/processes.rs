@@ -182,7 +182,14 @@ fn operator(mode: OperatorMode, vx: f64, seq: u64) -> OperatorCommand {
 fn run_lockstep_json(prefix: &str, duration: &str) -> serde_json::Value {
     let out = husky(
         prefix,
-        &["run", "--lockstep", "--duration", duration, "--json"],
+        &[
+            "run",
+            "--lockstep",
+            "--duration",
+            duration,
+            "--json",
+            "--no-record",
+        ],
     )
     .stderr(Stdio::inherit())
     .output()
@@ -237,7 +244,7 @@ fn lockstep_walk_over_ipc_matches_in_process_sim_and_repeats_bit_for_bit() {
 #[test]
 fn run_lockstep_for_5_s_exits_0_and_prints_the_summary() {
     let p = prefix();
-    let out = husky(&p, &["run", "--lockstep", "--duration", "5"])
+    let out = husky(&p, &["run", "--lockstep", "--duration", "5", "--no-record"])
         .stderr(Stdio::inherit())
         .output()
         .expect("husky run");
