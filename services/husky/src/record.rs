@@ -217,7 +217,7 @@ pub fn channels() -> Vec<ChannelSpec> {
     for node in crate::ops::KNOWN_NODES {
         v.push(ChannelSpec {
             topic: ipc_types::status_service_name(node),
-            csv_name: format!("status_{}", node.replace('-', "_")),
+            csv_name: format!("status_{node}"),
             kind: Kind::NodeStatus,
         });
     }
@@ -920,6 +920,12 @@ mod tests {
         let st = Kind::NodeStatus.json_schema();
         assert_eq!(st["properties"]["node"]["type"], "string");
         assert_eq!(Kind::BodyState.type_name(), "husky.BodyState.v1");
+        let plant = channels()
+            .into_iter()
+            .find(|c| c.topic == "husky/status/plant-sim")
+            .expect("plant-sim status channel");
+        assert_eq!(plant.csv_name, "status_plant-sim");
+        assert_eq!(plant.kind, Kind::NodeStatus);
     }
 
     #[test]
