@@ -6,6 +6,7 @@
 pub mod ops;
 pub mod plot;
 pub mod procs;
+pub mod record;
 pub mod run;
 pub mod scenario;
 pub mod summary;
