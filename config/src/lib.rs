@@ -256,6 +256,28 @@ mod tests {
     }
 
     #[test]
+    fn estimator_and_imu_keys_name_themselves() {
+        assert_eq!(
+            issue_keys("[controller.estimator]\nkinematic_velocity_noise_m_s = 0.0\n"),
+            ["controller.estimator.kinematic_velocity_noise_m_s"]
+        );
+        assert_eq!(
+            issue_keys("[sim.imu]\naccel_bias_m_s2 = -0.1\n"),
+            ["sim.imu.accel_bias_m_s2"]
+        );
+        assert_eq!(
+            issue_keys("[sim.imu]\nnoise = true\n"),
+            Vec::<String>::new()
+        );
+        let c = Config::from_toml_str("[controller]\nstate_source = \"estimate\"\n", "t").unwrap();
+        assert_eq!(c.controller.state_source, StateSource::Estimate);
+        assert_eq!(
+            issue_keys("[controller]\nstate_source = \"gps\"\n").len(),
+            1
+        );
+    }
+
+    #[test]
     fn nonpositive_max_thrust() {
         assert_eq!(
             issue_keys("[robot]\nmax_thrust_n = 0.0\n"),

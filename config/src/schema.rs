@@ -99,6 +99,29 @@ pub struct Sim {
     pub command_timeout_ms: f64,
     /// Seed for everything random in the plant.
     pub seed: u64,
+    /// The simulated IMU's errors on BodyState (SimTruth stays truth).
+    pub imu: SimImu,
+}
+
+/// Errors the simulated plant adds to the IMU part of BodyState: orientation, body rates and
+/// specific force. Seeded from `sim.seed`, so runs stay bit-reproducible.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SimImu {
+    /// Off: BodyState carries the exact IMU quantities.
+    pub noise: bool,
+    /// Accelerometer white noise density, m/s^2/sqrt(Hz).
+    pub accel_noise_density_m_s2_sqrt_hz: f64,
+    /// Standard deviation of the constant accelerometer bias (per axis, drawn once), m/s^2.
+    pub accel_bias_m_s2: f64,
+    /// Accelerometer bias random walk, m/s^3/sqrt(Hz).
+    pub accel_bias_walk_m_s3_sqrt_hz: f64,
+    /// Gyroscope white noise density, rad/s/sqrt(Hz).
+    pub gyro_noise_density_rad_s_sqrt_hz: f64,
+    /// Standard deviation of the constant gyroscope bias (per axis, drawn once), rad/s.
+    pub gyro_bias_rad_s: f64,
+    /// Standard deviation of the constant roll and pitch error of the attitude estimate, rad.
+    pub attitude_error_rad: f64,
 }
 
 /// Where the controller takes the body's position and velocity from.
@@ -135,6 +158,8 @@ pub struct Controller {
     pub allocation: Allocation,
     /// Momentum observer.
     pub observer: Observer,
+    /// Body position and velocity estimator.
+    pub estimator: Estimator,
     /// Input supervision.
     pub safety: Safety,
 }
@@ -221,6 +246,29 @@ pub struct Observer {
     pub gain: f64,
     /// Estimated f_z above which a foot counts as in contact, N.
     pub contact_threshold_n: f64,
+}
+
+/// Body position and velocity estimator (linear Kalman filter on body position, velocity and
+/// the four feet; `husky_controller::estimator`). Noise values are standard deviations.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Estimator {
+    /// Process noise on the body velocity: accelerometer noise plus model error, m/s^2/sqrt(Hz).
+    pub accel_noise_m_s2_sqrt_hz: f64,
+    /// Process noise on the body position (a random walk), m/s/sqrt(Hz).
+    pub position_noise_m_s_sqrt_hz: f64,
+    /// Random walk of a stance foot (slip, ground compliance), m/s/sqrt(Hz).
+    pub foot_noise_m_s_sqrt_hz: f64,
+    /// Leg kinematics: foot position relative to the body, m.
+    pub kinematic_position_noise_m: f64,
+    /// Leg kinematics: horizontal velocity of a stance foot (assumed zero), m/s.
+    pub kinematic_velocity_noise_m_s: f64,
+    /// Leg kinematics: vertical velocity of a stance foot (assumed zero; the ground gives), m/s.
+    pub kinematic_vertical_velocity_noise_m_s: f64,
+    /// Initial standard deviation of the body position, m.
+    pub initial_position_std_m: f64,
+    /// Initial standard deviation of the body velocity, m/s.
+    pub initial_velocity_std_m_s: f64,
 }
 
 /// Input supervision (ARCHITECTURE.md, "Safety and the hot swap").

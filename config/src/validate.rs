@@ -182,6 +182,22 @@ fn sim(c: &Config, v: &mut V) {
             ),
         );
     }
+    let i = &s.imu;
+    v.non_negative(
+        "sim.imu.accel_noise_density_m_s2_sqrt_hz",
+        i.accel_noise_density_m_s2_sqrt_hz,
+    );
+    v.non_negative("sim.imu.accel_bias_m_s2", i.accel_bias_m_s2);
+    v.non_negative(
+        "sim.imu.accel_bias_walk_m_s3_sqrt_hz",
+        i.accel_bias_walk_m_s3_sqrt_hz,
+    );
+    v.non_negative(
+        "sim.imu.gyro_noise_density_rad_s_sqrt_hz",
+        i.gyro_noise_density_rad_s_sqrt_hz,
+    );
+    v.non_negative("sim.imu.gyro_bias_rad_s", i.gyro_bias_rad_s);
+    v.within("sim.imu.attitude_error_rad", i.attitude_error_rad, 0.0, 0.1);
 }
 
 fn controller(c: &Config, v: &mut V) {
@@ -314,6 +330,39 @@ fn controller(c: &Config, v: &mut V) {
     v.non_negative(
         "controller.observer.contact_threshold_n",
         k.observer.contact_threshold_n,
+    );
+    let e = &k.estimator;
+    v.positive(
+        "controller.estimator.accel_noise_m_s2_sqrt_hz",
+        e.accel_noise_m_s2_sqrt_hz,
+    );
+    v.positive(
+        "controller.estimator.position_noise_m_s_sqrt_hz",
+        e.position_noise_m_s_sqrt_hz,
+    );
+    v.positive(
+        "controller.estimator.foot_noise_m_s_sqrt_hz",
+        e.foot_noise_m_s_sqrt_hz,
+    );
+    v.positive(
+        "controller.estimator.kinematic_position_noise_m",
+        e.kinematic_position_noise_m,
+    );
+    v.positive(
+        "controller.estimator.kinematic_velocity_noise_m_s",
+        e.kinematic_velocity_noise_m_s,
+    );
+    v.positive(
+        "controller.estimator.kinematic_vertical_velocity_noise_m_s",
+        e.kinematic_vertical_velocity_noise_m_s,
+    );
+    v.positive(
+        "controller.estimator.initial_position_std_m",
+        e.initial_position_std_m,
+    );
+    v.positive(
+        "controller.estimator.initial_velocity_std_m_s",
+        e.initial_velocity_std_m_s,
     );
     v.positive("controller.safety.stale_after_ms", k.safety.stale_after_ms);
     if k.safety.stale_after_ms.is_finite() && k.safety.stale_after_ms * 1e-3 < ts {
