@@ -45,7 +45,9 @@
 //!   `ENABLED`, plus `AT_LIMIT` on a joint at a position limit.
 //! - [`BodyState`]: orientation, body rates, truth position and velocity (`valid` = all flags),
 //!   and the IMU's specific force: the tick's mean acceleration minus gravity, in the body frame
-//!   at the end of the tick, `R^T ((v_k+1 - v_k) / Ts - g)`.
+//!   at the end of the tick, `R^T ((v_k+1 - v_k) / Ts - g)`. With `sim.imu.noise` the
+//!   orientation, rates and specific force carry a seeded IMU's noise and biases (`imu.rs`);
+//!   position and velocity stay truth (a controller with `state_source = "estimate"` never reads them).
 //! - [`SimTruth`]: body state; per foot the position and velocity at the end of the tick, the
 //!   force averaged over the tick (impulse / Ts, the RK4 quadrature of the force, which is exactly
 //!   what the step applied to the momentum), the mean slip speed (tangential foot speed while in
@@ -61,6 +63,7 @@
 #![warn(missing_docs)]
 
 mod drive;
+mod imu;
 pub mod process;
 mod trig;
 
@@ -80,6 +83,7 @@ use ipc_types::{
 use nalgebra::Vector3;
 
 use drive::{Drives, JointSample, Reference};
+use imu::ImuNoise;
 
 pub use husky_model::BodyState as RigidBodyState;
 
@@ -240,6 +244,8 @@ pub struct Plant {
     foot_force: [Vector3<f64>; LEGS],
     slip: [f64; LEGS],
     specific_force: Vector3<f64>,
+    /// The IMU's errors on BodyState (`sim.imu.noise`), or none.
+    imu: Option<ImuNoise>,
 }
 
 impl Plant {
@@ -323,6 +329,11 @@ impl Plant {
             foot_force: [Vector3::zeros(); LEGS],
             slip: [0.0; LEGS],
             specific_force: -gravity,
+            imu: config
+                .sim
+                .imu
+                .noise
+                .then(|| ImuNoise::new(&config.sim.imu, config.sim.seed, ts)),
             options,
             params,
         };
@@ -385,6 +396,9 @@ impl Plant {
 
     /// [`Plant::step`] without building the outputs.
     pub fn advance(&mut self, joints: &JointCommand, thrust: &ThrustCommand) {
+        if let Some(imu) = &mut self.imu {
+            imu.draw();
+        }
         #[cfg(target_arch = "x86_64")]
         if self.avx2 {
             // SAFETY: `avx2` was detected on this CPU when the plant was built.
@@ -627,6 +641,13 @@ impl Plant {
         bs.orientation = orientation;
         bs.angular_velocity = b.w.into();
         bs.specific_force = self.specific_force.into();
+        if let Some(imu) = &self.imu {
+            let qm = imu.orientation(&b.q);
+            let qm = qm.quaternion();
+            bs.orientation = [qm.w, qm.i, qm.j, qm.k];
+            bs.angular_velocity = (b.w + imu.gyro).into();
+            bs.specific_force = (self.specific_force + imu.accel).into();
+        }
         bs.position = b.p.into();
         bs.velocity = b.v.into();
         bs.valid = body_valid::ALL;
