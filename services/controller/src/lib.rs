@@ -22,12 +22,22 @@
 //! 4. Attitude PD and thrust allocation ([`attitude`]).
 //! 5. The ERG on v_w ([`erg`]), with the thrust of this tick in its prediction.
 //! 6. The momentum observer ([`observer`]) and the constrained-model baseline ([`constrained`]).
+//!
+//! Body position and velocity: the estimator ([`estimator`]) runs every tick that has valid
+//! inputs, before everything above, from the IMU part of BodyState and the leg kinematics of
+//! the feet in contact (last tick's stance mask and-ed with the observer's per-foot normal force
+//! above `controller.observer.contact_threshold_n`). With `state_source = "estimate"` the
+//! controller uses its output and never reads BodyState's position or velocity; with `"truth"`
+//! (simulation only: on a Hardware source the controller holds with
+//! [`hold_reason::ESTIMATOR`]) it uses the plant's and the estimator runs beside it, so the
+//! telemetry always carries the estimate and its covariance.
 
 #![warn(missing_docs)]
 
 pub mod attitude;
 pub mod constrained;
 pub mod erg;
+pub mod estimator;
 pub mod gait;
 pub mod observer;
 pub mod process;
@@ -45,6 +55,7 @@ use nalgebra::{UnitQuaternion, Vector3, Vector6};
 use attitude::{Allocator, AttitudePd};
 use constrained::ConstrainedModel;
 use erg::{Erg, ErgParams, PredFoot, PredState};
+use estimator::{Estimator, EstimatorParams, ImuLegs};
 use gait::{GaitTiming, Landing, LegPhase, Placement};
 use observer::{MomentumObserver, thrust_wrench};
 
@@ -117,6 +128,8 @@ struct Meas {
     yaw: f64,
     joints: [f64; JOINTS],
     r_body: [Vector3<f64>; LEGS],
+    r_dot: [Vector3<f64>; LEGS],
+    specific_force: Vector3<f64>,
 }
 
 /// The controller (module docs).
@@ -141,6 +154,11 @@ pub struct Controller {
     erg: Erg,
     observer: MomentumObserver,
     constrained: ConstrainedModel,
+    estimator: Estimator,
+    contact_threshold: f64,
+    /// Observer updates since its last reset, and its last per-foot normal forces.
+    observer_ticks: u32,
+    observer_fz: [f64; LEGS],
     epoch: u64,
 
     mode: ControllerMode,
@@ -254,6 +272,10 @@ impl Controller {
             erg,
             observer,
             constrained,
+            estimator: Estimator::new(EstimatorParams::from_config(config)),
+            contact_threshold: c.observer.contact_threshold_n,
+            observer_ticks: 0,
+            observer_fz: [0.0; LEGS],
             ts,
             body_height: c.body_height_m,
             stand_up_s: c.stand_up_time_s,
@@ -303,6 +325,16 @@ impl Controller {
     /// The robot parameters the controller uses.
     pub fn params(&self) -> &Params {
         &self.params
+    }
+
+    /// Where the body position and velocity come from (`controller.state_source`).
+    pub fn state_source(&self) -> StateSource {
+        self.state_source
+    }
+
+    /// The body position and velocity estimator.
+    pub fn estimator(&self) -> &Estimator {
+        &self.estimator
     }
 
     /// The applied velocity reference v_w.
@@ -367,17 +399,22 @@ impl Controller {
         let q = UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(o[0], o[1], o[2], o[3]));
         let (roll, pitch, yaw) = q.euler_angles();
         let mut r_body = [Vector3::zeros(); LEGS];
-        for (leg, r) in r_body.iter_mut().enumerate() {
-            let qi = [
-                js.position[3 * leg],
-                js.position[3 * leg + 1],
-                js.position[3 * leg + 2],
-            ];
-            *r = self.params.foot_in_body(leg, qi);
+        let mut r_dot = [Vector3::zeros(); LEGS];
+        for leg in 0..LEGS {
+            let j = 3 * leg;
+            let qi = [js.position[j], js.position[j + 1], js.position[j + 2]];
+            let qdi = [js.velocity[j], js.velocity[j + 1], js.velocity[j + 2]];
+            r_body[leg] = self.params.foot_in_body(leg, qi);
+            r_dot[leg] = self.params.foot_velocity_in_body(leg, qi, qdi);
         }
+        // Position and velocity: the plant's only for `truth`; `estimate` fills them in.
+        let (p, v) = match self.state_source {
+            StateSource::Truth => (Vector3::from(bs.position), Vector3::from(bs.velocity)),
+            StateSource::Estimate => (Vector3::zeros(), Vector3::zeros()),
+        };
         Meas {
-            p: Vector3::from(bs.position),
-            v: Vector3::from(bs.velocity),
+            p,
+            v,
             q,
             w: Vector3::from(bs.angular_velocity),
             roll,
@@ -385,6 +422,34 @@ impl Controller {
             yaw,
             joints: js.position,
             r_body,
+            r_dot,
+            specific_force: Vector3::from(bs.specific_force),
+        }
+    }
+
+    /// The estimator's tick; with `state_source = "estimate"` its output becomes the measurement.
+    fn estimate(&mut self, m: &mut Meas) {
+        // The observer's forces are trusted once it has settled (its error halves every tick).
+        const OBSERVER_SETTLE_TICKS: u32 = 10;
+        let mut contact = self.stance_mask;
+        if self.observer_ticks >= OBSERVER_SETTLE_TICKS {
+            for leg in 0..LEGS {
+                if self.observer_fz[leg] <= self.contact_threshold {
+                    contact &= !(1 << leg);
+                }
+            }
+        }
+        self.estimator.update(&ImuLegs {
+            q: &m.q,
+            w: &m.w,
+            specific_force: &m.specific_force,
+            r: &m.r_body,
+            r_dot: &m.r_dot,
+            contact,
+        });
+        if self.state_source == StateSource::Estimate {
+            m.p = self.estimator.position();
+            m.v = self.estimator.velocity();
         }
     }
 
@@ -410,6 +475,7 @@ impl Controller {
         self.walk_pending = false;
         self.erg.reset([0.0, 0.0]);
         self.observer.reset();
+        self.observer_ticks = 0;
         self.mode = ControllerMode::Standing;
         if !self.have_cmd {
             self.r_cmd = m.r_body;
@@ -448,12 +514,15 @@ impl Controller {
             self.plant = Some(id);
             self.fresh_ticks = 0;
             self.observer.reset();
+            self.observer_ticks = 0;
             self.erg.reset([0.0, 0.0]);
+            self.estimator.forget();
         }
 
         let meas = match (inp.joint_state, inp.body_state) {
             (Some(js), Some(bs)) if reason & !hold_reason::RECOVERING == 0 => {
-                let m = self.measure(js, bs);
+                let mut m = self.measure(js, bs);
+                self.estimate(&mut m);
                 if m.roll.abs() > self.max_tilt || m.pitch.abs() > self.max_tilt {
                     reason |= hold_reason::TILT;
                     None
@@ -461,7 +530,11 @@ impl Controller {
                     Some(m)
                 }
             }
-            _ => None,
+            _ => {
+                // A data gap or a fault: the estimator starts again from the kinematics.
+                self.estimator.reset();
+                None
+            }
         };
 
         // Operator: the velocity is a level, a mode request is an event (acted on once).
@@ -831,8 +904,11 @@ impl Controller {
             }
             grf.contact_mask = mask;
             self.thrust_prev = self.thrust_now;
+            self.observer_ticks = self.observer_ticks.saturating_add(1);
+            self.observer_fz = f_obs.map(|f| f.z);
         } else {
             self.observer.reset();
+            self.observer_ticks = 0;
             self.thrust_prev = [0.0; 4];
         }
 
@@ -865,8 +941,12 @@ impl Controller {
         if let Some(m) = m {
             let (_, _, yaw_ref) = self.q_ref.euler_angles();
             t.attitude_error = [-m.roll, -m.pitch, yaw_ref - m.yaw];
-            t.est_position = [m.p.x, m.p.y, m.p.z];
-            t.est_velocity = [m.v.x, m.v.y, m.v.z];
+        }
+        if self.estimator.is_initialised() {
+            let (p, v) = (self.estimator.position(), self.estimator.velocity());
+            t.est_position = [p.x, p.y, p.z];
+            t.est_velocity = [v.x, v.y, v.z];
+            t.est_covariance = self.estimator.covariance_diag();
         }
         t.wrench = [self.wrench_req.x, self.wrench_req.y, self.wrench_req.z];
         t.body_ref = [self.p_ref.x, self.p_ref.y, self.p_ref.z];

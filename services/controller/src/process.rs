@@ -23,7 +23,7 @@
 
 use std::time::Duration;
 
-use husky_config::Config;
+use husky_config::{Config, StateSource};
 use husky_runtime::{
     Cycle, RuntimeError, SdNotify, StatusPublisher, StatusUpdate, apply_realtime, create_node,
     create_waitset, install_shutdown_handler, monotonic_ns, new_epoch, spawn_watchdog,
@@ -32,7 +32,7 @@ use husky_runtime::{
 use iceoryx2::prelude::CallbackProgression;
 use ipc_types::{
     BodyState, ChannelError, ControllerMode, Counter, Health, JointState, LOCKSTEP_COMMAND_EVENT,
-    LOCKSTEP_STATE_EVENT, OperatorCommand, REALTIME_BUFFER, Source, Sub,
+    LOCKSTEP_STATE_EVENT, OperatorCommand, REALTIME_BUFFER, Source, Sub, hold_reason,
 };
 
 use crate::{Controller, ControllerError, Inputs, Outputs};
@@ -86,6 +86,8 @@ struct Loop {
     received: u64,
     rejected: u64,
     send_failures: u64,
+    /// The state-source refusal has been logged (once per process).
+    state_source_logged: bool,
 }
 
 impl Loop {
@@ -125,6 +127,30 @@ impl Loop {
         out
     }
 
+    /// Says once, after the tick, why the controller holds when its state source cannot work.
+    fn log_state_source_refusal(&mut self, out: &Outputs) {
+        let t = &out.telemetry;
+        if self.state_source_logged || t.hold_reason & hold_reason::ESTIMATOR == 0 {
+            return;
+        }
+        self.state_source_logged = true;
+        let hardware = self
+            .bs
+            .as_ref()
+            .is_some_and(|b| b.header.source() == Some(Source::Hardware));
+        if hardware && self.ctrl.state_source() == StateSource::Truth {
+            tracing::error!(
+                "holding: controller.state_source = \"truth\" is refused on hardware (no one measures \
+                 the body's true position and velocity); set controller.state_source = \"estimate\""
+            );
+        } else {
+            tracing::error!(
+                state_source = ?self.ctrl.state_source(),
+                "holding: the body state lacks what controller.state_source needs (hold_reason ESTIMATOR)"
+            );
+        }
+    }
+
     fn counters(&self, out: Option<&Outputs>) -> [Counter; 5] {
         let (hold, plant) = out.map_or((0, 0), |o| {
             (o.telemetry.hold_reason, o.telemetry.plant_epoch)
@@ -144,6 +170,10 @@ fn health(out: Option<&Outputs>) -> (Health, &'static str, u32) {
         return (Health::Starting, "no tick yet", ControllerMode::Idle as u32);
     };
     let (h, d) = match out.telemetry.mode() {
+        Some(ControllerMode::Hold) if out.telemetry.hold_reason & hold_reason::ESTIMATOR != 0 => (
+            Health::Warning,
+            "hold: controller.state_source cannot run on this body state (truth on hardware?)",
+        ),
         Some(ControllerMode::Hold) => (Health::Warning, "hold (see hold_reason)"),
         Some(ControllerMode::Idle) => (Health::Ok, "idle: no plant"),
         _ => (Health::Ok, ""),
@@ -187,6 +217,7 @@ pub fn run(config: &Config, opts: Options) -> Result<(), ProcessError> {
         received: 0,
         rejected: 0,
         send_failures: 0,
+        state_source_logged: false,
     };
     let notify = SdNotify::from_env();
     let _watchdog = match watchdog_interval() {
@@ -234,7 +265,9 @@ pub fn run(config: &Config, opts: Options) -> Result<(), ProcessError> {
                 && stepped != Some((e, s))
             {
                 stepped = Some((e, s));
-                last = Some(lp.step(&ports, stamp, rejected, now_mono));
+                let out = lp.step(&ports, stamp, rejected, now_mono);
+                lp.log_state_source_refusal(&out);
+                last = Some(out);
                 // Sample from ipc_types: a failed notify means the plant is gone; it re-reads.
                 let _ = notifier.notify();
                 let period_ns = if last_step_ns == 0 {
@@ -268,8 +301,10 @@ pub fn run(config: &Config, opts: Options) -> Result<(), ProcessError> {
         while !shutdown.requested() {
             let tick = cycle.wait();
             let rejected = lp.drain(&ports);
-            last = Some(lp.step(&ports, tick.wake_ns, rejected, tick.wake_ns));
+            let out = lp.step(&ports, tick.wake_ns, rejected, tick.wake_ns);
             recorder.record(&tick, monotonic_ns().saturating_sub(tick.wake_ns));
+            lp.log_state_source_refusal(&out);
+            last = Some(out);
             let (h, detail, mode) = health(last.as_ref());
             let counters = lp.counters(last.as_ref());
             status.publish_if_due(
