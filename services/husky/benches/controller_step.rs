@@ -3,6 +3,8 @@
 //! `cargo bench -p husky --bench controller_step`. Besides criterion's estimates, prints the
 //! per-step distribution (p50, p99, p99.9, max) over 20 000 consecutive walking ticks.
 
+mod common;
+
 use std::hint::black_box;
 use std::time::Instant;
 
@@ -152,16 +154,7 @@ fn distribution() {
         }));
         ns.push(t0.elapsed().as_nanos() as u64);
     }
-    ns.sort_unstable();
-    let q = |p: f64| ns[((ns.len() - 1) as f64 * p) as usize];
-    println!(
-        "controller step while walking, {} ticks: p50 {:.2} us, p99 {:.2} us, p99.9 {:.2} us, max {:.2} us",
-        ns.len(),
-        q(0.5) as f64 / 1e3,
-        q(0.99) as f64 / 1e3,
-        q(0.999) as f64 / 1e3,
-        *ns.last().unwrap() as f64 / 1e3
-    );
+    common::print_distribution("controller step while walking", &mut ns);
 }
 
 criterion_group!(benches, bench);

@@ -129,6 +129,13 @@ struct SimArgs {
     /// Run with the raw reference (ERG off), for the A/B comparison.
     #[arg(long)]
     no_erg: bool,
+    /// Where the controller takes the body position and velocity from (overrides
+    /// `controller.state_source`): `truth` (the plant's) or `estimate` (its own estimator).
+    #[arg(long, value_name = "SOURCE", value_parser = ["truth", "estimate"])]
+    state_source: Option<String>,
+    /// Add the simulated IMU's noise and biases to BodyState (`sim.imu.noise = true`).
+    #[arg(long)]
+    imu_noise: bool,
     /// Alternate the reference between r and 0 every PERIOD seconds (an aggressive reference).
     #[arg(long, value_name = "PERIOD")]
     square: Option<f64>,
@@ -253,6 +260,14 @@ fn sim(a: SimArgs) -> anyhow::Result<ExitCode> {
     }
     if a.no_erg {
         config.controller.erg.enabled = false;
+    }
+    match a.state_source.as_deref() {
+        Some("truth") => config.controller.state_source = husky_config::StateSource::Truth,
+        Some("estimate") => config.controller.state_source = husky_config::StateSource::Estimate,
+        _ => {}
+    }
+    if a.imu_noise {
+        config.sim.imu.noise = true;
     }
     let issues = config.validate();
     if !issues.is_empty() {

@@ -126,6 +126,7 @@ impl Row {
             ],
             constrained_total: con,
             v_w: self.out.telemetry.v_w[0],
+            est_velocity: self.out.telemetry.est_velocity,
         }
     }
 }
@@ -177,6 +178,14 @@ pub const COLUMNS: &[(&str, &str)] = &[
         "thrust{j}",
         "commanded thrust of EDF j (same order as the legs), N",
     ),
+    (
+        "est_px,_py,_pz",
+        "controller's estimated body position (world), m",
+    ),
+    (
+        "est_vx,_vy,_vz",
+        "controller's estimated body velocity (world), m/s",
+    ),
 ];
 
 /// Writes the CSV header line.
@@ -216,6 +225,9 @@ pub fn write_csv_header(w: &mut impl Write) -> std::io::Result<()> {
     }
     for j in 0..4 {
         cols.push(format!("thrust{j}"));
+    }
+    for c in ["px", "py", "pz", "vx", "vy", "vz"] {
+        cols.push(format!("est_{c}"));
     }
     writeln!(w, "{}", cols.join(","))
 }
@@ -275,6 +287,9 @@ pub fn write_csv_row(w: &mut impl Write, row: &Row) -> std::io::Result<()> {
     }
     for x in &o.thrust.thrust_n {
         write!(w, ",{x:.4}")?;
+    }
+    for x in t.est_position.iter().chain(&t.est_velocity) {
+        write!(w, ",{x:.6}")?;
     }
     writeln!(w)
 }

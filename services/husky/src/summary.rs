@@ -19,6 +19,9 @@
 //!   coefficient, the paper's mu = 0.25), touchdowns included.
 //! - *estimation*: RMSE over the walk window of the total ground force (x, y, z) of the observer
 //!   and of the constrained model against the plant's truth (tick-averaged forces).
+//! - *velocity estimate*: RMSE over the walk window of the controller's estimated body velocity
+//!   (x = forward, y, z; world frame) against the plant's truth. The estimator runs whatever
+//!   `controller.state_source` says, so this is reported for both.
 
 /// Smallest true normal force for a stance foot to count, N.
 pub const LOADED_N: f64 = 2.0;
@@ -54,6 +57,8 @@ pub struct TickRecord {
     pub constrained_total: [f64; 3],
     /// Applied reference v_w (x), m/s.
     pub v_w: f64,
+    /// The controller's estimated body velocity (world), m/s.
+    pub est_velocity: [f64; 3],
 }
 
 /// The summary table.
@@ -93,6 +98,8 @@ pub struct Summary {
     pub constrained_rmse_z_pct_mg: f64,
     /// Constrained / observer vertical RMSE.
     pub rmse_ratio_z: f64,
+    /// RMSE of the estimated body velocity against truth (x, y, z), m/s.
+    pub velocity_rmse_m_s: [f64; 3],
 }
 
 /// Accumulates [`TickRecord`]s into a [`Summary`]. Fixed memory (the speed window is a ring).
@@ -113,6 +120,7 @@ pub struct SummaryBuilder {
     cone_n: u64,
     se_obs: [f64; 3],
     se_con: [f64; 3],
+    se_vel: [f64; 3],
 }
 
 impl SummaryBuilder {
@@ -138,6 +146,7 @@ impl SummaryBuilder {
             cone_n: 0,
             se_obs: [0.0; 3],
             se_con: [0.0; 3],
+            se_vel: [0.0; 3],
         }
     }
 
@@ -194,6 +203,7 @@ impl SummaryBuilder {
         for ax in 0..3 {
             self.se_obs[ax] += (r.observer_total[ax] - truth[ax]).powi(2);
             self.se_con[ax] += (r.constrained_total[ax] - truth[ax]).powi(2);
+            self.se_vel[ax] += (r.est_velocity[ax] - r.velocity[ax]).powi(2);
         }
     }
 
@@ -221,6 +231,7 @@ impl SummaryBuilder {
         for ax in 0..3 {
             s.observer_rmse_n[ax] = (self.se_obs[ax] / w).sqrt();
             s.constrained_rmse_n[ax] = (self.se_con[ax] / w).sqrt();
+            s.velocity_rmse_m_s[ax] = (self.se_vel[ax] / w).sqrt();
         }
         s.observer_rmse_z_pct_mg = 100.0 * s.observer_rmse_n[2] / self.weight;
         s.constrained_rmse_z_pct_mg = 100.0 * s.constrained_rmse_n[2] / self.weight;
@@ -291,6 +302,13 @@ impl Summary {
         row(
             "constrained / observer RMSE (z)",
             format!("{:.2}", self.rmse_ratio_z),
+        );
+        row(
+            "estimated velocity RMSE x (fwd), y, z",
+            format!(
+                "{:.4}, {:.4}, {:.4} m/s",
+                self.velocity_rmse_m_s[0], self.velocity_rmse_m_s[1], self.velocity_rmse_m_s[2]
+            ),
         );
         o
     }

@@ -39,7 +39,19 @@ static GLOBAL: Counting = Counting;
 
 #[test]
 fn controller_step_allocates_nothing_while_standing_walking_and_holding() {
-    let config = Config::defaults();
+    walk_and_count(&Config::defaults());
+}
+
+#[test]
+fn controller_step_on_the_estimate_with_imu_noise_allocates_nothing() {
+    let mut config = Config::defaults();
+    config.controller.state_source = husky_config::StateSource::Estimate;
+    config.sim.imu.noise = true;
+    walk_and_count(&config);
+}
+
+fn walk_and_count(config: &Config) {
+    let config = config.clone();
     let mut plant = Plant::new(&config).unwrap();
     let mut ctrl = Controller::new(&config).unwrap();
     let (mut js, mut bs, _) = plant.sample();
@@ -79,6 +91,6 @@ fn controller_step_allocates_nothing_while_standing_walking_and_holding() {
     assert_eq!(
         ALLOCS.load(Ordering::SeqCst),
         0,
-        "allocations in {counted_ticks} ticks"
+        "allocations in {counted_ticks} ticks (this test binary's)"
     );
 }

@@ -1,0 +1,226 @@
+//! The state estimator (issue: "state estimation for the real robot"): the paper's scenario with
+//! the controller on its own estimate and a noisy simulated IMU; a hop on the thrusters with all
+//! feet in the air; truth refused on hardware.
+
+use husky::scenario::{Scenario, run};
+use husky::summary::Summary;
+use husky_config::{Config, StateSource};
+use husky_controller::estimator::{Estimator, EstimatorParams, ImuLegs};
+use husky_controller::{Controller, Inputs};
+use husky_model::{JOINTS, LEGS};
+use husky_plant_sim::Plant;
+use ipc_types::{
+    BodyState, ControllerMode, Header, JointCommand, JointMode, Message, OperatorCommand,
+    OperatorMode, Source, ThrustCommand, body_valid, hold_reason,
+};
+use nalgebra::{Quaternion, UnitQuaternion, Vector3};
+
+fn sim(config: &Config) -> Summary {
+    run(config, &Scenario::default(), |_| {}).expect("the configuration runs")
+}
+
+/// Measured (closing note of the issue): estimate + IMU noise walks 1.85 m, 0.000 % slip,
+/// 2.07 % cone, forward velocity RMSE 0.0011 m/s, observer z RMSE 2.30 % of m g (truth-fed
+/// 0.63 %). The cone share is over the controller issue's 1 %: see the module docs of
+/// `husky_controller::estimator` and the closing note; the bound here (3 %) guards against a
+/// regression, it is not the issue's criterion.
+#[test]
+fn paper_scenario_on_the_estimate_with_imu_noise_walks_and_the_observer_tracks() {
+    let truth = sim(&Config::defaults());
+    let mut config = Config::defaults();
+    config.controller.state_source = StateSource::Estimate;
+    config.sim.imu.noise = true;
+    let s = sim(&config);
+    eprintln!(
+        "truth-fed:\n{}\nestimate, IMU noise:\n{}",
+        truth.table(),
+        s.table()
+    );
+    assert!(s.distance_m >= 1.5, "walked {} m", s.distance_m);
+    assert!(s.max_roll_deg < 10.0 && s.max_pitch_deg < 10.0, "{s:?}");
+    assert!((s.mean_speed_last_5s_m_s - 0.2).abs() < 0.02, "{s:?}");
+    assert!(s.slip_pct <= 1.0, "slip {} %", s.slip_pct);
+    assert!(s.cone_pct <= 3.0, "cone {} %", s.cone_pct);
+    assert!(
+        s.velocity_rmse_m_s[0] <= 0.03,
+        "forward velocity RMSE {} m/s",
+        s.velocity_rmse_m_s[0]
+    );
+    assert!(
+        s.observer_rmse_z_pct_mg <= 8.0,
+        "observer on the estimate: {} % of m g (truth-fed {} %)",
+        s.observer_rmse_z_pct_mg,
+        truth.observer_rmse_z_pct_mg
+    );
+    assert!(truth.observer_rmse_z_pct_mg <= 5.0, "{truth:?}");
+}
+
+fn leg(q: &[f64; JOINTS], i: usize) -> [f64; 3] {
+    [q[3 * i], q[3 * i + 1], q[3 * i + 2]]
+}
+
+/// A hop on the thrusters: at full thrust (4 x 19.61 N, just under m g) the legs pull up, every
+/// foot leaves the ground for 0.6 s while the body floats, then the legs reach down and the
+/// thrust stops. The estimator is fed what the plant publishes (noisy IMU, joint state) and, as
+/// its contact, the truth's contact mask: contact detection is the controller's, not what this
+/// test is about.
+#[test]
+fn estimator_stays_bounded_through_a_hop_with_all_feet_in_the_air_and_recovers() {
+    let mut config = Config::defaults();
+    config.sim.imu.noise = true;
+    let mut plant = Plant::new(&config).unwrap();
+    let params = plant.params().clone();
+    let mut est = Estimator::new(EstimatorParams::from_config(&config));
+    let stand = params.vertical_leg(config.controller.body_height_m);
+    let tucked = params.vertical_leg(0.38);
+    let (t_up, t_down, t_end) = (1.0, 1.6, 2.6);
+    let dt = plant.period_s();
+    let (mut js, mut bs, mut truth) = plant.sample();
+    let mut air_s: f64 = 0.0;
+    let mut longest_air_s: f64 = 0.0;
+    let mut touchdown: Option<f64> = None;
+    let (mut max_pp, mut max_pv, mut max_err_air) = (0.0f64, 0.0f64, 0.0f64);
+    let mut err_after = Vec::new();
+    let mut var_before = 0.0;
+    let ticks = (t_end / dt) as usize;
+    for k in 0..ticks {
+        let t = k as f64 * dt;
+        let o = bs.orientation;
+        let q = UnitQuaternion::from_quaternion(Quaternion::new(o[0], o[1], o[2], o[3]));
+        let r: [Vector3<f64>; LEGS] =
+            core::array::from_fn(|i| params.foot_in_body(i, leg(&js.position, i)));
+        let rd: [Vector3<f64>; LEGS] = core::array::from_fn(|i| {
+            params.foot_velocity_in_body(i, leg(&js.position, i), leg(&js.velocity, i))
+        });
+        est.update(&ImuLegs {
+            q: &q,
+            w: &Vector3::from(bs.angular_velocity),
+            specific_force: &Vector3::from(bs.specific_force),
+            r: &r,
+            r_dot: &rd,
+            contact: truth.contact_mask,
+        });
+        let err = (est.velocity() - Vector3::from(truth.velocity)).norm();
+        let d = est.covariance_diag();
+        assert!(
+            est.position()
+                .iter()
+                .chain(est.velocity().iter())
+                .all(|x| x.is_finite())
+                && d.iter().all(|x| x.is_finite() && *x >= 0.0),
+            "{t}: {d:?}"
+        );
+        max_pp = max_pp.max(d[0]).max(d[1]).max(d[2]);
+        max_pv = max_pv.max(d[3]).max(d[4]).max(d[5]);
+        if truth.contact_mask == 0 {
+            air_s += dt;
+            longest_air_s = longest_air_s.max(air_s);
+            max_err_air = max_err_air.max(err);
+        } else {
+            if air_s > 0.1 && touchdown.is_none() {
+                touchdown = Some(t);
+            }
+            air_s = 0.0;
+        }
+        if t < t_up {
+            var_before = d[3].max(d[4]).max(d[5]);
+        }
+        if let Some(td) = touchdown {
+            err_after.push((t - td, err, d[3].max(d[4]).max(d[5])));
+        }
+
+        let mut jc = JointCommand::zeroed();
+        jc.mode = JointMode::Track as u32;
+        let q_leg = if (t_up..t_down).contains(&t) {
+            tucked
+        } else {
+            stand
+        };
+        for i in 0..LEGS {
+            jc.position[3 * i..3 * i + 3].copy_from_slice(&q_leg);
+        }
+        let mut tc = ThrustCommand::zeroed();
+        tc.armed = 1;
+        if (t_up..t_down).contains(&t) {
+            tc.thrust_n = [params.max_thrust; 4];
+        }
+        (js, bs, truth) = plant.step(&jc, &tc);
+    }
+    let td = touchdown.expect("the feet came down");
+    eprintln!(
+        "air {longest_air_s:.3} s, touchdown at {td:.3} s; max var p {max_pp:.2e} m^2, v {max_pv:.2e} (m/s)^2; \
+         max |v err| in the air {max_err_air:.4} m/s"
+    );
+    assert!(
+        longest_air_s >= 0.5,
+        "all feet in the air for {longest_air_s} s"
+    );
+    // In the air the IMU alone carries p and v: variance grows as q_a^2 t (0.05^2 x 0.6 s).
+    assert!(max_pv < 5e-3, "velocity variance {max_pv}");
+    assert!(max_pp < 5e-3, "position variance {max_pp}");
+    assert!(
+        max_err_air < 0.15,
+        "velocity error in the air {max_err_air} m/s"
+    );
+    // Recovery: from 0.3 s after touchdown the error stays under 1 cm/s and the largest velocity
+    // variance (the vertical one, which leans on the accelerometer) is back within 10 % of its
+    // value while standing before the hop.
+    eprintln!("var v standing before the hop {var_before:.2e}");
+    for (since, err, var_v) in err_after.iter().filter(|e| e.0 >= 0.3) {
+        assert!(
+            *err < 0.01,
+            "{since:.3} s after touchdown: |v err| {err} m/s"
+        );
+        assert!(
+            *var_v < 1.1 * var_before,
+            "{since:.3} s after touchdown: var v {var_v} vs {var_before} before"
+        );
+    }
+}
+
+#[test]
+fn truth_is_refused_on_hardware_and_the_estimate_never_reads_body_position() {
+    let config = Config::defaults();
+    let plant = Plant::new(&config).unwrap();
+    let (mut js, bs0, _) = plant.sample();
+    js.header = Header::new(Source::Hardware, 7, 0, 0);
+    // What the MAVLink bridge publishes: the IMU only; position and velocity are garbage.
+    let mut bs: BodyState = bs0;
+    bs.header = Header::new(Source::Hardware, 7, 0, 0);
+    bs.valid = body_valid::IMU;
+    bs.position = [123.0, -45.0, 6.0];
+    bs.velocity = [9.0, 9.0, 9.0];
+    let op = OperatorCommand {
+        header: Header::new(Source::Software, 1, 1, 0),
+        mode: OperatorMode::Stand as u32,
+        ..OperatorCommand::zeroed()
+    };
+    for (source, expect_hold) in [(StateSource::Truth, true), (StateSource::Estimate, false)] {
+        let mut c = config.clone();
+        c.controller.state_source = source;
+        let mut ctrl = Controller::new(&c).unwrap();
+        let mut last = None;
+        for k in 0..100u64 {
+            js.header.stamp_ns = k * 500_000;
+            bs.header.stamp_ns = k * 500_000;
+            last = Some(ctrl.step(&Inputs {
+                now_ns: k * 500_000,
+                joint_state: Some(&js),
+                body_state: Some(&bs),
+                operator: Some(&op),
+                rejected: 0,
+            }));
+        }
+        let t = last.unwrap().telemetry;
+        if expect_hold {
+            assert_eq!(ctrl.mode(), ControllerMode::Hold);
+            assert_ne!(t.hold_reason & hold_reason::ESTIMATOR, 0, "{t:?}");
+        } else {
+            assert_eq!(ctrl.mode(), ControllerMode::Standing);
+            // Standing where the kinematics puts it, not at BodyState's (123, -45, 6).
+            assert!(t.est_position[0].abs() < 0.01 && t.est_position[1].abs() < 0.01);
+            assert!((t.est_position[2] - 0.48).abs() < 0.01, "{t:?}");
+            assert!(t.body_ref[0].abs() < 0.01, "{t:?}");
+        }
+    }
+}
