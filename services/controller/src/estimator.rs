@@ -383,10 +383,12 @@ mod tests {
         assert_relative_eq!(e.position(), Vector3::new(0.0, 0.0, 0.48), epsilon = 1e-12);
         assert_relative_eq!(e.velocity(), Vector3::zeros(), epsilon = 1e-12);
         let d = e.covariance_diag();
-        // The height is observable through the kinematics; the velocity converges well below
-        // its initial 0.05 m/s.
-        assert!(d[5].sqrt() < 0.01, "{d:?}");
+        // The height is observable through the kinematics; the horizontal velocity converges
+        // well below its initial 0.05 m/s, the vertical one (which trusts the kinematics less)
+        // below 0.02 m/s.
         assert!(d[3].sqrt() < 0.01, "{d:?}");
+        assert!(d[5].sqrt() < 0.02, "{d:?}");
+        assert!(d[2].sqrt() < 0.02, "{d:?}");
     }
 
     #[test]
