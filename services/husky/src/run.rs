@@ -18,7 +18,8 @@
 //! once the recorder's status shows its subscriptions are set up, so it has every tick; it stops
 //! last, after the children, and writes the summary of its MCAP. `DIR` (default
 //! `runs/<UTC time>/`) then holds `recording.mcap` and `summary.json` (the summary table's
-//! values, the effective config, the version, the scenario).
+//! values, the effective config, the version, the scenario) and `plots/`, the figures of
+//! `husky plot`.
 //!
 //! `husky run` owns the operator channel (one publisher) for the whole run: `husky cmd` is
 //! refused meanwhile, with a message that says so.
@@ -529,6 +530,21 @@ pub fn run(a: &RunArgs) -> anyhow::Result<std::process::ExitCode> {
         std::fs::write(&path, serde_json::to_string_pretty(&v)? + "\n")
             .with_context(|| format!("cannot write {}", path.display()))?;
         eprintln!("husky run: recorded into {}", dir.display());
+        // The figures: a failure to draw them is reported, and the recording stays.
+        let plots = dir.join("plots");
+        match crate::plot::plot_run(dir, &plots, &crate::plot::PlotOptions::default()) {
+            Ok(r) => {
+                for (fig, why) in &r.skipped {
+                    eprintln!("husky run: {fig} not drawn: {why}");
+                }
+                eprintln!(
+                    "husky run: {} figures in {}",
+                    r.figures.len(),
+                    plots.display()
+                );
+            }
+            Err(e) => eprintln!("husky run: warning: no figures: {e}"),
+        }
     }
     if a.json {
         let v = serde_json::json!({

@@ -298,6 +298,35 @@ fn lockstep_run_recording_has_every_channel_with_schemas_and_every_tick() {
     assert_eq!(summary["summary"]["ticks"], ticks);
     assert_eq!(summary["version"], env!("CARGO_PKG_VERSION"));
     assert!(summary["config"]["controller"].is_object(), "{summary}");
+    for field in [
+        "distance_m",
+        "mean_speed_last_5s_m_s",
+        "max_roll_deg",
+        "max_pitch_deg",
+        "slip_pct",
+        "cone_pct",
+        "observer_rmse_z_pct_mg",
+        "constrained_rmse_z_pct_mg",
+        "velocity_rmse_m_s",
+    ] {
+        assert!(
+            !summary["summary"][field].is_null(),
+            "summary.json lacks summary.{field}: {summary}"
+        );
+    }
+    // And the figures of `husky plot` (their pixels are checked in tests/plot.rs).
+    for fig in [
+        "fig5_body.png",
+        "fig6_feet.png",
+        "fig7_cone.png",
+        "fig8_legs.png",
+        "fig9_grf.png",
+        "fig10_erg.png",
+    ] {
+        let p = run_dir.join("plots").join(fig);
+        let len = std::fs::metadata(&p).map(|m| m.len()).unwrap_or(0);
+        assert!(len > 10_000, "{}: {len} bytes", p.display());
+    }
 }
 
 fn body_state(epoch: u64, seq: u64) -> BodyState {

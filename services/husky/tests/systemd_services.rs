@@ -5,6 +5,9 @@
 //! plant, the target starts the drivers), against simulated ELMO drives (`husky can-sim`, python-can
 //! `udp_multicast` on loopback) and a fake Pixhawk (pymavlink).
 //!
+//! The recorder runs through the swap (it is part of neither target) and its one recording holds
+//! the simulated plant's epoch, then the hardware's.
+//!
 //! Each test has its own iceoryx2 prefix (`husky_sd<pid>_<n>_`), temp dir and UDP ports, and
 //! releases the prefix at the end. Timing checks are on the ping *spacing* (the median, which
 //! load cannot move much), never on how long a test takes.
@@ -349,6 +352,32 @@ fn mavlink_bridge_service_sends_ready_watchdog_at_half_the_interval_and_stopping
     let _ = pixhawk.finish();
 }
 
+#[test]
+fn recorder_service_sends_ready_watchdog_at_half_the_interval_and_stopping() {
+    let s = Setup::new("");
+    let out = s.dir.join("run");
+    let mut svc = s.service(
+        "recorder",
+        &["record", "--out", out.to_str().expect("utf-8")],
+    );
+    check_notify_contract(&mut svc);
+    assert!(out.join("recording.mcap").is_file(), "{}", svc.log());
+}
+
+/// (source, epoch) of every BodyState in a recording, in order.
+fn body_sources(mcap_path: &std::path::Path) -> Vec<(u32, u64)> {
+    let bytes = std::fs::read(mcap_path).expect("recording.mcap");
+    let mut v = vec![];
+    for m in mcap::MessageStream::new(&bytes).expect("an MCAP file") {
+        let m = m.expect("a readable message");
+        if m.channel.topic == <ipc_types::BodyState as ipc_types::Message>::SERVICE {
+            let b: ipc_types::BodyState = serde_json::from_slice(&m.data).expect("BodyState JSON");
+            v.push((b.header.source, b.header.epoch));
+        }
+    }
+    v
+}
+
 /// Newest controller telemetry, read the way `husky top` reads it.
 struct Telemetry {
     sub: Sub<ControllerTelemetry>,
@@ -423,7 +452,13 @@ fn swap_as_the_targets_perform_it_keeps_the_controller_and_ends_standing_on_hard
         pixhawk.port
     ));
 
-    // husky-sim.target: controller + simulated plant.
+    // husky-sim.target: controller + simulated plant + recorder.
+    let run = s.dir.join("run");
+    let mut recorder = s.service(
+        "recorder",
+        &["record", "--out", run.to_str().expect("utf-8")],
+    );
+    recorder.until("READY=1");
     let mut controller = s.service("controller", &["controller"]);
     let mut plant = s.service("plant-sim", &["plant-sim"]);
     controller.until("READY=1");
@@ -472,6 +507,20 @@ fn swap_as_the_targets_perform_it_keeps_the_controller_and_ends_standing_on_hard
     bridge.stop();
     can.stop();
     controller.stop();
+    // The recorder, part of neither target, ran through the swap: one recording, the simulated
+    // plant's epoch first, then the hardware's.
+    assert!(recorder.running(), "{}", recorder.log());
+    recorder.stop();
+    let mut runs = body_sources(&run.join("recording.mcap"));
+    runs.dedup();
+    let sources: Vec<u32> = runs.iter().map(|r| r.0).collect();
+    assert_eq!(
+        sources,
+        [Source::Sim as u32, Source::Hardware as u32],
+        "BodyState (source, epoch) runs in the recording, in order: {runs:?}"
+    );
+    // The bridge's epoch is its own (the controller's plant epoch is the joint side's).
+    assert_ne!(runs[0].1, runs[1].1, "{runs:?}");
     drives.signal(libc::SIGTERM);
     drives.wait();
     drop(telemetry);
