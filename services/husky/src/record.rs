@@ -609,6 +609,11 @@ pub fn utc_stamp(unix_secs: u64) -> String {
 
 /// `husky record`.
 pub fn record(a: &RecordArgs) -> anyhow::Result<RecordReport> {
+    // Never real time, whatever started it: `husky run` (SCHED_FIFO, so it is not starved by
+    // the 2 kHz children) would hand its policy down, and a busy writer thread at a real-time
+    // priority took the CPU time the loops need (JointState stalls > 5 ms every ~2 s in
+    // `husky run`). Set before any thread is spawned, so every thread inherits it.
+    husky_runtime::use_normal_scheduling();
     let config = a.common.load().map_err(anyhow::Error::msg)?;
     if let Err(e) = husky_runtime::init_tracing(&config.logging) {
         eprintln!("husky record: {e}");
