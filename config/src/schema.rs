@@ -269,6 +269,10 @@ pub struct Estimator {
     pub initial_position_std_m: f64,
     /// Initial standard deviation of the body velocity, m/s.
     pub initial_velocity_std_m_s: f64,
+    /// Random walk of the gyroscope bias (a filter state), rad/s/sqrt(Hz).
+    pub gyro_bias_noise_rad_s_sqrt_hz: f64,
+    /// Initial standard deviation of the gyroscope bias, rad/s.
+    pub initial_gyro_bias_std_rad_s: f64,
 }
 
 /// Input supervision (ARCHITECTURE.md, "Safety and the hot swap").

@@ -364,6 +364,14 @@ fn controller(c: &Config, v: &mut V) {
         "controller.estimator.initial_velocity_std_m_s",
         e.initial_velocity_std_m_s,
     );
+    v.positive(
+        "controller.estimator.gyro_bias_noise_rad_s_sqrt_hz",
+        e.gyro_bias_noise_rad_s_sqrt_hz,
+    );
+    v.positive(
+        "controller.estimator.initial_gyro_bias_std_rad_s",
+        e.initial_gyro_bias_std_rad_s,
+    );
     v.positive("controller.safety.stale_after_ms", k.safety.stale_after_ms);
     if k.safety.stale_after_ms.is_finite() && k.safety.stale_after_ms * 1e-3 < ts {
         v.add(

@@ -3,7 +3,8 @@
 //! estimator, Bledt et al. IROS 2018).
 //!
 //! # Model
-//! State (world frame, 18): body position `p`, body velocity `v`, the four foot positions `s_i`.
+//! State (21): body position `p` and velocity `v` (world frame), the gyroscope bias `b` (body
+//! frame), the four foot positions `s_i` (world frame).
 //! Input: the IMU, orientation `R` (body to world), body rate `w` and specific force `f_b`
 //! (body frame). Per tick of `Ts`:
 //!
@@ -11,9 +12,10 @@
 //!   a    = R f_b + g                                  (world acceleration of the body)
 //!   p+   = p + v Ts + a Ts^2 / 2
 //!   v+   = v + a Ts
+//!   b+   = b                                          (a random walk)
 //!   s_i+ = s_i                                        (a stance foot stays where it is)
-//!   P+   = F P F^T + Q,   F = [I, Ts I, 0; 0, I, 0; 0, 0, I]
-//!   Q    = diag(q_p^2 Ts I3, q_a^2 Ts I3, q_s^2 Ts I3 x 4)
+//!   P+   = F P F^T + Q,   F = I + Ts E_pv (p += Ts v)
+//!   Q    = diag(q_p^2 Ts I3, q_a^2 Ts I3, q_b^2 Ts I3, q_s^2 Ts I3 x 4)
 //! ```
 //!
 //! `q_a` (`accel_noise_m_s2_sqrt_hz`) covers the accelerometer's noise and what the filter does
@@ -26,8 +28,16 @@
 //!
 //! ```text
 //!   position   R r_i                      = s_i - p   + n_r,   n_r ~ N(0, sigma_r^2 I3)
-//!   velocity  -R (w x r_i + rdot_i)       = v         + n_v,   n_v ~ N(0, diag(sv_h^2, sv_h^2, sv_z^2))
+//!   velocity  -R (w x r_i + rdot_i)       = v + R (r_i x b) + n_v,   n_v ~ N(0, diag(sv_h^2, sv_h^2, sv_z^2))
 //! ```
+//!
+//! The gyroscope reads `w + b`, and through the lever arm (`|r_i|` ~ 0.5 m) a bias of 1e-3 rad/s
+//! is 0.5 mm/s in every stance foot's velocity measurement. Without `b` as a state the body
+//! velocity settles on that error and the position follows it (the feet random-walk with it):
+//! 8 mm of drift over the paper's walk with the simulated IMU's bias, which moves every swing
+//! foot's landing point by as much (the swing is flown relative to the estimated body, aimed
+//! relative to the body reference). The feet's disagreement (different `r_i`) and the position
+//! measurements make `b` observable; it is linear in the measurement (`R skew(r_i)`).
 //!
 //! The vertical velocity noise `sv_z` is its own parameter: a stance foot on compliant ground
 //! is not still vertically. While the load passes from one diagonal pair to the other, the
@@ -54,7 +64,7 @@
 //! observer has settled.
 //!
 //! Initialisation: the feet are taken to be on flat ground at `z = 0`: `p_z = -mean_i (R r_i)_z`,
-//! `v = 0`, `p_x, p_y` kept from before (zero at start and after a plant swap). The horizontal
+//! `v = 0`, `b = 0` (standard deviation `initial_gyro_bias_std_rad_s`), `p_x, p_y` kept from before (zero at start and after a plant swap). The horizontal
 //! position is unobservable (only relative to the feet): its variance grows with `q_s` while the
 //! robot walks, as it must.
 //!
@@ -64,13 +74,19 @@ use nalgebra::{Matrix3, SMatrix, SVector, UnitQuaternion, Vector3};
 
 use crate::LEGS;
 
-/// State dimension: p, v, four feet.
-pub const N: usize = 6 + 3 * LEGS;
+/// State dimension: p, v, gyroscope bias, four feet.
+pub const N: usize = 9 + 3 * LEGS;
 
 const P: usize = 0;
 const V: usize = 3;
+const B: usize = 6;
 const fn foot(i: usize) -> usize {
-    6 + 3 * i
+    9 + 3 * i
+}
+
+/// The cross-product matrix: `skew(a) b = a x b`.
+fn skew(a: &Vector3<f64>) -> Matrix3<f64> {
+    Matrix3::new(0.0, -a.z, a.y, a.z, 0.0, -a.x, -a.y, a.x, 0.0)
 }
 
 /// Noise parameters (standard deviations; `controller.estimator`) and the tick.
@@ -96,6 +112,10 @@ pub struct EstimatorParams {
     pub initial_position_std: f64,
     /// Initial velocity standard deviation, m/s.
     pub initial_velocity_std: f64,
+    /// Gyroscope bias random walk q_b, rad/s/sqrt(Hz).
+    pub gyro_bias_noise: f64,
+    /// Initial gyroscope bias standard deviation, rad/s.
+    pub initial_gyro_bias_std: f64,
 }
 
 impl EstimatorParams {
@@ -113,6 +133,8 @@ impl EstimatorParams {
             kin_vertical_velocity_noise: e.kinematic_vertical_velocity_noise_m_s,
             initial_position_std: e.initial_position_std_m,
             initial_velocity_std: e.initial_velocity_std_m_s,
+            gyro_bias_noise: e.gyro_bias_noise_rad_s_sqrt_hz,
+            initial_gyro_bias_std: e.initial_gyro_bias_std_rad_s,
         }
     }
 }
@@ -180,6 +202,11 @@ impl Estimator {
         self.x.fixed_rows::<3>(V).into_owned()
     }
 
+    /// Gyroscope bias (body frame), rad/s.
+    pub fn gyro_bias(&self) -> Vector3<f64> {
+        self.x.fixed_rows::<3>(B).into_owned()
+    }
+
     /// Foot `i`'s position (world), m.
     pub fn foot(&self, i: usize) -> Vector3<f64> {
         self.x.fixed_rows::<3>(foot(i)).into_owned()
@@ -230,11 +257,15 @@ impl Estimator {
             }
             let y = rw - (self.foot(i) - self.position());
             self.correct(&pht, &hph, &r_pos, &y);
-            // Velocity: z = -R (w x r_i + rdot_i), h(x) = v.
+            // Velocity: z = -R (w x r_i + rdot_i), h(x) = v + M b with M = R skew(r_i) (the
+            // gyroscope reads w + b: -R ((w + b) x r) = -R (w x r) + R (r x b)).
             let vz = -(rm * (s.w.cross(&s.r[i]) + s.r_dot[i]));
-            let pht: SMatrix<f64, N, 3> = self.p.fixed_columns::<3>(V).into_owned();
-            let hph: Matrix3<f64> = self.p.fixed_view::<3, 3>(V, V).into_owned();
-            let y = vz - self.velocity();
+            let m = rm * skew(&s.r[i]);
+            let pht: SMatrix<f64, N, 3> =
+                self.p.fixed_columns::<3>(V) + self.p.fixed_columns::<3>(B) * m.transpose();
+            let hph: Matrix3<f64> =
+                pht.fixed_rows::<3>(V).into_owned() + m * pht.fixed_rows::<3>(B);
+            let y = vz - (self.velocity() + m * self.gyro_bias());
             self.correct(&pht, &hph, &r_vel, &y);
         }
         self.p = (self.p + self.p.transpose()) * 0.5;
@@ -254,9 +285,11 @@ impl Estimator {
         self.p = SMatrix::zeros();
         let sp = self.prm.initial_position_std.powi(2);
         let sv = self.prm.initial_velocity_std.powi(2);
+        let sb = self.prm.initial_gyro_bias_std.powi(2);
         for a in 0..3 {
             self.p[(P + a, P + a)] = sp;
             self.p[(V + a, V + a)] = sv;
+            self.p[(B + a, B + a)] = sb;
         }
         let r_pos = self.prm.kin_position_noise.powi(2);
         for (i, d) in rw.iter().enumerate() {
@@ -305,9 +338,11 @@ impl Estimator {
         let qp = self.prm.position_noise.powi(2) * ts;
         let qv = self.prm.accel_noise.powi(2) * ts;
         let qs = self.prm.foot_noise.powi(2) * ts;
+        let qb = self.prm.gyro_bias_noise.powi(2) * ts;
         for c in 0..3 {
             self.p[(P + c, P + c)] += qp;
             self.p[(V + c, V + c)] += qv;
+            self.p[(B + c, B + c)] += qb;
             for i in 0..LEGS {
                 if contact & (1 << i) != 0 {
                     self.p[(foot(i) + c, foot(i) + c)] += qs;
@@ -410,6 +445,27 @@ mod tests {
     }
 
     #[test]
+    fn a_gyroscope_bias_while_standing_is_estimated_and_does_not_drift_the_body() {
+        let mut e = Estimator::new(prm());
+        let q = UnitQuaternion::identity();
+        let b = Vector3::new(1e-3, -1e-3, 1e-3);
+        let f = Vector3::new(0.0, 0.0, 9.81);
+        let r = stance_feet();
+        let rd = [Vector3::zeros(); LEGS];
+        for _ in 0..20_000 {
+            e.update(&input(&q, &b, &f, &r, &rd, 0b1111));
+        }
+        // The yaw component shows in the feet's different velocities and converges; the roll
+        // and pitch ones share the lever of every foot (r_z) with the body velocity and the
+        // feet's random walk, and converge more slowly.
+        let eb = e.gyro_bias();
+        assert!((eb.z - b.z).abs() < 1e-4, "{eb}");
+        assert!(eb.x > 0.3 * b.x && eb.y < 0.3 * b.y, "{eb}");
+        // Without the bias state the velocity would settle on |b_xy| r_z = 0.68 mm/s.
+        assert!(e.velocity().norm() < 4e-4, "{}", e.velocity());
+    }
+
+    #[test]
     fn constant_velocity_walk_over_fixed_feet_is_tracked() {
         // The body moves at v over feet fixed in the world: the feet in the body frame move back
         // at -v, the IMU reads 1 g. Feet fixed at the initial stance; the state follows exactly.
@@ -468,6 +524,7 @@ mod tests {
         for c in 0..3 {
             pm[(P + c, P + c)] += prm.position_noise.powi(2) * prm.ts;
             pm[(V + c, V + c)] += prm.accel_noise.powi(2) * prm.ts;
+            pm[(B + c, B + c)] += prm.gyro_bias_noise.powi(2) * prm.ts;
             for i in [0, 3] {
                 pm[(foot(i) + c, foot(i) + c)] += prm.foot_noise.powi(2) * prm.ts;
             }
@@ -477,6 +534,12 @@ mod tests {
         let mut rn = SMatrix::<f64, 12, 12>::zeros();
         for (row, i) in [0usize, 3].iter().enumerate() {
             let b = 6 * row;
+            let m = rm * skew(&r[*i]);
+            for c in 0..3 {
+                for d in 0..3 {
+                    h[(b + 3 + c, B + d)] = m[(c, d)];
+                }
+            }
             for c in 0..3 {
                 h[(b + c, P + c)] = -1.0;
                 h[(b + c, foot(*i) + c)] = 1.0;
@@ -497,12 +560,12 @@ mod tests {
         let x_ref = x + k * (z - h * x);
         let p_ref = (SMatrix::<f64, N, N>::identity() - k * h) * pm;
         e.update(&input(&q, &w, &f, &r, &rd, mask));
-        // Feet 1 and 2 are re-placed from the kinematics: compare p, v and feet 0, 3.
-        for idx in (0..9).chain(15..18) {
+        // Feet 1 and 2 are re-placed from the kinematics: compare p, v, b and feet 0, 3.
+        for idx in (0..12).chain(18..21) {
             assert_relative_eq!(e.x[idx], x_ref[idx], epsilon = 1e-10);
         }
-        for a in (0..9).chain(15..18) {
-            for b in (0..9).chain(15..18) {
+        for a in (0..12).chain(18..21) {
+            for b in (0..12).chain(18..21) {
                 assert_relative_eq!(e.p[(a, b)], p_ref[(a, b)], epsilon = 1e-10);
             }
         }

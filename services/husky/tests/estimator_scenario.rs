@@ -19,11 +19,11 @@ fn sim(config: &Config) -> Summary {
     run(config, &Scenario::default(), |_| {}).expect("the configuration runs")
 }
 
-/// Measured (closing note of the issue): estimate + IMU noise walks 1.85 m, 0.000 % slip,
-/// 2.07 % cone, forward velocity RMSE 0.0011 m/s, observer z RMSE 2.30 % of m g (truth-fed
-/// 0.63 %). The cone share is over the controller issue's 1 %: see the module docs of
-/// `husky_controller::estimator` and the closing note; the bound here (3 %) guards against a
-/// regression, it is not the issue's criterion.
+/// Measured (with the gyroscope-bias state): estimate + IMU noise walks 1.86 m, 0.000 % slip,
+/// 1.57 % cone (2.07 % before that state), forward velocity RMSE 0.0009 m/s, observer z RMSE
+/// 2.28 % of m g (truth-fed 0.63 %). The cone share is still over the controller issue's 1 %:
+/// see README, "State estimation", for where it comes from; the bound here (2 %) guards against
+/// a regression, it is not the issue's criterion.
 #[test]
 fn paper_scenario_on_the_estimate_with_imu_noise_walks_and_the_observer_tracks() {
     let truth = sim(&Config::defaults());
@@ -40,7 +40,7 @@ fn paper_scenario_on_the_estimate_with_imu_noise_walks_and_the_observer_tracks()
     assert!(s.max_roll_deg < 10.0 && s.max_pitch_deg < 10.0, "{s:?}");
     assert!((s.mean_speed_last_5s_m_s - 0.2).abs() < 0.02, "{s:?}");
     assert!(s.slip_pct <= 1.0, "slip {} %", s.slip_pct);
-    assert!(s.cone_pct <= 3.0, "cone {} %", s.cone_pct);
+    assert!(s.cone_pct <= 2.0, "cone {} %", s.cone_pct);
     assert!(
         s.velocity_rmse_m_s[0] <= 0.03,
         "forward velocity RMSE {} m/s",
