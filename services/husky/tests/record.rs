@@ -6,6 +6,10 @@
 //! Python comes from `HUSKY_PYTHON`, else `.venv/bin/python` at the workspace root (created by
 //! `scripts/setup-python-peers`).
 
+// The Python of the test peers (`HUSKY_PYTHON` or `.venv`), shared with the MAVLink tests.
+#[path = "../../../drivers/mavlink-bridge/tests/peer/mod.rs"]
+mod peer;
+
 use std::collections::BTreeMap;
 use std::io::{BufRead, BufReader};
 use std::path::{Path, PathBuf};
@@ -63,19 +67,6 @@ fn assert_clean(prefix: &str) {
     if let Err(left) = husky_runtime::release_prefix(&config(prefix)) {
         panic!("left behind under {prefix}: {left:#?}");
     }
-}
-
-fn python() -> PathBuf {
-    if let Some(p) = std::env::var_os("HUSKY_PYTHON") {
-        return PathBuf::from(p);
-    }
-    let p = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../.venv/bin/python");
-    assert!(
-        p.exists(),
-        "no Python peers: HUSKY_PYTHON is unset and {} does not exist; run scripts/setup-python-peers",
-        p.display()
-    );
-    p
 }
 
 fn husky(prefix: &str, args: &[&str]) -> Command {
@@ -198,7 +189,7 @@ print(json.dumps(out))
 "#;
 
 fn read_with_python(mcap: &Path) -> Value {
-    let out = Command::new(python())
+    let out = Command::new(peer::python())
         .arg("-c")
         .arg(MCAP_READER)
         .arg(mcap)
@@ -521,7 +512,7 @@ fn live_view_accepts_a_websocket_client_and_advertises_every_channel() {
         .trim();
     rec.line_starting(record::READY_LINE);
     let specs = record::channels();
-    let out_py = Command::new(python())
+    let out_py = Command::new(peer::python())
         .arg("-c")
         .arg(WS_CLIENT)
         .arg(format!("ws://{addr}"))
