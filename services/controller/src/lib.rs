@@ -13,7 +13,9 @@
 //!    and the observer are re-initialised. A new (source, epoch) on a plant channel is a swap:
 //!    the same path, and the controller never resumes walking on its own (an operator Walk is an
 //!    event, acted on once, by its sequence number).
-//! 2. Gait ([`gait`]): the diagonal trot, Raibert placement, swing paths in the world frame.
+//! 2. Gait ([`gait`]): the diagonal trot, Raibert placement, swing paths in the world frame. A
+//!    swing starts at the measured foot (not at the last stance command, which the drives'
+//!    deflection under load puts off it).
 //! 3. Stance legs by inverse kinematics from one body reference pose (position advancing at v_w,
 //!    level, fixed yaw) for every stance foot, so the stance commands are one rigid motion of the
 //!    body over its feet (MODEL.md section 8.3); the reference is kept within `max_ref_error_m` of
@@ -304,7 +306,8 @@ impl Controller {
             q_cmd: [0.0; JOINTS],
             qd_cmd: [0.0; JOINTS],
             r_cmd: [Vector3::zeros(); LEGS],
-            stance_mask: 0,
+            // Idle and Hold: the feet are taken to be on the ground (the estimator's contacts).
+            stance_mask: 0b1111,
             thrust_now: [0.0; 4],
             have_cmd: false,
             thrust_prev: [0.0; 4],
@@ -491,6 +494,9 @@ impl Controller {
             self.q_cmd = js.position;
         }
         self.thrust_prev = [0.0; 4];
+        // Not stepping: the estimator takes every foot as on the ground, not the last gait's
+        // stance pair (in Idle, before the first control tick, it would run on the IMU alone).
+        self.stance_mask = 0b1111;
         self.wrench_req = Vector3::zeros();
         self.erg_margin = f64::INFINITY;
         self.erg_delta = 0.0;
@@ -691,8 +697,13 @@ impl Controller {
                 match (self.phase_prev[leg], ph) {
                     (LegPhase::Stance(_), LegPhase::Swing(_)) => {
                         // The swing is planned in the world with the measured pose: start it
-                        // where the last (stance) command puts the foot in that frame.
-                        let start = m.p + m.q * self.r_cmd[leg];
+                        // where the foot is (the measured leg), not where the stance command
+                        // held it. The two differ by the drives' deflection under the foot's
+                        // load; a swing from the command first springs the leg back along
+                        // that deflection while the foot still carries ~mg/4, dragging it and
+                        // squeezing the landing pair (husky's test
+                        // `lift_off_starts_the_swing_at_the_measured_foot`).
+                        let start = m.p + m.q * m.r_body[leg];
                         self.swing[leg] = Some(SwingLeg {
                             start,
                             target: start,

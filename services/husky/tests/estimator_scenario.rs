@@ -2,7 +2,7 @@
 //! the controller on its own estimate and a noisy simulated IMU; a hop on the thrusters with all
 //! feet in the air; truth refused on hardware.
 
-use husky::scenario::{Scenario, run};
+use husky::scenario::{Scenario, run, run_with_plant_samples};
 use husky::summary::Summary;
 use husky_config::{Config, StateSource};
 use husky_controller::estimator::{Estimator, EstimatorParams, ImuLegs};
@@ -19,11 +19,10 @@ fn sim(config: &Config) -> Summary {
     run(config, &Scenario::default(), |_| {}).expect("the configuration runs")
 }
 
-/// Measured (with the gyroscope-bias state): estimate + IMU noise walks 1.86 m, 0.000 % slip,
-/// 1.57 % cone (2.07 % before that state), forward velocity RMSE 0.0009 m/s, observer z RMSE
-/// 2.28 % of m g (truth-fed 0.63 %). The cone share is still over the controller issue's 1 %:
-/// see README, "State estimation", for where it comes from; the bound here (2 %) guards against
-/// a regression, it is not the issue's criterion.
+/// Measured: estimate + IMU noise (seed 1) walks 1.86 m, 0.000 % slip, 0.81 % cone, forward
+/// velocity RMSE 0.0009 m/s, observer z RMSE 2.28 % of m g (truth-fed 0.63 %). The cone share
+/// was 1.57 % while a swing started from the stance command instead of the measured foot
+/// (`lift_off_starts_the_swing_at_the_measured_foot`), 2.07 % before the gyroscope-bias state.
 #[test]
 fn paper_scenario_on_the_estimate_with_imu_noise_walks_and_the_observer_tracks() {
     let truth = sim(&Config::defaults());
@@ -40,7 +39,7 @@ fn paper_scenario_on_the_estimate_with_imu_noise_walks_and_the_observer_tracks()
     assert!(s.max_roll_deg < 10.0 && s.max_pitch_deg < 10.0, "{s:?}");
     assert!((s.mean_speed_last_5s_m_s - 0.2).abs() < 0.02, "{s:?}");
     assert!(s.slip_pct <= 1.0, "slip {} %", s.slip_pct);
-    assert!(s.cone_pct <= 2.0, "cone {} %", s.cone_pct);
+    assert!(s.cone_pct <= 1.0, "cone {} %", s.cone_pct);
     assert!(
         s.velocity_rmse_m_s[0] <= 0.03,
         "forward velocity RMSE {} m/s",
@@ -53,6 +52,86 @@ fn paper_scenario_on_the_estimate_with_imu_noise_walks_and_the_observer_tracks()
         truth.observer_rmse_z_pct_mg
     );
     assert!(truth.observer_rmse_z_pct_mg <= 5.0, "{truth:?}");
+}
+
+/// The same criteria on other draws of the IMU's noise and biases (`sim.seed`), so the 1 % is not
+/// one lucky sequence. Measured: seed 2 0.85 %, seed 3 0.32 % cone, 0.000 % slip.
+#[test]
+fn the_cone_criterion_holds_on_other_imu_noise_draws() {
+    for seed in [2, 3] {
+        let mut config = Config::defaults();
+        config.controller.state_source = StateSource::Estimate;
+        config.sim.imu.noise = true;
+        config.sim.seed = seed;
+        let s = sim(&config);
+        eprintln!("seed {seed}:\n{}", s.table());
+        assert!(
+            s.distance_m >= 1.5,
+            "seed {seed}: walked {} m",
+            s.distance_m
+        );
+        assert!(s.slip_pct <= 1.0, "seed {seed}: slip {} %", s.slip_pct);
+        assert!(s.cone_pct <= 1.0, "seed {seed}: cone {} %", s.cone_pct);
+        assert!(s.velocity_rmse_m_s[0] <= 0.03, "seed {seed}: {s:?}");
+    }
+}
+
+/// At lift-off the swing starts where the foot is: the first swing command of a leg is its
+/// measured joint angles (to the one tick of swing motion), not the last stance command, which
+/// sits off the measured leg by the drives' deflection under the foot's load. Starting from the
+/// command sprang the leg back along that deflection while the foot still carried its load and
+/// pushed the landing pair out of the cone (1.57 % against 0.81 % on the estimate with noise).
+#[test]
+fn lift_off_starts_the_swing_at_the_measured_foot() {
+    let mut config = Config::defaults();
+    config.controller.state_source = StateSource::Estimate;
+    config.sim.imu.noise = true;
+    let scenario = Scenario {
+        walk_s: 3.0,
+        ..Scenario::default()
+    };
+    let mut prev_mask = 0u32;
+    let mut prev_cmd = [0.0; JOINTS];
+    let (mut lift_offs, mut worst_start) = (0, 0.0f64);
+    let mut deflections = Vec::new();
+    run_with_plant_samples(&config, &scenario, |row, js, _| {
+        let t = &row.out.telemetry;
+        let walking = t.mode == ControllerMode::Walking as u32;
+        let mask = t.stance_mask;
+        for i in 0..LEGS {
+            if walking && prev_mask & (1 << i) != 0 && mask & (1 << i) == 0 {
+                lift_offs += 1;
+                let cmd = leg(&row.out.joints.position, i);
+                let meas = leg(&js.position, i);
+                let stance = leg(&prev_cmd, i);
+                let d = |a: [f64; 3], b: [f64; 3]| {
+                    (0..3).map(|j| (a[j] - b[j]).abs()).fold(0.0, f64::max)
+                };
+                worst_start = worst_start.max(d(cmd, meas));
+                deflections.push(d(stance, meas));
+            }
+        }
+        prev_mask = mask;
+        prev_cmd = row.out.joints.position;
+    })
+    .expect("the configuration runs");
+    deflections.sort_by(f64::total_cmp);
+    let median_deflection = deflections[deflections.len() / 2];
+    eprintln!(
+        "{lift_offs} lift-offs: first swing command within {worst_start:e} rad of the measured \
+         leg; the stance command was {median_deflection:e} rad off it (median)"
+    );
+    assert!(lift_offs >= 8, "{lift_offs} lift-offs");
+    assert!(
+        worst_start < 1e-5,
+        "swing started {worst_start} rad off the measured leg"
+    );
+    // The deflection the old start carried over is an order of magnitude larger than the
+    // tolerance, so the check above can tell the two starts apart.
+    assert!(
+        median_deflection > 1e-4,
+        "deflection {median_deflection} rad"
+    );
 }
 
 fn leg(q: &[f64; JOINTS], i: usize) -> [f64; 3] {
