@@ -272,6 +272,13 @@ mod tests {
         let c = Config::from_toml_str("[controller]\nstate_source = \"estimate\"\n", "t").unwrap();
         assert_eq!(c.controller.state_source, StateSource::Estimate);
         assert_eq!(
+            Config::defaults().controller.state_source,
+            StateSource::Auto
+        );
+        assert_eq!(StateSource::Auto.resolve(true), StateSource::Estimate);
+        assert_eq!(StateSource::Auto.resolve(false), StateSource::Truth);
+        assert_eq!(StateSource::Truth.resolve(true), StateSource::Truth);
+        assert_eq!(
             issue_keys("[controller]\nstate_source = \"gps\"\n").len(),
             1
         );

@@ -132,6 +132,21 @@ pub enum StateSource {
     Truth,
     /// The controller's own estimator.
     Estimate,
+    /// `Truth` while the plant is the simulated one, `Estimate` on hardware: a hot swap between
+    /// them needs no change of configuration.
+    Auto,
+}
+
+impl StateSource {
+    /// What this setting means for a BodyState from `hardware` (true) or the simulated plant:
+    /// `Truth` or `Estimate`, never `Auto`.
+    pub fn resolve(self, hardware: bool) -> StateSource {
+        match self {
+            StateSource::Auto if hardware => StateSource::Estimate,
+            StateSource::Auto => StateSource::Truth,
+            s => s,
+        }
+    }
 }
 
 /// The controller.

@@ -32,7 +32,9 @@
 //! controller uses its output and never reads BodyState's position or velocity; with `"truth"`
 //! (simulation only: on a Hardware source the controller holds with
 //! [`hold_reason::ESTIMATOR`]) it uses the plant's and the estimator runs beside it, so the
-//! telemetry always carries the estimate and its covariance.
+//! telemetry always carries the estimate and its covariance. `"auto"` (the default) is
+//! `"truth"` on the simulated plant and `"estimate"` on hardware, decided on every BodyState's
+//! source, so a hot swap needs no change of configuration.
 
 #![warn(missing_docs)]
 
@@ -132,6 +134,8 @@ struct Meas {
     r_body: [Vector3<f64>; LEGS],
     r_dot: [Vector3<f64>; LEGS],
     specific_force: Vector3<f64>,
+    /// `p` and `v` are the estimator's (filled in by [`Controller::estimate`]).
+    estimated: bool,
 }
 
 /// The controller (module docs).
@@ -332,9 +336,17 @@ impl Controller {
         &self.params
     }
 
-    /// Where the body position and velocity come from (`controller.state_source`).
+    /// Where the body position and velocity come from (`controller.state_source`, as configured:
+    /// `Auto` stays `Auto`; see [`Controller::uses_estimate`]).
     pub fn state_source(&self) -> StateSource {
         self.state_source
+    }
+
+    /// Whether the controller runs on its estimate for a body state like `bs` (`auto`: when it
+    /// comes from hardware).
+    pub fn uses_estimate(&self, bs: &BodyState) -> bool {
+        let hardware = bs.header.source() == Some(Source::Hardware);
+        self.state_source.resolve(hardware) == StateSource::Estimate
     }
 
     /// The body position and velocity estimator.
@@ -382,14 +394,13 @@ impl Controller {
         {
             reason |= hold_reason::DRIVE_FAULT;
         }
-        let need = match self.state_source {
-            StateSource::Truth => body_valid::ALL,
+        let hardware = bs.header.source() == Some(Source::Hardware);
+        let source = self.state_source.resolve(hardware);
+        let need = match source {
             StateSource::Estimate => body_valid::IMU,
+            _ => body_valid::ALL,
         };
-        if bs.valid & need != need
-            || (self.state_source == StateSource::Truth
-                && bs.header.source() == Some(Source::Hardware))
-        {
+        if bs.valid & need != need || (source == StateSource::Truth && hardware) {
             reason |= hold_reason::ESTIMATOR;
         }
         let id = PlantId {
@@ -413,9 +424,11 @@ impl Controller {
             r_dot[leg] = self.params.foot_velocity_in_body(leg, qi, qdi);
         }
         // Position and velocity: the plant's only for `truth`; `estimate` fills them in.
-        let (p, v) = match self.state_source {
-            StateSource::Truth => (Vector3::from(bs.position), Vector3::from(bs.velocity)),
-            StateSource::Estimate => (Vector3::zeros(), Vector3::zeros()),
+        let estimated = self.uses_estimate(bs);
+        let (p, v) = if estimated {
+            (Vector3::zeros(), Vector3::zeros())
+        } else {
+            (Vector3::from(bs.position), Vector3::from(bs.velocity))
         };
         Meas {
             p,
@@ -429,6 +442,7 @@ impl Controller {
             r_body,
             r_dot,
             specific_force: Vector3::from(bs.specific_force),
+            estimated,
         }
     }
 
@@ -452,7 +466,7 @@ impl Controller {
             r_dot: &m.r_dot,
             contact,
         });
-        if self.state_source == StateSource::Estimate {
+        if m.estimated {
             m.p = self.estimator.position();
             m.v = self.estimator.velocity();
         }

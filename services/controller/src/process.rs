@@ -88,6 +88,7 @@ struct Loop {
     send_failures: u64,
     /// The state-source refusal has been logged (once per process).
     state_source_logged: bool,
+    logged_plant: Option<(u64, u64)>,
 }
 
 impl Loop {
@@ -127,9 +128,31 @@ impl Loop {
         out
     }
 
-    /// Says once, after the tick, why the controller holds when its state source cannot work.
-    fn log_state_source_refusal(&mut self, out: &Outputs) {
+    /// Says once, after the tick, why the controller holds when its state source cannot work,
+    /// and, once per plant (source, epoch), where the body position and velocity come from.
+    fn log_state_source(&mut self, out: &Outputs) {
         let t = &out.telemetry;
+        // A plant is the JointState's (source, epoch) of the telemetry and the BodyState's: the
+        // two come from different processes on hardware, and one may arrive before the other.
+        if let Some(bs) = self.bs.as_ref()
+            && t.plant_epoch != 0
+            && t.plant_source == bs.header.source
+            && self.logged_plant != Some((t.plant_epoch, bs.header.epoch))
+        {
+            let plant = (t.plant_epoch, bs.header.epoch);
+            self.logged_plant = Some(plant);
+            let from = if self.ctrl.uses_estimate(bs) {
+                "the estimator"
+            } else {
+                "the plant's truth"
+            };
+            tracing::info!(
+                plant_source = ?bs.header.source(),
+                plant_epoch = t.plant_epoch,
+                state_source = ?self.ctrl.state_source(),
+                "new plant: body position and velocity from {from}"
+            );
+        }
         if self.state_source_logged || t.hold_reason & hold_reason::ESTIMATOR == 0 {
             return;
         }
@@ -141,7 +164,8 @@ impl Loop {
         if hardware && self.ctrl.state_source() == StateSource::Truth {
             tracing::error!(
                 "holding: controller.state_source = \"truth\" is refused on hardware (no one measures \
-                 the body's true position and velocity); set controller.state_source = \"estimate\""
+                 the body's true position and velocity); set controller.state_source = \"auto\" \
+                 (the estimate on hardware, truth on the simulated plant) or \"estimate\""
             );
         } else {
             tracing::error!(
@@ -218,6 +242,7 @@ pub fn run(config: &Config, opts: Options) -> Result<(), ProcessError> {
         rejected: 0,
         send_failures: 0,
         state_source_logged: false,
+        logged_plant: None,
     };
     let notify = SdNotify::from_env();
     let _watchdog = match watchdog_interval() {
@@ -266,7 +291,7 @@ pub fn run(config: &Config, opts: Options) -> Result<(), ProcessError> {
             {
                 stepped = Some((e, s));
                 let out = lp.step(&ports, stamp, rejected, now_mono);
-                lp.log_state_source_refusal(&out);
+                lp.log_state_source(&out);
                 last = Some(out);
                 // Sample from ipc_types: a failed notify means the plant is gone; it re-reads.
                 let _ = notifier.notify();
@@ -303,7 +328,7 @@ pub fn run(config: &Config, opts: Options) -> Result<(), ProcessError> {
             let rejected = lp.drain(&ports);
             let out = lp.step(&ports, tick.wake_ns, rejected, tick.wake_ns);
             recorder.record(&tick, monotonic_ns().saturating_sub(tick.wake_ns));
-            lp.log_state_source_refusal(&out);
+            lp.log_state_source(&out);
             last = Some(out);
             let (h, detail, mode) = health(last.as_ref());
             let counters = lp.counters(last.as_ref());

@@ -261,20 +261,40 @@ fn estimator_stays_bounded_through_a_hop_with_all_feet_in_the_air_and_recovers()
 fn truth_is_refused_on_hardware_and_the_estimate_never_reads_body_position() {
     let config = Config::defaults();
     let plant = Plant::new(&config).unwrap();
-    let (mut js, bs0, _) = plant.sample();
-    js.header = Header::new(Source::Hardware, 7, 0, 0);
-    // What the MAVLink bridge publishes: the IMU only; position and velocity are garbage.
-    let mut bs: BodyState = bs0;
-    bs.header = Header::new(Source::Hardware, 7, 0, 0);
-    bs.valid = body_valid::IMU;
-    bs.position = [123.0, -45.0, 6.0];
-    bs.velocity = [9.0, 9.0, 9.0];
+    let (js0, bs0, _) = plant.sample();
     let op = OperatorCommand {
         header: Header::new(Source::Software, 1, 1, 0),
         mode: OperatorMode::Stand as u32,
         ..OperatorCommand::zeroed()
     };
-    for (source, expect_hold) in [(StateSource::Truth, true), (StateSource::Estimate, false)] {
+    #[derive(Debug, PartialEq)]
+    enum Expect {
+        Hold,
+        OnEstimate,
+        OnTruth,
+    }
+    use Expect::*;
+    for (source, plant_source, expect) in [
+        (StateSource::Truth, Source::Hardware, Hold),
+        (StateSource::Estimate, Source::Hardware, OnEstimate),
+        (StateSource::Auto, Source::Hardware, OnEstimate),
+        (StateSource::Auto, Source::Sim, OnTruth),
+        (StateSource::Estimate, Source::Sim, OnEstimate),
+    ] {
+        let mut js = js0;
+        js.header = Header::new(plant_source, 7, 0, 0);
+        let mut bs: BodyState = bs0;
+        bs.header = Header::new(plant_source, 7, 0, 0);
+        if plant_source == Source::Hardware {
+            // What the MAVLink bridge publishes: the IMU only; position and velocity are garbage.
+            bs.valid = body_valid::IMU;
+            bs.position = [123.0, -45.0, 6.0];
+            bs.velocity = [9.0, 9.0, 9.0];
+        } else {
+            // The simulated plant's truth, moved: a controller on the truth stands there.
+            bs.position[0] += 0.3;
+            bs.position[1] -= 0.2;
+        }
         let mut c = config.clone();
         c.controller.state_source = source;
         let mut ctrl = Controller::new(&c).unwrap();
@@ -290,16 +310,32 @@ fn truth_is_refused_on_hardware_and_the_estimate_never_reads_body_position() {
                 rejected: 0,
             }));
         }
+        let case = format!("{source:?} on {plant_source:?}");
         let t = last.unwrap().telemetry;
-        if expect_hold {
-            assert_eq!(ctrl.mode(), ControllerMode::Hold);
-            assert_ne!(t.hold_reason & hold_reason::ESTIMATOR, 0, "{t:?}");
-        } else {
-            assert_eq!(ctrl.mode(), ControllerMode::Standing);
-            // Standing where the kinematics puts it, not at BodyState's (123, -45, 6).
-            assert!(t.est_position[0].abs() < 0.01 && t.est_position[1].abs() < 0.01);
-            assert!((t.est_position[2] - 0.48).abs() < 0.01, "{t:?}");
-            assert!(t.body_ref[0].abs() < 0.01, "{t:?}");
+        assert_eq!(ctrl.uses_estimate(&bs), expect == OnEstimate, "{case}");
+        match expect {
+            Hold => {
+                assert_eq!(ctrl.mode(), ControllerMode::Hold, "{case}");
+                assert_ne!(t.hold_reason & hold_reason::ESTIMATOR, 0, "{case}: {t:?}");
+            }
+            OnEstimate => {
+                assert_eq!(ctrl.mode(), ControllerMode::Standing, "{case}");
+                // Standing where the kinematics puts it, not at BodyState's position.
+                assert!(t.est_position[0].abs() < 0.01 && t.est_position[1].abs() < 0.01);
+                assert!((t.est_position[2] - 0.48).abs() < 0.01, "{case}: {t:?}");
+                assert!(t.body_ref[0].abs() < 0.01, "{case}: {t:?}");
+            }
+            OnTruth => {
+                assert_eq!(ctrl.mode(), ControllerMode::Standing, "{case}");
+                assert!(
+                    (t.body_ref[0] - bs.position[0]).abs() < 0.01,
+                    "{case}: {t:?}"
+                );
+                assert!(
+                    (t.body_ref[1] - bs.position[1]).abs() < 0.01,
+                    "{case}: {t:?}"
+                );
+            }
         }
     }
 }

@@ -446,9 +446,10 @@ fn swap_as_the_targets_perform_it_keeps_the_controller_and_ends_standing_on_hard
     let mut pixhawk = peer::Peer::start(&[]);
     // A Pixhawk at rest, level: attitude and IMU at the rates the bridge asks for (250 Hz).
     pixhawk.say("stream 250");
-    // On hardware only the estimator may give the body state.
+    // The shipped state_source ("auto"): the truth on the simulated plant, the estimate on
+    // hardware, with no change of configuration at the swap.
     let s = Setup::new(&format!(
-        "[controller]\nstate_source = \"estimate\"\n[mavlink]\nurl = \"udpout:127.0.0.1:{}\"\n",
+        "[mavlink]\nurl = \"udpout:127.0.0.1:{}\"\n",
         pixhawk.port
     ));
 
@@ -498,6 +499,13 @@ fn swap_as_the_targets_perform_it_keeps_the_controller_and_ends_standing_on_hard
     );
     assert_eq!(later.plant_epoch, hw.plant_epoch, "no further swap");
     assert!(controller.running(), "{}", controller.log());
+    let log = controller.log();
+    let sim_at = log.find("new plant: body position and velocity from the plant's truth");
+    let hw_at = log.find("new plant: body position and velocity from the estimator");
+    assert!(
+        matches!((sim_at, hw_at), (Some(a), Some(b)) if a < b),
+        "the controller says where the body state comes from at each plant:\n{log}"
+    );
     assert_eq!(controller.child.id(), controller_pid);
     assert!(
         later.tick > sim.tick,
