@@ -26,6 +26,7 @@
 
 use std::collections::VecDeque;
 use std::io::IsTerminal;
+use std::os::unix::process::CommandExt;
 use std::process::{Child, Command, ExitStatus, Stdio};
 use std::time::{Duration, Instant};
 
@@ -153,6 +154,25 @@ impl Proc {
             .stderr(Stdio::inherit());
         if std::env::var_os("RUST_LOG").is_none() {
             cmd.env("RUST_LOG", "warn");
+        }
+        // The children do not outlive the run: when it dies (SIGKILL, a panic, `husky run | head`
+        // and the broken pipe) the kernel sends them SIGTERM, and they stop as on Ctrl-C (the
+        // recorder finishes its MCAP). The run spawns them from its main thread, which lives as
+        // long as the process (PR_SET_PDEATHSIG follows the spawning thread).
+        let parent = std::process::id() as libc::pid_t;
+        // SAFETY: prctl(2) and getppid(2) are async-signal-safe; nothing else runs between fork
+        // and exec, and the closure touches no memory of the parent's but the copied pid.
+        unsafe {
+            cmd.pre_exec(move || {
+                if libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGTERM as libc::c_ulong) != 0 {
+                    return Err(std::io::Error::last_os_error());
+                }
+                // The parent died before the prctl: nobody would send the signal.
+                if libc::getppid() != parent {
+                    return Err(std::io::Error::other("husky run exited while starting it"));
+                }
+                Ok(())
+            });
         }
         let child = cmd
             .spawn()

@@ -409,3 +409,88 @@ fn killed_controller_the_plant_holds_and_a_new_controller_takes_over() {
     assert!(plant.terminate().success());
     assert_clean(&p);
 }
+
+/// The processes whose command line names `prefix`, with the subcommand, from /proc; zombies
+/// (exited, not yet reaped by whoever adopted them) do not count.
+fn processes_of(prefix: &str) -> Vec<(i32, String)> {
+    let mut found = vec![];
+    for e in std::fs::read_dir("/proc").expect("/proc").flatten() {
+        let Ok(pid) = e.file_name().to_string_lossy().parse::<i32>() else {
+            continue;
+        };
+        let Ok(cmdline) = std::fs::read(e.path().join("cmdline")) else {
+            continue;
+        };
+        let args: Vec<String> = cmdline
+            .split(|b| *b == 0)
+            .map(|a| String::from_utf8_lossy(a).into_owned())
+            .collect();
+        if !args.iter().any(|a| a == prefix) {
+            continue;
+        }
+        let stat = std::fs::read_to_string(e.path().join("stat")).unwrap_or_default();
+        let state = stat.rsplit(") ").next().and_then(|s| s.chars().next());
+        if matches!(state, Some('Z') | None) {
+            continue;
+        }
+        found.push((pid, args.get(1).cloned().unwrap_or_default()));
+    }
+    found
+}
+
+/// `husky run` SIGKILLed (it has no chance to stop its children; the same as a panic or
+/// `husky run | head` dying of the broken pipe): the kernel sends its controller, plant and
+/// recorder SIGTERM, they stop as on Ctrl-C, the recording is a finished MCAP, and nothing of
+/// the prefix is left.
+#[test]
+fn a_killed_run_takes_its_children_with_it() {
+    let p = prefix();
+    let out = std::env::temp_dir().join(format!("husky-killed-run-{p}"));
+    let _ = std::fs::remove_dir_all(&out);
+    let out_s = out.to_str().expect("utf-8").to_owned();
+    let mut run = Proc::start(&p, &["run", "--duration", "60", "--out", &out_s]);
+    let until = Instant::now() + PATIENCE;
+    let mut children = processes_of(&p);
+    // `husky run` itself, its recorder, controller and plant.
+    while children.len() < 4 {
+        assert!(
+            Instant::now() < until,
+            "children did not start: {children:?}"
+        );
+        assert!(run.running(), "husky run exited early");
+        std::thread::sleep(Duration::from_millis(20));
+        children = processes_of(&p);
+    }
+    let mut kinds: Vec<&str> = children.iter().map(|(_, k)| k.as_str()).collect();
+    kinds.sort();
+    assert_eq!(
+        kinds,
+        ["controller", "plant-sim", "record", "run"],
+        "{children:?}"
+    );
+    // Let the stack come up (the recorder has its subscribers) before the kill.
+    std::thread::sleep(Duration::from_millis(500));
+    run.signal(libc::SIGKILL);
+    run.wait();
+    let until = Instant::now() + PATIENCE;
+    loop {
+        let left = processes_of(&p);
+        if left.is_empty() {
+            break;
+        }
+        assert!(
+            Instant::now() < until,
+            "left running after the run died: {left:?}"
+        );
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    // The recorder stopped as on SIGTERM: its MCAP ends with the footer's magic.
+    let mcap = std::fs::read(out.join("recording.mcap")).expect("recording.mcap");
+    assert!(
+        mcap.ends_with(b"\x89MCAP0\r\n"),
+        "recording.mcap is not finished ({} bytes)",
+        mcap.len()
+    );
+    let _ = std::fs::remove_dir_all(&out);
+    assert_clean(&p);
+}
