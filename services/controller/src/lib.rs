@@ -15,7 +15,7 @@
 //!    event, acted on once, by its sequence number).
 //! 2. Gait ([`gait`]): the diagonal trot, Raibert placement, swing paths in the world frame. A
 //!    swing starts at the measured foot (not at the last stance command, which the drives'
-//!    deflection under load puts off it).
+//!    tracking error puts off it).
 //! 3. Stance legs by inverse kinematics from one body reference pose (position advancing at v_w,
 //!    level, fixed yaw) for every stance foot, so the stance commands are one rigid motion of the
 //!    body over its feet (MODEL.md section 8.3); the reference is kept within `max_ref_error_m` of
@@ -712,10 +712,10 @@ impl Controller {
                     (LegPhase::Stance(_), LegPhase::Swing(_)) => {
                         // The swing is planned in the world with the measured pose: start it
                         // where the foot is (the measured leg), not where the stance command
-                        // held it. The two differ by the drives' deflection under the foot's
-                        // load; a swing from the command first springs the leg back along
-                        // that deflection while the foot still carries ~mg/4, dragging it and
-                        // squeezing the landing pair (husky's test
+                        // put it. The command leads the measured leg by the drives' tracking
+                        // error (~0.2 mrad per joint); a swing from the command makes the joint
+                        // loops close that gap while the foot still carries ~mg/4, which drags
+                        // it over the ground and squeezes the landing pair (husky's test
                         // `lift_off_starts_the_swing_at_the_measured_foot`).
                         let start = m.p + m.q * m.r_body[leg];
                         self.swing[leg] = Some(SwingLeg {

@@ -78,9 +78,10 @@ fn the_cone_criterion_holds_on_other_imu_noise_draws() {
 
 /// At lift-off the swing starts where the foot is: the first swing command of a leg is its
 /// measured joint angles (to the one tick of swing motion), not the last stance command, which
-/// sits off the measured leg by the drives' deflection under the foot's load. Starting from the
-/// command sprang the leg back along that deflection while the foot still carried its load and
-/// pushed the landing pair out of the cone (1.57 % against 0.81 % on the estimate with noise).
+/// leads the measured leg by the drives' tracking error (the plant's joints are 40 Hz position
+/// loops, MODEL.md section 5). Starting from the command made the loops close that gap while the
+/// foot still carried its load: it was dragged over the ground and pushed the landing pair out
+/// of the cone (1.57 % against 0.81 % on the estimate with noise).
 #[test]
 fn lift_off_starts_the_swing_at_the_measured_foot() {
     let mut config = Config::defaults();
@@ -93,7 +94,7 @@ fn lift_off_starts_the_swing_at_the_measured_foot() {
     let mut prev_mask = 0u32;
     let mut prev_cmd = [0.0; JOINTS];
     let (mut lift_offs, mut worst_start) = (0, 0.0f64);
-    let mut deflections = Vec::new();
+    let mut lags = Vec::new();
     run_with_plant_samples(&config, &scenario, |row, js, _| {
         let t = &row.out.telemetry;
         let walking = t.mode == ControllerMode::Walking as u32;
@@ -108,30 +109,27 @@ fn lift_off_starts_the_swing_at_the_measured_foot() {
                     (0..3).map(|j| (a[j] - b[j]).abs()).fold(0.0, f64::max)
                 };
                 worst_start = worst_start.max(d(cmd, meas));
-                deflections.push(d(stance, meas));
+                lags.push(d(stance, meas));
             }
         }
         prev_mask = mask;
         prev_cmd = row.out.joints.position;
     })
     .expect("the configuration runs");
-    deflections.sort_by(f64::total_cmp);
-    let median_deflection = deflections[deflections.len() / 2];
+    lags.sort_by(f64::total_cmp);
+    let median_lag = lags[lags.len() / 2];
     eprintln!(
         "{lift_offs} lift-offs: first swing command within {worst_start:e} rad of the measured \
-         leg; the stance command was {median_deflection:e} rad off it (median)"
+         leg; the stance command was {median_lag:e} rad off it (median)"
     );
     assert!(lift_offs >= 8, "{lift_offs} lift-offs");
     assert!(
         worst_start < 1e-5,
         "swing started {worst_start} rad off the measured leg"
     );
-    // The deflection the old start carried over is an order of magnitude larger than the
+    // The tracking error the old start carried over is an order of magnitude larger than the
     // tolerance, so the check above can tell the two starts apart.
-    assert!(
-        median_deflection > 1e-4,
-        "deflection {median_deflection} rad"
-    );
+    assert!(median_lag > 1e-4, "tracking error {median_lag} rad");
 }
 
 fn leg(q: &[f64; JOINTS], i: usize) -> [f64; 3] {
