@@ -88,6 +88,7 @@ struct Loop {
     send_failures: u64,
     /// The state-source refusal has been logged (once per process).
     state_source_logged: bool,
+    /// The plant (JointState epoch, BodyState epoch) whose state source was last logged.
     logged_plant: Option<(u64, u64)>,
 }
 
@@ -129,7 +130,8 @@ impl Loop {
     }
 
     /// Says once, after the tick, why the controller holds when its state source cannot work,
-    /// and, once per plant (source, epoch), where the body position and velocity come from.
+    /// and, once per plant (its JointState and BodyState epochs), where the body position and
+    /// velocity come from.
     fn log_state_source(&mut self, out: &Outputs) {
         let t = &out.telemetry;
         // A plant is the JointState's (source, epoch) of the telemetry and the BodyState's: the
