@@ -371,6 +371,35 @@ pub mod hold_reason {
     pub const TILT: u32 = 1 << 7;
     /// Every defined bit.
     pub const ALL: u32 = 0xFF;
+
+    /// Each bit's name, lowest bit first.
+    pub const NAMES: [(u32, &str); 8] = [
+        (JOINT_STATE_STALE, "JOINT_STATE_STALE"),
+        (BODY_STATE_STALE, "BODY_STATE_STALE"),
+        (INVALID_INPUT, "INVALID_INPUT"),
+        (SOURCE_MISMATCH, "SOURCE_MISMATCH"),
+        (DRIVE_FAULT, "DRIVE_FAULT"),
+        (RECOVERING, "RECOVERING"),
+        (ESTIMATOR, "ESTIMATOR"),
+        (TILT, "TILT"),
+    ];
+
+    /// The names of the bits set in `bits`, `|`-separated (`"none"` for 0, unknown bits as hex).
+    pub fn describe(bits: u32) -> String {
+        let mut parts: Vec<String> = NAMES
+            .iter()
+            .filter(|(b, _)| bits & b != 0)
+            .map(|(_, n)| (*n).to_string())
+            .collect();
+        if bits & !ALL != 0 {
+            parts.push(format!("{:#x}", bits & !ALL));
+        }
+        if parts.is_empty() {
+            "none".into()
+        } else {
+            parts.join("|")
+        }
+    }
 }
 
 /// What the controller did this tick. Channel `husky/telemetry/controller`.

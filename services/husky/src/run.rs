@@ -36,7 +36,7 @@ use iceoryx2::port::update_connections::UpdateConnections;
 use ipc_types::{
     ChannelError, ControllerMode, ControllerTelemetry, GrfEstimate, Header, JointCommand, Message,
     NodeStatus, OperatorCommand, OperatorMode, SUBSCRIBER_MAX_BUFFER, SimTruth, Source,
-    ThrustCommand,
+    ThrustCommand, hold_reason,
 };
 
 use crate::procs::Common;
@@ -390,6 +390,9 @@ pub fn run(a: &RunArgs) -> anyhow::Result<std::process::ExitCode> {
     let mut next_line = Instant::now();
     let wall = Instant::now();
     let mut last_row: Option<(f64, ControllerTelemetry, SimTruth)> = None;
+    // Every entry into Hold during the scenario: (t, hold_reason).
+    let mut holds: Vec<(f64, u32)> = Vec::new();
+    let mut prev_mode: Option<ControllerMode> = None;
     while !done && !shutdown.requested() {
         for p in &mut procs {
             if let Some(s) = p.poll()
@@ -452,6 +455,18 @@ pub fn run(a: &RunArgs) -> anyhow::Result<std::process::ExitCode> {
             };
             summary.push(&row.record());
             last_row = Some((t, *tel, truth));
+            let mode = tel.mode();
+            if mode == Some(ControllerMode::Hold) && prev_mode != Some(ControllerMode::Hold) {
+                holds.push((t, tel.hold_reason));
+                if tty {
+                    eprintln!();
+                }
+                eprintln!(
+                    "husky run: t {t:.2} s: the controller holds ({})",
+                    hold_reason::describe(tel.hold_reason)
+                );
+            }
+            prev_mode = mode;
             if !walk_sent && t >= a.stand {
                 seq += 1;
                 let now = husky_runtime::monotonic_ns();
@@ -531,6 +546,16 @@ pub fn run(a: &RunArgs) -> anyhow::Result<std::process::ExitCode> {
             pairing.missed
         );
     }
+    if let Some((t, reason)) = holds.first() {
+        eprintln!(
+            "husky run: warning: the controller held {} time(s), first at t = {t:.2} s ({}). \
+             After a hold it stands and walks only when told again, so this summary is not the \
+             whole scenario. In real time on a loaded machine a hold is usually a stall of the \
+             loops (README, \"Running the processes\"); `--lockstep` is immune to it.",
+            holds.len(),
+            hold_reason::describe(*reason)
+        );
+    }
     if let Some(dir) = &run_dir {
         let path = dir.join("summary.json");
         let v = serde_json::json!({
@@ -545,6 +570,14 @@ pub fn run(a: &RunArgs) -> anyhow::Result<std::process::ExitCode> {
             },
             "telemetry_hash": format!("{:016x}", hash.value()),
             "missed": pairing.missed,
+            "holds": holds
+                .iter()
+                .map(|(t, r)| serde_json::json!({
+                    "t_s": t,
+                    "hold_reason": r,
+                    "names": hold_reason::describe(*r),
+                }))
+                .collect::<Vec<_>>(),
             "recording": crate::record::MCAP_FILE,
         });
         std::fs::write(&path, serde_json::to_string_pretty(&v)? + "\n")

@@ -494,3 +494,72 @@ fn a_killed_run_takes_its_children_with_it() {
     let _ = std::fs::remove_dir_all(&out);
     assert_clean(&p);
 }
+
+/// A stall of the plant while `husky run` runs in real time (SIGSTOP for 100 ms, the way a
+/// loaded machine stalls it): the run says when the controller held and why, warns at the end
+/// that its summary is not the whole scenario, and lists the hold in summary.json.
+#[test]
+fn a_hold_during_husky_run_is_reported_with_its_reason() {
+    let p = prefix();
+    let out = std::env::temp_dir().join(format!("husky-held-run-{p}"));
+    let _ = std::fs::remove_dir_all(&out);
+    std::fs::create_dir_all(&out).expect("out dir");
+    let log_path = out.join("stderr.txt");
+    let log = std::fs::File::create(&log_path).expect("log file");
+    let run_dir = out.join("run");
+    let mut run = Proc(
+        husky(
+            &p,
+            &[
+                "run",
+                "--duration",
+                "2",
+                "--out",
+                run_dir.to_str().expect("utf-8"),
+            ],
+        )
+        .stdout(Stdio::null())
+        .stderr(Stdio::from(log))
+        .spawn()
+        .expect("spawn husky run"),
+    );
+    let until = Instant::now() + PATIENCE;
+    let plant = loop {
+        if let Some((pid, _)) = processes_of(&p).into_iter().find(|(_, k)| k == "plant-sim") {
+            break pid;
+        }
+        assert!(Instant::now() < until, "no plant-sim");
+        assert!(run.running(), "husky run exited early");
+        std::thread::sleep(Duration::from_millis(20));
+    };
+    // Standing by now (the scenario stands 1.5 s), so the hold falls inside the scenario.
+    std::thread::sleep(Duration::from_millis(1000));
+    // SAFETY: kill(2) on a process of this test's own prefix.
+    unsafe {
+        assert_eq!(libc::kill(plant, libc::SIGSTOP), 0);
+        std::thread::sleep(Duration::from_millis(100));
+        assert_eq!(libc::kill(plant, libc::SIGCONT), 0);
+    }
+    let status = run.wait();
+    let text = std::fs::read_to_string(&log_path).expect("stderr");
+    assert!(status.success(), "{status:?}\n{text}");
+    assert!(
+        text.contains("the controller holds (JOINT_STATE_STALE"),
+        "no hold line:\n{text}"
+    );
+    assert!(
+        text.contains("warning: the controller held"),
+        "no warning:\n{text}"
+    );
+    let summary: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(run_dir.join("summary.json")).expect("summary.json"),
+    )
+    .expect("summary.json parses");
+    let holds = summary["holds"].as_array().expect("holds");
+    assert!(!holds.is_empty(), "{summary}");
+    let names = holds[0]["names"].as_str().expect("names");
+    assert!(names.contains("JOINT_STATE_STALE"), "{names}");
+    assert!(holds[0]["t_s"].as_f64().expect("t_s") > 0.0);
+    let _ = std::fs::remove_dir_all(&out);
+    assert_clean(&p);
+}
