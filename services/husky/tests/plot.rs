@@ -16,14 +16,8 @@ use ipc_types::{
     ThrustCommand,
 };
 
-const FIGURES: [&str; 6] = [
-    "fig5_body.png",
-    "fig6_feet.png",
-    "fig7_cone.png",
-    "fig8_legs.png",
-    "fig9_grf.png",
-    "fig10_erg.png",
-];
+mod common;
+use common::FIGURES;
 
 /// Test support: the recorder's contract, nothing more.
 struct Recording {

@@ -22,6 +22,8 @@ use husky::record::{self, Kind};
 use ipc_types::{BodyState, Header, JointState, Message, NodeStatus, Source};
 use serde_json::Value;
 
+mod common;
+
 const EXE: &str = env!("CARGO_BIN_EXE_husky");
 /// Generous: only to stop a hung test, never a performance bound.
 const PATIENCE: Duration = Duration::from_secs(120);
@@ -306,14 +308,7 @@ fn lockstep_run_recording_has_every_channel_with_schemas_and_every_tick() {
         );
     }
     // And the figures of `husky plot` (their pixels are checked in tests/plot.rs).
-    for fig in [
-        "fig5_body.png",
-        "fig6_feet.png",
-        "fig7_cone.png",
-        "fig8_legs.png",
-        "fig9_grf.png",
-        "fig10_erg.png",
-    ] {
+    for fig in common::FIGURES {
         let p = run_dir.join("plots").join(fig);
         let len = std::fs::metadata(&p).map(|m| m.len()).unwrap_or(0);
         assert!(len > 10_000, "{}: {len} bytes", p.display());
