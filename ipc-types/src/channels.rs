@@ -47,6 +47,10 @@ pub const REALTIME_BUFFER: usize = 4;
 /// Samples a publisher may hold loaned at once.
 pub const MAX_LOANED: usize = 2;
 
+/// Publishers of the safety channel `husky/cmd/safety` (every process and a few operators may
+/// publish an e-stop; every other channel has one publisher).
+pub const MAX_SAFETY_PUBLISHERS: usize = 8;
+
 /// Lockstep: the plant has published state k (event service name).
 pub const LOCKSTEP_STATE_EVENT: &str = "husky/lockstep/state";
 /// Lockstep: the controller has published command k (event service name).
@@ -119,9 +123,17 @@ pub fn open_channel_named<T: Message>(
     node: &Node<Ipc>,
     name: &str,
 ) -> Result<Channel<T>, ChannelError> {
+    open_with_publishers::<T>(node, name, 1)
+}
+
+fn open_with_publishers<T: Message>(
+    node: &Node<Ipc>,
+    name: &str,
+    max_publishers: usize,
+) -> Result<Channel<T>, ChannelError> {
     node.service_builder(&service_name(name)?)
         .publish_subscribe::<T>()
-        .max_publishers(1)
+        .max_publishers(max_publishers)
         .max_subscribers(MAX_SUBSCRIBERS)
         .max_nodes(MAX_NODES)
         .history_size(1)
@@ -178,6 +190,12 @@ pub fn controller_telemetry(
 /// `husky/sim/truth`.
 pub fn sim_truth(node: &Node<Ipc>) -> Result<Channel<SimTruth>, ChannelError> {
     open_channel(node)
+}
+/// `husky/cmd/safety`: e-stop, clear, fault reset. Unlike every other channel it takes up to
+/// [`MAX_SAFETY_PUBLISHERS`] publishers. Its receivers read every sample in order with
+/// [`drain_safety`], never only the newest, and treat a malformed one as an e-stop.
+pub fn safety_command(node: &Node<Ipc>) -> Result<Channel<SafetyCommand>, ChannelError> {
+    open_with_publishers::<SafetyCommand>(node, SafetyCommand::SERVICE, MAX_SAFETY_PUBLISHERS)
 }
 /// `husky/status/<node_name>`.
 pub fn node_status(node: &Node<Ipc>, node_name: &str) -> Result<Channel<NodeStatus>, ChannelError> {
@@ -321,4 +339,16 @@ pub fn drain_newest<T: Message>(
         }
     }
     (d, last_err)
+}
+
+/// Applies every pending safety sample to `latch`, in order of arrival (validation failures
+/// included: they read as e-stops). Returns how many were received. Allocation-free.
+pub fn drain_safety(sub: &Sub<SafetyCommand>, latch: &mut EStopLatch) -> u32 {
+    let mut n = 0;
+    while let Ok(Some(sample)) = sub.receive() {
+        n += 1;
+        let msg: SafetyCommand = *sample.payload();
+        latch.apply(&msg);
+    }
+    n
 }
