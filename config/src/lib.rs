@@ -8,6 +8,7 @@
 
 #![warn(missing_docs)]
 
+pub mod fsio;
 mod schema;
 mod validate;
 
@@ -18,6 +19,23 @@ pub use schema::*;
 
 /// The shipped defaults, `config/husky.toml`, compiled in.
 pub const DEFAULT_TOML: &str = include_str!("../husky.toml");
+
+/// The longest configuration file read, bytes (the shipped one is about 20 KB).
+pub const MAX_CONFIG_BYTES: u64 = 1 << 20;
+
+/// The longest message text shown per problem, characters: a value pasted by mistake (a 10 MB
+/// string) is cut, with its length, instead of flooding the terminal or the journal.
+pub const MAX_MESSAGE_CHARS: usize = 300;
+
+/// `s`, cut to [`MAX_MESSAGE_CHARS`] characters with the number of bytes left out.
+pub fn clip(s: &str) -> std::borrow::Cow<'_, str> {
+    match s.char_indices().nth(MAX_MESSAGE_CHARS) {
+        None => std::borrow::Cow::Borrowed(s),
+        Some((at, _)) => {
+            std::borrow::Cow::Owned(format!("{}... ({} more bytes)", &s[..at], s.len() - at))
+        }
+    }
+}
 
 /// One problem with a configuration: the key path and what is wrong with its value.
 #[derive(Debug, Clone, PartialEq)]
@@ -30,7 +48,7 @@ pub struct ConfigIssue {
 
 impl fmt::Display for ConfigIssue {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        write!(f, "{}: {}", self.key, self.message)
+        write!(f, "{}: {}", clip(&self.key), clip(&self.message))
     }
 }
 
@@ -65,7 +83,7 @@ impl fmt::Display for ConfigError {
         match self {
             Self::Io { path, reason } => write!(f, "cannot read {path}: {reason}"),
             Self::Syntax { origin, reason } => {
-                write!(f, "{origin}: not valid TOML: {}", reason.trim_end())
+                write!(f, "{origin}: not valid TOML: {}", clip(reason.trim_end()))
             }
             Self::Invalid { origin, issues } => {
                 for (i, issue) in issues.iter().enumerate() {
@@ -159,11 +177,20 @@ impl Config {
         }
     }
 
-    /// Reads `path` and loads it over the defaults.
+    /// Reads `path` (a regular file of at most [`MAX_CONFIG_BYTES`], opened without blocking:
+    /// see [`fsio`]) and loads it over the defaults.
     pub fn from_file(path: &Path) -> Result<Self, ConfigError> {
-        let text = std::fs::read_to_string(path).map_err(|e| ConfigError::Io {
+        let io = |reason: String| ConfigError::Io {
             path: path.display().to_string(),
-            reason: e.to_string(),
+            reason,
+        };
+        let bytes =
+            fsio::read_regular(path, MAX_CONFIG_BYTES, true).map_err(|e| io(e.to_string()))?;
+        let text = String::from_utf8(bytes).map_err(|e| {
+            io(format!(
+                "not UTF-8 text (byte {} is invalid)",
+                e.utf8_error().valid_up_to()
+            ))
         })?;
         Self::from_toml_str(&text, &path.display().to_string())
     }

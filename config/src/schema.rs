@@ -334,6 +334,9 @@ pub struct RtProcess {
 pub struct Realtime {
     /// mlockall(MCL_CURRENT | MCL_FUTURE) at start.
     pub lock_memory: bool,
+    /// Refuse to start (exit 1) when SCHED_FIFO or the memory lock cannot be had, instead of
+    /// warning and running without them (the robot; `--realtime-required` sets it too).
+    pub required: bool,
     /// The controller.
     pub controller: RtProcess,
     /// The simulated plant.

@@ -141,6 +141,15 @@ fn ground(c: &Config, v: &mut V) {
     v.non_negative("ground.damping_n_s_m", g.damping_n_s_m);
     v.non_negative("ground.mu_coulomb", g.mu_coulomb);
     v.non_negative("ground.mu_static", g.mu_static);
+    if g.mu_static.is_finite() && g.mu_coulomb.is_finite() && g.mu_static < g.mu_coulomb {
+        v.add(
+            "ground.mu_static",
+            format!(
+                "= {}: below ground.mu_coulomb = {} (Stribeck friction falls from the static to the Coulomb level)",
+                g.mu_static, g.mu_coulomb
+            ),
+        );
+    }
     v.non_negative("ground.mu_viscous_n_s_m", g.mu_viscous_n_s_m);
     v.positive("ground.stribeck_velocity_m_s", g.stribeck_velocity_m_s);
     v.positive("ground.sign_smoothing_m_s", g.sign_smoothing_m_s);
@@ -434,12 +443,24 @@ fn ipc(c: &Config, v: &mut V) {
 }
 
 fn realtime(c: &Config, v: &mut V) {
+    if c.realtime.required && !c.realtime.lock_memory {
+        v.add(
+            "realtime.required",
+            "= true but realtime.lock_memory = false: required real time includes locked memory",
+        );
+    }
     for (name, p) in [
         ("controller", &c.realtime.controller),
         ("plant", &c.realtime.plant),
         ("can", &c.realtime.can),
         ("mavlink", &c.realtime.mavlink),
     ] {
+        if c.realtime.required && p.priority == 0 {
+            v.add(
+                format!("realtime.{name}.priority"),
+                "= 0 (no SCHED_FIFO) but realtime.required = true",
+            );
+        }
         if p.priority > 99 {
             v.add(
                 format!("realtime.{name}.priority"),

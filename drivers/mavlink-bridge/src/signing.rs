@@ -12,7 +12,6 @@
 //!
 //! The key comes from a file that must be exactly 32 bytes and not readable by group or others.
 
-use std::io::Read;
 use std::os::unix::fs::PermissionsExt;
 use std::path::Path;
 
@@ -82,36 +81,39 @@ impl SigningKey {
         Self(bytes)
     }
 
-    /// Reads a key file: refused unless it is exactly 32 bytes and `mode & 0o077 == 0`.
+    /// Reads a key file: refused unless it is a regular file (opened without blocking: a FIFO
+    /// or a device is refused at once, see `husky_config::fsio`), exactly 32 bytes long and
+    /// `mode & 0o077 == 0`. The length reported for a wrong size is the file's own.
     pub fn from_file(path: &Path) -> Result<Self, SigningError> {
+        use husky_config::fsio::{FileError, open_regular, read_bounded};
         let p = || path.display().to_string();
         let io = |source| SigningError::Io { path: p(), source };
-        let mut file = std::fs::File::open(path).map_err(io)?;
-        let mode = file.metadata().map_err(io)?.permissions().mode() & 0o777;
+        let (file, meta) = open_regular(path, true).map_err(|e| match e {
+            FileError::Io(e) => io(e),
+            other => io(std::io::Error::other(other.to_string())),
+        })?;
+        let mode = meta.permissions().mode() & 0o777;
         if mode & 0o077 != 0 {
             return Err(SigningError::Permissions { path: p(), mode });
         }
-        // Read one byte more than a key so that a longer file is detected without reading it all.
-        let mut buf = [0u8; KEY_LEN + 1];
-        let mut len = 0;
-        loop {
-            match file.read(&mut buf[len..]) {
-                Ok(0) => break,
-                Ok(n) => {
-                    len += n;
-                    if len == buf.len() {
-                        break;
-                    }
-                }
-                Err(e) if e.kind() == std::io::ErrorKind::Interrupted => {}
-                Err(e) => return Err(io(e)),
-            }
+        let length = |len: u64| SigningError::Length {
+            path: p(),
+            len: usize::try_from(len).unwrap_or(usize::MAX),
+        };
+        if meta.len() != KEY_LEN as u64 {
+            return Err(length(meta.len()));
         }
-        if len != KEY_LEN {
-            return Err(SigningError::Length { path: p(), len });
+        // Bounded: a file that grew since fstat is refused without reading it all.
+        let buf = read_bounded(file, KEY_LEN as u64).map_err(|e| match e {
+            FileError::TooLarge { len, .. } => length(len),
+            FileError::Io(e) => io(e),
+            other => io(std::io::Error::other(other.to_string())),
+        })?;
+        if buf.len() != KEY_LEN {
+            return Err(length(buf.len() as u64));
         }
         let mut key = [0u8; KEY_LEN];
-        key.copy_from_slice(&buf[..KEY_LEN]);
+        key.copy_from_slice(&buf);
         Ok(Self(key))
     }
 
@@ -314,7 +316,8 @@ mod tests {
         for len in [0usize, 31, 33, 64] {
             let p = key_file(&d, &format!("k{len}"), &vec![1u8; len], 0o600);
             match SigningKey::from_file(&p) {
-                Err(SigningError::Length { len: got, .. }) => assert_eq!(got, len.min(33)),
+                // The file's own length, not how far a read got (a 64-byte key was "33 bytes").
+                Err(SigningError::Length { len: got, .. }) => assert_eq!(got, len),
                 other => panic!("{len} bytes: {other:?}"),
             }
         }
@@ -322,6 +325,23 @@ mod tests {
             SigningKey::from_file(&d.join("missing")),
             Err(SigningError::Io { .. })
         ));
+        std::fs::remove_dir_all(&d).unwrap();
+    }
+
+    #[test]
+    fn a_fifo_or_a_device_as_key_file_is_refused_at_once() {
+        let d = tmp_dir("fifo");
+        let fifo = d.join("fifo");
+        let c = std::ffi::CString::new(fifo.as_os_str().as_encoded_bytes()).unwrap();
+        // SAFETY: a valid C string and mode.
+        assert_eq!(unsafe { libc::mkfifo(c.as_ptr(), 0o600) }, 0);
+        // Opening a FIFO without a writer blocked here before (open(2) without O_NONBLOCK).
+        let e = SigningKey::from_file(&fifo).unwrap_err().to_string();
+        assert!(e.contains("a FIFO, not a regular file"), "{e}");
+        let e = SigningKey::from_file(Path::new("/dev/zero"))
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("a character device"), "{e}");
         std::fs::remove_dir_all(&d).unwrap();
     }
 

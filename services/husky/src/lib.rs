@@ -4,9 +4,11 @@
 #![warn(missing_docs)]
 
 pub mod ops;
+pub mod out;
 pub mod plot;
 pub mod procs;
 pub mod record;
 pub mod run;
 pub mod scenario;
+pub mod startcheck;
 pub mod summary;

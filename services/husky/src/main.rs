@@ -10,6 +10,7 @@ use std::io::{IsTerminal, Write};
 
 use clap::{Parser, Subcommand};
 use husky::scenario::{self, Profile, Scenario};
+use husky::{err, errln, outln};
 use husky_config::Config;
 
 /// Exit code for a configuration that does not validate (or cannot be read).
@@ -26,11 +27,15 @@ struct Cli {
 enum Command {
     /// Validate a configuration file laid over the compiled-in defaults (no FILE: the defaults).
     ///
-    /// Exit 0 with a one-line summary when valid; exit 2 with one line per problem otherwise.
+    /// Checks the values and everything a process would refuse at start (the plant's RK4 bound,
+    /// the MAVLink URL and signing key file, the CAN bus plan and drive map): exit 0 with a
+    /// one-line summary when valid, so "ok" means the services start; exit 2 with one line per
+    /// problem otherwise.
     CheckConfig {
         /// TOML file, e.g. /etc/husky/husky.toml.
         file: Option<PathBuf>,
-        /// Print the complete effective configuration (defaults plus the file) as TOML.
+        /// Print the complete effective configuration (defaults plus the file) as TOML on
+        /// stdout: a valid configuration file itself (the summary stays on stderr).
         #[arg(long)]
         print: bool,
     },
@@ -82,7 +87,7 @@ fn report(name: &str, r: anyhow::Result<()>) -> ExitCode {
     match r {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
-            eprintln!("husky {name}: {e:#}");
+            errln!("husky {name}: {e:#}");
             ExitCode::FAILURE
         }
     }
@@ -99,6 +104,9 @@ struct MavlinkBridgeArgs {
     /// Link url (overrides mavlink.url): udpin:HOST:PORT, udpout:HOST:PORT, serial:DEVICE:BAUD.
     #[arg(long)]
     url: Option<String>,
+    /// Refuse to start (exit 1) without SCHED_FIFO and locked memory (`realtime.required`).
+    #[arg(long)]
+    realtime_required: bool,
 }
 
 #[derive(Debug, clap::Args)]
@@ -109,6 +117,9 @@ struct CanDriverArgs {
     /// iceoryx2 prefix (overrides ipc.prefix).
     #[arg(long)]
     prefix: Option<String>,
+    /// Refuse to start (exit 1) without SCHED_FIFO and locked memory (`realtime.required`).
+    #[arg(long)]
+    realtime_required: bool,
 }
 
 #[derive(Debug, clap::Args)]
@@ -172,7 +183,7 @@ fn main() -> ExitCode {
         Command::Sim(args) => match sim(args) {
             Ok(code) => code,
             Err(e) => {
-                eprintln!("husky sim: {e:#}");
+                errln!("husky sim: {e:#}");
                 ExitCode::FAILURE
             }
         },
@@ -182,7 +193,7 @@ fn main() -> ExitCode {
         Command::PlantSim(a) => husky::procs::plant_sim(&a),
         Command::Record(a) => husky::record::main(&a),
         Command::Run(a) => husky::run::run(&a).unwrap_or_else(|e| {
-            eprintln!("husky run: {e:#}");
+            errln!("husky run: {e:#}");
             ExitCode::FAILURE
         }),
         Command::Status(a) => report("status", husky::ops::status(&a)),
@@ -191,10 +202,18 @@ fn main() -> ExitCode {
         Command::Swap(a) => report("swap", husky::ops::swap(&a)),
         Command::Plot(a) => husky::plot::cli(&a),
         Command::MavlinkBridge(a) => {
-            let config = match load_config(a.config.as_deref()) {
+            let mut config = match load_config(a.config.as_deref()) {
                 Ok(c) => c,
                 Err(code) => return code,
             };
+            if let Err(code) = husky::procs::require_realtime(
+                "mavlink-bridge",
+                a.realtime_required,
+                &mut config,
+                |c| &c.realtime.mavlink,
+            ) {
+                return code;
+            }
             let opts = husky_mavlink_bridge::process::RunOptions {
                 prefix: a.prefix,
                 url: a.url,
@@ -202,7 +221,7 @@ fn main() -> ExitCode {
             match husky_mavlink_bridge::process::run(config, &opts) {
                 Ok(()) => ExitCode::SUCCESS,
                 Err(e) => {
-                    eprintln!("husky mavlink-bridge: {e:#}");
+                    errln!("husky mavlink-bridge: {e:#}");
                     ExitCode::FAILURE
                 }
             }
@@ -218,14 +237,21 @@ fn can_driver(a: CanDriverArgs) -> ExitCode {
     if let Some(p) = a.prefix {
         config.ipc.prefix = p;
     }
+    if let Err(code) =
+        husky::procs::require_realtime("can-driver", a.realtime_required, &mut config, |c| {
+            &c.realtime.can
+        })
+    {
+        return code;
+    }
     if let Err(e) = husky_runtime::init_tracing(&config.logging) {
-        eprintln!("husky can-driver: {e}");
+        errln!("husky can-driver: {e}");
     }
     let opts = husky_can_driver::process::DriverOptions::default();
     match husky_can_driver::process::run_driver(&config, &opts) {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
-            eprintln!("husky can-driver: {e}");
+            errln!("husky can-driver: {e}");
             ExitCode::FAILURE
         }
     }
@@ -237,21 +263,21 @@ fn can_sim(a: CanSimArgs) -> ExitCode {
         Err(code) => return code,
     };
     if let Err(e) = husky_runtime::init_tracing(&config.logging) {
-        eprintln!("husky can-sim: {e}");
+        errln!("husky can-sim: {e}");
     }
     let opts = husky_can_driver::process::SimOptions::default();
     match husky_can_driver::process::run_sim(&config, &opts) {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
-            eprintln!("husky can-sim: {e}");
+            errln!("husky can-sim: {e}");
             ExitCode::FAILURE
         }
     }
 }
 
 fn load_config(path: Option<&std::path::Path>) -> Result<Config, ExitCode> {
-    Config::load(path).map_err(|e| {
-        eprintln!("{e}");
+    husky::startcheck::load(path).map_err(|e| {
+        errln!("{e}");
         ExitCode::from(EXIT_BAD_CONFIG)
     })
 }
@@ -260,7 +286,7 @@ fn sim(a: SimArgs) -> anyhow::Result<ExitCode> {
     use anyhow::Context;
     if a.columns {
         for (name, doc) in scenario::COLUMNS {
-            println!("{name:<22} {doc}");
+            outln!("{name:<22} {doc}");
         }
         return Ok(ExitCode::SUCCESS);
     }
@@ -286,7 +312,7 @@ fn sim(a: SimArgs) -> anyhow::Result<ExitCode> {
     let issues = config.validate();
     if !issues.is_empty() {
         for i in issues {
-            eprintln!("husky sim: {i}");
+            errln!("husky sim: {i}");
         }
         return Ok(ExitCode::from(EXIT_BAD_CONFIG));
     }
@@ -355,14 +381,14 @@ fn sim(a: SimArgs) -> anyhow::Result<ExitCode> {
                 t.v_w[0]
             );
             if tty {
-                eprint!("\r{msg}");
+                err!("\r{msg}");
             } else {
-                eprintln!("{msg}");
+                errln!("{msg}");
             }
         }
     })?;
     if tty {
-        eprintln!();
+        errln!();
     }
     if let Some(e) = io_err {
         return Err(e).context("writing the CSV");
@@ -370,15 +396,15 @@ fn sim(a: SimArgs) -> anyhow::Result<ExitCode> {
     if let Some(mut w) = csv {
         w.flush().context("writing the CSV")?;
     }
-    eprintln!(
+    errln!(
         "simulated {:.1} s in {:.2} s of wall time",
         total,
         started.elapsed().as_secs_f64()
     );
     if a.json {
-        println!("{}", serde_json::to_string_pretty(&summary)?);
+        outln!("{}", serde_json::to_string_pretty(&summary)?);
     } else {
-        println!(
+        outln!(
             "Scenario: stand {:.1} s, walk {:.1} s at r = ({}, {}) m/s{}, ground mu = {}, ERG {}, K_O = {}",
             sc.stand_s,
             sc.walk_s,
@@ -396,10 +422,10 @@ fn sim(a: SimArgs) -> anyhow::Result<ExitCode> {
             },
             config.controller.observer.gain
         );
-        print!("{}", summary.table());
+        husky::out!("{}", summary.table());
     }
     if let Some(p) = csv_path {
-        eprintln!("CSV: {} (columns: husky sim --columns)", p.display());
+        errln!("CSV: {} (columns: husky sim --columns)", p.display());
     }
     Ok(ExitCode::SUCCESS)
 }
@@ -409,22 +435,36 @@ fn check_config(file: Option<PathBuf>, print: bool) -> ExitCode {
         .as_ref()
         .map(|p| p.display().to_string())
         .unwrap_or_else(|| "compiled-in defaults".into());
-    match Config::load(file.as_deref()) {
+    match husky::startcheck::load(file.as_deref()) {
         Ok(c) => {
             if print {
-                match toml::to_string_pretty(&c) {
-                    Ok(s) => print!("{s}"),
+                let text = match toml::to_string_pretty(&c) {
+                    Ok(s) => s,
                     Err(e) => {
-                        eprintln!("husky check-config: cannot print the configuration: {e}");
+                        errln!("husky check-config: cannot print the configuration: {e}");
                         return ExitCode::FAILURE;
                     }
+                };
+                // A reader that has gone (`| head`) wanted no more; any other failure (a full
+                // disk under `> full.toml`) is an error: the file is not whole.
+                if let Err(e) = husky::out::write_stdout(format_args!("{text}"))
+                    && !husky::out::is_broken_pipe(&e)
+                {
+                    errln!("husky check-config: cannot write the configuration: {e}");
+                    return ExitCode::FAILURE;
                 }
             }
-            println!("{origin}: ok: {}", c.summary());
+            // With --print, stdout is the TOML alone (a valid config file) and the summary goes to
+            // stderr.
+            if print {
+                errln!("{origin}: ok: {}", c.summary());
+            } else {
+                outln!("{origin}: ok: {}", c.summary());
+            }
             ExitCode::SUCCESS
         }
         Err(e) => {
-            eprintln!("{e}");
+            errln!("{e}");
             ExitCode::from(EXIT_BAD_CONFIG)
         }
     }

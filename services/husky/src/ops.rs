@@ -8,8 +8,11 @@
 //!   `CLOCK_MONOTONIC` ns of the command, so every Walk is a new event for the controller.
 //! - `swap --to none` stops the simulated plant through the pid file it writes
 //!   ([`crate::procs::plant_pid_file`]), with SIGTERM; `swap --to sim` starts a detached
-//!   `husky plant-sim` (same `--config`/`--prefix`) and waits for its status. The controller
-//!   keeps running either way (on the robot: `systemctl start husky-sim.target` or
+//!   `husky plant-sim` (same `--config`/`--prefix`) and waits for its pid file. Detached means
+//!   its own session (`setsid`: a Ctrl-C or a `timeout` on the caller's process group does not
+//!   reach it) and none of the caller's descriptors: stdin and stdout are /dev/null, stderr is
+//!   [`crate::procs::plant_log_file`] (so `x=$(husky swap --to sim 2>&1)` returns). The
+//!   controller keeps running either way (on the robot: `systemctl start husky-sim.target` or
 //!   `husky-hw.target`).
 
 use std::time::{Duration, Instant};
@@ -20,7 +23,8 @@ use ipc_types::{
     OperatorMode, Source,
 };
 
-use crate::procs::{Common, plant_pid_file};
+use crate::procs::{Common, is_live_plant, plant_log_file, plant_pid_file, read_pid_file};
+use crate::{errln, out, outln};
 
 /// Nodes `husky status` looks for.
 pub const KNOWN_NODES: &[&str] = &[
@@ -174,7 +178,7 @@ pub fn status(a: &StatusArgs) -> anyhow::Result<()> {
     let config = a.common.load().map_err(anyhow::Error::msg)?;
     let n = node(&config, "status")?;
     let subs = status_subs(&n)?;
-    print!(
+    out!(
         "{}",
         format_status(&read_statuses(&subs, status_wait(&config)))
     );
@@ -189,10 +193,10 @@ pub fn top(a: &StatusArgs) -> anyhow::Result<()> {
     let subs = status_subs(&n)?;
     while !shutdown.requested() {
         let table = format_status(&read_statuses(&subs, Duration::from_secs(1)));
-        // Clear the screen and home the cursor.
-        print!("\x1b[2J\x1b[H{table}");
-        use std::io::Write;
-        std::io::stdout().flush().context("stdout")?;
+        // Clear the screen and home the cursor. Nobody reading (a closed pipe): stop.
+        if !crate::out::print_stdout(format_args!("\x1b[2J\x1b[H{table}")) {
+            break;
+        }
     }
     Ok(())
 }
@@ -233,14 +237,25 @@ pub fn cmd(a: &CmdArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
+/// The live plant named by the pid file; an untrusted file is reported, not used.
 fn read_pid(path: &std::path::Path) -> Option<i32> {
-    let pid: i32 = std::fs::read_to_string(path).ok()?.trim().parse().ok()?;
-    let cmdline = std::fs::read(format!("/proc/{pid}/cmdline")).ok()?;
-    // Only a live husky plant-sim: a stale file may name a recycled pid.
-    cmdline
-        .split(|b| *b == 0)
-        .any(|a| a == b"plant-sim")
-        .then_some(pid)
+    match read_pid_file(path) {
+        Ok(pid) => pid.filter(|p| is_live_plant(*p)),
+        Err(why) => {
+            errln!("husky swap: ignoring the pid file {why}");
+            None
+        }
+    }
+}
+
+/// The last non-empty line of a (small, bounded) log file, for a plant that exited at start.
+fn last_log_line(path: &std::path::Path) -> Option<String> {
+    let bytes = husky_config::fsio::read_regular(path, 1 << 20, false).ok()?;
+    String::from_utf8_lossy(&bytes)
+        .lines()
+        .rev()
+        .find(|l| !l.trim().is_empty())
+        .map(|l| husky_config::clip(l.trim()).into_owned())
 }
 
 fn alive(pid: i32) -> bool {
@@ -260,6 +275,30 @@ fn zombie(pid: i32) -> bool {
                 .and_then(|i| s[i + 1..].trim_start().chars().next())
         })
         == Some('Z')
+}
+
+/// The detached plant's stderr: created or truncated, never through a symlink, only our own file.
+fn open_log(path: &std::path::Path) -> anyhow::Result<std::fs::File> {
+    use std::os::unix::fs::{MetadataExt, OpenOptionsExt};
+    let f = std::fs::OpenOptions::new()
+        .write(true)
+        .create(true)
+        .truncate(false)
+        .mode(0o600)
+        .custom_flags(libc::O_NOFOLLOW | libc::O_NONBLOCK | libc::O_CLOEXEC)
+        .open(path)
+        .with_context(|| format!("cannot open the plant's log {}", path.display()))?;
+    let meta = f.metadata().context("plant log")?;
+    // SAFETY: geteuid(2) cannot fail.
+    let me = unsafe { libc::geteuid() };
+    if !meta.is_file() || meta.uid() != me {
+        bail!(
+            "refusing the plant's log {}: not a regular file of yours",
+            path.display()
+        );
+    }
+    f.set_len(0).context("plant log")?;
+    Ok(f)
 }
 
 /// `husky swap`.
@@ -282,29 +321,47 @@ pub fn swap(a: &SwapArgs) -> anyhow::Result<()> {
             if alive(pid) {
                 bail!("plant-sim (pid {pid}) did not stop within 5 s");
             }
-            println!("plant-sim (pid {pid}) stopped; the controller holds");
+            outln!("plant-sim (pid {pid}) stopped; the controller holds");
             Ok(())
         }
         ("sim", Some(pid)) => bail!("a simulated plant is already running (pid {pid})"),
         ("sim", None) => {
+            use std::os::unix::process::CommandExt;
             let exe = std::env::current_exe().context("cannot find this executable")?;
-            let mut child = std::process::Command::new(exe)
-                .arg("plant-sim")
+            let log_path = plant_log_file(&config.ipc.prefix);
+            let log = open_log(&log_path)?;
+            let mut cmd = std::process::Command::new(exe);
+            cmd.arg("plant-sim")
                 .args(a.common.to_args())
                 .env_remove("NOTIFY_SOCKET")
+                .env_remove("WATCHDOG_USEC")
+                .env_remove("WATCHDOG_PID")
                 .stdin(std::process::Stdio::null())
                 .stdout(std::process::Stdio::null())
-                .spawn()
-                .context("cannot start husky plant-sim")?;
+                .stderr(log);
+            // SAFETY: setsid(2) is async-signal-safe and touches no memory of the parent's.
+            unsafe {
+                cmd.pre_exec(|| {
+                    if libc::setsid() < 0 {
+                        return Err(std::io::Error::last_os_error());
+                    }
+                    Ok(())
+                });
+            }
+            let mut child = cmd.spawn().context("cannot start husky plant-sim")?;
             let until = Instant::now() + Duration::from_secs(10);
             while Instant::now() < until {
                 if let Some(s) = child.try_wait().context("plant-sim")? {
-                    bail!("husky plant-sim exited at start ({s})");
+                    match last_log_line(&log_path) {
+                        Some(l) => bail!("husky plant-sim exited at start ({s}): {l}"),
+                        None => bail!("husky plant-sim exited at start ({s})"),
+                    }
                 }
                 if read_pid(&path) == Some(child.id() as i32) {
-                    println!(
-                        "plant-sim started (pid {}); the controller re-initialises and stands",
-                        child.id()
+                    outln!(
+                        "plant-sim started (pid {}, log {}); the controller re-initialises and stands",
+                        child.id(),
+                        log_path.display()
                     );
                     return Ok(());
                 }

@@ -1,9 +1,19 @@
 //! `husky controller` and `husky plant-sim`: the two processes of the stack, as subcommands.
 //!
 //! Both take `--config FILE` (laid over the compiled-in defaults), `--prefix` (the iceoryx2
-//! prefix, over `ipc.prefix`) and `--lockstep`. `husky plant-sim` writes its pid to
-//! [`plant_pid_file`] while it runs: `husky swap --to none` stops it through that file.
+//! prefix, over `ipc.prefix`), `--lockstep` and `--realtime-required`. `husky plant-sim` writes
+//! its pid to [`plant_pid_file`] while it runs: `husky swap --to none` stops it through that file.
+//!
+//! The pid file lives in `$RUNTIME_DIRECTORY` (systemd's `RuntimeDirectory=`, owner-only), else
+//! `$XDG_RUNTIME_DIR` (the login session's, owner-only), else the temporary directory, which is
+//! shared with every user: there it is created with `O_CREAT | O_EXCL | O_NOFOLLOW`, mode 0600,
+//! so a symlink or a file planted by someone else is never written through or trusted. A stale
+//! file of our own (a plant that was SIGKILLed) that names no live `husky plant-sim` is
+//! replaced. Readers ([`read_pid_file`]) refuse symlinks, anything but a small regular file,
+//! and a file owned by another user.
 
+use std::io::Write;
+use std::os::unix::fs::{MetadataExt, OpenOptionsExt};
 use std::path::{Path, PathBuf};
 
 use husky_config::Config;
@@ -21,9 +31,10 @@ pub struct Common {
 }
 
 impl Common {
-    /// The effective configuration, or one line saying what is wrong.
+    /// The effective configuration, or one line per problem (what `husky check-config` and the
+    /// processes' start-time checks refuse: [`crate::startcheck`]).
     pub fn load(&self) -> Result<Config, String> {
-        let mut c = Config::load(self.config.as_deref()).map_err(|e| e.to_string())?;
+        let mut c = crate::startcheck::load(self.config.as_deref()).map_err(|e| e.to_string())?;
         if let Some(p) = &self.prefix {
             c.ipc.prefix = p.clone();
         }
@@ -54,54 +65,179 @@ pub struct ProcessArgs {
     /// Lockstep with the other process (events) instead of the 2 kHz real-time cycle.
     #[arg(long)]
     pub lockstep: bool,
+    /// Refuse to start (exit 1) without SCHED_FIFO and locked memory (`realtime.required`).
+    #[arg(long)]
+    pub realtime_required: bool,
 }
 
-/// Where `husky plant-sim` under `prefix` writes its pid: `$XDG_RUNTIME_DIR` (or /tmp)
+/// `--realtime-required` (or `realtime.required`): exit 1 with one line when the process could
+/// not have the real time `[realtime]` asks for. Before any channel is opened.
+pub fn require_realtime(
+    name: &str,
+    flag: bool,
+    config: &mut Config,
+    settings: impl Fn(&Config) -> &husky_config::RtProcess,
+) -> Result<(), std::process::ExitCode> {
+    if flag {
+        config.realtime.required = true;
+        let issues = config.validate();
+        if !issues.is_empty() {
+            for i in issues {
+                crate::errln!("husky {name}: {i}");
+            }
+            return Err(std::process::ExitCode::from(2));
+        }
+    }
+    if config.realtime.required
+        && let Err(e) =
+            husky_runtime::check_realtime_permitted(config.realtime.lock_memory, settings(config))
+    {
+        crate::errln!("husky {name}: {e}");
+        return Err(std::process::ExitCode::FAILURE);
+    }
+    Ok(())
+}
+
+/// The directory of pid files and logs: `$RUNTIME_DIRECTORY` (its first entry), else
+/// `$XDG_RUNTIME_DIR`, else the temporary directory (module docs).
+pub fn runtime_dir() -> PathBuf {
+    let first = |var: &str| {
+        std::env::var_os(var)
+            .and_then(|v| {
+                v.to_str()
+                    .and_then(|s| s.split(':').next().map(PathBuf::from))
+            })
+            .filter(|d| d.is_absolute() && d.is_dir())
+    };
+    first("RUNTIME_DIRECTORY")
+        .or_else(|| first("XDG_RUNTIME_DIR"))
+        .unwrap_or_else(std::env::temp_dir)
+}
+
+/// Where `husky plant-sim` under `prefix` writes its pid: [`runtime_dir`]
 /// `/husky-<prefix>plant-sim.pid`.
 pub fn plant_pid_file(prefix: &str) -> PathBuf {
-    let dir = std::env::var_os("XDG_RUNTIME_DIR")
-        .map(PathBuf::from)
-        .filter(|d| d.is_dir())
-        .unwrap_or_else(std::env::temp_dir);
-    dir.join(format!("husky-{prefix}plant-sim.pid"))
+    runtime_dir().join(format!("husky-{prefix}plant-sim.pid"))
+}
+
+/// Where a plant started by `husky swap --to sim` logs: next to its pid file.
+pub fn plant_log_file(prefix: &str) -> PathBuf {
+    runtime_dir().join(format!("husky-{prefix}plant-sim.log"))
+}
+
+fn my_uid() -> u32 {
+    // SAFETY: geteuid(2) cannot fail.
+    unsafe { libc::geteuid() }
+}
+
+/// The pid in a pid file: a regular file of at most 32 bytes, not a symlink, owned by this user
+/// (or read by root). `Err` says why it was not trusted; `Ok(None)`: no such file.
+pub fn read_pid_file(path: &Path) -> Result<Option<i32>, String> {
+    use husky_config::fsio::{FileError, open_regular, read_bounded};
+    let (file, meta) = match open_regular(path, false) {
+        Ok(f) => f,
+        Err(FileError::Io(e)) if e.kind() == std::io::ErrorKind::NotFound => return Ok(None),
+        Err(e) => return Err(format!("{}: {e}", path.display())),
+    };
+    let me = my_uid();
+    if meta.uid() != me && me != 0 {
+        return Err(format!(
+            "{}: owned by uid {}, not by you (uid {me}): not trusted",
+            path.display(),
+            meta.uid()
+        ));
+    }
+    let bytes = read_bounded(file, 32).map_err(|e| format!("{}: {e}", path.display()))?;
+    let pid = std::str::from_utf8(&bytes)
+        .ok()
+        .and_then(|s| s.trim().parse::<i32>().ok())
+        .filter(|p| *p > 0)
+        .ok_or_else(|| format!("{}: not a pid", path.display()))?;
+    Ok(Some(pid))
+}
+
+/// Creates `path` for writing with `O_CREAT | O_EXCL | O_NOFOLLOW`, mode 0600: never through a
+/// symlink, never into a file that already exists.
+pub fn create_private_file(path: &Path) -> std::io::Result<std::fs::File> {
+    std::fs::OpenOptions::new()
+        .write(true)
+        .create_new(true)
+        .mode(0o600)
+        .custom_flags(libc::O_NOFOLLOW | libc::O_CLOEXEC)
+        .open(path)
+}
+
+/// True when `pid` is a live `husky plant-sim` (a stale file may name a recycled pid).
+pub fn is_live_plant(pid: i32) -> bool {
+    std::fs::read(format!("/proc/{pid}/cmdline"))
+        .is_ok_and(|c| c.split(|b| *b == 0).any(|a| a == b"plant-sim"))
 }
 
 /// Removes the pid file when dropped (only if it still names this process).
 struct PidFile(PathBuf);
 
 impl PidFile {
-    fn create(path: &Path) -> std::io::Result<Self> {
-        std::fs::write(path, format!("{}\n", std::process::id()))?;
+    fn create(path: &Path) -> Result<Self, String> {
+        let me = std::process::id();
+        let write = |path: &Path| -> std::io::Result<()> {
+            let mut f = create_private_file(path)?;
+            f.write_all(format!("{me}\n").as_bytes())
+        };
+        match write(path) {
+            Ok(()) => return Ok(Self(path.to_path_buf())),
+            Err(e) if e.kind() != std::io::ErrorKind::AlreadyExists => {
+                return Err(format!("cannot create {}: {e}", path.display()));
+            }
+            Err(_) => {}
+        }
+        // Something is there: replace it only if it is our own stale pid file.
+        match read_pid_file(path) {
+            Err(why) => return Err(format!("refusing the pid file {why}")),
+            Ok(Some(pid)) if pid as u32 != me && is_live_plant(pid) => {
+                return Err(format!(
+                    "{} names a live husky plant-sim (pid {pid})",
+                    path.display()
+                ));
+            }
+            Ok(_) => {}
+        }
+        std::fs::remove_file(path)
+            .and_then(|()| write(path))
+            .map_err(|e| format!("cannot replace the stale {}: {e}", path.display()))?;
         Ok(Self(path.to_path_buf()))
     }
 }
 
 impl Drop for PidFile {
     fn drop(&mut self) {
-        let mine = std::fs::read_to_string(&self.0)
-            .ok()
-            .and_then(|s| s.trim().parse::<u32>().ok())
-            == Some(std::process::id());
-        if mine {
+        if read_pid_file(&self.0) == Ok(Some(std::process::id() as i32)) {
             let _ = std::fs::remove_file(&self.0);
         }
     }
 }
 
-fn start(name: &str, args: &ProcessArgs) -> Result<Config, String> {
-    let config = args.common.load()?;
-    husky_runtime::init_tracing(&config.logging).map_err(|e| format!("husky {name}: {e}"))?;
+fn start(
+    name: &str,
+    args: &ProcessArgs,
+    settings: impl Fn(&Config) -> &husky_config::RtProcess,
+) -> Result<Config, std::process::ExitCode> {
+    let mut config = args.common.load().map_err(|e| {
+        crate::errln!("{e}");
+        std::process::ExitCode::from(2)
+    })?;
+    require_realtime(name, args.realtime_required, &mut config, settings)?;
+    husky_runtime::init_tracing(&config.logging).map_err(|e| {
+        crate::errln!("husky {name}: {e}");
+        std::process::ExitCode::from(2)
+    })?;
     Ok(config)
 }
 
 /// `husky controller`: exit code 0 after a clean stop, 1 when it cannot start.
 pub fn controller(args: &ProcessArgs) -> std::process::ExitCode {
-    let config = match start("controller", args) {
+    let config = match start("controller", args, |c| &c.realtime.controller) {
         Ok(c) => c,
-        Err(e) => {
-            eprintln!("{e}");
-            return std::process::ExitCode::from(2);
-        }
+        Err(code) => return code,
     };
     let opts = husky_controller::process::Options {
         lockstep: args.lockstep,
@@ -109,7 +245,7 @@ pub fn controller(args: &ProcessArgs) -> std::process::ExitCode {
     match husky_controller::process::run(&config, opts) {
         Ok(()) => std::process::ExitCode::SUCCESS,
         Err(e) => {
-            eprintln!("husky controller: {e}");
+            crate::errln!("husky controller: {e}");
             std::process::ExitCode::FAILURE
         }
     }
@@ -117,12 +253,9 @@ pub fn controller(args: &ProcessArgs) -> std::process::ExitCode {
 
 /// `husky plant-sim`: exit code 0 after a clean stop, 1 when it cannot start (another plant).
 pub fn plant_sim(args: &ProcessArgs) -> std::process::ExitCode {
-    let config = match start("plant-sim", args) {
+    let config = match start("plant-sim", args, |c| &c.realtime.plant) {
         Ok(c) => c,
-        Err(e) => {
-            eprintln!("{e}");
-            return std::process::ExitCode::from(2);
-        }
+        Err(code) => return code,
     };
     let opts = husky_plant_sim::process::Options {
         lockstep: args.lockstep,
@@ -133,14 +266,14 @@ pub fn plant_sim(args: &ProcessArgs) -> std::process::ExitCode {
         // Only once the channels are ours: a refused second plant must not overwrite it.
         match PidFile::create(&pid_path) {
             Ok(p) => pid_file = Some(p),
-            Err(e) => tracing::warn!("cannot write {}: {e}", pid_path.display()),
+            Err(e) => tracing::warn!("no pid file (`husky swap` cannot find this plant): {e}"),
         }
     });
     drop(pid_file);
     match r {
         Ok(()) => std::process::ExitCode::SUCCESS,
         Err(e) => {
-            eprintln!("husky plant-sim: {e}");
+            crate::errln!("husky plant-sim: {e}");
             std::process::ExitCode::FAILURE
         }
     }

@@ -616,7 +616,7 @@ pub fn record(a: &RecordArgs) -> anyhow::Result<RecordReport> {
     husky_runtime::use_normal_scheduling();
     let config = a.common.load().map_err(anyhow::Error::msg)?;
     if let Err(e) = husky_runtime::init_tracing(&config.logging) {
-        eprintln!("husky record: {e}");
+        crate::errln!("husky record: {e}");
     }
     let duration = match a.duration {
         Some(d) if d.is_finite() && d > 0.0 => Some(Duration::from_secs_f64(d)),
@@ -647,7 +647,7 @@ pub fn record(a: &RecordArgs) -> anyhow::Result<RecordReport> {
         Some(addr) => {
             let l = start_live(addr, &specs)?;
             let host = addr.rsplit_once(':').map_or("127.0.0.1", |(h, _)| h);
-            eprintln!("{LIVE_LINE}{host}:{}", l.server.port());
+            crate::errln!("{LIVE_LINE}{host}:{}", l.server.port());
             Some(l)
         }
         None => None,
@@ -694,7 +694,7 @@ pub fn record(a: &RecordArgs) -> anyhow::Result<RecordReport> {
         mcap_path.display(),
         if a.csv { " (and CSV)" } else { "" }
     );
-    eprintln!("{READY_LINE}: {} -> {}", specs.len(), mcap_path.display());
+    crate::errln!("{READY_LINE}: {} -> {}", specs.len(), mcap_path.display());
     let _ = notify.ready();
     let watchdog = husky_runtime::watchdog_interval();
     let started = Instant::now();
@@ -873,7 +873,7 @@ fn poll_all(
 pub fn main(a: &RecordArgs) -> std::process::ExitCode {
     match record(a) {
         Ok(r) => {
-            eprintln!(
+            crate::errln!(
                 "husky record: {} messages on {} channels, {:.2} MB MCAP, {} lost",
                 r.written,
                 r.channels.iter().filter(|c| c.received > 0).count(),
@@ -881,12 +881,12 @@ pub fn main(a: &RecordArgs) -> std::process::ExitCode {
                 r.lost()
             );
             for c in r.channels.iter().filter(|c| c.lost > 0) {
-                eprintln!("husky record: {}: {} samples lost", c.topic, c.lost);
+                crate::errln!("husky record: {}: {} samples lost", c.topic, c.lost);
             }
             std::process::ExitCode::SUCCESS
         }
         Err(e) => {
-            eprintln!("husky record: {e:#}");
+            crate::errln!("husky record: {e:#}");
             std::process::ExitCode::FAILURE
         }
     }

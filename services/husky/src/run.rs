@@ -211,7 +211,7 @@ impl Proc {
             }
             std::thread::sleep(Duration::from_millis(5));
         }
-        eprintln!(
+        crate::errln!(
             "husky run: {} did not stop within {timeout:?}: SIGKILL",
             self.name
         );
@@ -398,7 +398,7 @@ pub fn run(a: &RunArgs) -> anyhow::Result<std::process::ExitCode> {
             if let Some(s) = p.poll()
                 && !s.success()
             {
-                eprintln!("husky run: {} failed ({s})", p.name);
+                crate::errln!("husky run: {} failed ({s})", p.name);
                 failed = true;
             }
         }
@@ -459,9 +459,9 @@ pub fn run(a: &RunArgs) -> anyhow::Result<std::process::ExitCode> {
             if mode == Some(ControllerMode::Hold) && prev_mode != Some(ControllerMode::Hold) {
                 holds.push((t, tel.hold_reason));
                 if tty {
-                    eprintln!();
+                    crate::errln!();
                 }
-                eprintln!(
+                crate::errln!(
                     "husky run: t {t:.2} s: the controller holds ({})",
                     hold_reason::describe(tel.hold_reason)
                 );
@@ -495,9 +495,9 @@ pub fn run(a: &RunArgs) -> anyhow::Result<std::process::ExitCode> {
                 p99(&plant_st)
             );
             if tty {
-                eprint!("\r{line}   ");
+                crate::err!("\r{line}   ");
             } else {
-                eprintln!("{line}");
+                crate::errln!("{line}");
             }
         }
         if tel_buf.is_empty() {
@@ -505,14 +505,15 @@ pub fn run(a: &RunArgs) -> anyhow::Result<std::process::ExitCode> {
         }
     }
     if tty {
-        eprintln!();
+        crate::errln!();
     }
     let mut clean = !failed;
     for p in procs.iter_mut().rev() {
         if !p.stop() {
-            eprintln!(
+            crate::errln!(
                 "husky run: {} did not stop cleanly ({:?})",
-                p.name, p.status
+                p.name,
+                p.status
             );
             clean = false;
         }
@@ -521,7 +522,7 @@ pub fn run(a: &RunArgs) -> anyhow::Result<std::process::ExitCode> {
     if let Some(r) = recorder.as_mut()
         && !r.stop_within(RECORD_STOP_TIMEOUT)
     {
-        eprintln!("husky run: record did not stop cleanly ({:?})", r.status);
+        crate::errln!("husky run: record did not stop cleanly ({:?})", r.status);
         clean = false;
     }
     drop((
@@ -534,20 +535,20 @@ pub fn run(a: &RunArgs) -> anyhow::Result<std::process::ExitCode> {
         node,
     ));
     let s: Summary = summary.summary();
-    eprintln!(
+    crate::errln!(
         "ran {:.1} s of the scenario in {:.2} s of wall time{}",
         s.ticks as f64 * dt,
         wall.elapsed().as_secs_f64(),
         if a.lockstep { " (lockstep)" } else { "" }
     );
     if pairing.missed > 0 {
-        eprintln!(
+        crate::errln!(
             "husky run: warning: {} telemetry samples were missed (the summary has holes)",
             pairing.missed
         );
     }
     if let Some((t, reason)) = holds.first() {
-        eprintln!(
+        crate::errln!(
             "husky run: warning: the controller held {} time(s), first at t = {t:.2} s ({}). \
              After a hold it stands and walks only when told again, so this summary is not the \
              whole scenario. In real time on a loaded machine a hold is usually a stall of the \
@@ -582,21 +583,21 @@ pub fn run(a: &RunArgs) -> anyhow::Result<std::process::ExitCode> {
         });
         std::fs::write(&path, serde_json::to_string_pretty(&v)? + "\n")
             .with_context(|| format!("cannot write {}", path.display()))?;
-        eprintln!("husky run: recorded into {}", dir.display());
+        crate::errln!("husky run: recorded into {}", dir.display());
         // The figures: a failure to draw them is reported, and the recording stays.
         let plots = dir.join("plots");
         match crate::plot::plot_run(dir, &plots, &crate::plot::PlotOptions::default()) {
             Ok(r) => {
                 for (fig, why) in &r.skipped {
-                    eprintln!("husky run: {fig} not drawn: {why}");
+                    crate::errln!("husky run: {fig} not drawn: {why}");
                 }
-                eprintln!(
+                crate::errln!(
                     "husky run: {} figures in {}",
                     r.figures.len(),
                     plots.display()
                 );
             }
-            Err(e) => eprintln!("husky run: warning: no figures: {e}"),
+            Err(e) => crate::errln!("husky run: warning: no figures: {e}"),
         }
     }
     if a.json {
@@ -605,14 +606,17 @@ pub fn run(a: &RunArgs) -> anyhow::Result<std::process::ExitCode> {
             "telemetry_hash": format!("{:016x}", hash.value()),
             "missed": pairing.missed,
         });
-        println!("{}", serde_json::to_string_pretty(&v)?);
+        crate::outln!("{}", serde_json::to_string_pretty(&v)?);
     } else {
-        println!(
+        crate::outln!(
             "Scenario over IPC: stand {:.1} s, walk {:.1} s at r = {} m/s, ground mu = {}",
-            a.stand, a.duration, a.vx, config.ground.mu_coulomb
+            a.stand,
+            a.duration,
+            a.vx,
+            config.ground.mu_coulomb
         );
-        print!("{}", s.table());
-        println!("telemetry hash {:016x}", hash.value());
+        crate::out!("{}", s.table());
+        crate::outln!("telemetry hash {:016x}", hash.value());
     }
     Ok(if clean {
         std::process::ExitCode::SUCCESS

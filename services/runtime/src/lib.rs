@@ -62,15 +62,20 @@ mod status;
 
 pub use cycle::{Cycle, Tick, monotonic_ns, next_deadline};
 pub use error::RuntimeError;
-pub use logging::{LogOutput, choose_log_output, init_tracing};
+pub use logging::{LogOutput, choose_log_output, init_tracing, no_color};
 pub use node::{
     CleanupReport, cleanup_dead_nodes, create_node, create_node_reporting, create_waitset,
     iceoryx_config,
 };
 pub use notify::{SdNotify, spawn_watchdog, watchdog_interval, watchdog_interval_from};
 pub use periodic::HelperThread;
-pub use realtime::{RtOutcome, RtReport, apply_realtime, use_normal_scheduling};
-pub use shm::{Leftovers, leftovers, prefix_leftovers, release_prefix, remove_management_segment};
+pub use realtime::{
+    RtOutcome, RtReport, apply_realtime, check_realtime_permitted, use_normal_scheduling,
+};
+pub use shm::{
+    Leftovers, leftovers, prefix_leftovers, release_prefix, remove_management_segment,
+    restrict_management_segment,
+};
 pub use shutdown::{Shutdown, install_shutdown_handler};
 pub use stats::{
     LoopSnapshot, LoopStats, RunningStats, StatsCollector, StatsReader, TickRecorder, percentiles,

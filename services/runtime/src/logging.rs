@@ -4,6 +4,8 @@
 //!   (`JOURNAL_STREAM` names stderr's device and inode, as `systemd.exec(5)` documents), or when
 //!   the process is a unit (`INVOCATION_ID`) whose stderr is not a terminal. Otherwise text on stderr.
 //! - `RUST_LOG`, when set, replaces `logging.level`.
+//! - Colour (ANSI) only on a terminal, and never when `NO_COLOR` is set to anything but the
+//!   empty string (<https://no-color.org>).
 //! - iceoryx2's own log (it has its own logger) is forwarded into tracing at the same level,
 //!   under the target `iceoryx2`, so it lands in the journal with everything else.
 
@@ -74,6 +76,7 @@ pub fn init_tracing(logging: &Logging) -> Result<LogOutput, RuntimeError> {
         .is_some_and(|v| stderr_matches_journal_stream(&v));
     let unit = std::env::var_os("INVOCATION_ID").is_some();
     let tty = std::io::stderr().is_terminal();
+    let ansi = tty && !no_color();
     let mut output = choose_log_output(logging.format, journal_stream, unit, tty);
 
     let mut journald_error = None;
@@ -90,11 +93,11 @@ pub fn init_tracing(logging: &Logging) -> Result<LogOutput, RuntimeError> {
                 journald_error = Some(e.to_string());
                 output = LogOutput::Terminal;
                 // The first filter went into the failed attempt's builder: make it again.
-                init_terminal(make_filter(logging)?.0, tty)?;
+                init_terminal(make_filter(logging)?.0, ansi)?;
             }
         }
     } else {
-        init_terminal(filter, tty)?;
+        init_terminal(filter, ansi)?;
     }
 
     forward_iceoryx2_log(max_level);
@@ -105,6 +108,11 @@ pub fn init_tracing(logging: &Logging) -> Result<LogOutput, RuntimeError> {
         tracing::warn!("ignoring {e}; using logging.level = {:?}", logging.level);
     }
     Ok(output)
+}
+
+/// True when `NO_COLOR` asks for no colour (set and not empty).
+pub fn no_color() -> bool {
+    std::env::var_os("NO_COLOR").is_some_and(|v| !v.is_empty())
 }
 
 /// `RUST_LOG` when set and valid, else `logging.level`; plus the complaint about a bad `RUST_LOG`.

@@ -139,5 +139,9 @@ pub fn create_node_reporting(
             prefix: config.ipc.prefix.clone(),
             reason: format!("{e:?}"),
         })?;
+    // iceoryx2 leaves its per-prefix management segment world-writable (crate::shm docs).
+    if let Err(e) = crate::shm::restrict_management_segment(&config.ipc.prefix) {
+        tracing::warn!(prefix = %config.ipc.prefix, "cannot make the iceoryx2 management segment owner-only: {e}");
+    }
     Ok((node, report))
 }

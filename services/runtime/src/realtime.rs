@@ -94,6 +94,75 @@ pub fn apply_realtime(lock_memory: bool, settings: &RtProcess) -> RtReport {
     }
 }
 
+/// For `realtime.required`: checks, before a process starts, that [`apply_realtime`] would get
+/// what `[realtime]` asks for this process: the memory lock's precondition (RLIMIT_MEMLOCK
+/// unlimited or CAP_IPC_LOCK, the check `apply_realtime` makes before `mlockall`) and SCHED_FIFO
+/// at the configured priority, tried on a scratch thread (the same limits, capabilities and
+/// cgroup as the tick thread; the process's own scheduling is not changed). `Err` is one line
+/// naming what was refused and how to grant it.
+pub fn check_realtime_permitted(lock_memory: bool, settings: &RtProcess) -> Result<(), String> {
+    let mut refused = Vec::new();
+    if lock_memory && let Some(why) = memory_lock_refusal() {
+        refused.push(format!(
+            "locked memory ({why}; grant LimitMEMLOCK=infinity in the unit, or CAP_IPC_LOCK)"
+        ));
+    }
+    if settings.priority > 0 {
+        let prio = settings.priority;
+        let tried = std::thread::Builder::new()
+            .name("rt-check".into())
+            .spawn(move || {
+                let r = set_fifo_quiet(prio);
+                use_normal_scheduling();
+                r
+            })
+            .map_err(|e| format!("cannot start a thread to try SCHED_FIFO: {e}"))?
+            .join()
+            .map_err(|_| "the SCHED_FIFO trial thread panicked".to_string())?;
+        if let Err(why) = tried {
+            refused.push(format!(
+                "SCHED_FIFO priority {prio} ({why}; grant LimitRTPRIO=99 in the unit or                  CAP_SYS_NICE, and with CONFIG_RT_GROUP_SCHED a real-time budget for the                  service's cgroup, cpu.rt_runtime_us)"
+            ));
+        }
+    }
+    if refused.is_empty() {
+        Ok(())
+    } else {
+        Err(format!(
+            "real time is required (realtime.required) but refused: {}",
+            refused.join("; ")
+        ))
+    }
+}
+
+/// Why `mlockall` would not be attempted or would fail, if it would.
+fn memory_lock_refusal() -> Option<String> {
+    let mut lim = libc::rlimit {
+        rlim_cur: 0,
+        rlim_max: 0,
+    };
+    // SAFETY: `lim` is a valid, writable rlimit.
+    let have_limit = unsafe { libc::getrlimit(libc::RLIMIT_MEMLOCK, &mut lim) } == 0;
+    if have_limit && lim.rlim_cur != libc::RLIM_INFINITY && !has_cap_ipc_lock() {
+        return Some(format!(
+            "RLIMIT_MEMLOCK is {} KiB and the process lacks CAP_IPC_LOCK",
+            lim.rlim_cur / 1024
+        ));
+    }
+    None
+}
+
+/// SCHED_FIFO at `priority` on the calling thread, without logging.
+fn set_fifo_quiet(priority: u32) -> Result<(), String> {
+    let prio = i32::try_from(priority).map_err(|_| format!("priority {priority} out of range"))?;
+    let param = libc::sched_param {
+        sched_priority: prio,
+    };
+    // SAFETY: valid thread handle and parameter. Returns an error number.
+    let r = unsafe { libc::pthread_setschedparam(libc::pthread_self(), libc::SCHED_FIFO, &param) };
+    if r == 0 { Ok(()) } else { Err(errno_text(r)) }
+}
+
 /// Puts the calling thread back on normal (SCHED_OTHER) scheduling. Lowering is always permitted.
 pub fn use_normal_scheduling() {
     let param = libc::sched_param { sched_priority: 0 };
@@ -320,6 +389,52 @@ mod tests {
             RtOutcome::NotRequested => panic!("priority 10 was requested"),
         }
         assert_eq!(after_reset.0, libc::SCHED_OTHER);
+    }
+
+    #[test]
+    fn the_start_check_agrees_with_apply_realtime_and_names_the_grant() {
+        let settings = RtProcess {
+            priority: 10,
+            cpus: vec![],
+        };
+        let check = check_realtime_permitted(false, &settings);
+        let applied = {
+            let s = settings.clone();
+            std::thread::spawn(move || {
+                let r = apply_realtime(false, &s);
+                use_normal_scheduling();
+                r
+            })
+            .join()
+            .expect("thread")
+        };
+        match (&check, &applied.scheduling) {
+            (Ok(()), RtOutcome::Applied) => {}
+            (Err(e), RtOutcome::Failed { .. }) => {
+                assert!(e.contains("SCHED_FIFO priority 10"), "{e}");
+                assert!(
+                    e.contains("LimitRTPRIO") && e.contains("CAP_SYS_NICE"),
+                    "{e}"
+                );
+                assert!(e.contains("rt_runtime_us"), "{e}");
+            }
+            other => panic!("the check and the real thing disagree: {other:?}"),
+        }
+        assert_eq!(
+            current_policy().0,
+            libc::SCHED_OTHER,
+            "the check changed this thread"
+        );
+        assert_eq!(
+            check_realtime_permitted(
+                false,
+                &RtProcess {
+                    priority: 0,
+                    cpus: vec![]
+                }
+            ),
+            Ok(())
+        );
     }
 
     #[test]

@@ -8,6 +8,15 @@
 //! and never removed; it is harmless to keep and safe to remove only when no process uses the
 //! prefix (tests with a prefix of their own, `husky run` with a private prefix after its children
 //! have stopped).
+//!
+//! iceoryx2 0.10 creates that segment with `enable_global_access(true)` hard-wired
+//! (`GlobalManagementSegment::open_or_create`): mode 0666, whatever the umask, with no setting
+//! to change it. Every other file of a prefix is owner-only. So each process makes it owner-only
+//! itself right after creating its node ([`restrict_management_segment`], called by
+//! [`crate::create_node`]): `fchmod(0600)` on a descriptor opened with `O_NOFOLLOW`, only for a
+//! segment this user owns. iceoryx2 reopens it read-write as its owner, so 0600 is all it needs.
+//! The window between iceoryx2's creation and our chmod (microseconds, once per prefix) remains;
+//! `docs/robustness.md` says what another user could do in it (count node ids) and what not.
 
 use std::path::{Path, PathBuf};
 
@@ -81,6 +90,28 @@ pub fn remove_management_segment(prefix: &str) -> std::io::Result<usize> {
         std::fs::remove_file(p)?;
     }
     Ok(found.len())
+}
+
+/// Makes the management segment(s) of `prefix` owner-only (0600) where this user owns them and
+/// they are not already; returns how many it changed. See the module docs.
+pub fn restrict_management_segment(prefix: &str) -> std::io::Result<usize> {
+    use std::os::unix::fs::{MetadataExt, OpenOptionsExt, PermissionsExt};
+    // SAFETY: geteuid(2) cannot fail.
+    let me = unsafe { libc::geteuid() };
+    let mut changed = 0;
+    for p in leftovers(prefix, Path::new(SHM_DIR)).management_segment {
+        let file = std::fs::OpenOptions::new()
+            .read(true)
+            .custom_flags(libc::O_NOFOLLOW | libc::O_NONBLOCK | libc::O_CLOEXEC)
+            .open(&p)?;
+        let meta = file.metadata()?;
+        if !meta.is_file() || meta.uid() != me || meta.mode() & 0o077 == 0 {
+            continue;
+        }
+        file.set_permissions(std::fs::Permissions::from_mode(0o600))?;
+        changed += 1;
+    }
+    Ok(changed)
 }
 
 /// For the end of a prefix's life (the last process of a test or of `husky run` has stopped):

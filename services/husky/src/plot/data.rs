@@ -47,6 +47,10 @@ pub struct RunData {
     pub warnings: Vec<String>,
 }
 
+/// The largest recording `husky plot` reads into memory, bytes (4 GiB; the shipped recorder
+/// writes about 3 MB/s).
+pub const MAX_MCAP_BYTES: u64 = 4 << 30;
+
 impl RunData {
     /// Reads every message of the channels above from an MCAP recording (message encoding
     /// `json`, data = the serde JSON of the ipc-types struct). Other channels are ignored.
@@ -55,9 +59,16 @@ impl RunData {
     /// before the break and a warning; undecodable messages are counted in a warning per channel.
     pub fn from_mcap(path: &Path) -> Result<RunData, LoadError> {
         let shown = path.display().to_string();
-        let buf = std::fs::read(path).map_err(|source| LoadError::Io {
-            path: shown.clone(),
-            source,
+        // A regular file, opened without blocking, of bounded size (a FIFO or /dev/zero as
+        // RUN_DIR/recording.mcap is refused, not waited on or read without end).
+        let buf = husky_config::fsio::read_regular(path, MAX_MCAP_BYTES, true).map_err(|e| {
+            LoadError::Io {
+                path: shown.clone(),
+                source: match e {
+                    husky_config::fsio::FileError::Io(e) => e,
+                    other => std::io::Error::other(other.to_string()),
+                },
+            }
         })?;
         let stream = mcap::MessageStream::new(&buf).map_err(|e| LoadError::Mcap {
             path: shown.clone(),

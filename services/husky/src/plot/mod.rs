@@ -100,10 +100,11 @@ fn run_config(run_dir: &Path, notes: &mut Vec<String>) -> RunConfig {
             origin: "compiled-in defaults".into(),
         }
     };
-    let text = match std::fs::read(&path) {
-        Ok(t) => t,
-        Err(e) => return defaults(format!("{}: {e}", path.display()), notes),
-    };
+    let text =
+        match husky_config::fsio::read_regular(&path, husky_config::MAX_CONFIG_BYTES * 4, true) {
+            Ok(t) => t,
+            Err(e) => return defaults(format!("{}: {e}", path.display()), notes),
+        };
     let value: serde_json::Value = match serde_json::from_slice(&text) {
         Ok(v) => v,
         Err(e) => return defaults(format!("{}: not JSON ({e})", path.display()), notes),
@@ -628,7 +629,7 @@ pub struct PlotArgs {
 pub fn cli(a: &PlotArgs) -> std::process::ExitCode {
     use std::process::ExitCode;
     if let Some(mu) = a.mu.filter(|m| !(m.is_finite() && *m > 0.0)) {
-        eprintln!("husky plot: --mu must be positive, got {mu}");
+        crate::errln!("husky plot: --mu must be positive, got {mu}");
         return ExitCode::FAILURE;
     }
     let out = a.out.clone().unwrap_or_else(|| a.run_dir.join("plots"));
@@ -636,26 +637,26 @@ pub fn cli(a: &PlotArgs) -> std::process::ExitCode {
     let report = match plot_run(&a.run_dir, &out, &PlotOptions { mu: a.mu }) {
         Ok(r) => r,
         Err(e) => {
-            eprintln!("husky plot: {e}");
+            crate::errln!("husky plot: {e}");
             return ExitCode::FAILURE;
         }
     };
     for n in &report.notes {
-        eprintln!("note: {n}");
+        crate::errln!("note: {n}");
     }
     for (name, why) in &report.skipped {
-        eprintln!("skipped {name}: {why}");
+        crate::errln!("skipped {name}: {why}");
     }
     for f in &report.figures {
-        println!("{}", f.display());
+        crate::outln!("{}", f.display());
     }
-    eprintln!(
+    crate::errln!(
         "{} figure(s) in {:.2} s",
         report.figures.len(),
         started.elapsed().as_secs_f64()
     );
     if report.figures.is_empty() {
-        eprintln!("husky plot: no figure could be drawn");
+        crate::errln!("husky plot: no figure could be drawn");
         return ExitCode::FAILURE;
     }
     ExitCode::SUCCESS
