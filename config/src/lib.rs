@@ -366,6 +366,24 @@ mod tests {
     }
 
     #[test]
+    fn can_master_heartbeat_keys_are_checked_and_named() {
+        for (toml, key) in [
+            ("master_node_id = 3", "can.master_node_id"),
+            ("master_node_id = 0", "can.master_node_id"),
+            ("master_heartbeat_ms = 0", "can.master_heartbeat_ms"),
+            ("heartbeat_consumer_ms = 50", "can.heartbeat_consumer_ms"),
+            ("heartbeat_consumer_ms = 70000", "can.heartbeat_consumer_ms"),
+            ("exit_timeout_ms = 0", "can.exit_timeout_ms"),
+        ] {
+            assert_eq!(issue_keys(&format!("[can]\n{toml}\n")), [key], "{toml}");
+        }
+        let e = Config::from_toml_str("[can]\nmaster_node_id = 3\n", "t").unwrap_err();
+        assert!(e.to_string().contains("can.drive[2] uses it"), "{e}");
+        // Faults are reset on request only: the old switch is gone.
+        assert!(Config::from_toml_str("[can]\nauto_fault_reset = true\n", "t").is_err());
+    }
+
+    #[test]
     fn mavlink_outputs_must_be_distinct_and_urls_supported() {
         assert_eq!(
             issue_keys("[mavlink]\nactuator_index = [1, 2, 2, 4]\n"),

@@ -443,10 +443,17 @@ pub struct DriveDefaults {
 pub struct Can {
     /// Worst-case bus load limit, percent.
     pub load_limit_pct: f64,
-    /// Reset a faulted drive automatically.
-    pub auto_fault_reset: bool,
     /// Drive heartbeat producer time (0x1017), ms.
     pub heartbeat_period_ms: u32,
+    /// The master's node id: its heartbeat is 0x700 + this id (no drive may use it).
+    pub master_node_id: u8,
+    /// The master's heartbeat producer period, ms.
+    pub master_heartbeat_ms: u32,
+    /// Each drive's heartbeat consumer time on the master (0x1016:01), ms: silent that long,
+    /// the drive goes to its fault reaction on its own.
+    pub heartbeat_consumer_ms: u32,
+    /// Exit (SIGTERM, SIGINT, error, panic): quick stop, disable, NMT pre-operational within, ms.
+    pub exit_timeout_ms: u32,
     /// SDO response timeout, ms.
     pub sdo_timeout_ms: u32,
     /// Boot: longest wait for the boot-up message, and for the walk to Operation Enabled, ms.

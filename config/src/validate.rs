@@ -473,6 +473,38 @@ fn can(c: &Config, v: &mut V) {
     if k.sdo_timeout_ms == 0 {
         v.add("can.sdo_timeout_ms", "= 0: must be positive");
     }
+    if k.master_node_id == 0 || k.master_node_id > 127 {
+        let m = k.master_node_id;
+        v.add(
+            "can.master_node_id",
+            format!("= {m}: must be within [1, 127]"),
+        );
+    } else if let Some(i) = k.drive.iter().position(|d| d.node_id == k.master_node_id) {
+        let m = k.master_node_id;
+        v.add(
+            "can.master_node_id",
+            format!("= {m}: can.drive[{i}] uses it"),
+        );
+    }
+    if k.master_heartbeat_ms == 0 || k.master_heartbeat_ms > 65_535 {
+        let m = k.master_heartbeat_ms;
+        v.add(
+            "can.master_heartbeat_ms",
+            format!("= {m}: must be within [1, 65535]"),
+        );
+    }
+    if k.heartbeat_consumer_ms <= k.master_heartbeat_ms || k.heartbeat_consumer_ms > 65_535 {
+        v.add(
+            "can.heartbeat_consumer_ms",
+            format!(
+                "= {}: must exceed master_heartbeat_ms = {} (CiA 301) and fit 0x1016 (65535)",
+                k.heartbeat_consumer_ms, k.master_heartbeat_ms
+            ),
+        );
+    }
+    if k.exit_timeout_ms == 0 {
+        v.add("can.exit_timeout_ms", "= 0: must be positive");
+    }
     if k.boot_timeout_ms == 0 {
         v.add("can.boot_timeout_ms", "= 0: must be positive");
     }

@@ -2,7 +2,9 @@
 //!
 //! 1. NMT reset communication (CiA 301 section 7.2.8.3.1.5), wait for the boot-up message
 //!    (section 7.2.8.3.2.3).
-//! 2. Heartbeat producer time 0x1017 (section 7.4.8.11).
+//! 2. Heartbeat producer time 0x1017 (section 7.4.8.11); heartbeat consumer 0x1016:01 on the
+//!    master's heartbeat (section 7.4.8.10) and the abort connection option 0x6007 = 1 (CiA 402
+//!    section 6.3: fault signal), so the drive faults on its own when the master falls silent.
 //! 3. PDO configuration (section 7.2.2.4 and 7.4.8.5-7.4.8.10), for each used PDO: COB-ID with
 //!    bit 31 set (invalid), transmission type 1 (synchronous, every SYNC), mapping count 0, the
 //!    mapping entries, the mapping count, then the COB-ID with bit 31 clear. The PDOs this master
@@ -14,13 +16,14 @@
 //! 6. NMT start, wait for the first TPDO1, then the CiA 402 walk to Operation Enabled.
 
 use crate::cia301::{
-    NmtCommand, OD_HEARTBEAT_TIME, PDO_COB_INVALID, PDO_TRANSMISSION_SYNC_EVERY, RPDO_COMM_BASE,
-    RPDO_FUNCTION, RPDO_MAP_BASE, TPDO_COMM_BASE, TPDO_FUNCTION, TPDO_MAP_BASE,
+    NmtCommand, OD_HEARTBEAT_CONSUMER_1, OD_HEARTBEAT_TIME, PDO_COB_INVALID,
+    PDO_TRANSMISSION_SYNC_EVERY, RPDO_COMM_BASE, RPDO_FUNCTION, RPDO_MAP_BASE, TPDO_COMM_BASE,
+    TPDO_FUNCTION, TPDO_MAP_BASE, heartbeat_consumer_entry,
 };
 use crate::cia402::{
-    CONTROLWORD, INTERPOLATION_PERIOD_INDEX, INTERPOLATION_PERIOD_VALUE, MODE_CSP,
-    MODES_OF_OPERATION, MODES_OF_OPERATION_DISPLAY, POSITION_ACTUAL, STATUSWORD, TARGET_POSITION,
-    TORQUE_ACTUAL, VELOCITY_ACTUAL, interpolation_period,
+    ABORT_CONNECTION_OPTION, CONTROLWORD, INTERPOLATION_PERIOD_INDEX, INTERPOLATION_PERIOD_VALUE,
+    MODE_CSP, MODES_OF_OPERATION, MODES_OF_OPERATION_DISPLAY, POSITION_ACTUAL, STATUSWORD,
+    TARGET_POSITION, TORQUE_ACTUAL, VELOCITY_ACTUAL, interpolation_period,
 };
 use crate::frame::{CobId, NodeId, ObjectIndex};
 use crate::sdo::SdoError;
@@ -115,7 +118,7 @@ fn state_name(s: Option<crate::cia402::DriveState>) -> &'static str {
     s.map_or("unknown", crate::cia402::DriveState::name)
 }
 
-/// Steps of one boot: at most 4 + 3 * (2 + 4 + 2) + 4 * 1 + 5; sized at start, never grown.
+/// Steps of one boot: at most 6 + 3 * (2 + 4 + 2) + 4 * 1 + 5; sized at start, never grown.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct BootPlan {
     steps: Vec<BootStep>,
@@ -151,7 +154,15 @@ impl Builder {
 impl BootPlan {
     /// The plan for `node` at a SYNC period of `period_us`; `None` when 0x60C2 cannot express
     /// the period.
-    pub fn new(node: NodeId, period_us: u32, heartbeat_ms: u16, tpdo2: bool) -> Option<Self> {
+    /// `consumer`: the master's node id and the consumer time, ms, written to 0x1016:01 (and
+    /// 0x6007 = fault signal); `None` leaves both alone.
+    pub fn new(
+        node: NodeId,
+        period_us: u32,
+        heartbeat_ms: u16,
+        consumer: Option<(NodeId, u16)>,
+        tpdo2: bool,
+    ) -> Option<Self> {
         let (ip_value, ip_index) = interpolation_period(period_us)?;
         let mut b = Builder(Vec::with_capacity(48));
         b.0.push(BootStep::Nmt(NmtCommand::ResetCommunication));
@@ -162,6 +173,20 @@ impl BootPlan {
             u32::from(heartbeat_ms),
             2,
         );
+        if let Some((master, time_ms)) = consumer {
+            b.write(
+                OD_HEARTBEAT_CONSUMER_1.index,
+                OD_HEARTBEAT_CONSUMER_1.sub,
+                heartbeat_consumer_entry(master, time_ms),
+                4,
+            );
+            b.write(
+                ABORT_CONNECTION_OPTION.index,
+                ABORT_CONNECTION_OPTION.sub,
+                crate::master::ABORT_CONNECTION_FAULT,
+                2,
+            );
+        }
         let rpdo = |k: usize| CobId::for_node(RPDO_FUNCTION[k], node);
         let tpdo = |k: usize| CobId::for_node(TPDO_FUNCTION[k], node);
         b.pdo(
@@ -250,7 +275,7 @@ mod tests {
     #[test]
     fn plan_follows_the_bit_31_sequence_for_rpdo1() {
         let n = NodeId::new(2).unwrap();
-        let p = BootPlan::new(n, 2000, 100, true).unwrap();
+        let p = BootPlan::new(n, 2000, 100, None, true).unwrap();
         let w: Vec<_> = p
             .steps()
             .iter()
@@ -280,7 +305,7 @@ mod tests {
     #[test]
     fn without_tpdo2_it_is_disabled_and_not_mapped() {
         let n = NodeId::new(2).unwrap();
-        let p = BootPlan::new(n, 2000, 100, false).unwrap();
+        let p = BootPlan::new(n, 2000, 100, None, false).unwrap();
         assert!(p.steps().contains(&BootStep::Write {
             object: ObjectIndex::new(0x1801, 1),
             value: 0x8000_0282,
@@ -295,6 +320,6 @@ mod tests {
 
     #[test]
     fn unrepresentable_period_gives_no_plan() {
-        assert!(BootPlan::new(NodeId::new(1).unwrap(), 1001, 100, true).is_none());
+        assert!(BootPlan::new(NodeId::new(1).unwrap(), 1001, 100, None, true).is_none());
     }
 }

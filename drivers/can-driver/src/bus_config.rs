@@ -82,8 +82,14 @@ pub struct BusConfig {
     pub command_hold_ms: f64,
     /// No command for this long: quick stop, ms.
     pub quick_stop_ms: f64,
-    /// Reset CiA 402 faults without being asked.
-    pub auto_fault_reset: bool,
+    /// The master's node id (its heartbeat is 0x700 + this id).
+    pub master_node: NodeId,
+    /// The master's heartbeat producer period, ms.
+    pub master_heartbeat_ms: u16,
+    /// The drives' heartbeat consumer time on the master (0x1016:01), ms.
+    pub heartbeat_consumer_ms: u16,
+    /// The exit sequence's longest run, ms.
+    pub exit_timeout_ms: u32,
     /// Worst-case bus-load limit, percent.
     pub load_limit_pct: f64,
 }
@@ -116,6 +122,20 @@ pub fn bus_configs(c: &Config) -> Result<Vec<BusConfig>, BusConfigError> {
         value: k.heartbeat_period_ms.to_string(),
         why: "0x1017 is a u16",
     })?;
+    let ms16 = |key: &str, v: u32| {
+        u16::try_from(v).map_err(|_| BusConfigError {
+            key: format!("can.{key}"),
+            value: v.to_string(),
+            why: "must fit a u16 (CiA 301 heartbeat times)",
+        })
+    };
+    let master_heartbeat_ms = ms16("master_heartbeat_ms", k.master_heartbeat_ms)?;
+    let heartbeat_consumer_ms = ms16("heartbeat_consumer_ms", k.heartbeat_consumer_ms)?;
+    let master_node = NodeId::new(k.master_node_id).ok_or_else(|| BusConfigError {
+        key: "can.master_node_id".into(),
+        value: k.master_node_id.to_string(),
+        why: "must be within [1, 127]",
+    })?;
     let mut buses = Vec::with_capacity(k.bus.len());
     for (i, b) in k.bus.iter().enumerate() {
         let transport = match b.transport {
@@ -142,7 +162,10 @@ pub fn bus_configs(c: &Config) -> Result<Vec<BusConfig>, BusConfigError> {
             boot_timeout_ms: k.boot_timeout_ms,
             command_hold_ms: k.command_hold_ms,
             quick_stop_ms: k.quick_stop_ms,
-            auto_fault_reset: k.auto_fault_reset,
+            master_node,
+            master_heartbeat_ms,
+            heartbeat_consumer_ms,
+            exit_timeout_ms: k.exit_timeout_ms,
             load_limit_pct: k.load_limit_pct,
         });
     }

@@ -36,6 +36,19 @@ pub const HEARTBEAT_FUNCTION: u16 = 0x700;
 
 /// Producer heartbeat time, u16 ms.
 pub const OD_HEARTBEAT_TIME: ObjectIndex = ObjectIndex::new(0x1017, 0);
+/// Consumer heartbeat time, first entry (section 7.4.8.10): u32, bits 23..16 the producer's
+/// node id, bits 15..0 the consumer time in ms; 0 (or a time of 0) switches it off.
+pub const OD_HEARTBEAT_CONSUMER_1: ObjectIndex = ObjectIndex::new(0x1016, 1);
+/// Error behaviour, communication error (section 7.4.8.19, 0x1029:01): 0 = to Pre-operational
+/// if Operational (the default), 1 = no change, 2 = to Stopped.
+pub const OD_ERROR_BEHAVIOUR_COMM: ObjectIndex = ObjectIndex::new(0x1029, 1);
+/// EMCY error code of a heartbeat (or life guard) event (Table 21).
+pub const EMCY_HEARTBEAT: u16 = 0x8130;
+
+/// The 0x1016 entry value for a consumer of `producer`'s heartbeat with `time_ms`.
+pub const fn heartbeat_consumer_entry(producer: NodeId, time_ms: u16) -> u32 {
+    ((producer.get() as u32) << 16) | time_ms as u32
+}
 /// Device type, u32.
 pub const OD_DEVICE_TYPE: ObjectIndex = ObjectIndex::new(0x1000, 0);
 /// Error register, u8.

@@ -14,6 +14,10 @@ use crate::frame::ObjectIndex;
 pub const CONTROLWORD: ObjectIndex = ObjectIndex::new(0x6040, 0);
 /// Statusword (u16, ro, mappable).
 pub const STATUSWORD: ObjectIndex = ObjectIndex::new(0x6041, 0);
+/// Abort connection option code (i16, section 6.3): the reaction to a communication error
+/// (heartbeat or life guarding event, bus off): 0 none, 1 fault signal, 2 disable voltage,
+/// 3 quick stop.
+pub const ABORT_CONNECTION_OPTION: ObjectIndex = ObjectIndex::new(0x6007, 0);
 /// Quick stop option code (i16).
 pub const QUICK_STOP_OPTION: ObjectIndex = ObjectIndex::new(0x605A, 0);
 /// Modes of operation (i8).

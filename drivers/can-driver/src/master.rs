@@ -10,11 +10,28 @@
 //!   whole sequence, up to `boot_retries` attempts.
 //! - Heartbeat consumer (CiA 301 section 7.2.8.3.2): a drive silent for
 //!   [`HEARTBEAT_TIMEOUT_PERIODS`] producer periods is lost and reported faulted.
+//! - Heartbeat producer: the master's own heartbeat (COB-ID 0x700 + `can.master_node_id`, state
+//!   Operational) every `can.master_heartbeat_ms`; each drive's heartbeat consumer 0x1016:01 is
+//!   set at boot to `can.heartbeat_consumer_ms` on that id and its abort connection option 0x6007
+//!   to 1 ("fault signal", CiA 402 section 6.3), so a drive whose master falls silent goes to its
+//!   fault reaction on its own.
 //! - EMCY consumer (CiA 301 section 7.2.7): decoded, counted, kept per drive.
 //! - Command watchdog (ARCHITECTURE.md, "Safety"): no JointCommand for `command_hold_ms` holds
 //!   the last target; for `quick_stop_ms` sends quick stop (CiA 402 controlword 0x02).
+//! - Targets: the actual position until the drive reports Operation Enabled; a hold target
+//!   (JointMode::Hold, or no command since enable) is latched from the first TPDO1 that reports
+//!   Operation Enabled, never from a position read before it.
 //! - A drive in CiA 402 Fault is reported (drive_status::FAULT) and counted; it is reset (rising
-//!   edge of controlword bit 7) only when `auto_fault_reset` is set or a reset is requested.
+//!   edge of controlword bit 7) only on [`BusMaster::request_fault_reset`] (the operator's
+//!   SafetyAction::ResetFaults), never on its own, not even at boot. A fault that is still there
+//!   after the reset edge stays and is reported as persisting.
+//! - E-stop ([`BusMaster::set_estop`]): every drive quick stop, then disable voltage once it has
+//!   stopped; commands are ignored while latched. Released, the drives walk back to Operation
+//!   Enabled and hold where they are (a fresh hold latch).
+//! - Exit ([`BusMaster::begin_exit`]): quick stop, then disable voltage, then the heartbeat
+//!   consumer switched off (0x1016:01 = 0, so the drive does not fault on the master's orderly
+//!   absence), then NMT enter pre-operational, for every drive, each phase waiting for the
+//!   drives' TPDO1 to confirm or for its share of `can.exit_timeout_ms`.
 //!
 //! Nothing here allocates after [`BusMaster::new`]: the drives are a fixed `Vec` made at start,
 //! frames go into an [`Outbox`], errors are `Copy` values formatted only when displayed.
@@ -28,7 +45,7 @@ use crate::bus_config::{BusConfig, DriveConfig};
 use crate::busload::{BusLoad, BusLoadError, plan_bus_load};
 use crate::cia301::{
     EMCY_FUNCTION, Emcy, HEARTBEAT_FUNCTION, NmtCommand, NmtState, RPDO_FUNCTION, SDO_TX_FUNCTION,
-    TPDO_FUNCTION, nmt_frame, sync_frame,
+    TPDO_FUNCTION, heartbeat_frame, nmt_frame, sync_frame,
 };
 use crate::cia402::{
     DriveState, STATUS_INTERNAL_LIMIT, STATUS_WARNING, controlword, controlword_towards_enabled,
@@ -42,8 +59,28 @@ use crate::sdo::{SdoClient, SdoDone};
 pub const HEARTBEAT_TIMEOUT_PERIODS: u64 = 2;
 /// A running drive without TPDO1 for this many cycles is reported stale.
 pub const STALE_AFTER_CYCLES: u32 = 3;
-/// Cycles the fault-reset bit is held high before the edge is tried again.
+/// Cycles the fault-reset bit is held high; a drive still in Fault after it keeps its fault.
 const FAULT_RESET_HOLD_CYCLES: u32 = 10;
+/// A quick-stopping drive slower than this (joint rad/s) has stopped: disable voltage may follow.
+pub const STOPPED_RAD_S: f64 = 0.05;
+/// CiA 402 0x6007 abort connection option code written at boot: 1 = fault signal (the drive
+/// goes through Fault Reaction Active to Fault when its heartbeat consumer times out).
+pub const ABORT_CONNECTION_FAULT: u32 = 1;
+
+/// Where the exit sequence of [`BusMaster::begin_exit`] is.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum ExitPhase {
+    /// Not exiting.
+    Running,
+    /// Controlword quick stop until every drive reports a stopped, non-enabled state.
+    QuickStop,
+    /// Controlword disable voltage until every drive reports Switch On Disabled (or Fault).
+    Disable,
+    /// SDO 0x1016:01 = 0 (heartbeat consumer off) to every drive that had it set.
+    Consumer,
+    /// NMT enter pre-operational sent to every drive: nothing more is sent.
+    Done,
+}
 
 /// What the command watchdog does now (ordered by severity).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord)]
@@ -111,6 +148,8 @@ pub enum DriveProblem {
         node: NodeId,
         /// The last emergency it sent, if any.
         emcy: Option<Emcy>,
+        /// A fault reset was tried and the drive stayed in Fault (its cause is not gone).
+        persists: bool,
     },
 }
 
@@ -134,12 +173,24 @@ impl fmt::Display for DriveProblem {
             }
             Self::Fault {
                 node,
-                emcy: Some(e),
-            } => write!(f, "{node}: CiA 402 Fault; last {e}"),
-            Self::Fault { node, emcy: None } => write!(f, "{node}: CiA 402 Fault"),
+                emcy,
+                persists,
+            } => {
+                write!(f, "{node}: CiA 402 Fault")?;
+                if *persists {
+                    f.write_str(" (persists after a fault reset)")?;
+                }
+                match emcy {
+                    Some(e) => write!(f, "; last {e}"),
+                    None => Ok(()),
+                }
+            }
         }
     }
 }
+
+/// How many of NodeStatus's counters [`BusCounters::status_counters`] fills.
+pub const BUS_STATUS_COUNTERS: usize = ipc_types::STATUS_COUNTERS - 2;
 
 /// Counters of one bus, since start.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
@@ -178,6 +229,8 @@ pub struct BusCounters {
     pub watchdog_quick_stops: u64,
     /// Frames dropped because the outbox was full.
     pub outbox_dropped: u64,
+    /// JointCommands ignored because the e-stop is latched.
+    pub estop_ignored_commands: u64,
 }
 
 impl BusCounters {
@@ -200,15 +253,16 @@ impl BusCounters {
         self.watchdog_holds += o.watchdog_holds;
         self.watchdog_quick_stops += o.watchdog_quick_stops;
         self.outbox_dropped += o.outbox_dropped;
+        self.estop_ignored_commands += o.estop_ignored_commands;
     }
-    /// The twelve counters a NodeStatus carries (ipc-types `STATUS_COUNTERS`), by name.
-    pub fn status_counters(&self) -> [(&'static str, u64); ipc_types::STATUS_COUNTERS] {
+    /// The bus counters a NodeStatus carries, by name: ten of its twelve slots (ipc-types
+    /// `STATUS_COUNTERS`; the process adds its e-stop counters). SDO timeouts and aborts only
+    /// happen at boot and are in `boot_failures`.
+    pub fn status_counters(&self) -> [(&'static str, u64); BUS_STATUS_COUNTERS] {
         [
             ("cycles", self.cycles),
             ("overruns", self.overruns),
             ("tpdo_missed", self.tpdo_missed),
-            ("sdo_timeouts", self.sdo_timeouts),
-            ("sdo_aborts", self.sdo_aborts),
             ("boot_failures", self.boot_failures),
             ("heartbeat_losses", self.heartbeat_losses),
             ("emcy", self.emcy),
@@ -282,12 +336,37 @@ struct Drive {
     torque: i16,
     target: i32,
     controlword: u16,
-    command: Option<i32>,
+    command: Target,
+    /// A TPDO1 reporting Operation Enabled arrived since the drive last left that state.
+    enabled_tpdo: bool,
+    /// The hold target, latched from the actual position of such a TPDO1.
+    hold_target: Option<i32>,
     enabled_at_ns: u64,
     reset_edge: ResetEdge,
     reset_requested: bool,
+    /// The last fault-reset edge left the drive in Fault.
+    fault_persists: bool,
+    /// The boot wrote the heartbeat consumer 0x1016:01 (the exit switches it off).
+    consumer_set: bool,
+    /// In the exit sequence or the e-stop: the drive confirmed the current phase.
+    confirmed: bool,
+    /// Exiting: no more boot steps.
+    frozen: bool,
+    /// The operator's reset started this boot: a fault at its end is reset.
+    reset_after_boot: bool,
     last_emcy: Option<Emcy>,
     problem: Option<DriveProblem>,
+}
+
+/// What a drive's target follows once it is enabled.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Target {
+    /// No command since enable, or an e-stop cleared them: hold (latched after enable).
+    None,
+    /// JointMode::Hold: hold (latched after enable, or when Hold starts).
+    Hold,
+    /// JointMode::Track: this target, counts.
+    Track(i32),
 }
 
 /// Timing and policy the drives share.
@@ -299,8 +378,11 @@ struct Params {
     heartbeat_timeout_ns: u64,
     hold_ns: u64,
     quick_stop_ns: u64,
-    auto_fault_reset: bool,
     tpdo2: bool,
+    master_node: NodeId,
+    master_heartbeat_ns: u64,
+    /// Each of the three waiting exit phases gets a third of `can.exit_timeout_ms`.
+    exit_phase_ns: u64,
 }
 
 impl Params {
@@ -314,6 +396,19 @@ impl Params {
             Watchdog::Fresh
         }
     }
+}
+
+/// What the cycle makes of the drives beyond the command watchdog.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Stop {
+    /// Normal operation.
+    No,
+    /// Latched e-stop: quick stop per drive until stopped, then disable voltage.
+    EStop,
+    /// Exit, first phase: quick stop.
+    QuickStop,
+    /// Exit, later phases: disable voltage.
+    Disable,
 }
 
 /// The master of one CAN bus.
@@ -331,6 +426,10 @@ pub struct BusMaster {
     last_mode_hold: bool,
     watchdog: Watchdog,
     counters: BusCounters,
+    next_heartbeat_ns: Option<u64>,
+    estop: bool,
+    exit: ExitPhase,
+    exit_phase_started_ns: u64,
 }
 
 const NO_DRIVE: u8 = u8::MAX;
@@ -360,11 +459,17 @@ impl BusMaster {
         let mut by_node = [NO_DRIVE; 128];
         let mut drives = Vec::with_capacity(cfg.drives.len());
         for (i, d) in cfg.drives.iter().enumerate() {
-            let plan = BootPlan::new(d.node, period_us, cfg.heartbeat_period_ms, load.tpdo2)
-                .ok_or(MasterError::Period {
-                    bus: cfg.bus,
-                    period_us,
-                })?;
+            let plan = BootPlan::new(
+                d.node,
+                period_us,
+                cfg.heartbeat_period_ms,
+                Some((cfg.master_node, cfg.heartbeat_consumer_ms)),
+                load.tpdo2,
+            )
+            .ok_or(MasterError::Period {
+                bus: cfg.bus,
+                period_us,
+            })?;
             by_node[d.node.get() as usize] = i as u8;
             drives.push(Drive::new(*d, plan, cfg.sdo_timeout_ms));
         }
@@ -381,8 +486,10 @@ impl BusMaster {
                     * 1_000_000,
                 hold_ns: ms_to_ns(cfg.command_hold_ms),
                 quick_stop_ns: ms_to_ns(cfg.quick_stop_ms),
-                auto_fault_reset: cfg.auto_fault_reset,
                 tpdo2: load.tpdo2,
+                master_node: cfg.master_node,
+                master_heartbeat_ns: u64::from(cfg.master_heartbeat_ms) * 1_000_000,
+                exit_phase_ns: u64::from(cfg.exit_timeout_ms) * 1_000_000 / 3,
             },
             drives,
             by_node,
@@ -392,6 +499,10 @@ impl BusMaster {
             last_mode_hold: false,
             watchdog: Watchdog::Fresh,
             counters: BusCounters::default(),
+            next_heartbeat_ns: None,
+            estop: false,
+            exit: ExitPhase::Running,
+            exit_phase_started_ns: 0,
         })
     }
 
@@ -438,11 +549,67 @@ impl BusMaster {
     pub fn next_deadline_ns(&self) -> Option<u64> {
         self.next_sync_ns
     }
-    /// Asks for a fault reset of faulted drives and a new boot of lost or failed ones (the
-    /// operator's action; `auto_fault_reset` does it without asking).
+    /// The operator's fault reset (SafetyAction::ResetFaults): a CiA 402 fault reset (rising
+    /// edge of controlword bit 7) for each drive in Fault now, and a new boot of each lost or
+    /// failed drive. Drives not faulted now are left alone (the request is not kept for a later
+    /// fault). Nothing else resets a fault.
     pub fn request_fault_reset(&mut self) {
         for d in &mut self.drives {
-            d.reset_requested = true;
+            let faulted = d.state.is_some_and(DriveState::is_fault);
+            if faulted || matches!(d.phase, DrivePhase::Lost | DrivePhase::Failed) {
+                d.reset_requested = true;
+            }
+        }
+    }
+
+    /// Latches (`true`) or releases the e-stop. Latched: every drive quick stop, then disable
+    /// voltage once it reports a stopped, non-enabled state; commands are ignored and the ones
+    /// in force forgotten. Released: the drives walk back to Operation Enabled and hold where
+    /// they are (latched from the first TPDO1 after enable) until a new command.
+    pub fn set_estop(&mut self, latched: bool) {
+        if latched == self.estop {
+            return;
+        }
+        self.estop = latched;
+        for d in &mut self.drives {
+            d.command = Target::None;
+            d.hold_target = None;
+            d.confirmed = false;
+        }
+        self.last_mode_hold = false;
+    }
+
+    /// True while the e-stop is latched.
+    pub fn estop(&self) -> bool {
+        self.estop
+    }
+
+    /// Starts the exit sequence (see the module docs); [`BusMaster::poll`] then runs it to
+    /// [`ExitPhase::Done`]. Commands are ignored from here on.
+    pub fn begin_exit(&mut self, now_ns: u64) {
+        if self.exit == ExitPhase::Running {
+            for d in &mut self.drives {
+                d.frozen = true;
+            }
+            self.enter_exit_phase(ExitPhase::QuickStop, now_ns);
+        }
+    }
+
+    /// Where the exit sequence is.
+    pub fn exit_phase(&self) -> ExitPhase {
+        self.exit
+    }
+
+    /// The longest the exit sequence takes (`can.exit_timeout_ms`), ns.
+    pub fn exit_timeout_ns(&self) -> u64 {
+        3 * self.p.exit_phase_ns
+    }
+
+    fn enter_exit_phase(&mut self, phase: ExitPhase, now_ns: u64) {
+        self.exit = phase;
+        self.exit_phase_started_ns = now_ns;
+        for d in &mut self.drives {
+            d.confirmed = false;
         }
     }
 
@@ -452,6 +619,11 @@ impl BusMaster {
         if let Err(e) = cmd.validate() {
             self.counters.rejected_commands += 1;
             return Err(CommandRejected::Invalid(e));
+        }
+        if self.estop || self.exit != ExitPhase::Running {
+            // Latched e-stop or exiting: the drives stay stopped whatever is commanded.
+            self.counters.estop_ignored_commands += 1;
+            return Ok(());
         }
         let hold = cmd.mode() == Some(JointMode::Hold);
         if !hold {
@@ -471,12 +643,14 @@ impl BusMaster {
         }
         for d in &mut self.drives {
             if hold {
-                // Hold where the joint is at the moment Hold starts (targets ignored).
-                if !self.last_mode_hold || d.command.is_none() {
-                    d.command = Some(d.position);
+                // Hold where the joint is when Hold starts (targets ignored): latched in the
+                // cycle from a TPDO1 that reports Operation Enabled, never from an older one.
+                if !self.last_mode_hold || d.command != Target::Hold {
+                    d.command = Target::Hold;
+                    d.hold_target = None;
                 }
-            } else {
-                d.command = d.cfg.scaling.rad_to_counts(cmd.position[d.cfg.joint.get()]);
+            } else if let Some(t) = d.cfg.scaling.rad_to_counts(cmd.position[d.cfg.joint.get()]) {
+                d.command = Target::Track(t);
             }
         }
         self.last_mode_hold = hold;
@@ -503,6 +677,15 @@ impl BusMaster {
         let c = &mut self.counters;
         let d = &mut self.drives[i as usize];
         let data = frame.data();
+        if self.exit != ExitPhase::Running && func == SDO_TX_FUNCTION {
+            // The consumer-off transfer of the exit: done either way, no boot step follows.
+            if let Some(Err(e)) = d.sdo.handle_response(data, out)
+                && matches!(e, crate::sdo::SdoError::Abort { .. })
+            {
+                c.sdo_aborts += 1;
+            }
+            return;
+        }
         match func {
             HEARTBEAT_FUNCTION => d.on_heartbeat(data, now_ns, &p, c, out),
             SDO_TX_FUNCTION => d.on_sdo(data, now_ns, &p, c, out),
@@ -525,8 +708,36 @@ impl BusMaster {
         let dropped_before = out.dropped();
         let started = *self.started_ns.get_or_insert(now_ns);
         let p = self.p;
+        if self.exit == ExitPhase::Done {
+            return;
+        }
+        // The master's heartbeat, from the first poll on (the drives' consumers start on it).
+        let hb = *self.next_heartbeat_ns.get_or_insert(now_ns);
+        if p.master_heartbeat_ns > 0 && now_ns >= hb {
+            out.push(heartbeat_frame(p.master_node, NmtState::Operational));
+            let mut n = hb + p.master_heartbeat_ns;
+            if n <= now_ns {
+                n = now_ns + p.master_heartbeat_ns;
+            }
+            self.next_heartbeat_ns = Some(n);
+        }
+        let exiting = self.exit != ExitPhase::Running;
         for d in &mut self.drives {
-            d.housekeeping(now_ns, &p, &mut self.counters, out);
+            if exiting {
+                // No boot steps any more; SDO timeouts still end the consumer-off transfers.
+                if d.sdo.poll(now_ns, out).is_some() {
+                    self.counters.sdo_timeouts += 1;
+                }
+            } else {
+                d.housekeeping(now_ns, &p, &mut self.counters, out);
+            }
+        }
+        if exiting {
+            self.poll_exit(now_ns, out);
+            if self.exit == ExitPhase::Done {
+                self.counters.outbox_dropped += out.dropped() - dropped_before;
+                return;
+            }
         }
         let next = *self.next_sync_ns.get_or_insert(now_ns);
         if now_ns >= next {
@@ -542,11 +753,57 @@ impl BusMaster {
         self.counters.outbox_dropped += out.dropped() - dropped_before;
     }
 
+    /// The exit sequence's phase changes (the PDOs go out with the cycle; the SDO and NMT
+    /// frames here).
+    fn poll_exit(&mut self, now_ns: u64, out: &mut Outbox) {
+        let p = self.p;
+        let timed_out = now_ns.saturating_sub(self.exit_phase_started_ns) >= p.exit_phase_ns;
+        let all = self.drives.iter().all(|d| !d.in_cycle() || d.confirmed);
+        match self.exit {
+            ExitPhase::QuickStop if timed_out || all => {
+                self.enter_exit_phase(ExitPhase::Disable, now_ns);
+            }
+            ExitPhase::Disable if timed_out || all => {
+                self.enter_exit_phase(ExitPhase::Consumer, now_ns);
+                for d in &mut self.drives {
+                    d.sdo.cancel();
+                    if d.consumer_set {
+                        let o = crate::cia301::OD_HEARTBEAT_CONSUMER_1;
+                        if d.sdo.download(o, 0, 4, now_ns, out).is_err() {
+                            d.consumer_set = false;
+                        }
+                    }
+                }
+            }
+            ExitPhase::Consumer => {
+                let pending = self
+                    .drives
+                    .iter()
+                    .any(|d| d.consumer_set && d.sdo.is_busy());
+                if timed_out || !pending {
+                    for d in &mut self.drives {
+                        d.sdo.cancel();
+                        out.push(nmt_frame(NmtCommand::EnterPreOperational, Some(d.cfg.node)));
+                    }
+                    self.exit = ExitPhase::Done;
+                    self.exit_phase_started_ns = now_ns;
+                }
+            }
+            _ => {}
+        }
+    }
+
     fn cycle(&mut self, now_ns: u64, started_ns: u64, out: &mut Outbox) {
         self.counters.cycles += 1;
         let since = self.last_command_ns.unwrap_or(started_ns);
         out.push(sync_frame());
         let p = self.p;
+        let stop = match (self.exit, self.estop) {
+            (ExitPhase::QuickStop, _) => Stop::QuickStop,
+            (ExitPhase::Running, true) => Stop::EStop,
+            (ExitPhase::Running, false) => Stop::No,
+            _ => Stop::Disable,
+        };
         // The bus reports the most severe watchdog state applied to a running drive.
         let mut wd = Watchdog::Fresh;
         for d in &mut self.drives {
@@ -555,7 +812,7 @@ impl BusMaster {
             if d.phase == DrivePhase::Running {
                 wd = wd.max(dwd);
             }
-            d.cycle(now_ns, dwd, &p, &mut self.counters, out);
+            d.cycle(now_ns, dwd, stop, &p, &mut self.counters, out);
         }
         if wd != self.watchdog {
             match wd {
@@ -644,10 +901,17 @@ impl Drive {
             torque: 0,
             target: 0,
             controlword: 0,
-            command: None,
+            command: Target::None,
+            enabled_tpdo: false,
+            hold_target: None,
             enabled_at_ns: 0,
             reset_edge: ResetEdge::Idle,
             reset_requested: false,
+            fault_persists: false,
+            consumer_set: false,
+            confirmed: false,
+            frozen: false,
+            reset_after_boot: false,
             last_emcy: None,
             problem: None,
         }
@@ -669,7 +933,10 @@ impl Drive {
         self.hb_active = false;
         self.have_tpdo1 = false;
         self.prev_position = None;
-        self.command = None;
+        self.command = Target::None;
+        self.enabled_tpdo = false;
+        self.hold_target = None;
+        self.consumer_set = false;
         self.reset_edge = ResetEdge::Idle;
     }
 
@@ -700,6 +967,9 @@ impl Drive {
 
     /// Runs boot steps that need no answer until one that waits.
     fn advance(&mut self, now: u64, p: &Params, c: &mut BusCounters, out: &mut Outbox) {
+        if self.frozen {
+            return;
+        }
         while let Some(step) = self.step() {
             if self.step_started {
                 return;
@@ -773,7 +1043,9 @@ impl Drive {
             }
         }
         if matches!(self.phase, DrivePhase::Lost | DrivePhase::Failed) && self.reset_requested {
+            // A new boot; a fault found at its end is reset as part of the same request.
             self.reset_requested = false;
+            self.reset_after_boot = true;
             self.attempt = 0;
             self.restart_boot();
         }
@@ -812,12 +1084,8 @@ impl Drive {
                 self.hb_active = false;
                 self.problem = Some(DriveProblem::LeftOperational { node, state: st });
             }
-            (DrivePhase::Lost, _) if p.auto_fault_reset => {
-                // The drive shows life again: configure it anew.
-                self.attempt = 0;
-                self.restart_boot();
-                self.advance(now, p, c, out);
-            }
+            // A lost drive that shows life again waits for the operator's reset
+            // (request_fault_reset), like a faulted one.
             _ => {}
         }
     }
@@ -833,6 +1101,9 @@ impl Drive {
                 if object == crate::cia301::OD_HEARTBEAT_TIME {
                     self.hb_active = true;
                     self.hb_last_ns = now;
+                }
+                if object == crate::cia301::OD_HEARTBEAT_CONSUMER_1 {
+                    self.consumer_set = true;
                 }
                 self.next_step();
             }
@@ -904,6 +1175,11 @@ impl Drive {
         self.statusword = sw;
         self.state = state;
         self.position = pos;
+        // Only a TPDO1 that reports Operation Enabled may give the hold target.
+        self.enabled_tpdo = state == Some(DriveState::OperationEnabled);
+        if !self.enabled_tpdo {
+            self.hold_target = None;
+        }
         self.have_tpdo1 = true;
         self.tpdo1_this_cycle = true;
         if self.step() == Some(BootStep::WaitTpdo) && self.step_started {
@@ -932,7 +1208,73 @@ impl Drive {
         }
     }
 
-    fn cycle(&mut self, now: u64, wd: Watchdog, p: &Params, c: &mut BusCounters, out: &mut Outbox) {
+    /// Whether the drive is stopped: not enabled, and (in Quick Stop Active) slower than
+    /// [`STOPPED_RAD_S`].
+    fn stopped(&self) -> bool {
+        match self.state {
+            Some(DriveState::OperationEnabled) | None => false,
+            Some(DriveState::QuickStopActive) => {
+                self.cfg
+                    .scaling
+                    .counts_per_s_to_rad_per_s(self.velocity)
+                    .abs()
+                    < STOPPED_RAD_S
+            }
+            Some(_) => true,
+        }
+    }
+
+    fn disabled(&self) -> bool {
+        matches!(
+            self.state,
+            Some(
+                DriveState::SwitchOnDisabled
+                    | DriveState::NotReadyToSwitchOn
+                    | DriveState::Fault
+                    | DriveState::FaultReactionActive
+            )
+        )
+    }
+
+    /// The controlword for a drive in Fault: disable voltage, and the fault-reset edge (low,
+    /// then bit 7 high for [`FAULT_RESET_HOLD_CYCLES`]) only when the operator asked for it.
+    fn fault_controlword(&mut self, c: &mut BusCounters) -> u16 {
+        match self.reset_edge {
+            ResetEdge::Idle if self.reset_requested => {
+                self.reset_requested = false;
+                self.reset_edge = ResetEdge::Low;
+                controlword::DISABLE_VOLTAGE
+            }
+            ResetEdge::Idle => controlword::DISABLE_VOLTAGE,
+            ResetEdge::Low => {
+                c.fault_resets += 1;
+                self.reset_edge = ResetEdge::High(0);
+                controlword::FAULT_RESET
+            }
+            ResetEdge::High(n) if n + 1 >= FAULT_RESET_HOLD_CYCLES => {
+                // Still in Fault after the edge: the cause is not gone.
+                self.reset_edge = ResetEdge::Idle;
+                self.fault_persists = true;
+                controlword::DISABLE_VOLTAGE
+            }
+            ResetEdge::High(n) => {
+                self.reset_edge = ResetEdge::High(n + 1);
+                controlword::FAULT_RESET
+            }
+        }
+    }
+
+    #[allow(clippy::too_many_arguments)]
+    fn cycle(
+        &mut self,
+        now: u64,
+        wd: Watchdog,
+        stop: Stop,
+        p: &Params,
+        c: &mut BusCounters,
+        out: &mut Outbox,
+    ) {
+        let _ = p;
         if self.phase == DrivePhase::Running {
             if self.tpdo1_this_cycle {
                 self.missed_cycles = 0;
@@ -946,72 +1288,88 @@ impl Drive {
             return;
         }
         let state = self.state;
-        let booting = self.phase == DrivePhase::Booting;
-        // Boot always walks to Operation Enabled; a lost drive is quick-stopped.
-        let quick_stop = match self.phase {
-            DrivePhase::Lost => true,
-            DrivePhase::Running => wd == Watchdog::QuickStop,
-            _ => false,
-        };
-        let cw = if state.is_some_and(DriveState::is_fault) {
-            let node = self.cfg.node;
-            if !booting {
-                self.problem = Some(DriveProblem::Fault {
-                    node,
-                    emcy: self.last_emcy,
-                });
-            }
-            let want_reset = booting || p.auto_fault_reset || self.reset_requested;
-            match self.reset_edge {
-                ResetEdge::Idle if want_reset => {
-                    self.reset_requested = false;
-                    self.reset_edge = ResetEdge::Low;
-                    controlword::DISABLE_VOLTAGE
-                }
-                ResetEdge::Idle => controlword::DISABLE_VOLTAGE,
-                ResetEdge::Low => {
-                    c.fault_resets += 1;
-                    self.reset_edge = ResetEdge::High(0);
-                    controlword::FAULT_RESET
-                }
-                ResetEdge::High(n) if n + 1 >= FAULT_RESET_HOLD_CYCLES => {
-                    self.reset_edge = ResetEdge::Idle;
-                    controlword::DISABLE_VOLTAGE
-                }
-                ResetEdge::High(n) => {
-                    self.reset_edge = ResetEdge::High(n + 1);
-                    controlword::FAULT_RESET
-                }
-            }
-        } else {
-            self.reset_edge = ResetEdge::Idle;
-            if matches!(self.problem, Some(DriveProblem::Fault { .. })) {
-                self.problem = None;
-            }
-            match (quick_stop, state) {
-                (true, _) => controlword::QUICK_STOP,
-                (false, Some(s)) => {
-                    controlword_towards_enabled(s).unwrap_or(controlword::DISABLE_VOLTAGE)
-                }
-                (false, None) => controlword::DISABLE_VOLTAGE,
-            }
-        };
-        // Targets: the actual position until the drive is enabled and booted (enabling never
-        // jumps); then the command while it is fresh; else the last target (watchdog Hold).
-        if state != Some(DriveState::OperationEnabled) || quick_stop || booting {
-            self.target = self.position;
-        } else if wd == Watchdog::Fresh
-            && let Some(t) = self.command
+        let faulted = state.is_some_and(DriveState::is_fault);
+        // The boot ends in Operation Enabled; in Fault (left for the operator's reset); or
+        // disabled, under a latched e-stop or the exit.
+        if self.phase == DrivePhase::Booting
+            && (state == Some(DriveState::OperationEnabled) || faulted || stop != Stop::No)
         {
-            self.target = t;
-        }
-        if booting && state == Some(DriveState::OperationEnabled) {
             self.phase = DrivePhase::Running;
             self.step = self.plan.steps().len();
             self.enabled_at_ns = now;
             self.problem = None;
             self.attempt = 0;
             self.missed_cycles = 0;
+            if faulted && self.reset_after_boot {
+                self.reset_requested = true;
+            }
+            self.reset_after_boot = false;
+        }
+        let booting = self.phase == DrivePhase::Booting;
+        // A lost drive is quick-stopped; so is every drive the watchdog finds without commands.
+        let watchdog_stop = match self.phase {
+            DrivePhase::Lost => true,
+            DrivePhase::Running => wd == Watchdog::QuickStop,
+            _ => false,
+        };
+        let cw = if faulted {
+            if !booting {
+                self.problem = Some(DriveProblem::Fault {
+                    node: self.cfg.node,
+                    emcy: self.last_emcy,
+                    persists: self.fault_persists,
+                });
+            }
+            self.confirmed = true;
+            self.fault_controlword(c)
+        } else {
+            self.reset_edge = ResetEdge::Idle;
+            self.reset_requested = false;
+            self.fault_persists = false;
+            if matches!(self.problem, Some(DriveProblem::Fault { .. })) {
+                self.problem = None;
+            }
+            match stop {
+                Stop::QuickStop => {
+                    self.confirmed = self.stopped();
+                    controlword::QUICK_STOP
+                }
+                Stop::Disable => {
+                    self.confirmed = self.disabled();
+                    controlword::DISABLE_VOLTAGE
+                }
+                Stop::EStop if !self.confirmed => {
+                    // Quick stop until stopped, then disable voltage for as long as latched.
+                    self.confirmed = self.stopped();
+                    controlword::QUICK_STOP
+                }
+                Stop::EStop => controlword::DISABLE_VOLTAGE,
+                Stop::No if watchdog_stop => controlword::QUICK_STOP,
+                Stop::No => state
+                    .and_then(controlword_towards_enabled)
+                    .unwrap_or(controlword::DISABLE_VOLTAGE),
+            }
+        };
+        // Targets: the actual position until the drive is enabled, booted and free to move
+        // (enabling never jumps); then the command while it is fresh, or the hold target
+        // latched from a TPDO1 that reported Operation Enabled.
+        let free = state == Some(DriveState::OperationEnabled)
+            && !booting
+            && !watchdog_stop
+            && stop == Stop::No;
+        if !free {
+            self.target = self.position;
+        } else {
+            match self.command {
+                Target::Track(t) if wd == Watchdog::Fresh => self.target = t,
+                Target::Track(_) => {}
+                Target::None | Target::Hold => {
+                    if self.hold_target.is_none() && self.enabled_tpdo {
+                        self.hold_target = Some(self.position);
+                    }
+                    self.target = self.hold_target.unwrap_or(self.position);
+                }
+            }
         }
         self.controlword = cw;
         let t = self.target.to_le_bytes();

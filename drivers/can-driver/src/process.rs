@@ -8,6 +8,18 @@
 //! an absolute-deadline cycle at [`DriverOptions::loop_hz`] that validates the newest command,
 //! hands it to every bus, and merges the buses' snapshots into one JointState.
 //!
+//! Safety (docs/can-driver.md): the driver reads `husky/cmd/safety` ([`ipc_types::SafetyCommand`],
+//! every sample in order) into an [`EStopLatch`]: an e-stop (or anything malformed) latches
+//! every bus's e-stop (quick stop, then disable; JointCommands are not forwarded), a clear
+//! releases it (the drives re-enable and hold where they are), a fault reset is passed to the
+//! buses unless the latch refuses it. Every way out of the process runs each bus's exit
+//! sequence (quick stop, disable, heartbeat consumer off, NMT pre-operational): a stop request
+//! and an error return through the bus threads' own loops (and [`Drop`] of their handles), a
+//! panic through a panic hook that stops every bus and waits for its sequence (the release
+//! profile aborts on panic, so no unwinding is relied on); a panic on a bus thread sends that
+//! bus's quick stop, disable and NMT frames from the hook itself. SIGKILL leaves the drives'
+//! heartbeat consumers to fault them.
+//!
 //! Start-up refuses, with one line naming the cause and before anything is sent on a bus:
 //! a bus over its load limit (the numbers, from [`crate::busload`]), a JointState channel that
 //! already has a publisher (a simulated plant is running: two plants are impossible by
@@ -27,15 +39,15 @@ use husky_runtime::{
     watchdog_interval,
 };
 use ipc_types::{
-    ChannelError, Counter, Header, Health, JointCommand, JointState, Message, NodeStatus,
-    REALTIME_BUFFER, Source,
+    ChannelError, Counter, EStopLatch, Header, Health, JOINTS, JointCommand, JointState, Message,
+    NodeStatus, REALTIME_BUFFER, SafetyCommand, Source,
 };
 
 use crate::bus_config::{BusConfig, BusConfigError, bus_configs};
 use crate::master::{BusMaster, MasterError};
 use crate::runner::{
     BusShared, BusSnapshot, BusWorker, MonotonicClock, merge_joint_states, open_transport,
-    run_can_sim, sim_drives, write_node_status,
+    run_can_sim, sim_drives_at, write_node_status, write_safety_status,
 };
 use crate::transport::{CanTransport, TransportError};
 
@@ -66,9 +78,13 @@ impl Default for DriverOptions {
     }
 }
 
-/// Options of [`run_sim`] (none yet beyond the configuration; kept for a stable signature).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
-pub struct SimOptions {}
+/// Options of [`run_sim`].
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct SimOptions {
+    /// Where each joint's simulated drive rests at power-on, rad (its absolute encoder reads
+    /// it): real legs rest at non-zero angles, which a hot swap must not jump from.
+    pub initial_position_rad: [f64; JOINTS],
+}
 
 /// Why a CAN process could not start or could not go on.
 #[derive(Debug, thiserror::Error)]
@@ -188,6 +204,7 @@ impl BusThread {
         self.join(false)
     }
 
+    /// Asks the bus thread to stop (it runs the exit sequence) and joins it.
     fn stop_and_join(&mut self) -> Option<ProcessError> {
         self.shared.request_stop();
         self.join(true)
@@ -209,8 +226,121 @@ impl BusThread {
     }
 }
 
+impl Drop for BusThread {
+    /// Any way out of [`run_driver`] (an error return, an unwinding panic) still runs the bus's
+    /// exit sequence.
+    fn drop(&mut self) {
+        if self.handle.is_some() {
+            let _ = self.stop_and_join();
+        }
+    }
+}
+
+/// The buses the panic hook stops: each bus's shared slots and configuration.
+static PANIC_EXIT: std::sync::Mutex<Vec<(Arc<BusShared>, BusConfig)>> =
+    std::sync::Mutex::new(Vec::new());
+
+/// Registers a running bus with the panic hook (see [`install_panic_exit`]).
+pub fn register_panic_exit(shared: &Arc<BusShared>, cfg: &BusConfig) {
+    let mut v = PANIC_EXIT.lock().unwrap_or_else(|p| p.into_inner());
+    v.push((Arc::clone(shared), cfg.clone()));
+}
+
+/// Removes every registered bus (the process is done with them).
+pub fn clear_panic_exit() {
+    PANIC_EXIT.lock().unwrap_or_else(|p| p.into_inner()).clear();
+}
+
+/// Installs (once) a panic hook that, before the previous hook runs (and before an abort in
+/// the release profile): asks every registered bus to stop, sends the quick stop, disable and
+/// NMT pre-operational frames itself for a bus whose own thread panicked
+/// ([`emergency_stop`]), and waits for the other buses' exit sequences, at most their
+/// `exit_timeout_ms` and 200 ms.
+pub fn install_panic_exit() {
+    static ONCE: std::sync::Once = std::sync::Once::new();
+    ONCE.call_once(|| {
+        let previous = std::panic::take_hook();
+        std::panic::set_hook(Box::new(move |info| {
+            stop_registered_buses();
+            previous(info);
+        }));
+    });
+}
+
+fn stop_registered_buses() {
+    let buses: Vec<(Arc<BusShared>, BusConfig)> = match PANIC_EXIT.try_lock() {
+        Ok(v) => v.clone(),
+        Err(std::sync::TryLockError::Poisoned(p)) => p.into_inner().clone(),
+        Err(std::sync::TryLockError::WouldBlock) => return,
+    };
+    let me = std::thread::current().id();
+    for (shared, _) in &buses {
+        shared.request_stop();
+    }
+    for (shared, cfg) in &buses {
+        if shared.thread() == Some(me) && !shared.exit_done() {
+            emergency_stop(cfg, shared);
+        }
+    }
+    let wait = buses
+        .iter()
+        .map(|(_, c)| Duration::from_millis(u64::from(c.exit_timeout_ms) + 200))
+        .max()
+        .unwrap_or_default();
+    let t0 = std::time::Instant::now();
+    while t0.elapsed() < wait
+        && buses
+            .iter()
+            .any(|(s, _)| s.thread() != Some(me) && s.thread().is_some() && !s.exit_done())
+    {
+        std::thread::sleep(Duration::from_millis(1));
+    }
+}
+
+/// The exit frames of a bus whose master cannot run any more (its thread panicked), sent on a
+/// transport of its own without waiting for answers: per drive RPDO1 quick stop (target = the
+/// last actual position the bus published), SYNC, one cycle, RPDO1 disable voltage, SYNC, one
+/// cycle, NMT enter pre-operational. If this fails too, the drives' heartbeat consumers fault
+/// them `can.heartbeat_consumer_ms` after the master's last heartbeat.
+pub fn emergency_stop(cfg: &BusConfig, shared: &BusShared) {
+    let Ok(mut t) = open_transport(cfg) else {
+        return;
+    };
+    let period = Duration::from_micros(u64::from(cfg.period_us()));
+    // Without the last positions (their lock is held) no RPDO: NMT and the consumers remain.
+    let snap = shared.try_snapshot().filter(|s| s.stamp_ns != 0);
+    let controlwords: &[u16] = if snap.is_some() {
+        &[
+            crate::cia402::controlword::QUICK_STOP,
+            crate::cia402::controlword::DISABLE_VOLTAGE,
+        ]
+    } else {
+        &[]
+    };
+    for &cw in controlwords {
+        for d in &cfg.drives {
+            let rad = snap.map_or(0.0, |s: BusSnapshot| s.joint_state.position[d.joint.get()]);
+            let target = d.scaling.rad_to_counts(rad).unwrap_or(0).to_le_bytes();
+            let w = cw.to_le_bytes();
+            let _ = t.send(&crate::frame::CanFrame::from_array(
+                crate::frame::CobId::for_node(crate::cia301::RPDO_FUNCTION[0], d.node),
+                [w[0], w[1], target[0], target[1], target[2], target[3]],
+            ));
+        }
+        let _ = t.send(&crate::cia301::sync_frame());
+        std::thread::sleep(period);
+    }
+    for d in &cfg.drives {
+        let _ = t.send(&crate::cia301::nmt_frame(
+            crate::cia301::NmtCommand::EnterPreOperational,
+            Some(d.node),
+        ));
+    }
+}
+
 /// `husky can-driver`: runs every configured bus until SIGINT/SIGTERM, then stops the buses
-/// and returns `Ok`. Errors at start name their cause (see the module docs).
+/// (each runs its exit sequence) and returns `Ok`. Errors at start name their cause (see the
+/// module docs).
 pub fn run_driver(config: &Config, opts: &DriverOptions) -> Result<(), ProcessError> {
     let shutdown = install_shutdown_handler()?;
     let buses = bus_configs(config)?;
@@ -223,6 +353,9 @@ pub fn run_driver(config: &Config, opts: &DriverOptions) -> Result<(), ProcessEr
     let state_pub = ipc_types::publisher(&state_channel).map_err(|e| channel_error(e, prefix))?;
     let cmd_channel = ipc_types::joint_command(&node).map_err(|e| channel_error(e, prefix))?;
     let cmd_sub = ipc_types::subscriber(&cmd_channel, REALTIME_BUFFER)
+        .map_err(|e| channel_error(e, prefix))?;
+    let safety_channel = ipc_types::safety_command(&node).map_err(|e| channel_error(e, prefix))?;
+    let safety_sub = ipc_types::subscriber(&safety_channel, SAFETY_BUFFER)
         .map_err(|e| channel_error(e, prefix))?;
 
     let summary = load_summary(&opened, config.can.load_limit_pct);
@@ -247,6 +380,7 @@ pub fn run_driver(config: &Config, opts: &DriverOptions) -> Result<(), ProcessEr
     let rt = apply_realtime(config.realtime.lock_memory, &config.realtime.can);
     tracing::info!("{rt}");
 
+    install_panic_exit();
     let mut threads = Vec::with_capacity(buses.len());
     for (cfg, (_, transport)) in buses.iter().zip(opened) {
         let shared = BusShared::new();
@@ -259,15 +393,9 @@ pub fn run_driver(config: &Config, opts: &DriverOptions) -> Result<(), ProcessEr
                 bus: cfg.bus,
                 reason: e.to_string(),
             });
-        let handle = match handle {
-            Ok(h) => h,
-            Err(e) => {
-                for t in &mut threads {
-                    let _ = BusThread::stop_and_join(t);
-                }
-                return Err(e);
-            }
-        };
+        // Dropping `threads` on this error stops the buses started so far.
+        let handle = handle?;
+        register_panic_exit(&shared, cfg);
         threads.push(BusThread {
             bus: cfg.bus,
             interface: cfg.interface.clone(),
@@ -302,6 +430,7 @@ pub fn run_driver(config: &Config, opts: &DriverOptions) -> Result<(), ProcessEr
         &mut cycle_or(period)?,
         &mut threads,
         &cmd_sub,
+        &safety_sub,
         &state_pub,
         &mut status,
         &mut recorder,
@@ -322,6 +451,11 @@ pub fn run_driver(config: &Config, opts: &DriverOptions) -> Result<(), ProcessEr
     monitor_stop.store(true, Ordering::Release);
     let _ = monitor.join();
     let mut first_err = result.err();
+    let t0 = std::time::Instant::now();
+    // Every bus runs its exit sequence at once, then each is joined.
+    for t in &threads {
+        t.shared.request_stop();
+    }
     for t in &mut threads {
         if let Some(e) = t.stop_and_join()
             && first_err.is_none()
@@ -329,6 +463,12 @@ pub fn run_driver(config: &Config, opts: &DriverOptions) -> Result<(), ProcessEr
             first_err = Some(e);
         }
     }
+    clear_panic_exit();
+    tracing::info!(
+        "exit sequence (quick stop, disable, NMT pre-operational) of {} buses done in {:.1} ms",
+        threads.len(),
+        t0.elapsed().as_secs_f64() * 1e3
+    );
     match first_err {
         Some(e) => Err(e),
         None => {
@@ -337,6 +477,9 @@ pub fn run_driver(config: &Config, opts: &DriverOptions) -> Result<(), ProcessEr
         }
     }
 }
+
+/// Safety samples the subscriber keeps (every one is read in order, at each loop tick).
+const SAFETY_BUFFER: usize = 16;
 
 /// How often the monitor thread looks at the buses.
 const MONITOR_PERIOD: Duration = Duration::from_millis(100);
@@ -405,6 +548,7 @@ fn drive_loop(
     cycle: &mut Cycle,
     threads: &mut [BusThread],
     cmd_sub: &ipc_types::Sub<JointCommand>,
+    safety_sub: &ipc_types::Sub<SafetyCommand>,
     state_pub: &ipc_types::Pub<JointState>,
     status: &mut StatusPublisher,
     recorder: &mut husky_runtime::TickRecorder,
@@ -419,13 +563,31 @@ fn drive_loop(
     let mut ipc_received = 0u64;
     let mut ipc_rejected = 0u64;
     let mut publish_failures = 0u64;
+    let mut latch = EStopLatch::new();
+    let mut latched = false;
     while !shutdown.requested() {
         let tick = cycle.wait();
+        // Safety first: every sample, in order, before any command.
+        ipc_types::drain_safety(safety_sub, &mut latch);
+        if latch.latched() != latched {
+            latched = latch.latched();
+            for t in threads.iter() {
+                t.shared.set_estop(latched);
+            }
+        }
+        let _ = latch.take_cleared();
+        if latch.take_reset_request() {
+            for t in threads.iter() {
+                t.shared.request_fault_reset();
+            }
+        }
         let mut newest = None;
         let (drained, _) = ipc_types::drain_newest(cmd_sub, &mut newest);
         ipc_received += u64::from(drained.received);
         ipc_rejected += u64::from(drained.rejected);
-        if let Some(cmd) = newest {
+        if let Some(cmd) = newest
+            && !latched
+        {
             for t in threads.iter() {
                 t.shared.put_command(&cmd);
             }
@@ -447,6 +609,7 @@ fn drive_loop(
             }
         }
         write_node_status(&snaps, &mut node_status);
+        write_safety_status(&latch, &mut node_status);
         for c in node_status.counters.iter_mut() {
             if c.name() == "rejected_commands" {
                 // Commands refused by validate() here never reach a bus: count them too.
@@ -485,6 +648,8 @@ fn drive_loop(
         commands_received = ipc_received,
         commands_rejected = ipc_rejected,
         joint_state_send_failures = publish_failures,
+        estops = latch.estops(),
+        resets_refused = latch.refused_resets(),
         "can-driver: stop requested"
     );
     Ok(())
@@ -492,7 +657,7 @@ fn drive_loop(
 
 /// `husky can-sim`: simulated ELMO drives for every configured drive, on every configured bus's
 /// transport, until SIGINT/SIGTERM. A transport that cannot be opened is an error at start.
-pub fn run_sim(config: &Config, _opts: &SimOptions) -> Result<(), ProcessError> {
+pub fn run_sim(config: &Config, opts: &SimOptions) -> Result<(), ProcessError> {
     let shutdown = install_shutdown_handler()?;
     let buses = bus_configs(config)?;
     let mut transports = Vec::with_capacity(buses.len());
@@ -502,7 +667,7 @@ pub fn run_sim(config: &Config, _opts: &SimOptions) -> Result<(), ProcessError> 
     let mut handles: Vec<(usize, String, BusJoin)> = Vec::with_capacity(buses.len());
     let mut spawn_error = None;
     for (cfg, mut transport) in buses.iter().zip(transports) {
-        let mut drives = sim_drives(cfg);
+        let mut drives = sim_drives_at(cfg, &opts.initial_position_rad);
         let stop = shutdown.flag();
         let spawned = std::thread::Builder::new()
             .name(format!("can-sim{}", cfg.bus))

@@ -12,11 +12,15 @@ use std::time::Duration;
 
 use core::fmt::Write as _;
 
-use ipc_types::{Counter, Health, JOINTS, JointCommand, JointState, Message, NodeStatus};
+use ipc_types::{
+    Counter, EStopLatch, Health, JOINTS, JointCommand, JointState, Message, NodeStatus,
+};
 
 use crate::bus_config::{BusConfig, TransportSpec};
 use crate::frame::Outbox;
-use crate::master::{BusCounters, BusMaster, DriveProblem, MasterError, Watchdog};
+use crate::master::{
+    BUS_STATUS_COUNTERS, BusCounters, BusMaster, DriveProblem, ExitPhase, MasterError, Watchdog,
+};
 use crate::sim::{SimDrive, SimDriveParams};
 use crate::transport::socketcan::SocketCanTransport;
 use crate::transport::udp_multicast::{UdpMulticastConfig, UdpMulticastTransport};
@@ -79,6 +83,9 @@ pub struct BusShared {
     snapshot: Mutex<BusSnapshot>,
     stop: AtomicBool,
     fault_reset: AtomicBool,
+    estop: AtomicBool,
+    exit_done: AtomicBool,
+    thread: std::sync::OnceLock<std::thread::ThreadId>,
 }
 
 fn lock<T>(m: &Mutex<T>) -> MutexGuard<'_, T> {
@@ -103,6 +110,9 @@ impl Default for BusShared {
             }),
             stop: AtomicBool::new(false),
             fault_reset: AtomicBool::new(false),
+            estop: AtomicBool::new(false),
+            exit_done: AtomicBool::new(false),
+            thread: std::sync::OnceLock::new(),
         }
     }
 }
@@ -120,13 +130,36 @@ impl BusShared {
     pub fn snapshot(&self) -> BusSnapshot {
         *lock(&self.snapshot)
     }
+    /// The newest snapshot, unless its lock is held (for the panic hook, which must not wait).
+    pub fn try_snapshot(&self) -> Option<BusSnapshot> {
+        match self.snapshot.try_lock() {
+            Ok(s) => Some(*s),
+            Err(std::sync::TryLockError::Poisoned(p)) => Some(*p.into_inner()),
+            Err(std::sync::TryLockError::WouldBlock) => None,
+        }
+    }
     /// Asks the worker to return.
     pub fn request_stop(&self) {
         self.stop.store(true, Ordering::Release);
     }
-    /// Asks for a fault reset of faulted drives and a new boot of lost ones.
+    /// Asks for a fault reset of the drives in Fault now and a new boot of lost ones (the
+    /// operator's SafetyAction::ResetFaults; see [`BusMaster::request_fault_reset`]).
     pub fn request_fault_reset(&self) {
         self.fault_reset.store(true, Ordering::Release);
+    }
+    /// Latches or releases the e-stop on this bus ([`BusMaster::set_estop`]); the worker applies
+    /// it at its next poll, at the latest at the next SYNC.
+    pub fn set_estop(&self, latched: bool) {
+        self.estop.store(latched, Ordering::Release);
+    }
+    /// True once the worker has run its exit sequence (quick stop, disable, NMT pre-operational)
+    /// and returned.
+    pub fn exit_done(&self) -> bool {
+        self.exit_done.load(Ordering::Acquire)
+    }
+    /// The worker's thread, once it runs.
+    pub fn thread(&self) -> Option<std::thread::ThreadId> {
+        self.thread.get().copied()
     }
     fn stopped(&self) -> bool {
         self.stop.load(Ordering::Acquire)
@@ -184,6 +217,19 @@ pub fn write_node_status(buses: &[BusSnapshot], status: &mut NodeStatus) {
         None => Ok(()),
     };
     status.set_detail(line.as_str());
+}
+
+/// Fills the last two NodeStatus counters (`estops`, `resets_refused`: fault resets the latch
+/// refused while an e-stop was latched) and, while the e-stop is latched, health Warning with
+/// a detail line that says so (unless a drive problem is already a Fault).
+pub fn write_safety_status(latch: &EStopLatch, status: &mut NodeStatus) {
+    status.counters[BUS_STATUS_COUNTERS] = Counter::new("estops", latch.estops());
+    status.counters[BUS_STATUS_COUNTERS + 1] =
+        Counter::new("resets_refused", latch.refused_resets());
+    if latch.latched() && status.health() != Some(Health::Fault) {
+        status.health = Health::Warning as u32;
+        status.set_detail("e-stop latched: drives quick-stopped and disabled");
+    }
 }
 
 /// A 96-byte line that truncates (NodeStatus::detail is 96 bytes).
@@ -332,59 +378,99 @@ impl<T: CanTransport> BusWorker<T> {
         s.transport_dropped = self.transport.dropped();
     }
 
-    /// Runs until [`BusShared::request_stop`]. Send and receive errors are counted in the
-    /// snapshot and the loop goes on (a bus can recover); an in-process bus whose peers are gone
-    /// ends the loop with the error.
+    /// Runs until [`BusShared::request_stop`], then the exit sequence (quick stop, disable,
+    /// heartbeat consumer off, NMT pre-operational for every drive: [`BusMaster::begin_exit`])
+    /// before it returns, also after a transport error. Send and receive errors are counted in
+    /// the snapshot and the loop goes on (a bus can recover); an in-process bus whose peers are
+    /// gone ends the loop with the error.
     pub fn run(&mut self, clock: &dyn Clock, shared: &BusShared) -> Result<(), TransportError> {
+        let _ = shared.thread.set(std::thread::current().id());
+        let mut result = Ok(());
         while !shared.stopped() {
+            if let Err(e) = self.step(clock, shared) {
+                result = Err(e);
+                break;
+            }
+        }
+        self.exit(clock, shared);
+        shared.exit_done.store(true, Ordering::Release);
+        result
+    }
+
+    /// The exit sequence, bounded by the configured exit time (and a margin for a late thread).
+    fn exit(&mut self, clock: &dyn Clock, shared: &BusShared) {
+        let now = clock.now_ns();
+        self.master.begin_exit(now);
+        let deadline = now + self.master.exit_timeout_ns() + 100_000_000;
+        while self.master.exit_phase() != ExitPhase::Done && clock.now_ns() < deadline {
+            if let Err(TransportError::Closed { .. }) = self.step(clock, shared) {
+                break;
+            }
+        }
+        // The NMT frames of the last poll.
+        self.flush();
+        self.publish(clock.now_ns(), shared);
+    }
+
+    /// One poll of the master and the receive wait until its next deadline.
+    fn step(&mut self, clock: &dyn Clock, shared: &BusShared) -> Result<(), TransportError> {
+        let now = clock.now_ns();
+        if let Some(cmd) = lock(&shared.command).take() {
+            // A refused command is counted by the master; the previous one stays in force.
+            let _ = self.master.set_command(&cmd, now);
+        }
+        if shared.fault_reset.swap(false, Ordering::AcqRel) {
+            self.master.request_fault_reset();
+        }
+        self.master.set_estop(shared.estop.load(Ordering::Acquire));
+        self.master.poll(now, &mut self.out);
+        self.flush();
+        self.publish(now, shared);
+        if self.master.exit_phase() == ExitPhase::Done {
+            return Ok(());
+        }
+        let deadline = self.master.next_deadline_ns().unwrap_or(now + 1_000_000);
+        loop {
             let now = clock.now_ns();
-            if let Some(cmd) = lock(&shared.command).take() {
-                // A refused command is counted by the master; the previous one stays in force.
-                let _ = self.master.set_command(&cmd, now);
+            if now >= deadline || shared.stopped() {
+                return Ok(());
             }
-            if shared.fault_reset.swap(false, Ordering::AcqRel) {
-                self.master.request_fault_reset();
-            }
-            self.master.poll(now, &mut self.out);
-            self.flush();
-            self.publish(now, shared);
-            let deadline = self.master.next_deadline_ns().unwrap_or(now + 1_000_000);
-            loop {
-                let now = clock.now_ns();
-                if now >= deadline || shared.stopped() {
-                    break;
+            // An e-stop set meanwhile is taken at the next poll, the next SYNC: its RPDOs are
+            // synchronous and would not act sooner.
+            let wait = deadline - now;
+            match self.transport.recv_timeout(Duration::from_nanos(wait)) {
+                Ok(Some(f)) => {
+                    self.master.handle_frame(&f, clock.now_ns(), &mut self.out);
+                    self.flush();
                 }
-                match self
-                    .transport
-                    .recv_timeout(Duration::from_nanos(deadline - now))
-                {
-                    Ok(Some(f)) => {
-                        self.master.handle_frame(&f, clock.now_ns(), &mut self.out);
-                        self.flush();
-                    }
-                    Ok(None) => {}
-                    Err(e @ TransportError::Closed { .. }) => return Err(e),
-                    Err(_) => {
-                        self.transport_errors += 1;
-                        std::thread::sleep(Duration::from_nanos((deadline - now).min(1_000_000)));
-                    }
+                Ok(None) => {}
+                Err(e @ TransportError::Closed { .. }) => return Err(e),
+                Err(_) => {
+                    self.transport_errors += 1;
+                    std::thread::sleep(Duration::from_nanos(wait.min(1_000_000)));
                 }
             }
         }
-        Ok(())
     }
 }
 
 /// Simulated drives for the nodes of `cfg`, each starting at joint angle 0 and reporting the
 /// configured rated torque.
 pub fn sim_drives(cfg: &BusConfig) -> Vec<SimDrive> {
+    sim_drives_at(cfg, &[0.0; JOINTS])
+}
+
+/// Simulated drives for the nodes of `cfg`, each at rest at `initial_rad[joint]` (its absolute
+/// encoder reads it from power-on), reporting the configured rated torque.
+pub fn sim_drives_at(cfg: &BusConfig, initial_rad: &[f64; JOINTS]) -> Vec<SimDrive> {
     cfg.drives
         .iter()
         .map(|d| {
+            let rad = initial_rad[d.joint.get()];
             SimDrive::new(
                 d.node,
                 SimDriveParams {
-                    initial_position_counts: d.scaling.rad_to_counts(0.0).unwrap_or(0),
+                    initial_position_counts: d.scaling.rad_to_counts(rad).unwrap_or(0),
                     rated_torque_mnm: d.rated_torque_mnm,
                     ..SimDriveParams::default()
                 },
@@ -415,23 +501,39 @@ pub fn run_can_sim(
         out.clear();
         Ok(())
     };
+    let mut first = true;
     while !stop.load(Ordering::Acquire) {
-        let now = clock.now_ns();
-        for d in drives.iter_mut() {
-            d.poll(now, &mut out);
-        }
-        flush(transport, &mut out)?;
-        let mut next = transport.recv_timeout(tick);
-        while let Ok(Some(f)) = next {
-            let now = clock.now_ns();
-            for d in drives.iter_mut() {
-                d.handle_frame(&f, now, &mut out);
+        // Frames that waited while this thread did not run go in before the drives' timers:
+        // a stalled simulation must not take its own stall for a silent master.
+        let mut next = if first {
+            Ok(None)
+        } else {
+            transport.try_recv()
+        };
+        first = false;
+        let mut polled = false;
+        loop {
+            match next {
+                Ok(Some(f)) => {
+                    let now = clock.now_ns();
+                    for d in drives.iter_mut() {
+                        d.handle_frame(&f, now, &mut out);
+                    }
+                    flush(transport, &mut out)?;
+                    next = transport.try_recv();
+                }
+                Err(e @ TransportError::Closed { .. }) => return Err(e),
+                Ok(None) | Err(_) if polled => break,
+                Ok(None) | Err(_) => {
+                    let now = clock.now_ns();
+                    for d in drives.iter_mut() {
+                        d.poll(now, &mut out);
+                    }
+                    flush(transport, &mut out)?;
+                    polled = true;
+                    next = transport.recv_timeout(tick);
+                }
             }
-            flush(transport, &mut out)?;
-            next = transport.try_recv();
-        }
-        if let Err(e @ TransportError::Closed { .. }) = next {
-            return Err(e);
         }
     }
     Ok(())

@@ -6,6 +6,16 @@
 //!   Pre-operational; Start/Stop/Pre-operational/Reset node/Reset communication. SDO in
 //!   Pre-operational and Operational, PDO in Operational only; Stopped answers NMT only.
 //! - Heartbeat producer at 0x1017 ms (section 7.2.8.3.2).
+//! - Heartbeat consumer 0x1016:01 (section 7.2.8.3.2 and 7.4.8.10): it guards the producer
+//!   named there from its first heartbeat after the entry was written, in every NMT state but
+//!   Initialisation; silent for longer than the consumer time, it is a heartbeat event: EMCY
+//!   0x8130 ("life guard or heartbeat error", Table 21) with error register bit 4
+//!   (communication), the communication error behaviour 0x1029:01 (0, the default: Operational
+//!   -> Pre-operational; 1 no change; 2 Stopped), and the CiA 402 abort connection option 0x6007
+//!   (section 6.3: 1 fault signal -> Fault Reaction Active -> Fault; 2 disable voltage;
+//!   3 quick stop; 0 nothing). The fault's cause is gone once the producer's heartbeat is heard
+//!   again (or the consumer is reset with the communication objects); until then a fault reset
+//!   leaves the drive in Fault, as an ELMO does with an active fault.
 //! - An object dictionary with the CiA 301 communication objects and the CiA 402 objects the
 //!   master uses; an expedited SDO server (section 7.2.4.3) with the abort codes of Table 22 for
 //!   missing objects and sub-indices, access and length errors, and PDO changes out of the
@@ -24,8 +34,9 @@
 //!   constant `lag_s` (exact discretisation `1 - exp(-dt / lag)`); torque is proportional to the
 //!   following error. ELMO specifics: vendor id 0x9A, ELMO's default RPDO2/TPDO2 mapping of the
 //!   binary interpreter (0x2012/0x2013, DRIVERS.md).
-//! - Injection for tests: an EMCY, a fault (Fault Reaction Active -> Fault, with its EMCY), a
-//!   warning, silence of the heartbeat, or silence of everything.
+//! - Injection for tests: an EMCY, a fault (Fault Reaction Active -> Fault, with its EMCY) whose
+//!   cause is gone at once or persists until cleared, a warning, silence of the heartbeat, or
+//!   silence of everything.
 
 use crate::cia301::{
     AbortCode, EMCY_FUNCTION, Emcy, HEARTBEAT_FUNCTION, NMT_COB, NmtCommand, NmtState,
@@ -104,12 +115,16 @@ fn default_od(node: NodeId, p: &SimDriveParams) -> Vec<Entry> {
     let mut od = vec![
         e(0x1000, 0, 4, Ro, false, DEVICE_TYPE_SERVO),
         e(0x1001, 0, 1, Ro, false, 0),
+        e(0x1016, 0, 1, Ro, false, 1),
+        e(0x1016, 1, 4, Rw, false, 0),
         e(0x1017, 0, 2, Rw, false, 0),
         e(0x1018, 0, 1, Ro, false, 4),
         e(0x1018, 1, 4, Ro, false, ELMO_VENDOR_ID),
         e(0x1018, 2, 4, Ro, false, 0x0001_0000),
         e(0x1018, 3, 4, Ro, false, 0x0001_0001),
         e(0x1018, 4, 4, Ro, false, 0x1000 + n),
+        e(0x1029, 0, 1, Ro, false, 1),
+        e(0x1029, 1, 1, Rw, false, 0),
     ];
     // PDO defaults: RPDO1/TPDO1 and ELMO's binary-interpreter RPDO2/TPDO2 valid, 3 and 4 not.
     for k in 0..4u16 {
@@ -137,6 +152,7 @@ fn default_od(node: NodeId, p: &SimDriveParams) -> Vec<Entry> {
     }
     let pos = p.initial_position_counts as u32;
     od.extend([
+        e(0x6007, 0, 2, Rw, false, 1),
         e(0x6040, 0, 2, Rw, true, 0),
         e(0x6041, 0, 2, Ro, true, 0),
         e(0x605A, 0, 2, Rw, false, 6),
@@ -188,6 +204,14 @@ pub struct SimDrive {
     pending_emcy: Option<Emcy>,
     fault_at_ns: Option<u64>,
     rpdos_applied: u64,
+    /// The consumed producer's last heartbeat; `None` while not guarding.
+    consumer_last_ns: Option<u64>,
+    /// Heartbeat events so far.
+    consumer_events: u64,
+    /// The fault's cause: the consumed heartbeat is missing.
+    cause_heartbeat: bool,
+    /// The fault's cause: injected, persists until [`SimDrive::clear_fault_cause`].
+    cause_injected: bool,
 }
 
 impl SimDrive {
@@ -218,6 +242,10 @@ impl SimDrive {
             pending_emcy: None,
             fault_at_ns: None,
             rpdos_applied: 0,
+            consumer_last_ns: None,
+            consumer_events: 0,
+            cause_heartbeat: false,
+            cause_injected: false,
         }
     }
 
@@ -271,6 +299,20 @@ impl SimDrive {
         self.fault_at_ns = Some(0);
         self.set(ObjectIndex::new(0x1001, 0), 0x01);
         self.inject_emcy(code, 0x01, [0; 5]);
+    }
+    /// A fault whose cause persists: like [`SimDrive::inject_fault`], but a fault reset leaves
+    /// the drive in Fault until [`SimDrive::clear_fault_cause`].
+    pub fn inject_fault_persistent(&mut self, code: u16) {
+        self.inject_fault(code);
+        self.cause_injected = true;
+    }
+    /// The injected fault's cause is gone: a fault reset now succeeds.
+    pub fn clear_fault_cause(&mut self) {
+        self.cause_injected = false;
+    }
+    /// Heartbeat consumer events (timeouts) so far.
+    pub fn heartbeat_events(&self) -> u64 {
+        self.consumer_events
     }
     /// Removes an object-dictionary entry (a drive model without it): SDO access then aborts.
     pub fn remove_object(&mut self, obj: ObjectIndex) {
@@ -344,6 +386,10 @@ impl SimDrive {
         self.pending_rpdo = [None; 4];
         self.sync_count = 0;
         self.boot_at_ns = Some(now + self.params.boot_delay_ns);
+        // 0x1016 is back to its default (off): nothing is guarded, a lost heartbeat is no
+        // longer a cause.
+        self.consumer_last_ns = None;
+        self.cause_heartbeat = false;
     }
 
     fn reset_node(&mut self, now: u64) {
@@ -423,8 +469,9 @@ impl SimDrive {
         let enable = cw & 0x8F == 0x0F;
         let disable_voltage = cw & 0x82 == 0x00;
         let quick_stop = cw & 0x86 == 0x02;
+        let cause = self.cause_heartbeat || self.cause_injected;
         self.state = match self.state {
-            Fault if rising_reset => SwitchOnDisabled,
+            Fault if rising_reset && !cause => SwitchOnDisabled,
             SwitchOnDisabled if shutdown => ReadyToSwitchOn,
             ReadyToSwitchOn | SwitchedOn if disable_voltage || quick_stop => SwitchOnDisabled,
             ReadyToSwitchOn if switch_on => SwitchedOn,
@@ -529,6 +576,7 @@ impl SimDrive {
             (0x6060, 0) if !matches!(v as u8 as i8, 8..=10) => {
                 return Err(AbortCode::INVALID_VALUE);
             }
+            (0x1016, 1) => self.consumer_last_ns = None,
             (0x1017, 0) => {
                 if let Some(t) = self.last_ns {
                     self.next_heartbeat_ns = t + u64::from(v) * 1_000_000;
@@ -650,6 +698,16 @@ impl SimDrive {
             return;
         }
         let Some(nmt) = self.nmt else { return };
+        let consumed = self.get(crate::cia301::OD_HEARTBEAT_CONSUMER_1);
+        if consumed & 0xFFFF != 0
+            && id.function() == HEARTBEAT_FUNCTION
+            && id.node().map(NodeId::get) == Some((consumed >> 16) as u8)
+            && !data.is_empty()
+        {
+            // Guarding starts at the first heartbeat; a heard heartbeat ends the cause.
+            self.consumer_last_ns = Some(now);
+            self.cause_heartbeat = false;
+        }
         if nmt == NmtState::Stopped {
             return;
         }
@@ -677,6 +735,51 @@ impl SimDrive {
                     self.actuate_rpdo(k as usize, frame, out);
                 }
             }
+        }
+    }
+
+    /// The heartbeat consumer's timeout: the heartbeat event (module docs).
+    fn guard_heartbeat(&mut self, now: u64) {
+        let entry = self.get(crate::cia301::OD_HEARTBEAT_CONSUMER_1);
+        let time_ns = u64::from(entry & 0xFFFF) * 1_000_000;
+        let Some(last) = self.consumer_last_ns else {
+            return;
+        };
+        if time_ns == 0 || self.nmt.is_none() || now.saturating_sub(last) <= time_ns {
+            return;
+        }
+        self.consumer_last_ns = None;
+        self.consumer_events += 1;
+        self.cause_heartbeat = true;
+        let reg = (self.get(ObjectIndex::new(0x1001, 0)) as u8) | 0x11;
+        self.set(ObjectIndex::new(0x1001, 0), u32::from(reg));
+        self.inject_emcy(crate::cia301::EMCY_HEARTBEAT, reg, [0; 5]);
+        match self.get(crate::cia301::OD_ERROR_BEHAVIOUR_COMM) {
+            0 if self.nmt == Some(NmtState::Operational) => {
+                self.nmt = Some(NmtState::PreOperational);
+            }
+            2 => self.nmt = Some(NmtState::Stopped),
+            _ => {}
+        }
+        use DriveState::*;
+        match self.get(crate::cia402::ABORT_CONNECTION_OPTION) as u16 as i16 {
+            1 if !self.state.is_fault() => {
+                self.state = FaultReactionActive;
+                self.fault_at_ns = Some(now);
+            }
+            2 if matches!(
+                self.state,
+                ReadyToSwitchOn | SwitchedOn | OperationEnabled | QuickStopActive
+            ) =>
+            {
+                self.state = SwitchOnDisabled;
+                self.hold_position();
+            }
+            3 if self.state == OperationEnabled => {
+                self.state = QuickStopActive;
+                self.hold_position();
+            }
+            _ => {}
         }
     }
 
@@ -734,6 +837,7 @@ impl SimDrive {
             let hb = u64::from(self.get(ObjectIndex::new(0x1017, 0)));
             self.next_heartbeat_ns = now + hb * 1_000_000;
         }
+        self.guard_heartbeat(now);
         if self.fault_at_ns.take().is_some() {
             self.state = DriveState::Fault;
             self.hold_position();

@@ -128,12 +128,13 @@ fn fault_is_reported_and_not_reset_by_default() {
 }
 
 #[test]
-fn fault_reset_to_operation_enabled_when_auto_reset_is_on() {
-    let mut rig = commanded("[can]\nauto_fault_reset = true\n");
+fn requested_fault_reset_brings_the_drive_back_and_clears_the_error_register() {
+    let mut rig = commanded("");
     rig.boot();
     let t0 = rig.now_ns;
     rig.sim(9).inject_fault(0x3210);
     assert!(rig.run_until(10.0, |r| r.drive(9).flags & drive_status::FAULT != 0));
+    rig.masters[3].request_fault_reset();
     assert!(rig.run_until(200.0, |r| r.now_ns > t0 + 4 * STEP_NS && r.all_enabled()));
     assert_eq!(rig.sim(9).state(), DriveState::OperationEnabled);
     let c = rig.masters[3].counters();
@@ -143,9 +144,27 @@ fn fault_reset_to_operation_enabled_when_auto_reset_is_on() {
 }
 
 #[test]
-fn a_drive_in_fault_at_boot_is_reset_first() {
+fn a_drive_in_fault_at_boot_stays_in_fault_until_asked() {
     let mut rig = commanded("");
     rig.sim(0).inject_fault(0x5000);
+    // Booted (configured, in the cycle) but not reset: no fault reset at boot either.
+    assert!(
+        rig.run_until(2000.0, |r| r.drive(0).phase == DrivePhase::Running
+            && r.drive(1).flags == drive_status::ENABLED)
+    );
+    rig.run_ms(500.0);
+    assert_eq!(rig.masters[0].counters().fault_resets, 0);
+    assert_eq!(rig.sim(0).state(), DriveState::Fault);
+    assert_eq!(
+        rig.drive(0).flags & drive_status::FAULT,
+        drive_status::FAULT
+    );
+    assert!(
+        rig.frames(0, 0x201, 0)
+            .iter()
+            .all(|f| f.data()[0] & 0x80 == 0)
+    );
+    rig.masters[0].request_fault_reset();
     rig.boot();
     assert_eq!(rig.masters[0].counters().fault_resets, 1);
 }

@@ -210,10 +210,13 @@ fn controlword_walk_to_operation_enabled() {
 fn controlword_fault_reset_edge_then_walk() {
     // CiA 402 Table 28: fault reset acts on the 0 -> 1 edge of bit 7 (0x00 then 0x80),
     // transition 15 to Switch On Disabled, then 2, 3, 4.
-    let mut rig = Rig::new("[can]\nauto_fault_reset = true\n");
+    let mut rig = Rig::new("");
     rig.boot();
     let t0 = rig.now_ns;
     rig.sim(0).inject_fault(0x2310);
+    rig.run_ms(10.0);
+    // On request only (the operator's SafetyAction::ResetFaults).
+    rig.masters[0].request_fault_reset();
     assert!(rig.run_until(1000.0, |r| r.now_ns > t0 + 10_000_000 && r.all_enabled()));
     let rpdo = rig.frames(0, 0x201, t0);
     assert_eq!(

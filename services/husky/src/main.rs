@@ -116,6 +116,30 @@ struct CanSimArgs {
     /// Configuration file laid over the compiled-in defaults.
     #[arg(long, short)]
     config: Option<PathBuf>,
+    /// Where a joint's simulated drive rests at power-on: JOINT=RAD (joint 0..11), comma
+    /// separated or repeated, e.g. `--initial-position 2=0.63,5=-0.63`; others rest at 0.
+    #[arg(long, value_name = "JOINT=RAD", value_delimiter = ',', value_parser = joint_position)]
+    initial_position: Vec<(usize, f64)>,
+}
+
+/// `JOINT=RAD` of `husky can-sim --initial-position`.
+fn joint_position(s: &str) -> Result<(usize, f64), String> {
+    let (j, r) = s
+        .split_once('=')
+        .ok_or_else(|| format!("{s:?}: expected JOINT=RAD, e.g. 2=0.63"))?;
+    let j: usize = j
+        .trim()
+        .parse()
+        .ok()
+        .filter(|j| *j < ipc_types::JOINTS)
+        .ok_or_else(|| format!("{s:?}: the joint must be 0..{}", ipc_types::JOINTS - 1))?;
+    let r: f64 = r
+        .trim()
+        .parse()
+        .ok()
+        .filter(|r: &f64| r.is_finite() && r.abs() <= std::f64::consts::PI)
+        .ok_or_else(|| format!("{s:?}: the angle must be a number of radians within [-pi, pi]"))?;
+    Ok((j, r))
 }
 
 #[derive(Debug, clap::Args)]
@@ -239,7 +263,10 @@ fn can_sim(a: CanSimArgs) -> ExitCode {
     if let Err(e) = husky_runtime::init_tracing(&config.logging) {
         eprintln!("husky can-sim: {e}");
     }
-    let opts = husky_can_driver::process::SimOptions::default();
+    let mut opts = husky_can_driver::process::SimOptions::default();
+    for (j, rad) in a.initial_position {
+        opts.initial_position_rad[j] = rad;
+    }
     match husky_can_driver::process::run_sim(&config, &opts) {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {

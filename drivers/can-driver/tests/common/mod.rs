@@ -25,6 +25,8 @@ pub struct Rig {
     out: Outbox,
     /// When set, `step` hands this command to every master before polling.
     pub streaming: Option<JointCommand>,
+    /// When set, the masters are not stepped: a dead master (SIGKILL, a cut cable).
+    pub masters_silent: bool,
 }
 
 pub fn config(overlay: &str) -> Config {
@@ -56,6 +58,7 @@ impl Rig {
             now_ns: 0,
             out: Outbox::new(),
             streaming: None,
+            masters_silent: false,
         };
         for (b, cfg) in buses.iter().enumerate() {
             let bus = InProcBus::new(&cfg.interface);
@@ -82,6 +85,18 @@ impl Rig {
     pub fn step(&mut self) {
         let now = self.now_ns;
         for b in 0..self.masters.len() {
+            if self.masters_silent {
+                while self.master_ep[b].try_recv().expect("recv").is_some() {}
+            } else {
+                self.step_master(b, now);
+            }
+            self.step_sims(b, now);
+        }
+        self.now_ns += STEP_NS;
+    }
+
+    fn step_master(&mut self, b: usize, now: u64) {
+        {
             if let Some(cmd) = &self.streaming {
                 self.masters[b]
                     .set_command(cmd, now)
@@ -95,6 +110,11 @@ impl Rig {
                 self.master_ep[b].send(f).expect("send");
             }
             self.out.clear();
+        }
+    }
+
+    fn step_sims(&mut self, b: usize, now: u64) {
+        {
             while let Some(f) = self.sim_ep[b].try_recv().expect("recv") {
                 for s in &mut self.sims[b] {
                     s.handle_frame(&f, now, &mut self.out);
@@ -111,7 +131,6 @@ impl Rig {
                 self.log[b].push((now, f));
             }
         }
-        self.now_ns += STEP_NS;
     }
 
     pub fn run_ms(&mut self, ms: f64) {
