@@ -5,7 +5,9 @@
 //!
 //! QoS, for every publish-subscribe channel:
 //! - `max_publishers(1)`: a second plant, controller or driver cannot publish; its publisher is
-//!   refused at creation (ARCHITECTURE.md, "two plants are impossible by construction").
+//!   refused at creation (ARCHITECTURE.md, "two plants are impossible by construction"). The
+//!   exceptions are the command channels of people: the safety channel
+//!   ([`MAX_SAFETY_PUBLISHERS`]) and the operator channel ([`MAX_OPERATOR_PUBLISHERS`]).
 //! - `history_size(1)`: a late subscriber gets the newest sample at once.
 //! - `subscriber_max_buffer_size(SUBSCRIBER_MAX_BUFFER)`: room for the recorder, which drains a
 //!   2 kHz channel at a lower rate; real-time subscribers ask for [`REALTIME_BUFFER`] and take the
@@ -50,6 +52,10 @@ pub const MAX_LOANED: usize = 2;
 /// Publishers of the safety channel `husky/cmd/safety` (every process and a few operators may
 /// publish an e-stop; every other channel has one publisher).
 pub const MAX_SAFETY_PUBLISHERS: usize = 8;
+
+/// Publishers of the operator channel `husky/cmd/operator`: `husky run`'s scenario and a few
+/// `husky cmd` at once (each `husky cmd` holds its publisher until the controller has read it).
+pub const MAX_OPERATOR_PUBLISHERS: usize = 8;
 
 /// Lockstep: the plant has published state k (event service name).
 pub const LOCKSTEP_STATE_EVENT: &str = "husky/lockstep/state";
@@ -173,9 +179,14 @@ pub fn joint_command(node: &Node<Ipc>) -> Result<Channel<JointCommand>, ChannelE
 pub fn thrust_command(node: &Node<Ipc>) -> Result<Channel<ThrustCommand>, ChannelError> {
     open_channel(node)
 }
-/// `husky/cmd/operator`.
+/// `husky/cmd/operator`: up to [`MAX_OPERATOR_PUBLISHERS`] publishers (operators are not
+/// plants: a second one is not a conflict). The controller reads every sample in order.
 pub fn operator_command(node: &Node<Ipc>) -> Result<Channel<OperatorCommand>, ChannelError> {
-    open_channel(node)
+    open_with_publishers::<OperatorCommand>(
+        node,
+        OperatorCommand::SERVICE,
+        MAX_OPERATOR_PUBLISHERS,
+    )
 }
 /// `husky/est/grf`.
 pub fn grf_estimate(node: &Node<Ipc>) -> Result<Channel<GrfEstimate>, ChannelError> {

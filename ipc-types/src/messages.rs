@@ -269,25 +269,44 @@ impl OperatorMode {
     }
 }
 
-/// The operator's velocity reference and mode request. Channel `husky/cmd/operator`.
+/// Bit flags of [`OperatorCommand::flags`].
+pub mod operator_flags {
+    /// The command carries no velocity: the controller keeps its current r (a mode-only
+    /// command such as `husky cmd --mode walk`). Without it `velocity` is the new r.
+    pub const KEEP_VELOCITY: u32 = 1 << 0;
+    /// Every defined bit.
+    pub const ALL: u32 = KEEP_VELOCITY;
+}
+
+/// The operator's velocity reference and mode request. Channel `husky/cmd/operator`, which
+/// takes up to [`MAX_OPERATOR_PUBLISHERS`](crate::MAX_OPERATOR_PUBLISHERS) publishers
+/// (`husky run` and a user's `husky cmd` at once).
+///
+/// v2: the v1 padding word is [`OperatorCommand::flags`]; a v1 sender's 0 means the same thing
+/// in v2 (the velocity is set).
 #[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend, Serialize, Deserialize)]
 #[repr(C)]
-#[type_name("husky.OperatorCommand.v1")]
+#[type_name("husky.OperatorCommand.v2")]
 pub struct OperatorCommand {
     /// Header; source Software.
     pub header: Header,
-    /// Desired body velocity r in the world frame (x, y), m/s.
+    /// Desired body velocity r in the world frame (x, y), m/s (ignored with
+    /// [`operator_flags::KEEP_VELOCITY`], but still finite and in range).
     pub velocity: [f64; 2],
     /// Raw [`OperatorMode`].
     pub mode: u32,
-    /// Padding, always 0.
-    pub reserved: u32,
+    /// [`operator_flags`] bits.
+    pub flags: u32,
 }
 
 impl OperatorCommand {
     /// The decoded mode, `None` when unknown.
     pub fn mode(&self) -> Option<OperatorMode> {
         OperatorMode::from_raw(self.mode)
+    }
+    /// Whether the command sets the velocity (no [`operator_flags::KEEP_VELOCITY`]).
+    pub fn sets_velocity(&self) -> bool {
+        self.flags & operator_flags::KEEP_VELOCITY == 0
     }
 }
 
@@ -488,8 +507,11 @@ pub enum ControllerMode {
     Walking = 2,
     /// Stopping the gait, then Standing.
     Stopping = 3,
-    /// Fault: joints held, thrust zero.
+    /// Passive after a fault, a new plant epoch, a stall or a cleared e-stop: joints held,
+    /// thrust zero, disarmed, until the inputs are fresh and an operator's Stand.
     Hold = 4,
+    /// E-stop latched: joints held, thrust zero, disarmed, until an explicit clear (then Hold).
+    EStop = 5,
 }
 
 impl ControllerMode {
@@ -501,6 +523,7 @@ impl ControllerMode {
             2 => Some(Self::Walking),
             3 => Some(Self::Stopping),
             4 => Some(Self::Hold),
+            5 => Some(Self::EStop),
             _ => None,
         }
     }
@@ -512,7 +535,22 @@ impl ControllerMode {
             Self::Walking => "Walking",
             Self::Stopping => "Stopping",
             Self::Hold => "Hold",
+            Self::EStop => "EStop",
         }
+    }
+    /// Every mode, in raw order.
+    pub const ALL: [Self; 6] = [
+        Self::Idle,
+        Self::Standing,
+        Self::Walking,
+        Self::Stopping,
+        Self::Hold,
+        Self::EStop,
+    ];
+    /// True in the modes that command nothing that moves (Idle, Hold, EStop): joints
+    /// [`JointMode::Hold`], thrust zero, disarmed.
+    pub fn is_passive(self) -> bool {
+        matches!(self, Self::Idle | Self::Hold | Self::EStop)
     }
 }
 
@@ -535,11 +573,18 @@ pub mod hold_reason {
     pub const ESTIMATOR: u32 = 1 << 6;
     /// Roll or pitch beyond `max_tilt_rad`.
     pub const TILT: u32 = 1 << 7;
+    /// The e-stop is latched (mode EStop; cleared only by an explicit clear).
+    pub const ESTOP: u32 = 1 << 8;
+    /// The controller's own tick clock jumped by more than `stale_after_ms`: it missed its
+    /// deadlines (a stalled core, SIGSTOP).
+    pub const STALLED: u32 = 1 << 9;
+    /// Passive: the inputs are fresh, and the controller waits for an operator's Stand.
+    pub const AWAITING_STAND: u32 = 1 << 10;
     /// Every defined bit.
-    pub const ALL: u32 = 0xFF;
+    pub const ALL: u32 = 0x7FF;
 
     /// Each bit's name, lowest bit first.
-    pub const NAMES: [(u32, &str); 8] = [
+    pub const NAMES: [(u32, &str); 11] = [
         (JOINT_STATE_STALE, "JOINT_STATE_STALE"),
         (BODY_STATE_STALE, "BODY_STATE_STALE"),
         (INVALID_INPUT, "INVALID_INPUT"),
@@ -548,6 +593,9 @@ pub mod hold_reason {
         (RECOVERING, "RECOVERING"),
         (ESTIMATOR, "ESTIMATOR"),
         (TILT, "TILT"),
+        (ESTOP, "ESTOP"),
+        (STALLED, "STALLED"),
+        (AWAITING_STAND, "AWAITING_STAND"),
     ];
 
     /// The names of the bits set in `bits`, `|`-separated (`"none"` for 0, unknown bits as hex).
@@ -585,7 +633,7 @@ pub struct ControllerTelemetry {
     pub mode: u32,
     /// Epoch of the plant data the controller is locked on (0 = none).
     pub plant_epoch: u64,
-    /// [`hold_reason`] flags (0 unless in Hold).
+    /// [`hold_reason`] flags (0 unless in Hold or EStop).
     pub hold_reason: u32,
     /// Stance legs, bit i = leg i.
     pub stance_mask: u32,
@@ -971,6 +1019,11 @@ impl Message for OperatorCommand {
     fn validate(&self) -> Result<(), ValidationError> {
         self.header.validate()?;
         check_enum("operator_command.mode", self.mode, self.mode().is_some())?;
+        check_enum(
+            "operator_command.flags",
+            self.flags,
+            self.flags & !operator_flags::ALL == 0,
+        )?;
         check_range_arr(
             "operator_command.velocity",
             &self.velocity,
@@ -983,7 +1036,7 @@ impl Message for OperatorCommand {
             header: Header::default(),
             velocity: [0.0; 2],
             mode: OperatorMode::Keep as u32,
-            reserved: 0,
+            flags: 0,
         }
     }
 }

@@ -46,11 +46,33 @@ fn header(seq: u64) -> Header {
 
 /// Publishes `msg` from node `a` and receives it on node `b`; checks that a second publisher
 /// (on `b`, as a second plant would) is refused.
+/// `n` more publishers on `ch`, each accepted.
+fn more_publishers<T: Message>(ch: &Channel<T>, n: usize, name: &str) -> Vec<Pub<T>> {
+    (0..n)
+        .map(|i| {
+            ipc_types::publisher(ch)
+                .unwrap_or_else(|e| panic!("{name}: publisher {} of the allowed: {e}", i + 2))
+        })
+        .collect()
+}
+
 fn round_trip<T: Message + PartialEq>(
     a: &Node<Ipc>,
     b: &Node<Ipc>,
     open: impl Fn(&Node<Ipc>) -> Result<Channel<T>, ChannelError>,
     msg: T,
+) {
+    round_trip_with(a, b, open, msg, 1)
+}
+
+/// [`round_trip`] on a channel that takes `publishers` publishers: that many are accepted, one
+/// more is refused.
+fn round_trip_with<T: Message + PartialEq>(
+    a: &Node<Ipc>,
+    b: &Node<Ipc>,
+    open: impl Fn(&Node<Ipc>) -> Result<Channel<T>, ChannelError>,
+    msg: T,
+    publishers: usize,
 ) {
     msg.validate()
         .unwrap_or_else(|e| panic!("{}: test sample invalid: {e}", T::NAME));
@@ -75,6 +97,7 @@ fn round_trip<T: Message + PartialEq>(
         T::NAME
     );
 
+    let _more = more_publishers(&cb, publishers - 1, T::NAME);
     match ipc_types::publisher(&cb) {
         Err(ChannelError::PublisherTaken { service }) => {
             assert_eq!(service, ca.name().to_string());
@@ -183,7 +206,8 @@ fn two_nodes_round_trip_every_channel_and_a_second_publisher_is_refused() {
         round_trip(&a, &b, body_state, bs);
         round_trip(&a, &b, joint_command, jc);
         round_trip(&a, &b, thrust_command, tc);
-        round_trip(&a, &b, operator_command, oc);
+        // Operators are not plants: `husky run` and a few `husky cmd` at once.
+        round_trip_with(&a, &b, operator_command, oc, MAX_OPERATOR_PUBLISHERS);
         round_trip(&a, &b, grf_estimate, grf);
         round_trip(&a, &b, controller_telemetry, tel);
         round_trip(&a, &b, sim_truth, truth);
@@ -331,9 +355,9 @@ fn validate_rejects_unknown_enum_values_naming_the_field() {
         oc.validate().expect_err("mode 99").field(),
         "operator_command.mode"
     );
-    tel.mode = 5;
+    tel.mode = 6;
     assert_eq!(
-        tel.validate().expect_err("mode 5").field(),
+        tel.validate().expect_err("mode 6").field(),
         "controller_telemetry.mode"
     );
     st.health = 17;

@@ -17,5 +17,5 @@ fn every_bit_has_one_name_and_describe_lists_the_set_bits() {
         describe(hold_reason::JOINT_STATE_STALE | hold_reason::RECOVERING),
         "JOINT_STATE_STALE|RECOVERING"
     );
-    assert_eq!(describe(hold_reason::TILT | 1 << 9), "TILT|0x200");
+    assert_eq!(describe(hold_reason::TILT | 1 << 20), "TILT|0x100000");
 }

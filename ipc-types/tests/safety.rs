@@ -3,7 +3,6 @@
 
 use std::sync::atomic::{AtomicU32, Ordering};
 
-use iceoryx2::prelude::*;
 use ipc_types::*;
 
 fn unique_prefix() -> String {

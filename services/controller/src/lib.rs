@@ -6,13 +6,17 @@
 //! allocator in the tests). The 2 kHz process around it lives in the `husky` binary.
 //!
 //! Per tick:
-//! 1. Supervision (ARCHITECTURE.md, "Safety and the hot swap"): an input older than
-//!    `stale_after_ms` (a BodyState: `body_stale_after_ms`), an invalid sample, disagreeing sources, a drive fault or a tilt beyond
-//!    `max_tilt_rad` put the controller in Hold (joints held, thrust zero, disarmed). Data must be
-//!    fresh for `recover_ticks` ticks before it leaves Hold or Idle, and it then stands up: the ERG
-//!    and the observer are re-initialised. A new (source, epoch) on a plant channel is a swap:
-//!    the same path, and the controller never resumes walking on its own (an operator Walk is an
-//!    event, acted on once, by its sequence number).
+//! 1. Supervision and the mode machine ([`modes`], docs/state-machine.md): an input older than
+//!    `stale_after_ms` (a BodyState: `body_stale_after_ms`), an invalid sample, disagreeing
+//!    sources, a drive fault, a tilt beyond `max_tilt_rad`, or a jump of the controller's own
+//!    tick clock by more than `stale_after_ms` (a stall: it missed its deadlines) put the
+//!    controller in Hold (joints held, thrust zero, disarmed). A latched e-stop
+//!    ([`Inputs::estop`]) puts it in EStop (the same outputs) until the explicit clear, then Hold.
+//!    Idle, Hold and EStop are passive: the controller leaves them only for an operator's Stand
+//!    received after the entry, once the data has been fresh for `recover_ticks` ticks; it then
+//!    stands up (the ERG and the observer re-initialised). A new (source, epoch) on a plant
+//!    channel is a swap: Hold, and the same path. Operator modes are events, acted on once
+//!    (by the command's header epoch and sequence number); the velocity is a level.
 //! 2. Gait ([`gait`]): the diagonal trot, Raibert placement, swing paths in the world frame. A
 //!    swing starts at the measured foot (not at the last stance command, which the drives'
 //!    tracking error puts off it).
@@ -43,6 +47,7 @@ pub mod constrained;
 pub mod erg;
 pub mod estimator;
 pub mod gait;
+pub mod modes;
 pub mod observer;
 pub mod process;
 pub mod split;
@@ -80,10 +85,14 @@ pub struct Inputs<'a> {
     pub joint_state: Option<&'a JointState>,
     /// Newest valid BodyState, if one was ever received.
     pub body_state: Option<&'a BodyState>,
-    /// Newest valid OperatorCommand, if any.
+    /// Newest valid OperatorCommand, if any (a command that fails validation here is ignored:
+    /// the process drops and counts malformed ones before they get here).
     pub operator: Option<&'a OperatorCommand>,
-    /// Samples rejected by validation since the last tick (any puts the controller in Hold).
+    /// Plant samples rejected by validation since the last tick (any puts the controller in
+    /// Hold).
     pub rejected: u32,
+    /// The e-stop latch ([`ipc_types::EStopLatch::latched`]) is set: mode EStop until it is not.
+    pub estop: bool,
 }
 
 /// What the controller writes in one tick.
@@ -168,15 +177,15 @@ pub struct Controller {
     observer_fz: [f64; LEGS],
     epoch: u64,
 
-    mode: ControllerMode,
+    sm: modes::State,
     tick: u64,
+    last_now_ns: Option<u64>,
     plant: Option<PlantId>,
     fresh_ticks: u32,
     hold_reason: u32,
     rejected_total: u64,
-    last_operator_seq: Option<u64>,
+    last_operator: Option<(u64, u64)>,
     r: [f64; 2],
-    walk_pending: bool,
 
     ramp: Option<StandRamp>,
     p_ref: Vector3<f64>,
@@ -290,15 +299,15 @@ impl Controller {
             state_source: c.state_source,
             params,
             epoch: 1,
-            mode: ControllerMode::Idle,
+            sm: modes::State::START,
             tick: 0,
+            last_now_ns: None,
             plant: None,
             fresh_ticks: 0,
             hold_reason: 0,
             rejected_total: 0,
-            last_operator_seq: None,
+            last_operator: None,
             r: [0.0; 2],
-            walk_pending: false,
             ramp: None,
             p_ref: Vector3::zeros(),
             q_ref: UnitQuaternion::identity(),
@@ -328,7 +337,18 @@ impl Controller {
 
     /// The current mode.
     pub fn mode(&self) -> ControllerMode {
-        self.mode
+        self.sm.mode
+    }
+
+    /// The mode machine's state (mode and pending operator requests).
+    pub fn machine(&self) -> modes::State {
+        self.sm
+    }
+
+    fn apply(&mut self, event: modes::Event) -> modes::Action {
+        let (next, action) = modes::transition(self.sm, event);
+        self.sm = next;
+        action
     }
 
     /// The robot parameters the controller uses.
@@ -491,11 +511,9 @@ impl Controller {
         self.swing = [None; LEGS];
         self.phase_prev = [LegPhase::Stance(0.0); LEGS];
         self.t_walk = 0.0;
-        self.walk_pending = false;
         self.erg.reset([0.0, 0.0]);
         self.observer.reset();
         self.observer_ticks = 0;
-        self.mode = ControllerMode::Standing;
         if !self.have_cmd {
             self.r_cmd = m.r_body;
         }
@@ -522,16 +540,28 @@ impl Controller {
 
     /// One tick (module docs). Allocation-free.
     pub fn step(&mut self, inp: &Inputs) -> Outputs {
+        use modes::{Action, Event};
         self.tick += 1;
         self.rejected_total += u64::from(inp.rejected);
         let (mut reason, id) = self.check_inputs(inp);
 
+        // The controller's own clock: a jump of more than the staleness limit between two
+        // ticks is a stall (missed deadlines); what it computed before is out of date.
+        if let Some(last) = self.last_now_ns
+            && inp.now_ns.saturating_sub(last) > self.stale_after_ns
+        {
+            reason |= hold_reason::STALLED;
+        }
+        self.last_now_ns = Some(inp.now_ns);
+
         // A new (source, epoch) on a plant channel: a swap (or the first plant).
+        let mut new_plant = false;
         if let Some(id) = id
             && self.plant != Some(id)
         {
             if self.plant.is_some() {
                 reason |= hold_reason::RECOVERING;
+                new_plant = true;
             }
             self.plant = Some(id);
             self.fresh_ticks = 0;
@@ -558,65 +588,66 @@ impl Controller {
                 None
             }
         };
+        let fresh = meas.is_some() && reason & !hold_reason::RECOVERING == 0;
 
+        // The mode machine's events, in their order (modes module docs).
+        if inp.estop {
+            self.apply(Event::EStop);
+        } else if self.sm.mode == ControllerMode::EStop {
+            self.apply(Event::Clear);
+        }
+        if new_plant {
+            self.apply(Event::NewPlant);
+        }
+        if fresh {
+            self.fresh_ticks = self.fresh_ticks.saturating_add(1);
+        } else {
+            self.fresh_ticks = 0;
+            if self.plant.is_some() {
+                self.apply(Event::Fault);
+            }
+        }
         // Operator: the velocity is a level, a mode request is an event (acted on once).
-        if let Some(op) = inp.operator {
-            self.r = op.velocity;
-            if self.last_operator_seq != Some(op.header.seq) {
-                self.last_operator_seq = Some(op.header.seq);
+        if let Some(op) = inp.operator.filter(|op| op.validate().is_ok()) {
+            if op.sets_velocity() {
+                self.r = op.velocity;
+            }
+            let key = (op.header.epoch, op.header.seq);
+            if self.last_operator != Some(key) {
+                self.last_operator = Some(key);
                 match op.mode() {
+                    Some(OperatorMode::Stand) => {
+                        self.apply(Event::Stand);
+                    }
+                    Some(OperatorMode::Stop) => {
+                        self.apply(Event::Stop);
+                    }
                     Some(OperatorMode::Walk) => {
-                        if matches!(
-                            self.mode,
-                            ControllerMode::Standing | ControllerMode::Stopping
-                        ) {
-                            self.walk_pending = true;
-                        }
+                        self.apply(Event::Walk);
                     }
-                    Some(OperatorMode::Stand) | Some(OperatorMode::Stop) => {
-                        self.walk_pending = false;
-                        if self.mode == ControllerMode::Walking {
-                            self.mode = ControllerMode::Stopping;
-                        }
-                    }
-                    _ => {}
+                    Some(OperatorMode::Keep) | None => {}
                 }
             }
         }
-
-        let active = match meas {
-            Some(m) if reason == 0 || reason == hold_reason::RECOVERING => {
-                self.fresh_ticks = self.fresh_ticks.saturating_add(1);
-                if matches!(self.mode, ControllerMode::Idle | ControllerMode::Hold) {
-                    if self.fresh_ticks >= self.recover_ticks {
-                        self.enter_standing(&m);
-                        self.hold_reason = 0;
-                        Some(m)
-                    } else {
-                        self.hold_reason = if self.mode == ControllerMode::Hold {
-                            hold_reason::RECOVERING
-                        } else {
-                            0
-                        };
-                        None
-                    }
-                } else if reason & hold_reason::RECOVERING != 0 {
-                    // Swap while running: hold until the new plant has been fresh long enough.
-                    self.mode = ControllerMode::Hold;
-                    self.hold_reason = hold_reason::RECOVERING;
-                    None
-                } else {
-                    Some(m)
-                }
+        let mut active = None;
+        if let Some(m) = meas.filter(|_| fresh) {
+            if self.fresh_ticks >= self.recover_ticks
+                && self.apply(Event::Fresh) == Action::EnterStanding
+            {
+                self.enter_standing(&m);
             }
-            _ => {
-                self.fresh_ticks = 0;
-                if self.mode != ControllerMode::Idle || self.plant.is_some() {
-                    self.mode = ControllerMode::Hold;
-                }
-                self.hold_reason = reason;
-                None
+            if modes::commands(self.sm.mode).joints == JointMode::Track {
+                active = Some(m);
             }
+        }
+        self.hold_reason = match self.sm.mode {
+            ControllerMode::EStop => hold_reason::ESTOP | (reason & !hold_reason::RECOVERING),
+            ControllerMode::Hold if !fresh => reason,
+            ControllerMode::Hold if self.fresh_ticks < self.recover_ticks => {
+                hold_reason::RECOVERING
+            }
+            ControllerMode::Hold => hold_reason::AWAITING_STAND,
+            _ => 0,
         };
 
         match active {
@@ -673,7 +704,7 @@ impl Controller {
         const ANCHOR_SETTLE_S: f64 = 0.05;
         let now = self.tick as f64 * self.ts;
         let walking = matches!(
-            self.mode,
+            self.sm.mode,
             ControllerMode::Walking | ControllerMode::Stopping
         );
 
@@ -687,9 +718,10 @@ impl Controller {
                 self.ramp = None;
             }
         }
-        if self.mode == ControllerMode::Standing && self.ramp.is_none() && self.walk_pending {
-            self.walk_pending = false;
-            self.mode = ControllerMode::Walking;
+        if self.sm.mode == ControllerMode::Standing
+            && self.ramp.is_none()
+            && self.apply(modes::Event::StoodUp) == modes::Action::StartGait
+        {
             self.t_walk = 0.0;
             self.phase_prev = [LegPhase::Stance(0.0); LEGS];
         }
@@ -738,10 +770,11 @@ impl Controller {
                 self.phase_prev[leg] = ph;
             }
             let v_w = self.erg.v_w();
-            if self.mode == ControllerMode::Stopping
+            if self.sm.mode == ControllerMode::Stopping
                 && landed
                 && v_w[0].abs() < 5e-3
                 && v_w[1].abs() < 5e-3
+                && self.apply(modes::Event::GaitEnded) == modes::Action::EndGait
             {
                 // The swinging pair has landed and the body has stopped: end the gait here,
                 // before the other pair lifts (it is at most one tick into its swing).
@@ -751,7 +784,6 @@ impl Controller {
                     }
                 }
                 self.erg.reset([0.0, 0.0]);
-                self.mode = ControllerMode::Standing;
             } else {
                 stance_mask = 0;
                 for leg in 0..LEGS {
@@ -762,7 +794,7 @@ impl Controller {
             }
         }
         let walking = matches!(
-            self.mode,
+            self.sm.mode,
             ControllerMode::Walking | ControllerMode::Stopping
         );
 
@@ -779,7 +811,7 @@ impl Controller {
                 thrust_moment: m.q * Vector3::new(tw[3], tw[4], tw[5]),
                 feet: core::array::from_fn(|leg| self.pred_foot(leg, true)),
             };
-            let r = if self.mode == ControllerMode::Stopping
+            let r = if self.sm.mode == ControllerMode::Stopping
                 || self.t_walk < self.timing.stand_phase_s
             {
                 [0.0, 0.0]
@@ -894,11 +926,13 @@ impl Controller {
     fn outputs(&mut self, inp: &Inputs, m: Option<&Meas>) -> Outputs {
         let now_ns = inp.now_ns;
         let hdr = self.header(now_ns);
+        // What the mode commands; the control law's values only with this tick's measurement.
+        let c = modes::commands(self.sm.mode);
         let running = m.is_some();
         let mut joints = JointCommand::zeroed();
         joints.header = hdr;
         joints.position = self.q_cmd;
-        if running {
+        if running && c.joints == JointMode::Track {
             joints.mode = JointMode::Track as u32;
             joints.velocity = self.qd_cmd;
         } else {
@@ -906,10 +940,10 @@ impl Controller {
         }
         let mut thrust = ThrustCommand::zeroed();
         thrust.header = hdr;
-        if running {
+        if running && c.thrust == modes::Thrust::Attitude {
             thrust.thrust_n = self.thrust_now;
-            thrust.armed = 1;
         }
+        thrust.armed = u32::from(running && c.armed);
 
         let mut grf = GrfEstimate::zeroed();
         grf.header = hdr;
@@ -942,19 +976,19 @@ impl Controller {
         let mut t = ControllerTelemetry::zeroed();
         t.header = hdr;
         t.tick = self.tick;
-        t.mode = self.mode as u32;
+        t.mode = self.sm.mode as u32;
         if let Some(id) = self.plant {
             t.plant_source = id.joint.0;
             t.plant_epoch = id.joint.1;
         }
-        t.hold_reason = if self.mode == ControllerMode::Hold {
+        t.hold_reason = if matches!(self.sm.mode, ControllerMode::Hold | ControllerMode::EStop) {
             self.hold_reason
         } else {
             0
         };
         t.stance_mask = if running { self.stance_mask } else { 0 };
         t.gait_phase = if matches!(
-            self.mode,
+            self.sm.mode,
             ControllerMode::Walking | ControllerMode::Stopping
         ) {
             self.timing.phase(self.t_walk)

@@ -2,9 +2,22 @@
 //! (ARCHITECTURE.md, "Channels" and "Time").
 //!
 //! Real-time mode (default): an absolute-deadline [`Cycle`]; every tick takes the newest valid
-//! sample of each input ([`ipc_types::drain_newest`], rejected samples counted and passed to the
-//! controller, which holds on them), steps with `now = CLOCK_MONOTONIC`, and publishes
-//! JointCommand, ThrustCommand, GrfEstimate and ControllerTelemetry (with `compute_ns`).
+//! sample of each plant input ([`ipc_types::drain_newest`], rejected samples counted and passed
+//! to the controller, which holds on them), steps with `now = CLOCK_MONOTONIC` (the tick's wake
+//! time: after a stall the controller sees its clock jump and holds, `hold_reason` STALLED),
+//! and publishes JointCommand, ThrustCommand, GrfEstimate and ControllerTelemetry (with
+//! `compute_ns`).
+//!
+//! The safety channel (`husky/cmd/safety`) is drained every tick, every sample in order, into
+//! an [`EStopLatch`] ([`ipc_types::drain_safety`]) before the step; the controller gets the
+//! latch's state ([`Inputs::estop`]).
+//!
+//! Operator commands (`husky/cmd/operator`, several publishers) are read every one, in order of
+//! arrival, into a queue of [`OPERATOR_QUEUE`] commands. A malformed one (unknown mode, NaN or
+//! out-of-range velocity, bad header) is dropped and counted (`operator_rejected` in
+//! NodeStatus; the last valid command stays in force): the operator's channel is not the
+//! robot, and a fault there must not end a walk (docs/state-machine.md). A full queue drops its
+//! oldest command (`operator_dropped`).
 //!
 //! Lockstep mode (`--lockstep`): wait on [`LOCKSTEP_STATE_EVENT`] (or a 100 ms timeout, so a
 //! missed event or a stop request is noticed), and step once for every new plant state (a new
@@ -12,9 +25,11 @@
 //! clock); then publish and notify [`LOCKSTEP_COMMAND_EVENT`]. Lockstep runs at normal scheduling.
 //!
 //! Operator commands take effect at their stamp: a command stamped in the future (on the plant's
-//! clock in lockstep, which is how `husky run --lockstep` schedules the walk) waits until `now`
-//! reaches it. In real-time mode every command is stamped with `CLOCK_MONOTONIC` when sent and
-//! so applies at the next tick.
+//! clock in lockstep, which is how `husky run --lockstep` schedules the stand and the walk)
+//! waits in the queue until `now` reaches it. In real-time mode every command is stamped with
+//! `CLOCK_MONOTONIC` when sent and so applies at the next tick. One command becomes current per
+//! tick (the earliest received of those due), so two commands that arrive together are two
+//! events, 0.5 ms apart.
 //!
 //! Inside the loop nothing allocates (other than the small `Arc` iceoryx2 0.10 allocates per
 //! published sample, documented by husky-runtime's tests), logs or blocks other than the
@@ -31,8 +46,9 @@ use husky_runtime::{
 };
 use iceoryx2::prelude::CallbackProgression;
 use ipc_types::{
-    BodyState, ChannelError, ControllerMode, Counter, Health, JointState, LOCKSTEP_COMMAND_EVENT,
-    LOCKSTEP_STATE_EVENT, OperatorCommand, REALTIME_BUFFER, Source, Sub, hold_reason,
+    BodyState, ChannelError, ControllerMode, Counter, EStopLatch, Health, JointState,
+    LOCKSTEP_COMMAND_EVENT, LOCKSTEP_STATE_EVENT, Message, OperatorCommand, REALTIME_BUFFER,
+    SafetyCommand, Source, Sub, hold_reason,
 };
 
 use crate::{Controller, ControllerError, Inputs, Outputs};
@@ -41,6 +57,56 @@ use crate::{Controller, ControllerError, Inputs, Outputs};
 pub const NODE_NAME: &str = "controller";
 /// Longest lockstep wait before the loop looks at its subscribers and the stop flag again.
 pub const LOCKSTEP_POLL: Duration = Duration::from_millis(100);
+/// Operator commands waiting for their stamp (module docs).
+pub const OPERATOR_QUEUE: usize = 8;
+/// Buffer of the operator and safety subscribers: every sample is read, none may be lost to
+/// the newest-only buffer of the plant channels.
+pub const COMMAND_BUFFER: usize = 64;
+
+/// Operator commands in order of arrival, each applied once its stamp is reached. Fixed
+/// capacity, allocation-free.
+#[derive(Debug, Clone, Copy)]
+pub struct OperatorQueue {
+    items: [Option<OperatorCommand>; OPERATOR_QUEUE],
+    dropped: u64,
+}
+
+impl Default for OperatorQueue {
+    fn default() -> Self {
+        Self {
+            items: [None; OPERATOR_QUEUE],
+            dropped: 0,
+        }
+    }
+}
+
+impl OperatorQueue {
+    /// Appends `op`; a full queue drops its oldest command (counted).
+    pub fn push(&mut self, op: OperatorCommand) {
+        if self.items[OPERATOR_QUEUE - 1].is_some() {
+            self.items.rotate_left(1);
+            self.items[OPERATOR_QUEUE - 1] = None;
+            self.dropped += 1;
+        }
+        if let Some(slot) = self.items.iter_mut().find(|s| s.is_none()) {
+            *slot = Some(op);
+        }
+    }
+    /// Removes and returns the earliest received command whose stamp is at most `now_ns`.
+    pub fn pop_due(&mut self, now_ns: u64) -> Option<OperatorCommand> {
+        let i = self
+            .items
+            .iter()
+            .position(|s| s.is_some_and(|o| o.header.stamp_ns <= now_ns))?;
+        let op = self.items[i].take();
+        self.items[i..].rotate_left(1);
+        op
+    }
+    /// Commands dropped because the queue was full.
+    pub fn dropped(&self) -> u64 {
+        self.dropped
+    }
+}
 
 /// How the process runs.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
@@ -70,6 +136,7 @@ struct Ports {
     js: Sub<JointState>,
     bs: Sub<BodyState>,
     op: Sub<OperatorCommand>,
+    safety: Sub<SafetyCommand>,
     jc: ipc_types::Pub<ipc_types::JointCommand>,
     tc: ipc_types::Pub<ipc_types::ThrustCommand>,
     grf: ipc_types::Pub<ipc_types::GrfEstimate>,
@@ -81,10 +148,12 @@ struct Loop {
     ctrl: Controller,
     js: Option<JointState>,
     bs: Option<BodyState>,
-    op_pending: Option<OperatorCommand>,
+    op_queue: OperatorQueue,
     op: Option<OperatorCommand>,
+    latch: EStopLatch,
     received: u64,
     rejected: u64,
+    operator_rejected: u64,
     send_failures: u64,
     /// The state-source refusal has been logged (once per process).
     state_source_logged: bool,
@@ -93,23 +162,31 @@ struct Loop {
 }
 
 impl Loop {
-    /// Drains every input; returns the samples rejected in this drain.
+    /// Drains every input (the safety channel first, into the latch); returns the plant
+    /// samples rejected in this drain.
     fn drain(&mut self, p: &Ports) -> u32 {
+        let ds = ipc_types::drain_safety(&p.safety, &mut self.latch);
         let (dj, _) = ipc_types::drain_newest(&p.js, &mut self.js);
         let (db, _) = ipc_types::drain_newest(&p.bs, &mut self.bs);
-        let (dop, _) = ipc_types::drain_newest(&p.op, &mut self.op_pending);
-        let rejected = dj.rejected + db.rejected + dop.rejected;
-        self.received += u64::from(dj.received + db.received + dop.received);
+        let mut dop = 0u32;
+        while let Ok(Some(sample)) = p.op.receive() {
+            dop += 1;
+            let op: OperatorCommand = *sample.payload();
+            if op.validate().is_ok() {
+                self.op_queue.push(op);
+            } else {
+                self.operator_rejected += 1;
+            }
+        }
+        let rejected = dj.rejected + db.rejected;
+        self.received += u64::from(ds + dj.received + db.received + dop);
         self.rejected += u64::from(rejected);
         rejected
     }
 
     fn step(&mut self, p: &Ports, now_ns: u64, rejected: u32, started_ns: u64) -> Outputs {
-        if let Some(o) = self.op_pending
-            && o.header.stamp_ns <= now_ns
-        {
+        if let Some(o) = self.op_queue.pop_due(now_ns) {
             self.op = Some(o);
-            self.op_pending = None;
         }
         let mut out = self.ctrl.step(&Inputs {
             now_ns,
@@ -117,6 +194,7 @@ impl Loop {
             body_state: self.bs.as_ref(),
             operator: self.op.as_ref(),
             rejected,
+            estop: self.latch.latched(),
         });
         out.telemetry.compute_ns = monotonic_ns().saturating_sub(started_ns);
         let sent = [
@@ -177,7 +255,7 @@ impl Loop {
         }
     }
 
-    fn counters(&self, out: Option<&Outputs>) -> [Counter; 5] {
+    fn counters(&self, out: Option<&Outputs>) -> [Counter; 8] {
         let (hold, plant) = out.map_or((0, 0), |o| {
             (o.telemetry.hold_reason, o.telemetry.plant_epoch)
         });
@@ -187,6 +265,9 @@ impl Loop {
             Counter::new("send_failures", self.send_failures),
             Counter::new("hold_reason", u64::from(hold)),
             Counter::new("plant_epoch", plant),
+            Counter::new("operator_rejected", self.operator_rejected),
+            Counter::new("operator_dropped", self.op_queue.dropped()),
+            Counter::new("estops", self.latch.estops()),
         ]
     }
 }
@@ -195,13 +276,25 @@ fn health(out: Option<&Outputs>) -> (Health, &'static str, u32) {
     let Some(out) = out else {
         return (Health::Starting, "no tick yet", ControllerMode::Idle as u32);
     };
+    let reason = out.telemetry.hold_reason;
     let (h, d) = match out.telemetry.mode() {
-        Some(ControllerMode::Hold) if out.telemetry.hold_reason & hold_reason::ESTIMATOR != 0 => (
+        Some(ControllerMode::EStop) => (
+            Health::Warning,
+            "e-stop latched: joints held, thrust zero; `husky estop --clear`, then a Stand",
+        ),
+        Some(ControllerMode::Hold) if reason & hold_reason::ESTIMATOR != 0 => (
             Health::Warning,
             "hold: controller.state_source cannot run on this body state (truth on hardware?)",
         ),
+        Some(ControllerMode::Hold) if reason == hold_reason::AWAITING_STAND => (
+            Health::Ok,
+            "passive: inputs fresh, waiting for an operator's Stand",
+        ),
         Some(ControllerMode::Hold) => (Health::Warning, "hold (see hold_reason)"),
-        Some(ControllerMode::Idle) => (Health::Ok, "idle: no plant"),
+        Some(ControllerMode::Idle) if out.telemetry.plant_epoch == 0 => {
+            (Health::Ok, "idle: no plant")
+        }
+        Some(ControllerMode::Idle) => (Health::Ok, "idle: waiting for an operator's Stand"),
         _ => (Health::Ok, ""),
     };
     (h, d, out.telemetry.mode)
@@ -217,7 +310,8 @@ pub fn run(config: &Config, opts: Options) -> Result<(), ProcessError> {
     let ports = Ports {
         js: ipc_types::subscriber(&ipc_types::joint_state(&node)?, REALTIME_BUFFER)?,
         bs: ipc_types::subscriber(&ipc_types::body_state(&node)?, REALTIME_BUFFER)?,
-        op: ipc_types::subscriber(&ipc_types::operator_command(&node)?, REALTIME_BUFFER)?,
+        op: ipc_types::subscriber(&ipc_types::operator_command(&node)?, COMMAND_BUFFER)?,
+        safety: ipc_types::subscriber(&ipc_types::safety_command(&node)?, COMMAND_BUFFER)?,
         jc: ipc_types::publisher(&ipc_types::joint_command(&node)?)?,
         tc: ipc_types::publisher(&ipc_types::thrust_command(&node)?)?,
         grf: ipc_types::publisher(&ipc_types::grf_estimate(&node)?)?,
@@ -238,10 +332,12 @@ pub fn run(config: &Config, opts: Options) -> Result<(), ProcessError> {
         ctrl,
         js: None,
         bs: None,
-        op_pending: None,
+        op_queue: OperatorQueue::default(),
         op: None,
+        latch: EStopLatch::new(),
         received: 0,
         rejected: 0,
+        operator_rejected: 0,
         send_failures: 0,
         state_source_logged: false,
         logged_plant: None,
@@ -267,6 +363,7 @@ pub fn run(config: &Config, opts: Options) -> Result<(), ProcessError> {
         notify.ready()?;
         let mut stepped: Option<(u64, u64)> = None;
         let mut last_step_ns = 0u64;
+        let mut stepped_estop = false;
         while !shutdown.requested() {
             waitset
                 .wait_and_process_once_with_timeout(
@@ -304,10 +401,12 @@ pub fn run(config: &Config, opts: Options) -> Result<(), ProcessError> {
                 };
                 last_step_ns = now_mono;
                 recorder.record_sample(period_ns, monotonic_ns().saturating_sub(now_mono), 0);
-            } else if rejected > 0 {
-                // An invalid sample with no new state: the controller holds on it now.
+            } else if rejected > 0 || lp.latch.latched() != stepped_estop {
+                // An invalid sample or an e-stop (or its clear) with no new state: the
+                // controller acts on it now.
                 last = Some(lp.step(&ports, monotonic_ns(), rejected, now_mono));
             }
+            stepped_estop = lp.latch.latched();
             let (h, detail, mode) = health(last.as_ref());
             let counters = lp.counters(last.as_ref());
             status.publish_if_due(

@@ -57,6 +57,7 @@ fn walking_state(
             body_state: Some(&bs),
             operator: Some(&op),
             rejected: 0,
+            estop: false,
         });
         (js, bs, _) = plant.step(&out.joints, &out.thrust);
     }
@@ -80,6 +81,7 @@ fn bench(c: &mut Criterion) {
                         body_state: Some(bs),
                         operator: Some(&op),
                         rejected: 0,
+                        estop: false,
                     });
                 }
                 (c, samples[i])
@@ -91,6 +93,7 @@ fn bench(c: &mut Criterion) {
                     body_state: Some(bs),
                     operator: Some(&op),
                     rejected: 0,
+                    estop: false,
                 }))
             },
             BatchSize::SmallInput,
@@ -151,6 +154,7 @@ fn distribution() {
             body_state: Some(bs),
             operator: Some(&op),
             rejected: 0,
+            estop: false,
         }));
         ns.push(t0.elapsed().as_nanos() as u64);
     }

@@ -70,8 +70,17 @@ enum Command {
     Status(husky::ops::StatusArgs),
     /// `husky status`, refreshed every second until Ctrl-C.
     Top(husky::ops::StatusArgs),
-    /// Send one operator command (velocity and/or mode) to the controller.
+    /// Send one operator command (velocity and/or mode, or a fault reset) to the controller.
+    ///
+    /// Exit 1 when nobody is subscribed or no controller ticks after it; exit 2 for a value it
+    /// refuses (non-finite or out of range).
     Cmd(husky::ops::CmdArgs),
+    /// Emergency stop: every node latches it (drives hold, fans zero, disarmed) until --clear.
+    ///
+    /// Waits up to 1 s for the controller (mode EStop, with the time from the command) and every
+    /// node that reports an `estop` counter to confirm; exit 1 when nobody is subscribed or
+    /// nobody confirmed. After --clear the controller is passive until an operator's Stand.
+    Estop(husky::ops::EStopArgs),
     /// Off the robot: stop (--to none) or start (--to sim) the simulated plant; the controller runs on.
     Swap(husky::ops::SwapArgs),
     /// Draw the paper's figures 5-10 of a recorded run as PNG (RUN_DIR/recording.mcap).
@@ -187,7 +196,8 @@ fn main() -> ExitCode {
         }),
         Command::Status(a) => report("status", husky::ops::status(&a)),
         Command::Top(a) => report("top", husky::ops::top(&a)),
-        Command::Cmd(a) => report("cmd", husky::ops::cmd(&a)),
+        Command::Cmd(a) => husky::ops::cmd_main(&a),
+        Command::Estop(a) => husky::ops::estop_main(&a),
         Command::Swap(a) => report("swap", husky::ops::swap(&a)),
         Command::Plot(a) => husky::plot::cli(&a),
         Command::MavlinkBridge(a) => {

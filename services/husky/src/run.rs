@@ -6,10 +6,13 @@
 //! summary table ([`crate::summary`]) computed from what was published: ControllerTelemetry,
 //! GrfEstimate and SimTruth of every tick. Exit 1 when a child failed.
 //!
-//! Real-time: the Walk command is sent when the controller's telemetry has run `--stand` s since
-//! the first plant sample, stamped with `CLOCK_MONOTONIC`. Lockstep: the Walk command is sent
-//! before the children start, stamped `--stand` s on the plant's simulated clock; the controller
-//! applies it when its clock reaches the stamp, which makes the run the same as `husky sim`.
+//! The controller is passive until an operator's Stand, so the run sends one first. Real-time:
+//! the Stand goes out at start (the controller gets it as the channel's history), the Walk
+//! when the controller's telemetry has run `--stand` s since the first plant sample, both
+//! stamped with `CLOCK_MONOTONIC`. Lockstep: once the controller is up (subscribed), before
+//! the plant starts, the Stand stamped 0 and the Walk stamped `--stand` s on the plant's
+//! simulated clock; the controller applies each when its clock reaches the stamp, which makes
+//! the run the same as `husky sim`.
 //! Telemetry is paired with the SimTruth of the plant state the controller stepped on (equal
 //! stamps in lockstep; the newest not later in real time) and with the GrfEstimate of the same
 //! tick (same seq).
@@ -21,8 +24,8 @@
 //! values, the effective config, the version, the scenario) and `plots/`, the figures of
 //! `husky plot`.
 //!
-//! `husky run` owns the operator channel (one publisher) for the whole run: `husky cmd` is
-//! refused meanwhile, with a message that says so.
+//! The operator channel takes several publishers: a `husky cmd` during the run reaches the
+//! controller too (a Stop stops the walk; the run does not send the Walk again).
 
 use std::collections::VecDeque;
 use std::io::IsTerminal;
@@ -34,7 +37,7 @@ use anyhow::{Context, bail};
 use husky_controller::Outputs;
 use iceoryx2::port::update_connections::UpdateConnections;
 use ipc_types::{
-    ChannelError, ControllerMode, ControllerTelemetry, GrfEstimate, Header, JointCommand, Message,
+    ControllerMode, ControllerTelemetry, GrfEstimate, Header, JointCommand, Message,
     NodeStatus, OperatorCommand, OperatorMode, SUBSCRIBER_MAX_BUFFER, SimTruth, Source,
     ThrustCommand, hold_reason,
 };
@@ -297,13 +300,7 @@ pub fn run(a: &RunArgs) -> anyhow::Result<std::process::ExitCode> {
     }
     let shutdown = husky_runtime::install_shutdown_handler()?;
     let node = husky_runtime::create_node(&config, &format!("husky-run-{}", std::process::id()))?;
-    let op_pub = ipc_types::publisher(&ipc_types::operator_command(&node)?).map_err(|e| match e {
-        ChannelError::PublisherTaken { .. } => anyhow::anyhow!(
-            "the operator channel is taken: another `husky run` or `husky cmd` is running under prefix {:?}",
-            config.ipc.prefix
-        ),
-        other => other.into(),
-    })?;
+    let op_pub = ipc_types::publisher(&ipc_types::operator_command(&node)?)?;
     let big = SUBSCRIBER_MAX_BUFFER;
     let tel_sub = ipc_types::subscriber(&ipc_types::controller_telemetry(&node)?, big)?;
     let grf_sub = ipc_types::subscriber(&ipc_types::grf_estimate(&node)?, big)?;
@@ -322,10 +319,7 @@ pub fn run(a: &RunArgs) -> anyhow::Result<std::process::ExitCode> {
     let dt = config.controller_period_s();
     let total_ns = ((a.stand + a.duration) / dt).round() as u64 * (dt * 1e9).round() as u64;
     let mut seq = 1u64;
-    if a.lockstep {
-        let stamp = (a.stand * 1e9).round() as u64;
-        ipc_types::send(&op_pub, &operator(OperatorMode::Walk, a.vx, seq, stamp))?;
-    } else {
+    if !a.lockstep {
         let now = husky_runtime::monotonic_ns();
         ipc_types::send(&op_pub, &operator(OperatorMode::Stand, 0.0, seq, now))?;
     }
@@ -363,6 +357,15 @@ pub fn run(a: &RunArgs) -> anyhow::Result<std::process::ExitCode> {
     let started = (|| -> anyhow::Result<()> {
         procs.push(Proc::spawn("controller", &a.common, &step_args)?);
         wait_for_status(&ctrl_status, &mut procs[0], &shutdown)?;
+        if a.lockstep {
+            // The controller subscribes before its first status: both commands reach it, in
+            // order, and wait in its queue for their stamps on the plant's clock.
+            let _ = op_pub.update_connections();
+            ipc_types::send(&op_pub, &operator(OperatorMode::Stand, 0.0, seq, 0))?;
+            seq += 1;
+            let stamp = (a.stand * 1e9).round() as u64;
+            ipc_types::send(&op_pub, &operator(OperatorMode::Walk, a.vx, seq, stamp))?;
+        }
         procs.push(Proc::spawn("plant-sim", &a.common, &step_args)?);
         Ok(())
     })();
@@ -405,7 +408,7 @@ pub fn run(a: &RunArgs) -> anyhow::Result<std::process::ExitCode> {
         if failed || procs.iter_mut().all(|p| p.poll().is_some()) {
             break;
         }
-        // Delivers the history (the scheduled Walk) to a subscriber that connected after it.
+        // Delivers the history (the Stand) to a subscriber that connected after it.
         let _ = op_pub.update_connections();
         // Telemetry first: its partners were published before it.
         tel_buf.clear();

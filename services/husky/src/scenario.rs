@@ -139,7 +139,7 @@ pub const COLUMNS: &[(&str, &str)] = &[
     ("t", "time since start, s"),
     (
         "mode",
-        "controller mode (Idle, Standing, Walking, Stopping, Hold)",
+        "controller mode (Idle, Standing, Walking, Stopping, Hold, EStop)",
     ),
     ("px,py,pz", "body CoM position (world, truth), m"),
     ("roll,pitch,yaw", "body attitude Z-Y-X (truth), rad"),
@@ -353,6 +353,7 @@ pub fn run_with_plant_samples(
             body_state: Some(&bs),
             operator: Some(&op),
             rejected: 0,
+            estop: false,
         });
         let row = Row { t, truth, out };
         summary.push(&row.record());

@@ -78,6 +78,7 @@ fn walk_and_count(config: &Config) {
             body_state: Some(&bs),
             operator: Some(&op),
             rejected: 0,
+            estop: false,
         };
         ARMED.with(|a| a.set(true));
         let out = ctrl.step(&inputs);

@@ -306,6 +306,7 @@ fn truth_is_refused_on_hardware_and_the_estimate_never_reads_body_position() {
                 body_state: Some(&bs),
                 operator: Some(&op),
                 rejected: 0,
+                estop: false,
             }));
         }
         let case = format!("{source:?} on {plant_source:?}");

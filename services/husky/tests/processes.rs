@@ -11,8 +11,8 @@ use std::time::{Duration, Instant};
 
 use husky::scenario::{self, Scenario};
 use ipc_types::{
-    ControllerMode, ControllerTelemetry, Header, JointState, Message, NodeStatus, OperatorCommand,
-    OperatorMode, Source, Sub, ThrustCommand,
+    ControllerMode, ControllerTelemetry, Header, JointCommand, JointMode, JointState, Message,
+    NodeStatus, OperatorCommand, OperatorMode, Pub, Source, Sub, ThrustCommand, hold_reason,
 };
 
 const EXE: &str = env!("CARGO_BIN_EXE_husky");
@@ -98,7 +98,9 @@ fn assert_clean(prefix: &str) {
 /// The test's own view of the channels.
 struct Probe {
     node: iceoryx2::node::Node<ipc_types::Ipc>,
+    op: Pub<OperatorCommand>,
     tel: Sub<ControllerTelemetry>,
+    jc: Sub<JointCommand>,
     thrust: Sub<ThrustCommand>,
     js: Sub<JointState>,
     ctrl_status: Sub<NodeStatus>,
@@ -111,8 +113,10 @@ impl Probe {
         let node = husky_runtime::create_node(&c, "probe").expect("node");
         let big = ipc_types::SUBSCRIBER_MAX_BUFFER;
         Self {
+            op: ipc_types::publisher(&ipc_types::operator_command(&node).unwrap()).unwrap(),
             tel: ipc_types::subscriber(&ipc_types::controller_telemetry(&node).unwrap(), big)
                 .unwrap(),
+            jc: ipc_types::subscriber(&ipc_types::joint_command(&node).unwrap(), big).unwrap(),
             thrust: ipc_types::subscriber(&ipc_types::thrust_command(&node).unwrap(), big).unwrap(),
             js: ipc_types::subscriber(&ipc_types::joint_state(&node).unwrap(), big).unwrap(),
             ctrl_status: ipc_types::subscriber(
@@ -127,6 +131,18 @@ impl Probe {
             .unwrap(),
             node,
         }
+    }
+
+    /// Sends an operator command (seq: the send time, so every one is a new event).
+    fn send(&self, mode: OperatorMode, vx: f64) {
+        let seq = husky_runtime::monotonic_ns();
+        ipc_types::send(&self.op, &operator(mode, vx, seq)).unwrap();
+    }
+
+    /// The operator's Stand, then telemetry until the controller is Standing.
+    fn stand(&self) -> ControllerTelemetry {
+        self.send(OperatorMode::Stand, 0.0);
+        self.telemetry_until(|t| t.mode() == Some(ControllerMode::Standing))
     }
 
     /// Telemetry until `pred` holds; returns that sample.
@@ -285,13 +301,12 @@ fn a_second_plant_is_refused_and_the_first_runs_on_and_sigterm_leaves_nothing() 
 fn pulled_plant_holds_within_10_ms_and_a_new_plant_stands_without_walking() {
     let p = prefix();
     let probe = Probe::new(&p);
-    let op_pub = ipc_types::publisher(&ipc_types::operator_command(&probe.node).unwrap()).unwrap();
     let mut ctrl = Proc::start(&p, &["controller"]);
     let mut plant = Proc::start(&p, &["plant-sim"]);
-    let standing = probe.telemetry_until(|t| t.mode() == Some(ControllerMode::Standing));
+    let standing = probe.stand();
     // Past the stand-up ramp, then walk.
     probe.telemetry_until(|t| t.header.stamp_ns > standing.header.stamp_ns + 1_500_000_000);
-    ipc_types::send(&op_pub, &operator(OperatorMode::Walk, 0.2, 1)).unwrap();
+    probe.send(OperatorMode::Walk, 0.2);
     let walking = probe.telemetry_until(|t| t.mode() == Some(ControllerMode::Walking));
     let old_epoch = walking.plant_epoch;
     probe.telemetry_until(|t| t.header.stamp_ns > walking.header.stamp_ns + 200_000_000);
@@ -342,17 +357,24 @@ fn pulled_plant_holds_within_10_ms_and_a_new_plant_stands_without_walking() {
     assert!(checked >= 20);
 
     let mut plant2 = Proc::start(&p, &["plant-sim"]);
-    let back = probe.telemetry_until(|t| {
-        t.plant_epoch != old_epoch && t.mode() == Some(ControllerMode::Standing)
+    // The new plant: passive (Hold) until an operator's Stand, however long it waits.
+    let fresh = probe.telemetry_until(|t| {
+        t.plant_epoch != old_epoch && t.hold_reason == hold_reason::AWAITING_STAND
     });
+    probe.telemetry_until(|t| {
+        assert_eq!(t.mode(), Some(ControllerMode::Hold), "stood up on its own");
+        t.header.stamp_ns > fresh.header.stamp_ns + 1_000_000_000
+    });
+    let back = probe.stand();
     assert_ne!(back.plant_epoch, 0);
+    assert_ne!(back.plant_epoch, old_epoch);
     // It stays standing: no Walk without a new command (2 s of its own telemetry).
     probe.telemetry_until(|t| {
         assert_ne!(t.mode(), Some(ControllerMode::Walking), "walked on its own");
         t.header.stamp_ns > back.header.stamp_ns + 2_000_000_000
     });
     assert!(ctrl.running(), "the controller restarted or died");
-    drop((op_pub, probe));
+    drop(probe);
     assert!(plant2.terminate().success());
     assert!(ctrl.terminate().success());
     assert_clean(&p);
@@ -364,7 +386,7 @@ fn a_joint_state_with_nan_is_rejected_counted_and_the_controller_holds() {
     let probe = Probe::new(&p);
     let mut ctrl = Proc::start(&p, &["controller"]);
     let mut plant = Proc::start(&p, &["plant-sim"]);
-    probe.telemetry_until(|t| t.mode() == Some(ControllerMode::Standing));
+    probe.stand();
     let mut good = None;
     while good.is_none() {
         ipc_types::drain_newest(&probe.js, &mut good);
@@ -393,7 +415,7 @@ fn killed_controller_the_plant_holds_and_a_new_controller_takes_over() {
     let probe = Probe::new(&p);
     let mut ctrl = Proc::start(&p, &["controller"]);
     let mut plant = Proc::start(&p, &["plant-sim"]);
-    probe.telemetry_until(|t| t.mode() == Some(ControllerMode::Standing));
+    probe.stand();
     Probe::status_until(&probe.plant_status, |s| counter(s, "holding") == 0);
     ctrl.signal(libc::SIGKILL);
     ctrl.wait();
@@ -403,7 +425,9 @@ fn killed_controller_the_plant_holds_and_a_new_controller_takes_over() {
     // No clean-up by hand: the new controller removes the dead one's resources and publishes.
     let mut ctrl2 = Proc::start(&p, &["controller"]);
     Probe::status_until(&probe.plant_status, |s| counter(s, "holding") == 0);
-    probe.telemetry_until(|t| t.mode() == Some(ControllerMode::Standing));
+    // A new controller starts passive: it stands only when told.
+    probe.telemetry_until(|t| t.mode() == Some(ControllerMode::Idle) && t.plant_epoch != 0);
+    probe.stand();
     drop(probe);
     assert!(ctrl2.terminate().success());
     assert!(plant.terminate().success());
@@ -561,5 +585,90 @@ fn a_hold_during_husky_run_is_reported_with_its_reason() {
     assert!(names.contains("JOINT_STATE_STALE"), "{names}");
     assert!(holds[0]["t_s"].as_f64().expect("t_s") > 0.0);
     let _ = std::fs::remove_dir_all(&out);
+    assert_clean(&p);
+}
+
+/// Standing past the ramp, then walking (real time).
+fn walk(probe: &Probe) -> ControllerTelemetry {
+    let standing = probe.stand();
+    probe.telemetry_until(|t| t.header.stamp_ns > standing.header.stamp_ns + 1_200_000_000);
+    probe.send(OperatorMode::Walk, 0.2);
+    probe.telemetry_until(|t| t.mode() == Some(ControllerMode::Walking))
+}
+
+/// Issue 15 item 8: the controller stopped for 200 ms (SIGSTOP, as a stalled core would) while
+/// walking. The plant runs on, so its samples are fresh when the controller wakes; the
+/// controller sees its own clock jump, holds at its first tick, and then waits for a Stand.
+#[test]
+fn a_stalled_controller_sees_its_missed_deadlines_and_holds_until_a_stand() {
+    let p = prefix();
+    let probe = Probe::new(&p);
+    let mut ctrl = Proc::start(&p, &["controller"]);
+    let mut plant = Proc::start(&p, &["plant-sim"]);
+    let walking = walk(&probe);
+    probe.telemetry_until(|t| t.header.stamp_ns > walking.header.stamp_ns + 300_000_000);
+    ctrl.signal(libc::SIGSTOP);
+    std::thread::sleep(Duration::from_millis(200));
+    ctrl.signal(libc::SIGCONT);
+    // The first tick after the gap (in the controller's own stamps).
+    let mut prev: Option<u64> = None;
+    let first = probe.telemetry_until(|t| {
+        let gap = prev.is_some_and(|p| t.header.stamp_ns > p + 100_000_000);
+        prev = Some(t.header.stamp_ns);
+        gap
+    });
+    assert_eq!(first.mode(), Some(ControllerMode::Hold), "{first:?}");
+    assert_ne!(first.hold_reason & hold_reason::STALLED, 0, "{first:?}");
+    // Its joint command of that tick holds (no command from before the stall is replayed).
+    let until = Instant::now() + PATIENCE;
+    'find: loop {
+        assert!(Instant::now() < until, "no joint command of the first tick");
+        while let Ok(Some(s)) = probe.jc.receive() {
+            if s.payload().header.seq == first.header.seq {
+                assert_eq!(s.payload().mode, JointMode::Hold as u32);
+                break 'find;
+            }
+        }
+        std::thread::sleep(Duration::from_millis(1));
+    }
+    // Then the usual recovery, which is passive.
+    let fresh = probe.telemetry_until(|t| t.hold_reason == hold_reason::AWAITING_STAND);
+    probe.telemetry_until(|t| {
+        assert_eq!(t.mode(), Some(ControllerMode::Hold), "left Hold on its own");
+        t.header.stamp_ns > fresh.header.stamp_ns + 500_000_000
+    });
+    probe.stand();
+    drop(probe);
+    assert!(plant.terminate().success());
+    assert!(ctrl.terminate().success());
+    assert_clean(&p);
+}
+
+/// Issue 15 item 9: malformed operator commands (mode 99, a NaN velocity) from a same-user
+/// process are dropped and counted; the walk goes on with the last valid command.
+#[test]
+fn malformed_operator_commands_are_counted_and_the_walk_goes_on() {
+    let p = prefix();
+    let probe = Probe::new(&p);
+    let mut ctrl = Proc::start(&p, &["controller"]);
+    let mut plant = Proc::start(&p, &["plant-sim"]);
+    let walking = walk(&probe);
+    let mut bad = operator(OperatorMode::Walk, 0.2, husky_runtime::monotonic_ns());
+    bad.mode = 99;
+    ipc_types::send(&probe.op, &bad).unwrap();
+    let mut bad = operator(OperatorMode::Stop, f64::NAN, husky_runtime::monotonic_ns());
+    bad.velocity[1] = 0.1;
+    ipc_types::send(&probe.op, &bad).unwrap();
+    let st = Probe::status_until(&probe.ctrl_status, |s| counter(s, "operator_rejected") >= 2);
+    assert_eq!(counter(&st, "operator_rejected"), 2);
+    assert_eq!(counter(&st, "rejected"), 0, "counted as a plant input");
+    // Still walking, at the last valid command's velocity, half a second later.
+    let later = probe.telemetry_until(|t| t.header.stamp_ns > st.header.stamp_ns + 500_000_000);
+    assert_eq!(later.mode(), Some(ControllerMode::Walking), "{later:?}");
+    assert_eq!(later.r, [0.2, 0.0]);
+    assert!(later.tick > walking.tick);
+    drop(probe);
+    assert!(plant.terminate().success());
+    assert!(ctrl.terminate().success());
     assert_clean(&p);
 }

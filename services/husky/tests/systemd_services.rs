@@ -23,7 +23,7 @@ use std::sync::atomic::{AtomicU32, Ordering};
 use std::sync::mpsc::{Receiver, channel};
 use std::time::{Duration, Instant};
 
-use ipc_types::{ControllerMode, ControllerTelemetry, Source, Sub};
+use ipc_types::{ControllerMode, ControllerTelemetry, Source, Sub, hold_reason};
 
 const BIN: &str = env!("CARGO_BIN_EXE_husky");
 /// A bound on a hang only (two shared cores, other builds running), never a speed bound.
@@ -127,6 +127,24 @@ impl Setup {
             std::thread::sleep(Duration::from_millis(20));
         }
         drives
+    }
+
+    /// `husky cmd --mode stand --config FILE`: the operator's Stand (the controller is passive
+    /// after a start, a Hold or a new epoch until one).
+    fn stand(&self) {
+        let o = Command::new(BIN)
+            .args(["cmd", "--mode", "stand", "--config"])
+            .arg(&self.config_path)
+            .env_remove("NOTIFY_SOCKET")
+            .stdin(Stdio::null())
+            .output()
+            .expect("husky cmd");
+        assert!(
+            o.status.success(),
+            "husky cmd --mode stand: {:?}\n{}",
+            o.status,
+            String::from_utf8_lossy(&o.stderr)
+        );
     }
 
     /// A process that is not a unit here (the simulated drives stand in for the hardware).
@@ -440,7 +458,8 @@ fn standing_on(t: &ControllerTelemetry, source: Source) -> bool {
 /// `systemctl start husky-sim.target`, then `systemctl start husky-hw.target`: the hw target's
 /// Conflicts= stops the simulated plant (SIGTERM), then its units start the CAN driver and the
 /// MAVLink bridge. The controller (PartOf neither target) keeps running: same process, never
-/// restarted, and it ends Standing on the hardware source.
+/// restarted. On the new (hardware) epoch it is passive, whatever the fresh data, until the
+/// operator's Stand after the swap; then it stands on the hardware source.
 #[test]
 fn swap_as_the_targets_perform_it_keeps_the_controller_and_ends_standing_on_hardware() {
     let mut pixhawk = peer::Peer::start(&[]);
@@ -466,6 +485,10 @@ fn swap_as_the_targets_perform_it_keeps_the_controller_and_ends_standing_on_hard
     plant.until("READY=1");
     let controller_pid = controller.child.id();
     let mut telemetry = Telemetry::open(&s.config());
+    telemetry.until("the simulated plant", &mut controller, |t| {
+        t.plant_source == Source::Sim as u32
+    });
+    s.stand();
     let sim = telemetry.until("Standing on Sim", &mut controller, |t| {
         standing_on(t, Source::Sim)
     });
@@ -485,18 +508,42 @@ fn swap_as_the_targets_perform_it_keeps_the_controller_and_ends_standing_on_hard
     can.until("READY=1");
     bridge.until("READY=1");
 
+    // The safety test of issue 14: on the new epoch the controller stays passive (Hold, joints
+    // held, thrust zero) with fresh hardware data, until the operator's Stand.
+    let fresh = telemetry.until(
+        "fresh hardware data, waiting for a Stand",
+        &mut controller,
+        |t| {
+            assert!(
+                !standing_on(t, Source::Hardware),
+                "stood up on the hardware without a Stand"
+            );
+            t.plant_source == Source::Hardware as u32
+                && t.hold_reason == hold_reason::AWAITING_STAND
+        },
+    );
+    telemetry.until("a second of passive ticks", &mut controller, |t| {
+        assert_ne!(
+            t.mode(),
+            Some(ControllerMode::Standing),
+            "stood up on the hardware without a Stand: {t:?}"
+        );
+        assert_ne!(t.mode(), Some(ControllerMode::Walking));
+        t.tick >= fresh.tick + 2000
+    });
+    s.stand();
     let hw = telemetry.until("Standing on Hardware", &mut controller, |t| {
         standing_on(t, Source::Hardware)
     });
     assert_ne!(hw.plant_epoch, 0);
     assert_ne!(hw.plant_epoch, sim_epoch, "the swap is a new epoch");
-    // A second of ticks later it is (still, or again after a late Pixhawk frame under load held
-    // it for a moment) Standing on Hardware: the same process, its tick count running on.
-    let later = telemetry.until(
-        "Standing on Hardware a second later",
-        &mut controller,
-        |t| t.tick >= hw.tick + 2000 && standing_on(t, Source::Hardware),
-    );
+    // A second of ticks later it is still on the hardware: the same process, its tick count
+    // running on (Standing, or in Hold if a late Pixhawk frame under load held it: then it
+    // waits for a Stand; never walking).
+    let later = telemetry.until("a second later on Hardware", &mut controller, |t| {
+        assert_ne!(t.mode(), Some(ControllerMode::Walking));
+        t.tick >= hw.tick + 2000 && t.plant_source == Source::Hardware as u32
+    });
     assert_eq!(later.plant_epoch, hw.plant_epoch, "no further swap");
     assert!(controller.running(), "{}", controller.log());
     let log = controller.log();

@@ -7,6 +7,11 @@
 //! - Command watchdog: no JointCommand for `sim.command_timeout_ms` holds the joints
 //!   (`JointMode::Hold`: where they were when the hold began); no ThrustCommand for as long
 //!   zeroes and disarms the thrust. Counted (`watchdog_trips`) and shown in NodeStatus.
+//! - E-stop: the safety channel (`husky/cmd/safety`) is drained every tick, every sample in
+//!   order, into an [`EStopLatch`]. While it is latched the plant does what the drives and the
+//!   autopilot do on an e-stop: the joints hold where they are (a quick stop), the fans go to
+//!   zero and disarm, whatever the controller commands. Only an explicit clear releases it
+//!   (`estop` in NodeStatus).
 //! - Real-time mode (default): an absolute-deadline [`Cycle`] at `sim.rate_hz`; each tick takes
 //!   the newest commands, steps, and publishes with `stamp_ns = CLOCK_MONOTONIC` (the plant's own
 //!   stamps are simulated time).
@@ -27,9 +32,9 @@ use husky_runtime::{
 };
 use iceoryx2::prelude::CallbackProgression;
 use ipc_types::{
-    BodyState, ChannelError, Counter, Health, JointCommand, JointMode, JointState,
-    LOCKSTEP_COMMAND_EVENT, LOCKSTEP_STATE_EVENT, Message, Pub, REALTIME_BUFFER, SimTruth, Source,
-    Sub, ThrustCommand,
+    BodyState, ChannelError, Counter, EStopLatch, Health, JointCommand, JointMode, JointState,
+    LOCKSTEP_COMMAND_EVENT, LOCKSTEP_STATE_EVENT, Message, Pub, REALTIME_BUFFER, SafetyCommand,
+    SimTruth, Source, Sub, ThrustCommand,
 };
 
 use crate::{Plant, PlantError};
@@ -80,6 +85,8 @@ fn plant_publisher<T: Message>(ch: &ipc_types::Channel<T>) -> Result<Pub<T>, Pro
 struct Commands {
     jc_sub: Sub<JointCommand>,
     tc_sub: Sub<ThrustCommand>,
+    safety_sub: Sub<SafetyCommand>,
+    latch: EStopLatch,
     jc: Option<JointCommand>,
     tc: Option<ThrustCommand>,
     jc_at_ns: Option<u64>,
@@ -95,6 +102,7 @@ struct Commands {
 impl Commands {
     /// Drains both channels at `now_ns`; returns (new joint command, new thrust command).
     fn drain(&mut self, now_ns: u64) -> (bool, bool) {
+        ipc_types::drain_safety(&self.safety_sub, &mut self.latch);
         let (dj, _) = ipc_types::drain_newest(&self.jc_sub, &mut self.jc);
         let (dt, _) = ipc_types::drain_newest(&self.tc_sub, &mut self.tc);
         self.rejected += u64::from(dj.rejected + dt.rejected);
@@ -109,7 +117,8 @@ impl Commands {
         (new_j, new_t)
     }
 
-    /// The commands to step with at `now_ns`: the newest, or the watchdog's.
+    /// The commands to step with at `now_ns`: the newest, or the watchdog's; while the e-stop
+    /// is latched, hold and zero thrust whatever was commanded.
     fn current(&mut self, now_ns: u64) -> (&JointCommand, &ThrustCommand) {
         let fresh =
             |at: Option<u64>| at.is_some_and(|t| now_ns.saturating_sub(t) <= self.timeout_ns);
@@ -119,6 +128,9 @@ impl Commands {
             self.trips += 1;
         }
         self.holding = holding;
+        if self.latch.latched() {
+            return (&self.hold_joints, &self.zero_thrust);
+        }
         let j = match (&self.jc, jf) {
             (Some(j), true) => j,
             _ => &self.hold_joints,
@@ -130,10 +142,11 @@ impl Commands {
         (j, t)
     }
 
-    fn counters(&self, ticks: u64, epoch: u64) -> [Counter; 5] {
+    fn counters(&self, ticks: u64, epoch: u64) -> [Counter; 6] {
         [
             Counter::new("watchdog_trips", self.trips),
             Counter::new("holding", u64::from(self.holding)),
+            Counter::new("estop", u64::from(self.latch.latched())),
             Counter::new("rejected", self.rejected),
             Counter::new("sim_ticks", ticks),
             Counter::new("epoch", epoch),
@@ -166,7 +179,14 @@ impl Outputs {
 }
 
 fn update<'a>(c: &Commands, counters: &'a [Counter]) -> StatusUpdate<'a> {
-    if c.holding {
+    if c.latch.latched() {
+        StatusUpdate {
+            health: Health::Warning,
+            mode: 0,
+            detail: "e-stop latched: joints held, fans zero (until an explicit clear)",
+            counters,
+        }
+    } else if c.holding {
         StatusUpdate {
             health: Health::Warning,
             mode: 0,
@@ -211,6 +231,8 @@ pub fn run_with(
     let mut cmd = Commands {
         jc_sub: ipc_types::subscriber(&ipc_types::joint_command(&node)?, REALTIME_BUFFER)?,
         tc_sub: ipc_types::subscriber(&ipc_types::thrust_command(&node)?, REALTIME_BUFFER)?,
+        safety_sub: ipc_types::subscriber(&ipc_types::safety_command(&node)?, 64)?,
+        latch: EStopLatch::new(),
         jc: None,
         tc: None,
         jc_at_ns: None,
