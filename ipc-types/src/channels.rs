@@ -182,11 +182,7 @@ pub fn thrust_command(node: &Node<Ipc>) -> Result<Channel<ThrustCommand>, Channe
 /// `husky/cmd/operator`: up to [`MAX_OPERATOR_PUBLISHERS`] publishers (operators are not
 /// plants: a second one is not a conflict). The controller reads every sample in order.
 pub fn operator_command(node: &Node<Ipc>) -> Result<Channel<OperatorCommand>, ChannelError> {
-    open_with_publishers::<OperatorCommand>(
-        node,
-        OperatorCommand::SERVICE,
-        MAX_OPERATOR_PUBLISHERS,
-    )
+    open_with_publishers::<OperatorCommand>(node, OperatorCommand::SERVICE, MAX_OPERATOR_PUBLISHERS)
 }
 /// `husky/est/grf`.
 pub fn grf_estimate(node: &Node<Ipc>) -> Result<Channel<GrfEstimate>, ChannelError> {

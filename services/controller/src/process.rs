@@ -17,7 +17,10 @@
 //! out-of-range velocity, bad header) is dropped and counted (`operator_rejected` in
 //! NodeStatus; the last valid command stays in force): the operator's channel is not the
 //! robot, and a fault there must not end a walk (docs/state-machine.md). A full queue drops its
-//! oldest command (`operator_dropped`).
+//! oldest command (`operator_dropped`). In real-time mode a command stamped before this process
+//! started is dropped too (`operator_stale`): a publisher's history would otherwise replay a
+//! Stand given to a previous controller to a restarted one, which would then stand up with
+//! nobody asking since its start.
 //!
 //! Lockstep mode (`--lockstep`): wait on [`LOCKSTEP_STATE_EVENT`] (or a 100 ms timeout, so a
 //! missed event or a stop request is noticed), and step once for every new plant state (a new
@@ -154,6 +157,9 @@ struct Loop {
     received: u64,
     rejected: u64,
     operator_rejected: u64,
+    /// Real time: operator commands stamped before this (the process start) are dropped.
+    operator_since_ns: u64,
+    operator_stale: u64,
     send_failures: u64,
     /// The state-source refusal has been logged (once per process).
     state_source_logged: bool,
@@ -172,10 +178,12 @@ impl Loop {
         while let Ok(Some(sample)) = p.op.receive() {
             dop += 1;
             let op: OperatorCommand = *sample.payload();
-            if op.validate().is_ok() {
-                self.op_queue.push(op);
-            } else {
+            if op.validate().is_err() {
                 self.operator_rejected += 1;
+            } else if op.header.stamp_ns < self.operator_since_ns {
+                self.operator_stale += 1;
+            } else {
+                self.op_queue.push(op);
             }
         }
         let rejected = dj.rejected + db.rejected;
@@ -255,7 +263,7 @@ impl Loop {
         }
     }
 
-    fn counters(&self, out: Option<&Outputs>) -> [Counter; 8] {
+    fn counters(&self, out: Option<&Outputs>) -> [Counter; 9] {
         let (hold, plant) = out.map_or((0, 0), |o| {
             (o.telemetry.hold_reason, o.telemetry.plant_epoch)
         });
@@ -267,6 +275,7 @@ impl Loop {
             Counter::new("plant_epoch", plant),
             Counter::new("operator_rejected", self.operator_rejected),
             Counter::new("operator_dropped", self.op_queue.dropped()),
+            Counter::new("operator_stale", self.operator_stale),
             Counter::new("estops", self.latch.estops()),
         ]
     }
@@ -338,6 +347,9 @@ pub fn run(config: &Config, opts: Options) -> Result<(), ProcessError> {
         received: 0,
         rejected: 0,
         operator_rejected: 0,
+        // Lockstep stamps are the plant's simulated time: no start-time filter there.
+        operator_since_ns: if opts.lockstep { 0 } else { monotonic_ns() },
+        operator_stale: 0,
         send_failures: 0,
         state_source_logged: false,
         logged_plant: None,

@@ -15,10 +15,9 @@ fn doc() -> String {
 
 /// The rows of the markdown table whose header's first cell is `first`.
 fn table(doc: &str, first: &str) -> (Vec<String>, Vec<Vec<String>>) {
-    let mut lines = doc.lines().skip_while(|l| {
-        !l.starts_with('|')
-            || l.split('|').nth(1).map(str::trim) != Some(first)
-    });
+    let mut lines = doc
+        .lines()
+        .skip_while(|l| !l.starts_with('|') || l.split('|').nth(1).map(str::trim) != Some(first));
     let cells = |l: &str| -> Vec<String> {
         l.trim()
             .trim_matches('|')
@@ -84,7 +83,11 @@ fn every_transition_is_the_documented_one() {
     let (header, rows) = table(&doc, "state");
     let events: Vec<Event> = header[1..].iter().map(|e| event(e)).collect();
     assert_eq!(
-        events.iter().copied().collect::<std::collections::HashSet<_>>().len(),
+        events
+            .iter()
+            .copied()
+            .collect::<std::collections::HashSet<_>>()
+            .len(),
         Event::ALL.len(),
         "the table has a column for every event: {header:?}"
     );
@@ -136,7 +139,10 @@ fn every_transition_is_the_documented_one() {
         seen.len(),
         listed.len(),
         "rows that are never reached: {:?}",
-        listed.keys().filter(|k| !seen.contains(*k)).collect::<Vec<_>>()
+        listed
+            .keys()
+            .filter(|k| !seen.contains(*k))
+            .collect::<Vec<_>>()
     );
     // Every mode appears.
     let modes: BTreeSet<_> = listed.values().map(|s| s.mode as u32).collect();
@@ -180,11 +186,7 @@ fn nothing_leaves_a_passive_mode_without_a_stand_or_the_clear() {
     // From every passive state, any sequence of events without Stand (and, from EStop, Clear)
     // stays passive: checked over every state reachable that way.
     let mut seen = BTreeSet::new();
-    let starts = [
-        State::START,
-        state("Hold"),
-        state("EStop"),
-    ];
+    let starts = [State::START, state("Hold"), state("EStop")];
     let mut todo: Vec<State> = starts.to_vec();
     while let Some(s) = todo.pop() {
         if !seen.insert(name(s)) {

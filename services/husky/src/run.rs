@@ -6,13 +6,13 @@
 //! summary table ([`crate::summary`]) computed from what was published: ControllerTelemetry,
 //! GrfEstimate and SimTruth of every tick. Exit 1 when a child failed.
 //!
-//! The controller is passive until an operator's Stand, so the run sends one first. Real-time:
-//! the Stand goes out at start (the controller gets it as the channel's history), the Walk
-//! when the controller's telemetry has run `--stand` s since the first plant sample, both
-//! stamped with `CLOCK_MONOTONIC`. Lockstep: once the controller is up (subscribed), before
-//! the plant starts, the Stand stamped 0 and the Walk stamped `--stand` s on the plant's
-//! simulated clock; the controller applies each when its clock reaches the stamp, which makes
-//! the run the same as `husky sim`.
+//! The controller is passive until an operator's Stand, so the run sends one first, once the
+//! controller is up (subscribed; a real-time controller ignores commands stamped before its
+//! start) and before the plant starts. Real-time: the Stand stamped with `CLOCK_MONOTONIC`,
+//! the Walk when the controller's telemetry has run `--stand` s since the first plant sample.
+//! Lockstep: the Stand stamped 0 and the Walk stamped `--stand` s on the plant's simulated
+//! clock; the controller applies each when its clock reaches the stamp, which makes the run
+//! the same as `husky sim`.
 //! Telemetry is paired with the SimTruth of the plant state the controller stepped on (equal
 //! stamps in lockstep; the newest not later in real time) and with the GrfEstimate of the same
 //! tick (same seq).
@@ -37,9 +37,9 @@ use anyhow::{Context, bail};
 use husky_controller::Outputs;
 use iceoryx2::port::update_connections::UpdateConnections;
 use ipc_types::{
-    ControllerMode, ControllerTelemetry, GrfEstimate, Header, JointCommand, Message,
-    NodeStatus, OperatorCommand, OperatorMode, SUBSCRIBER_MAX_BUFFER, SimTruth, Source,
-    ThrustCommand, hold_reason,
+    ControllerMode, ControllerTelemetry, GrfEstimate, Header, JointCommand, Message, NodeStatus,
+    OperatorCommand, OperatorMode, SUBSCRIBER_MAX_BUFFER, SimTruth, Source, ThrustCommand,
+    hold_reason,
 };
 
 use crate::procs::Common;
@@ -319,10 +319,6 @@ pub fn run(a: &RunArgs) -> anyhow::Result<std::process::ExitCode> {
     let dt = config.controller_period_s();
     let total_ns = ((a.stand + a.duration) / dt).round() as u64 * (dt * 1e9).round() as u64;
     let mut seq = 1u64;
-    if !a.lockstep {
-        let now = husky_runtime::monotonic_ns();
-        ipc_types::send(&op_pub, &operator(OperatorMode::Stand, 0.0, seq, now))?;
-    }
 
     let run_dir = if a.no_record {
         None
@@ -357,14 +353,17 @@ pub fn run(a: &RunArgs) -> anyhow::Result<std::process::ExitCode> {
     let started = (|| -> anyhow::Result<()> {
         procs.push(Proc::spawn("controller", &a.common, &step_args)?);
         wait_for_status(&ctrl_status, &mut procs[0], &shutdown)?;
+        // The controller subscribes before its first status: the commands reach it, in order
+        // (in lockstep both wait in its queue for their stamps on the plant's clock).
+        let _ = op_pub.update_connections();
         if a.lockstep {
-            // The controller subscribes before its first status: both commands reach it, in
-            // order, and wait in its queue for their stamps on the plant's clock.
-            let _ = op_pub.update_connections();
             ipc_types::send(&op_pub, &operator(OperatorMode::Stand, 0.0, seq, 0))?;
             seq += 1;
             let stamp = (a.stand * 1e9).round() as u64;
             ipc_types::send(&op_pub, &operator(OperatorMode::Walk, a.vx, seq, stamp))?;
+        } else {
+            let now = husky_runtime::monotonic_ns();
+            ipc_types::send(&op_pub, &operator(OperatorMode::Stand, 0.0, seq, now))?;
         }
         procs.push(Proc::spawn("plant-sim", &a.common, &step_args)?);
         Ok(())

@@ -216,7 +216,10 @@ fn after_a_start_the_controller_is_passive_until_an_operators_stand() {
 fn a_stand_before_the_inputs_are_fresh_waits_for_them_and_a_new_epoch_cancels_it() {
     // At start: the Stand with the first sample; Standing exactly when the inputs have been
     // fresh for recover_ticks (the tick the controller used to stand up on its own).
-    let recover = husky_config::Config::defaults().controller.safety.recover_ticks as usize;
+    let recover = husky_config::Config::defaults()
+        .controller
+        .safety
+        .recover_ticks as usize;
     let mut l = Loop::new();
     l.operator(OperatorMode::Stand, 0.0);
     for k in 1..recover {
@@ -269,8 +272,7 @@ fn a_stand_before_the_inputs_are_fresh_waits_for_them_and_a_new_epoch_cancels_it
 }
 
 #[test]
-fn the_estop_from_every_state_reaches_the_outputs_at_once_and_only_a_clear_then_a_stand_ends_it()
-{
+fn the_estop_from_every_state_reaches_the_outputs_at_once_and_only_a_clear_then_a_stand_ends_it() {
     let states: [(&str, fn() -> Loop); 4] = [
         ("Idle", || {
             let mut l = Loop::new();
@@ -311,11 +313,19 @@ fn the_estop_from_every_state_reaches_the_outputs_at_once_and_only_a_clear_then_
         l.estop = false;
         for _ in 0..4000 {
             let out = l.tick(0, 0);
-            assert_eq!(l.ctrl.mode(), ControllerMode::Hold, "{name} after the clear");
+            assert_eq!(
+                l.ctrl.mode(),
+                ControllerMode::Hold,
+                "{name} after the clear"
+            );
             assert_passive(&out, name);
         }
         let out = l.tick(0, 0);
-        assert_eq!(out.telemetry.hold_reason, hold_reason::AWAITING_STAND, "{name}");
+        assert_eq!(
+            out.telemetry.hold_reason,
+            hold_reason::AWAITING_STAND,
+            "{name}"
+        );
         l.operator(OperatorMode::Stand, 0.0);
         let out = l.tick(0, 0);
         assert_eq!(l.ctrl.mode(), ControllerMode::Standing, "{name}");
@@ -387,5 +397,9 @@ fn a_mode_only_command_keeps_the_velocity() {
     let out = l.run(3.0);
     assert_eq!(l.ctrl.mode(), ControllerMode::Walking);
     assert_eq!(out.telemetry.r, [0.25, 0.0]);
-    assert!(out.telemetry.v_w[0] > 0.1, "walks in place: {:?}", out.telemetry.v_w);
+    assert!(
+        out.telemetry.v_w[0] > 0.1,
+        "walks in place: {:?}",
+        out.telemetry.v_w
+    );
 }

@@ -215,7 +215,10 @@ fn estop_and_clear(p: &str, probe: &Probe, state: &str) -> f64 {
     let o = run(p, &["estop"]);
     assert!(o.status.success(), "{state}: {}", text(&o));
     let out = String::from_utf8_lossy(&o.stdout).into_owned();
-    assert!(out.contains("confirmed by controller (EStop"), "{state}: {out}");
+    assert!(
+        out.contains("confirmed by controller (EStop"),
+        "{state}: {out}"
+    );
     assert!(out.contains("plant-sim"), "{state}: {out}");
     let ms: f64 = out
         .split("(EStop ")
@@ -238,13 +241,18 @@ fn estop_and_clear(p: &str, probe: &Probe, state: &str) -> f64 {
     let o = run(p, &["estop", "--clear"]);
     assert!(o.status.success(), "{state}: clear: {}", text(&o));
     // The telemetry read so far is all EStop: the first Hold is the clear's.
-    let held =
-        probe.telemetry_until("Hold after the clear", |t| t.mode() == Some(ControllerMode::Hold));
+    let held = probe.telemetry_until("Hold after the clear", |t| {
+        t.mode() == Some(ControllerMode::Hold)
+    });
     assert!(held.tick > t.tick);
     probe.plant_until(|s| counter(s, "estop") == 0);
     // Passive after the clear: no stand-up without a Stand given after it.
     probe.telemetry_until("passive after the clear", |t| {
-        assert_eq!(t.mode(), Some(ControllerMode::Hold), "{state}: stood up on its own");
+        assert_eq!(
+            t.mode(),
+            Some(ControllerMode::Hold),
+            "{state}: stood up on its own"
+        );
         t.header.stamp_ns > held.header.stamp_ns + 300_000_000
     });
     probe.assert_commands_passive(held.header.stamp_ns, state);
@@ -280,7 +288,9 @@ fn the_estop_from_every_state_reaches_the_controller_and_the_plant() {
     ctrl.signal(libc::SIGSTOP);
     std::thread::sleep(Duration::from_millis(50));
     ctrl.signal(libc::SIGCONT);
-    probe.telemetry_until("Hold after the stall", |t| t.mode() == Some(ControllerMode::Hold));
+    probe.telemetry_until("Hold after the stall", |t| {
+        t.mode() == Some(ControllerMode::Hold)
+    });
     times.push(estop_and_clear(&p, &probe, "Hold"));
     // After the last clear and a Stand it stands again.
     stand(&p, &probe);
@@ -360,7 +370,11 @@ fn two_cmds_20_ms_apart_both_work_and_a_mode_only_command_keeps_the_velocity() {
         t.header.stamp_ns > w.header.stamp_ns + 1_500_000_000
     });
     assert_eq!(t.mode(), Some(ControllerMode::Walking));
-    assert_eq!(t.r, [0.25, 0.0], "the mode-only command zeroed the velocity");
+    assert_eq!(
+        t.r,
+        [0.25, 0.0],
+        "the mode-only command zeroed the velocity"
+    );
     assert!(t.v_w[0] > 0.1, "walks in place: {:?}", t.v_w);
     drop(probe);
     assert!(plant.terminate().success());
