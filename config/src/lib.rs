@@ -390,4 +390,48 @@ mod tests {
         let k = issue_keys("[mavlink]\ncalibration_command = [0.0, 0.3, 0.2, 0.5, 0.8, 1.0]\n");
         assert_eq!(k, ["mavlink.calibration_command"]);
     }
+
+    #[test]
+    fn mavlink_autopilot_failsafe_params_parse_and_are_checked_with_the_key_named() {
+        let p = AutopilotParam::parse("NAV_DLL_ACT=6").unwrap();
+        assert_eq!((p.name(), p.value, p.integer), ("NAV_DLL_ACT", 6.0, true));
+        let p = AutopilotParam::parse("RC_OVERRIDE_TIME = 0.5").unwrap();
+        assert_eq!(
+            (p.name(), p.value, p.integer),
+            ("RC_OVERRIDE_TIME", 0.5, false)
+        );
+        for bad in [
+            "NAV_DLL_ACT",
+            "nav_dll_act=6",
+            "=6",
+            "A23456789012345678=1",
+            "X=nan",
+            "X=1e9",
+        ] {
+            assert!(AutopilotParam::parse(bad).is_err(), "{bad}");
+        }
+        assert_eq!(
+            issue_keys("[mavlink]\npx4_params = [\"NAV_DLL_ACT=6\", \"COM_DL_LOSS_T\"]\n"),
+            ["mavlink.px4_params[1]"]
+        );
+        assert_eq!(
+            issue_keys("[mavlink]\npx4_params = [\"NAV_DLL_ACT=6\", \"NAV_DLL_ACT=0\"]\n"),
+            ["mavlink.px4_params[1]"]
+        );
+        // The configured back-end needs at least one; the other may be empty.
+        assert_eq!(
+            issue_keys("[mavlink]\npx4_params = []\n"),
+            ["mavlink.px4_params"]
+        );
+        assert!(issue_keys("[mavlink]\nardupilot_params = []\n").is_empty());
+        assert_eq!(
+            issue_keys("[mavlink]\nardupilot_params = [\"SYSID_MYGCS=255\"]\n"),
+            ["mavlink.ardupilot_params[0]"]
+        );
+        assert_eq!(
+            issue_keys("[mavlink]\nheartbeat_mav_type = 1\n"),
+            ["mavlink.heartbeat_mav_type"]
+        );
+        assert!(issue_keys("[mavlink]\nautopilot_params = \"check\"\n").is_empty());
+    }
 }

@@ -536,6 +536,98 @@ pub struct Mavlink {
     pub calibration_command: Vec<f64>,
     /// Calibration: PWM at each point (ardupilot), us, increasing.
     pub calibration_pwm_us: Vec<f64>,
+    // --- The autopilot's own failsafe for a dead bridge (docs/mavlink-bridge.md, issue 14) ---
+    /// MAV_TYPE of our HEARTBEAT: 6 (GCS: PX4's data-link-loss failsafe watches GCS heartbeats)
+    /// or 18 (onboard controller: no PX4 failsafe action watches it).
+    pub heartbeat_mav_type: u8,
+    /// `set`: PARAM_SET each failsafe parameter and check the PARAM_VALUE echo; `check`: only
+    /// PARAM_REQUEST_READ and compare. Either way the bridge refuses to arm until all are confirmed.
+    pub autopilot_params: MavParamsMode,
+    /// PX4 failsafe parameters, `NAME=VALUE` (a value with a `.` is REAL32, else INT32).
+    pub px4_params: Vec<String>,
+    /// ArduPilot failsafe parameters, `NAME=VALUE` (same rule).
+    pub ardupilot_params: Vec<String>,
+}
+
+/// Most autopilot failsafe parameters per back-end (the bridge keeps them in a fixed array).
+pub const MAX_AUTOPILOT_PARAMS: usize = 16;
+
+/// How the bridge treats the autopilot's failsafe parameters at start.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum MavParamsMode {
+    /// PARAM_SET, then the PARAM_VALUE echo must carry the value.
+    Set,
+    /// PARAM_REQUEST_READ only; the operator sets them (QGroundControl, Mission Planner).
+    Check,
+}
+
+/// One autopilot parameter the bridge sets or checks, parsed from `NAME=VALUE`.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct AutopilotParam {
+    /// The id, NUL-padded as in PARAM_SET/PARAM_VALUE (at most 16 characters, `A-Z 0-9 _`).
+    pub id: [u8; 16],
+    /// The value.
+    pub value: f32,
+    /// INT32 (no `.` in the value) or REAL32.
+    pub integer: bool,
+}
+
+impl AutopilotParam {
+    /// Parses `NAME=VALUE`; the error says what is wrong.
+    pub fn parse(s: &str) -> Result<Self, String> {
+        let (name, value) = s
+            .split_once('=')
+            .ok_or_else(|| format!("{s:?}: expected NAME=VALUE"))?;
+        let (name, value) = (name.trim(), value.trim());
+        let name_ok = (1..=16).contains(&name.len())
+            && name
+                .bytes()
+                .all(|b| b.is_ascii_uppercase() || b.is_ascii_digit() || b == b'_');
+        if !name_ok {
+            return Err(format!(
+                "{s:?}: the name must be 1 to 16 characters of A-Z, 0-9 and _"
+            ));
+        }
+        let integer = !value.contains('.');
+        let v: f32 = if integer {
+            // Exact in f32 (ArduPilot sends integers as floats): |v| <= 2^24.
+            value
+                .parse::<i32>()
+                .ok()
+                .filter(|i| i.unsigned_abs() <= 1 << 24)
+                .ok_or_else(|| format!("{s:?}: {value:?} is not an integer within +-2^24"))?
+                as f32
+        } else {
+            value
+                .parse::<f32>()
+                .ok()
+                .filter(|f| f.is_finite())
+                .ok_or_else(|| format!("{s:?}: {value:?} is not a finite number"))?
+        };
+        let mut id = [0u8; 16];
+        id[..name.len()].copy_from_slice(name.as_bytes());
+        Ok(Self {
+            id,
+            value: v,
+            integer,
+        })
+    }
+    /// The name.
+    pub fn name(&self) -> &str {
+        let n = self.id.iter().position(|b| *b == 0).unwrap_or(16);
+        core::str::from_utf8(&self.id[..n]).unwrap_or("?")
+    }
+}
+
+impl Mavlink {
+    /// The failsafe parameter entries of the configured back-end, with their key.
+    pub fn autopilot_param_entries(&self) -> (&'static str, &[String]) {
+        match self.backend {
+            MavBackend::Px4 => ("mavlink.px4_params", &self.px4_params),
+            MavBackend::Ardupilot => ("mavlink.ardupilot_params", &self.ardupilot_params),
+        }
+    }
 }
 
 /// Log output format.

@@ -731,6 +731,51 @@ fn mavlink(c: &Config, v: &mut V) {
             ),
         );
     }
+    // The autopilot failsafe parameters (husky-mavlink-bridge refuses to arm without them).
+    if ![6, 18].contains(&m.heartbeat_mav_type) {
+        v.add(
+            "mavlink.heartbeat_mav_type",
+            format!(
+                "= {}: 6 (GCS) or 18 (onboard controller)",
+                m.heartbeat_mav_type
+            ),
+        );
+    }
+    for (key, list) in [
+        ("mavlink.px4_params", &m.px4_params),
+        ("mavlink.ardupilot_params", &m.ardupilot_params),
+    ] {
+        let active = key == m.autopilot_param_entries().0;
+        if list.len() > crate::MAX_AUTOPILOT_PARAMS || (active && list.is_empty()) {
+            v.add(
+                key,
+                format!(
+                    "has {} entries: 1 to {} for the configured backend (the bridge arms only \
+                     once the autopilot confirmed them)",
+                    list.len(),
+                    crate::MAX_AUTOPILOT_PARAMS
+                ),
+            );
+        }
+        let mut seen = HashSet::new();
+        for (i, e) in list.iter().enumerate() {
+            match crate::AutopilotParam::parse(e) {
+                Err(why) => v.add(format!("{key}[{i}]"), why),
+                Ok(p) if !seen.insert(p.id) => {
+                    v.add(format!("{key}[{i}]"), format!("{e:?}: named twice"))
+                }
+                Ok(p) if p.name() == "SYSID_MYGCS" && p.value != f32::from(m.system_id) => v.add(
+                    format!("{key}[{i}]"),
+                    format!(
+                        "{e:?}: must be mavlink.system_id = {} (ArduPilot takes RC overrides \
+                         only from SYSID_MYGCS)",
+                        m.system_id
+                    ),
+                ),
+                Ok(_) => {}
+            }
+        }
+    }
 }
 
 fn logging(c: &Config, v: &mut V) {

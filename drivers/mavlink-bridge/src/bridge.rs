@@ -10,7 +10,15 @@
 //!     (mixer_module `output_limit_calc_single`), so the normalised calibration command c in 0..1
 //!     is sent as `2 c - 1`.
 //!   - `ardupilot`: RC_CHANNELS_OVERRIDE with one PWM per EDF channel, UINT16_MAX (ignore) elsewhere.
-//! - HEARTBEAT at `heartbeat_rate_hz` as MAV_TYPE_ONBOARD_CONTROLLER from our component (191).
+//! - HEARTBEAT at `heartbeat_rate_hz` as `heartbeat_mav_type` (6, MAV_TYPE_GCS, by default: PX4's
+//!   data-link-loss failsafe watches GCS heartbeats) from our component (191).
+//! - The autopilot's failsafe parameters ([`crate::params`]), once its heartbeat is there: set or
+//!   read one by one; the bridge arms only once every one is confirmed, and says why not
+//!   (`arm refused: ...`, health Fault) when the autopilot does not confirm one.
+//! - An e-stop ([`Bridge::estop`], from the safety channel): zero thrust at once, then a disarm
+//!   (acknowledged and retransmitted like any command); ThrustCommands are ignored while it is
+//!   latched; after [`Bridge::clear_estop`] the bridge stays disarmed until a ThrustCommand asks
+//!   for `armed = 1` again.
 //! - At start (and again after the autopilot link comes back) MAV_CMD_SET_MESSAGE_INTERVAL for
 //!   ATTITUDE_QUATERNION and HIGHRES_IMU, one at a time (an ACK names the command, not the
 //!   message, so two outstanding requests could not be told apart).
@@ -42,6 +50,7 @@ use thiserror::Error;
 
 use crate::calibration::{Calibration, CalibrationError};
 use crate::frames::{normalised, quat_frd_ned_to_ours, vec_frd_to_ours};
+use crate::params::{ParamCheck, ParamState};
 
 /// How far a received quaternion's norm may be from 1 before it is refused as garbage
 /// (float32 from the autopilot is unit to ~1e-7; it is renormalised in f64 either way).
@@ -69,6 +78,9 @@ pub enum BridgeError {
     /// The calibration table.
     #[error(transparent)]
     Calibration(#[from] CalibrationError),
+    /// The autopilot failsafe parameters (`mavlink.px4_params` / `mavlink.ardupilot_params`).
+    #[error("{0}")]
+    Params(String),
 }
 
 /// Everything the bridge needs, in its units (ns, us), from the `mavlink` config section.
@@ -110,6 +122,10 @@ pub struct BridgeConfig {
     pub rc_channel: [u8; THRUSTERS],
     /// Thrust -> normalised command (px4) or PWM in us (ardupilot).
     pub calibration: Calibration,
+    /// MAV_TYPE of our HEARTBEAT.
+    pub heartbeat_type: MavType,
+    /// The autopilot failsafe parameters to confirm before arming.
+    pub params: ParamCheck,
 }
 
 fn ns(key: &'static str, ms: f64) -> Result<u64, BridgeError> {
@@ -191,6 +207,18 @@ impl BridgeConfig {
             actuator_index: output_index("actuator_index", m.actuator_index, 6)?,
             rc_channel: output_index("rc_channel", m.rc_channel, 18)?,
             calibration,
+            heartbeat_type: match m.heartbeat_mav_type {
+                6 => MavType::MAV_TYPE_GCS,
+                18 => MavType::MAV_TYPE_ONBOARD_CONTROLLER,
+                other => {
+                    return Err(BridgeError::Config {
+                        key: "heartbeat_mav_type",
+                        value: f64::from(other),
+                        reason: "must be 6 (GCS) or 18 (onboard controller)",
+                    });
+                }
+            },
+            params: ParamCheck::from_config(m).map_err(BridgeError::Params)?,
         })
     }
 }
@@ -222,6 +250,13 @@ pub struct BridgeCounters {
     pub telemetry_invalid: u64,
     /// Messages from other components of the autopilot's system, or not for us: ignored.
     pub ignored: u64,
+    /// E-stops taken ([`Bridge::estop`]).
+    pub estops: u64,
+    /// Valid ThrustCommands ignored because the e-stop was latched.
+    pub thrust_estopped: u64,
+    /// ThrustCommands that asked to arm while the autopilot's failsafe parameters were not
+    /// (yet) confirmed: not armed.
+    pub arm_refused: u64,
 }
 
 /// The messages one [`Bridge::poll`] produced, in sending order. Fixed capacity, no allocation.
@@ -375,6 +410,10 @@ pub struct Bridge {
     imu: Option<Imu>,
     body_fresh: bool,
     body_seq: u64,
+    // safety
+    params: ParamCheck,
+    estop: bool,
+    clear_requested: bool,
     // status
     counters: BridgeCounters,
     failure: Detail,
@@ -386,6 +425,9 @@ impl Bridge {
     /// A bridge starting at `now_ns`; `epoch` goes into every BodyState header (new per process start).
     pub fn new(cfg: BridgeConfig, epoch: u64, now_ns: u64) -> Self {
         Self {
+            params: cfg.params.clone(),
+            estop: false,
+            clear_requested: false,
             cfg,
             epoch,
             started_ns: now_ns,
@@ -440,19 +482,87 @@ impl Bridge {
             self.counters.thrust_invalid += 1;
             return Err(e);
         }
-        self.counters.thrust_commands += 1;
-        self.newest = Some(*cmd);
+        // The controller is alive either way: its silence, not an e-stop, drives the failsafes.
         self.last_command_ns = now_ns;
         self.failsafe = Failsafe::None;
+        if self.estop {
+            self.counters.thrust_estopped += 1;
+            return Ok(());
+        }
+        self.counters.thrust_commands += 1;
+        self.newest = Some(*cmd);
         let requested = cmd.armed == 1;
         if self.rearm_needs_release && !requested {
             self.rearm_needs_release = false;
         }
-        let want = requested && !self.rearm_needs_release;
+        if requested && !self.rearm_needs_release && !self.params.confirmed() && !self.want_armed {
+            self.counters.arm_refused += 1;
+        }
+        self.update_arm();
+        Ok(())
+    }
+
+    /// Arms or disarms to follow the newest ThrustCommand, where allowed: not while the e-stop
+    /// is latched, not before the autopilot confirmed its failsafe parameters, not again after a
+    /// failsafe disarm until a command said `armed = 0`.
+    fn update_arm(&mut self) {
+        let requested = self.newest.is_some_and(|c| c.armed == 1);
+        let want = requested
+            && !self.rearm_needs_release
+            && !self.estop
+            && self.failsafe != Failsafe::Disarmed
+            && self.params.confirmed();
         if want != self.want_armed {
             self.request_arm(want);
         }
-        Ok(())
+    }
+
+    /// The e-stop (from the safety channel): zero thrust in the next [`Bridge::poll`], then a
+    /// disarm (acknowledged and retransmitted like any command, sent even when the bridge did not
+    /// arm but the autopilot says it is armed). Latched until [`Bridge::clear_estop`].
+    pub fn estop(&mut self, now_ns: u64) {
+        self.counters.estops += 1;
+        let newly = !self.estop;
+        self.estop = true;
+        self.clear_requested = false;
+        if self.want_armed || (newly && self.autopilot_armed == Some(true)) {
+            self.request_arm(false);
+        }
+        // The zero setpoint goes out now, not at the next slot of the schedule.
+        self.next_thrust_ns = self.next_thrust_ns.min(now_ns);
+    }
+
+    /// The process is going (SIGTERM, SIGINT): as [`Bridge::estop`], not counted as one, and
+    /// never cleared.
+    pub fn stop(&mut self, now_ns: u64) {
+        let estops = self.counters.estops;
+        self.estop(now_ns);
+        self.counters.estops = estops;
+    }
+
+    /// Releases the e-stop, once its disarm is answered (or given up after the retries): a clear
+    /// right behind an e-stop must not cancel the disarm before it went out. Nothing is armed by
+    /// this: the next ThrustCommand with `armed = 1` arms (the controller sends one only after
+    /// an operator's Stand).
+    pub fn clear_estop(&mut self) {
+        if self.estop {
+            self.clear_requested = true;
+        }
+    }
+
+    /// Whether the e-stop is latched.
+    pub fn estop_latched(&self) -> bool {
+        self.estop
+    }
+
+    /// The autopilot failsafe parameter check.
+    pub fn params(&self) -> &ParamCheck {
+        &self.params
+    }
+
+    /// Whether an arm or disarm still waits for its COMMAND_ACK.
+    pub fn arm_pending(&self) -> bool {
+        self.arm.is_some()
     }
 
     fn request_arm(&mut self, arm: bool) {
@@ -486,6 +596,12 @@ impl Bridge {
             MavMessage::COMMAND_ACK(ack) => self.on_ack(ack, now_ns),
             MavMessage::ATTITUDE_QUATERNION(a) => self.on_attitude(a, now_ns),
             MavMessage::HIGHRES_IMU(imu) => self.on_imu(imu, now_ns),
+            MavMessage::PARAM_VALUE(v) => {
+                if self.params.on_param_value(v) && self.params.confirmed() {
+                    // A command that asked to arm while the check ran arms now.
+                    self.update_arm();
+                }
+            }
             _ => self.counters.ignored += 1,
         }
     }
@@ -631,8 +747,30 @@ impl Bridge {
             self.next_heartbeat_ns =
                 advance(self.next_heartbeat_ns, self.cfg.heartbeat_period_ns, now_ns);
         }
+        // Thrust before the arm command: an e-stop's or a stop's zero goes out ahead of its
+        // disarm (a setpoint ahead of an arm is ignored by the still disarmed autopilot).
+        if now_ns >= self.next_thrust_ns {
+            out.push(self.thrust_message());
+            self.counters.thrust_sent += 1;
+            self.next_thrust_ns = advance(self.next_thrust_ns, self.cfg.thrust_period_ns, now_ns);
+        }
         if let Some(m) = self.service(now_ns, true) {
             out.push(m);
+        }
+        if self.clear_requested && self.arm.is_none() {
+            self.clear_requested = false;
+            self.estop = false;
+            // Commands from before the e-stop are stale: the next one decides.
+            self.newest = None;
+        }
+        if self.link_alive(now_ns) {
+            let target = (self.cfg.target_system, self.cfg.target_component);
+            let (timeout, retries) = (self.cfg.ack_timeout_ns, self.cfg.command_retries);
+            if let Some(m) = self.params.poll(now_ns, timeout, retries, target) {
+                out.push(m);
+            }
+        } else {
+            self.params.pause();
         }
         let mut interval = self.service(now_ns, false);
         if interval.is_none() && self.interval.is_none() && self.interval_next < 2 {
@@ -642,11 +780,6 @@ impl Bridge {
         }
         if let Some(m) = interval {
             out.push(m);
-        }
-        if now_ns >= self.next_thrust_ns {
-            out.push(self.thrust_message());
-            self.counters.thrust_sent += 1;
-            self.next_thrust_ns = advance(self.next_thrust_ns, self.cfg.thrust_period_ns, now_ns);
         }
         out
     }
@@ -683,6 +816,9 @@ impl Bridge {
             .flatten()
         {
             t = t.min(p.sent_ns.map_or(0, |s| s + self.cfg.ack_timeout_ns));
+        }
+        if let Some(d) = self.params.deadline(self.cfg.ack_timeout_ns) {
+            t = t.min(d);
         }
         t
     }
@@ -767,7 +903,7 @@ impl Bridge {
     fn heartbeat(&self) -> MavMessage {
         MavMessage::HEARTBEAT(HEARTBEAT_DATA {
             custom_mode: 0,
-            mavtype: MavType::MAV_TYPE_ONBOARD_CONTROLLER,
+            mavtype: self.cfg.heartbeat_type,
             autopilot: MavAutopilot::MAV_AUTOPILOT_INVALID,
             // Explicitly empty: mavlink 0.21's MavModeFlag::default() is SAFETY_ARMED.
             base_mode: MavModeFlag::empty(),
@@ -883,6 +1019,14 @@ impl Bridge {
                 "no ThrustCommand for {} ms: zero thrust",
                 self.cfg.thrust_timeout_ns / 1_000_000
             )),
+            Reason::EStop => self.detail.set(format_args!(
+                "e-stop latched: zero thrust, disarmed; clear, then arm again"
+            )),
+            Reason::ParamsFailed(f) => self.detail.set(format_args!("arm refused: {f}")),
+            Reason::ParamsChecking(n) => self.detail.set(format_args!(
+                "arm waits: {n} of {} autopilot failsafe parameters confirmed",
+                self.params.len()
+            )),
             Reason::ArmMismatch(want) => self.detail.set(format_args!(
                 "autopilot {} but the controller asks {}",
                 if want { "disarmed" } else { "armed" },
@@ -901,6 +1045,17 @@ impl Bridge {
             } else {
                 (Health::Fault, Reason::NoHeartbeat)
             };
+        }
+        if self.estop {
+            return (Health::Warning, Reason::EStop);
+        }
+        let requested = self.newest.is_some_and(|c| c.armed == 1);
+        match self.params.state() {
+            ParamState::Failed(f) => return (Health::Fault, Reason::ParamsFailed(f)),
+            ParamState::Checking { confirmed } if requested => {
+                return (Health::Warning, Reason::ParamsChecking(confirmed));
+            }
+            _ => {}
         }
         if self
             .failure_ns
@@ -931,6 +1086,9 @@ enum Reason {
     Failure,
     Failsafe(Failsafe),
     ArmMismatch(bool),
+    EStop,
+    ParamsFailed(crate::params::ParamFailure),
+    ParamsChecking(usize),
 }
 
 fn rc_override(

@@ -10,6 +10,7 @@
 //! - [`frames`]: PX4's NED/FRD conventions -> ours (x forward, y left, z up, world and body).
 //! - [`signing`]: the 32-byte key file, MAVLink 2 signatures out, verification and replay checks in.
 //! - [`codec`]: bytes <-> MAVLink 2 frames; every dropped byte or frame is counted, nothing panics.
+//! - [`params`]: the autopilot's failsafe parameters (PARAM_SET / PARAM_VALUE), confirmed before arming.
 //! - [`bridge`]: the sans-I/O [`Bridge`]: thrust schedule and back-ends, heartbeat, arming,
 //!   COMMAND_ACK tracking, failsafes, BodyState, counters for NodeStatus.
 //! - [`link`]: the I/O edge, a non-blocking UDP or serial [`Link`] built from the configured url.
@@ -29,6 +30,7 @@ pub mod calibration;
 pub mod codec;
 pub mod frames;
 pub mod link;
+pub mod params;
 pub mod process;
 pub mod runner;
 pub mod signing;

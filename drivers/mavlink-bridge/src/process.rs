@@ -1,7 +1,10 @@
 //! The `husky mavlink-bridge` process: the [`Bridge`] core and a [`Link`] wired to iceoryx2,
 //! systemd and the signals, around [`run_link_loop_with_status`].
 //!
-//! Channels (ARCHITECTURE.md, "Channels"): subscribes `husky/cmd/thrust` (every sample goes to
+//! Channels (ARCHITECTURE.md, "Channels"): subscribes `husky/cmd/safety` (every sample, in order,
+//! through [`ipc_types::drain_safety`]: an e-stop, or anything malformed, latches
+//! [`Bridge::estop`]: zero thrust in the same loop iteration, then a disarm; a clear releases it,
+//! [`SafetyInput`]) and `husky/cmd/thrust` (every sample goes to
 //! [`Bridge::on_thrust_command`], which validates it and counts what it drops), publishes
 //! `husky/plant/body_state` (source Hardware, an epoch new for every start) and NodeStatus on
 //! `husky/status/mavlink-bridge` at `ipc.status_rate_hz` with the bridge's counters.
@@ -10,8 +13,11 @@
 //! link (bad url, unreadable or over-readable key file: refused before any shared memory is
 //! touched), the iceoryx2 node and channels (the BodyState publisher first: when it is taken, a
 //! simulated plant is running and the bridge refuses to start), real-time set-up, `READY=1`, the
-//! watchdog, the loop. On SIGINT/SIGTERM: one zero-thrust setpoint and a disarm (if armed) go out
-//! unacknowledged, a last NodeStatus says Stopping, `STOPPING=1`, exit 0.
+//! watchdog, the loop. On SIGINT/SIGTERM: a zero-thrust setpoint at once, then a disarm (if the
+//! bridge or the autopilot says armed), retransmitted until its COMMAND_ACK or for at most
+//! [`STOP_WAIT_MAX_NS`]; a last NodeStatus says Stopping, `STOPPING=1`, exit 0. A link that failed
+//! (serial port gone) cannot carry either: the process exits 1 and the autopilot's own failsafe
+//! (`docs/mavlink-bridge.md`) stops the fans, as after SIGKILL or a crash.
 
 use std::sync::Arc;
 use std::sync::atomic::{AtomicU64, Ordering};
@@ -22,13 +28,62 @@ use husky_runtime::{
     SdNotify, apply_realtime, create_node, init_tracing, install_shutdown_handler, new_epoch,
     spawn_watchdog, watchdog_interval,
 };
+use std::time::Duration;
+
 use ipc_types::{
-    ChannelError, Header, Health, Message, NodeStatus, REALTIME_BUFFER, Source, ThrustCommand,
+    ChannelError, EStopLatch, Header, Health, Message, NodeStatus, REALTIME_BUFFER,
+    SUBSCRIBER_MAX_BUFFER, SafetyCommand, Source, Sub,
 };
 
 use crate::bridge::{Bridge, BridgeConfig};
 use crate::link::{Link, monotonic_ns};
-use crate::runner::{LoopExit, NODE_NAME, run_link_loop_with_status};
+use crate::runner::{LoopExit, NODE_NAME, run_link_loop_with_safety};
+
+/// The longest the process waits on its way out for the disarm's COMMAND_ACK.
+pub const STOP_WAIT_MAX_NS: u64 = 3_000_000_000;
+
+/// The safety channel as the bridge reads it: every sample, in order, into an [`EStopLatch`];
+/// each e-stop (a malformed message is one) becomes [`Bridge::estop`], a clear that released the
+/// latch becomes [`Bridge::clear_estop`]. Allocation-free.
+pub struct SafetyInput {
+    sub: Sub<SafetyCommand>,
+    latch: EStopLatch,
+    estops_seen: u64,
+}
+
+impl core::fmt::Debug for SafetyInput {
+    fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
+        f.debug_struct("SafetyInput")
+            .field("latch", &self.latch)
+            .finish()
+    }
+}
+
+impl SafetyInput {
+    /// Reads `sub`.
+    pub fn new(sub: Sub<SafetyCommand>) -> Self {
+        Self {
+            sub,
+            latch: EStopLatch::new(),
+            estops_seen: 0,
+        }
+    }
+
+    /// Drains the channel into `bridge`. An e-stop and a clear in the same batch: the e-stop is
+    /// applied (zero, disarm) and the clear after its disarm is answered.
+    pub fn apply(&mut self, bridge: &mut Bridge, now_ns: u64) {
+        if ipc_types::drain_safety(&self.sub, &mut self.latch) == 0 {
+            return;
+        }
+        if self.latch.estops() != self.estops_seen {
+            self.estops_seen = self.latch.estops();
+            bridge.estop(now_ns);
+        }
+        if self.latch.take_cleared() && !self.latch.latched() {
+            bridge.clear_estop();
+        }
+    }
+}
 
 /// Command-line overrides of the configuration.
 #[derive(Debug, Clone, Default)]
@@ -74,6 +129,12 @@ pub fn run(config: Config, opts: &RunOptions) -> anyhow::Result<()> {
         ),
         other => anyhow::Error::new(other),
     })?;
+    // Every sample matters on the safety channel: the largest buffer.
+    let safety_channel = ipc_types::safety_command(&node)?;
+    let mut safety = SafetyInput::new(ipc_types::subscriber(
+        &safety_channel,
+        SUBSCRIBER_MAX_BUFFER,
+    )?);
     let thrust_channel = ipc_types::thrust_command(&node)?;
     let thrust_sub = ipc_types::subscriber(&thrust_channel, REALTIME_BUFFER)?;
     let status_channel = ipc_types::node_status(&node, NODE_NAME)?;
@@ -109,9 +170,16 @@ pub fn run(config: Config, opts: &RunOptions) -> anyhow::Result<()> {
     let mut status_send_failures = 0u64;
     let mut status_sent = 0u64;
     let flag = shutdown.flag();
-    let exit = run_link_loop_with_status(
+    let exit = run_link_loop_with_safety(
         &mut link,
         &mut bridge,
+        |b, now| {
+            let before = b.estop_latched();
+            safety.apply(b, now);
+            if b.estop_latched() != before {
+                tracing::warn!("e-stop from husky/cmd/safety: zero thrust, disarm");
+            }
+        },
         // Every sample, not just the newest: the bridge validates and counts each one.
         || thrust_sub.receive().ok().flatten().map(|s| *s.payload()),
         |b| {
@@ -135,7 +203,9 @@ pub fn run(config: Config, opts: &RunOptions) -> anyhow::Result<()> {
 
     tracing::info!("stopping: zero thrust and disarm to the autopilot");
     let _ = notify.stopping();
-    safe_stop(&mut link, &mut bridge, epoch);
+    if let Err(e) = safe_stop(&mut link, &mut bridge) {
+        tracing::warn!("{e}");
+    }
     let now = monotonic_ns();
     let mut status = NodeStatus::zeroed();
     status.set_node(NODE_NAME);
@@ -156,22 +226,35 @@ pub fn run(config: Config, opts: &RunOptions) -> anyhow::Result<()> {
     Ok(())
 }
 
-/// One last zero-thrust setpoint and, if the bridge had armed the EDFs, a disarm: a bridge that
-/// is stopped on purpose does not leave the fans to the autopilot's own failsafe. Sent once, no
-/// ACK awaited (the process is going).
-fn safe_stop(link: &mut Link, bridge: &mut Bridge, epoch: u64) {
-    let now = monotonic_ns();
-    let mut stop = ThrustCommand::zeroed();
-    stop.header = Header::new(Source::Software, epoch, 0, now);
-    if bridge.on_thrust_command(&stop, now).is_err() {
-        return;
-    }
-    // One thrust period on, so that the thrust slot is due whatever the schedule's phase.
-    let out = bridge.poll(now + bridge.config().thrust_period_ns);
-    for msg in out.iter() {
-        if let Err(e) = link.send(msg) {
-            tracing::warn!("{e}");
-            return;
+/// Zero thrust at once and, if the bridge or the autopilot says armed, a disarm, retransmitted
+/// until its COMMAND_ACK (or given up after the retries, at most [`STOP_WAIT_MAX_NS`]): a bridge
+/// that is stopped on purpose does not leave the fans to the autopilot's own failsafe.
+fn safe_stop(link: &mut Link, bridge: &mut Bridge) -> Result<(), crate::link::LinkError> {
+    let start = monotonic_ns();
+    bridge.stop(start);
+    let c = bridge.config();
+    let wait = (c.ack_timeout_ns * (u64::from(c.command_retries) + 1)).min(STOP_WAIT_MAX_NS);
+    // Every setpoint after `stop` is zero thrust.
+    let sent_before = bridge.counters().thrust_sent;
+    loop {
+        let now = monotonic_ns();
+        while let Some((h, m)) = link.recv()? {
+            bridge.on_mavlink(&h, &m, now);
         }
+        let out = bridge.poll(now);
+        for msg in out.iter() {
+            link.send(msg)?;
+        }
+        if bridge.counters().thrust_sent > sent_before && !bridge.arm_pending() {
+            return Ok(());
+        }
+        if now.saturating_sub(start) > wait {
+            tracing::warn!(
+                "stopping: no COMMAND_ACK for the disarm; the autopilot's failsafe stays"
+            );
+            return Ok(());
+        }
+        let next = bridge.next_deadline().saturating_sub(monotonic_ns());
+        link.wait_readable(Duration::from_nanos(next.min(10_000_000)));
     }
 }

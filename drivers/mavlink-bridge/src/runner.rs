@@ -2,7 +2,9 @@
 //! iceoryx2 and the link, builds the bridge, and hands this loop a ThrustCommand source, a
 //! BodyState sink and (optionally) a NodeStatus sink.
 //!
-//! One iteration: drain the link into the bridge, drain the ThrustCommand source, send what
+//! One iteration: drain the link into the bridge, apply the safety channel (an e-stop before any
+//! ThrustCommand of the same iteration, so that none of those counts), drain the ThrustCommand
+//! source, send what
 //! [`Bridge::poll`] says is due, hand over a new BodyState, publish status when due, then sleep
 //! until the bridge's next deadline or until bytes arrive, whichever is first. The loop wakes at
 //! least once per thrust period, so a ThrustCommand waits at most one period for its slot.
@@ -56,6 +58,32 @@ pub fn run_link_loop(
 pub fn run_link_loop_with_status(
     link: &mut Link,
     bridge: &mut Bridge,
+    thrust_source: impl FnMut() -> Option<ThrustCommand>,
+    body_sink: impl FnMut(BodyState),
+    status_sink: impl FnMut(&NodeStatus),
+    status_period_ns: u64,
+    shutdown: &AtomicBool,
+) -> LoopExit {
+    run_link_loop_with_safety(
+        link,
+        bridge,
+        |_, _| {},
+        thrust_source,
+        body_sink,
+        status_sink,
+        status_period_ns,
+        shutdown,
+    )
+}
+
+/// [`run_link_loop_with_status`], plus `safety(bridge, now)` once per iteration before the
+/// ThrustCommands: the process drains the safety channel there and calls [`Bridge::estop`] /
+/// [`Bridge::clear_estop`] ([`crate::process::SafetyInput`]).
+#[allow(clippy::too_many_arguments)]
+pub fn run_link_loop_with_safety(
+    link: &mut Link,
+    bridge: &mut Bridge,
+    mut safety: impl FnMut(&mut Bridge, u64),
     mut thrust_source: impl FnMut() -> Option<ThrustCommand>,
     mut body_sink: impl FnMut(BodyState),
     mut status_sink: impl FnMut(&NodeStatus),
@@ -76,9 +104,10 @@ pub fn run_link_loop_with_status(
                 Err(e) => return LoopExit::LinkFailed(e),
             }
         }
+        let mut now = monotonic_ns();
+        safety(bridge, now);
         // Stamped when taken, not at the top of the iteration: the failsafe timers count from when
         // the bridge really had the command.
-        let mut now = now;
         for _ in 0..MAX_COMMANDS_PER_ITERATION {
             let Some(cmd) = thrust_source() else { break };
             now = monotonic_ns();

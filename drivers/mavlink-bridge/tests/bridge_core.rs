@@ -21,6 +21,42 @@ fn bridge(m: &Mavlink) -> Bridge {
     Bridge::new(BridgeConfig::from_config(m).unwrap(), 7, T0)
 }
 
+/// The autopilot's answer to a PARAM_SET: the value it now holds, echoed.
+fn echo(set: &PARAM_SET_DATA) -> MavMessage {
+    MavMessage::PARAM_VALUE(PARAM_VALUE_DATA {
+        param_value: set.param_value,
+        param_count: 900,
+        param_index: 17,
+        param_id: set.param_id,
+        param_type: set.param_type,
+    })
+}
+
+fn param_sets(out: &[MavMessage]) -> Vec<PARAM_SET_DATA> {
+    out.iter()
+        .filter_map(|m| match m {
+            MavMessage::PARAM_SET(p) => Some(p.clone()),
+            _ => None,
+        })
+        .collect()
+}
+
+/// A bridge whose autopilot confirmed every failsafe parameter just before T0 (its heartbeat at
+/// T0 - 10 ms, so nothing of the schedules that start at T0 is consumed).
+fn ready(m: &Mavlink) -> Bridge {
+    let mut b = bridge(m);
+    let t = T0 - 10 * MS;
+    b.on_mavlink(&AUTOPILOT, &heartbeat(false), t);
+    for _ in 0..husky_config::MAX_AUTOPILOT_PARAMS {
+        let out: Vec<MavMessage> = b.poll(t).iter().cloned().collect();
+        for p in param_sets(&out) {
+            b.on_mavlink(&AUTOPILOT, &echo(&p), t);
+        }
+    }
+    assert!(b.params().confirmed(), "{:?}", b.params().state());
+    b
+}
+
 fn cmd(thrust: [f64; 4], armed: bool) -> ThrustCommand {
     let mut c = ThrustCommand::zeroed();
     c.header = Header::new(Source::Software, 1, 0, 0);
@@ -87,7 +123,7 @@ fn run(
 }
 
 #[test]
-fn heartbeat_once_a_second_as_onboard_controller_and_thrust_at_100_hz() {
+fn heartbeat_once_a_second_as_gcs_and_thrust_at_100_hz() {
     let mut b = bridge(&section(MavBackend::Px4));
     let (mut hb, mut thrust) = (vec![], 0);
     run(&mut b, T0, T0 + 3500 * MS, MS, |_, t, out| {
@@ -106,7 +142,8 @@ fn heartbeat_once_a_second_as_onboard_controller_and_thrust_at_100_hz() {
         [T0, T0 + 1000 * MS, T0 + 2000 * MS, T0 + 3000 * MS]
     );
     for (_, h) in &hb {
-        assert_eq!(h.mavtype, MavType::MAV_TYPE_ONBOARD_CONTROLLER);
+        // MAV_TYPE_GCS (mavlink.heartbeat_mav_type = 6): PX4's data-link-loss failsafe counts it.
+        assert_eq!(h.mavtype, MavType::MAV_TYPE_GCS);
         assert_eq!(h.autopilot, MavAutopilot::MAV_AUTOPILOT_INVALID);
         assert!(
             h.base_mode.is_empty(),
@@ -174,6 +211,10 @@ fn unacknowledged_command_is_retransmitted_then_reported() {
         for c in commands(out, MavCmd::MAV_CMD_SET_MESSAGE_INTERVAL) {
             sent.push((t, c.confirmation, c.param1));
         }
+        // The parameters are answered (their own retries are another test's).
+        for p in param_sets(out) {
+            b.on_mavlink(&AUTOPILOT, &echo(&p), t);
+        }
     });
     // 4 transmissions of the ATTITUDE request 500 ms apart (confirmation 0..3), given up at 2000 ms,
     // then the HIGHRES_IMU request starts at once.
@@ -202,7 +243,7 @@ fn unacknowledged_command_is_retransmitted_then_reported() {
 
 #[test]
 fn arm_and_disarm_follow_the_armed_flag_and_a_refusal_is_reported() {
-    let mut b = bridge(&section(MavBackend::Px4));
+    let mut b = ready(&section(MavBackend::Px4));
     b.on_mavlink(&AUTOPILOT, &heartbeat(false), T0);
     b.on_thrust_command(&cmd([1.0; 4], true), T0).unwrap();
     let arm = commands(
@@ -259,7 +300,7 @@ fn arm_and_disarm_follow_the_armed_flag_and_a_refusal_is_reported() {
 
 #[test]
 fn ack_addressed_to_someone_else_is_ignored() {
-    let mut b = bridge(&section(MavBackend::Px4));
+    let mut b = ready(&section(MavBackend::Px4));
     b.on_thrust_command(&cmd([1.0; 4], true), T0).unwrap();
     b.poll(T0);
     let mut other = COMMAND_ACK_DATA {
@@ -282,7 +323,7 @@ fn ack_addressed_to_someone_else_is_ignored() {
 fn px4_thrust_goes_to_the_configured_actuators_as_minus_one_to_one() {
     let mut m = section(MavBackend::Px4);
     m.actuator_index = [3, 4, 1, 2];
-    let mut b = bridge(&m);
+    let mut b = ready(&m);
     b.on_thrust_command(&cmd([2.0, 3.5, 12.0, 30.0], true), T0)
         .unwrap();
     let t = commands(
@@ -308,7 +349,7 @@ fn px4_thrust_goes_to_the_configured_actuators_as_minus_one_to_one() {
 fn ardupilot_thrust_goes_to_the_configured_rc_channels_as_pwm() {
     let mut m = section(MavBackend::Ardupilot);
     m.rc_channel = [5, 6, 11, 12];
-    let mut b = bridge(&m);
+    let mut b = ready(&m);
     b.on_thrust_command(&cmd([0.0, 3.5, 12.0, 7.5], true), T0)
         .unwrap();
     let out: Vec<MavMessage> = b.poll(T0).iter().cloned().collect();
@@ -347,7 +388,7 @@ fn thrust_of(out: &[MavMessage]) -> Option<f32> {
 
 #[test]
 fn commands_stop_zero_thrust_after_100_ms_disarm_after_1_s_and_no_rearm_without_release() {
-    let mut b = bridge(&section(MavBackend::Px4));
+    let mut b = ready(&section(MavBackend::Px4));
     b.on_mavlink(&AUTOPILOT, &heartbeat(false), T0);
     let stop = T0 + 500 * MS;
     let (mut last_nonzero, mut first_zero, mut disarm_at) = (0, None, None);
@@ -591,4 +632,214 @@ fn lost_heartbeat_faults_stops_body_state_and_requests_streams_again_on_return()
         MavCmd::MAV_CMD_SET_MESSAGE_INTERVAL,
     );
     assert_eq!(again.first().map(|c| c.param1), Some(31.0));
+}
+
+#[test]
+fn arming_waits_until_the_autopilot_confirmed_every_failsafe_parameter() {
+    let m = section(MavBackend::Px4);
+    let mut b = bridge(&m);
+    // Before the autopilot's heartbeat nothing is asked (over udpin it could not be sent).
+    let out: Vec<MavMessage> = b.poll(T0).iter().cloned().collect();
+    assert!(param_sets(&out).is_empty());
+    b.on_mavlink(&AUTOPILOT, &heartbeat(false), T0 + MS);
+    b.on_thrust_command(&cmd([5.0; 4], true), T0 + MS).unwrap();
+    let mut t = T0 + MS;
+    let mut asked = vec![];
+    loop {
+        let out: Vec<MavMessage> = b.poll(t).iter().cloned().collect();
+        assert!(
+            commands(&out, MavCmd::MAV_CMD_COMPONENT_ARM_DISARM).is_empty()
+                || b.params().confirmed(),
+            "armed before the parameters were confirmed"
+        );
+        if !b.params().confirmed() {
+            assert_eq!(
+                thrust_of(&out).unwrap_or(-1.0),
+                -1.0,
+                "thrust before arming"
+            );
+            let (h, detail) = b.status(t);
+            assert_eq!(h, Health::Warning);
+            assert!(detail.starts_with("arm waits:"), "{detail}");
+        }
+        let sets = param_sets(&out);
+        for p in &sets {
+            asked.push((
+                p.param_id.to_str().unwrap().to_string(),
+                p.param_value.to_bits(),
+                p.param_type,
+            ));
+            b.on_mavlink(&AUTOPILOT, &echo(p), t + MS);
+        }
+        if !commands(&out, MavCmd::MAV_CMD_COMPONENT_ARM_DISARM).is_empty() {
+            break;
+        }
+        t += 2 * MS;
+        assert!(t < T0 + 1000 * MS, "never armed; asked {asked:?}");
+    }
+    // The shipped PX4 list, in order; integers bytewise (6 -> bits 6), the float as a float.
+    let int32 = MavParamType::MAV_PARAM_TYPE_INT32;
+    let want: Vec<(String, u32, MavParamType)> = [
+        ("NAV_DLL_ACT", 6, int32),
+        ("COM_DL_LOSS_T", 5, int32),
+        ("COM_DLL_EXCEPT", 0, int32),
+        (
+            "COM_FAIL_ACT_T",
+            0f32.to_bits(),
+            MavParamType::MAV_PARAM_TYPE_REAL32,
+        ),
+        ("COM_PREARM_MODE", 0, int32),
+    ]
+    .iter()
+    .map(|(n, v, ty)| (n.to_string(), *v, *ty))
+    .collect();
+    assert_eq!(asked, want);
+    assert_eq!(
+        b.counters().arm_refused,
+        1,
+        "the first armed command found them unconfirmed"
+    );
+}
+
+#[test]
+fn an_autopilot_that_does_not_confirm_a_parameter_is_never_armed_and_the_detail_says_why() {
+    // Silent: 4 requests 500 ms apart, then Fault naming the parameter.
+    let mut b = bridge(&section(MavBackend::Ardupilot));
+    let mut sent = 0;
+    run(&mut b, T0, T0 + 3000 * MS, MS, |b, t, out| {
+        if t.is_multiple_of(250 * MS) {
+            b.on_mavlink(&AUTOPILOT, &heartbeat(false), t);
+            b.on_thrust_command(&cmd([5.0; 4], true), t).unwrap();
+        }
+        sent += param_sets(out).len();
+        assert!(commands(out, MavCmd::MAV_CMD_COMPONENT_ARM_DISARM).is_empty());
+    });
+    assert_eq!(sent, 4);
+    let (h, detail) = b.status(T0 + 3000 * MS);
+    assert_eq!(h, Health::Fault);
+    assert_eq!(
+        detail,
+        "arm refused: autopilot did not confirm SYSID_MYGCS=1 (no PARAM_VALUE to 4 requests)"
+    );
+    // Answers with its own value (a PARAM_SET it refused): Fault, both values named.
+    let mut b = bridge(&section(MavBackend::Ardupilot));
+    b.on_mavlink(&AUTOPILOT, &heartbeat(false), T0);
+    let out: Vec<MavMessage> = b.poll(T0).iter().cloned().collect();
+    let mut refused = echo(&param_sets(&out)[0]);
+    if let MavMessage::PARAM_VALUE(v) = &mut refused {
+        v.param_value = 255.0;
+        v.param_type = MavParamType::MAV_PARAM_TYPE_INT16;
+    }
+    b.on_mavlink(&AUTOPILOT, &refused, T0 + MS);
+    b.on_thrust_command(&cmd([5.0; 4], true), T0 + 2 * MS)
+        .unwrap();
+    let out: Vec<MavMessage> = b.poll(T0 + 2 * MS).iter().cloned().collect();
+    assert!(commands(&out, MavCmd::MAV_CMD_COMPONENT_ARM_DISARM).is_empty());
+    let (h, detail) = b.status(T0 + 2 * MS);
+    assert_eq!(h, Health::Fault);
+    assert_eq!(
+        detail,
+        "arm refused: autopilot has SYSID_MYGCS = 255, needs 1"
+    );
+}
+
+#[test]
+fn estop_zeroes_at_once_disarms_ignores_thrust_and_needs_a_new_armed_command_after_clear() {
+    let mut b = ready(&section(MavBackend::Px4));
+    b.on_mavlink(&AUTOPILOT, &heartbeat(false), T0);
+    b.on_thrust_command(&cmd([10.0; 4], true), T0).unwrap();
+    b.poll(T0);
+    b.on_mavlink(
+        &AUTOPILOT,
+        &ack(
+            MavCmd::MAV_CMD_COMPONENT_ARM_DISARM,
+            MavResult::MAV_RESULT_ACCEPTED,
+        ),
+        T0 + MS,
+    );
+    b.on_mavlink(&AUTOPILOT, &heartbeat(true), T0 + MS);
+    // Mid-period (the next thrust slot is at T0 + 10 ms): the zero goes out in the very next poll.
+    let t = T0 + 3 * MS;
+    b.on_thrust_command(&cmd([10.0; 4], true), t).unwrap();
+    b.estop(t);
+    let out: Vec<MavMessage> = b.poll(t).iter().cloned().collect();
+    assert_eq!(thrust_of(&out), Some(-1.0), "zero thrust at once");
+    let disarm = commands(&out, MavCmd::MAV_CMD_COMPONENT_ARM_DISARM);
+    assert_eq!(disarm.len(), 1);
+    assert_eq!(disarm[0].param1, 0.0);
+    assert!(b.estop_latched());
+    let (h, detail) = b.status(t);
+    assert_eq!(h, Health::Warning);
+    assert!(detail.starts_with("e-stop latched"), "{detail}");
+    // ThrustCommands while latched are ignored: no arm, zero thrust, counted.
+    for k in 1..50 {
+        b.on_thrust_command(&cmd([10.0; 4], true), t + k * 10 * MS)
+            .unwrap();
+        let out: Vec<MavMessage> = b.poll(t + k * 10 * MS).iter().cloned().collect();
+        assert!(
+            commands(&out, MavCmd::MAV_CMD_COMPONENT_ARM_DISARM)
+                .iter()
+                .all(|c| c.param1 == 0.0),
+            "arm while latched"
+        );
+        if let Some(v) = thrust_of(&out) {
+            assert_eq!(v, -1.0);
+        }
+    }
+    assert_eq!(b.counters().thrust_estopped, 49);
+    assert_eq!(
+        b.counters().failsafe_zero,
+        0,
+        "an e-stop is not the controller's silence"
+    );
+    // A clear waits for the disarm's answer: the unanswered disarm is retransmitted meanwhile.
+    b.clear_estop();
+    b.poll(t + 500 * MS);
+    assert!(b.estop_latched(), "cleared before the disarm was answered");
+    b.on_mavlink(
+        &AUTOPILOT,
+        &ack(
+            MavCmd::MAV_CMD_COMPONENT_ARM_DISARM,
+            MavResult::MAV_RESULT_ACCEPTED,
+        ),
+        t + 501 * MS,
+    );
+    b.poll(t + 502 * MS);
+    assert!(!b.estop_latched());
+    // Cleared: nothing arms until the next armed ThrustCommand.
+    for k in 0..20 {
+        let out: Vec<MavMessage> = b.poll(t + 510 * MS + k * 10 * MS).iter().cloned().collect();
+        assert!(commands(&out, MavCmd::MAV_CMD_COMPONENT_ARM_DISARM).is_empty());
+        if let Some(v) = thrust_of(&out) {
+            assert_eq!(v, -1.0);
+        }
+    }
+    let t2 = t + 800 * MS;
+    b.on_thrust_command(&cmd([10.0; 4], true), t2).unwrap();
+    let out: Vec<MavMessage> = b.poll(t2).iter().cloned().collect();
+    assert_eq!(
+        commands(&out, MavCmd::MAV_CMD_COMPONENT_ARM_DISARM)[0].param1,
+        1.0
+    );
+    assert_eq!(b.counters().estops, 1);
+}
+
+#[test]
+fn estop_disarms_an_autopilot_that_says_armed_even_when_the_bridge_did_not_arm_it() {
+    let mut b = ready(&section(MavBackend::Ardupilot));
+    b.on_mavlink(&AUTOPILOT, &heartbeat(true), T0);
+    b.estop(T0);
+    let out: Vec<MavMessage> = b.poll(T0).iter().cloned().collect();
+    assert_eq!(
+        commands(&out, MavCmd::MAV_CMD_COMPONENT_ARM_DISARM)[0].param1,
+        0.0
+    );
+    let rc = out.iter().find_map(|m| match m {
+        MavMessage::RC_CHANNELS_OVERRIDE(r) => Some(r.clone()),
+        _ => None,
+    });
+    assert_eq!(
+        rc.map(|r| [r.chan1_raw, r.chan2_raw, r.chan3_raw, r.chan4_raw]),
+        Some([1000; 4])
+    );
 }

@@ -132,7 +132,10 @@ fn peer_receives_1_hz_heartbeats_from_191_and_the_interval_requests() {
     assert!(hb.len() >= 3, "{} heartbeats in 3.5 s", hb.len());
     for h in &hb {
         assert_eq!(h["src"], serde_json::json!([1, 191]));
-        assert_eq!(h["fields"]["type"], 18, "MAV_TYPE_ONBOARD_CONTROLLER");
+        assert_eq!(
+            h["fields"]["type"], 6,
+            "MAV_TYPE_GCS (mavlink.heartbeat_mav_type)"
+        );
         assert_eq!(h["fields"]["base_mode"], 0);
     }
     // 1 Hz; tolerance +-400 ms per interval for scheduling on a loaded machine.
@@ -216,7 +219,7 @@ fn px4_set_actuator_params_match_the_calibration_table() {
 
 #[test]
 fn ardupilot_rc_override_pwms_match_the_calibration_table() {
-    let mut rig = Rig::start(&[], |m| {
+    let mut rig = Rig::start(&["--autopilot", "ardupilot"], |m| {
         m.backend = MavBackend::Ardupilot;
         m.rc_channel = [3, 9, 14, 1];
     });
@@ -491,4 +494,100 @@ fn wrong_system_mavlink1_garbage_and_truncated_frames_are_dropped_and_counted() 
             .iter()
             .all(|(_, b)| b.orientation == [1.0, 0.0, 0.0, 0.0])
     );
+}
+
+#[test]
+fn failsafe_parameters_are_set_on_pymavlink_and_arming_waits_for_their_echo() {
+    for (autopilot, backend) in [
+        ("px4", MavBackend::Px4),
+        ("ardupilot", MavBackend::Ardupilot),
+    ] {
+        let mut rig = Rig::start(&["--autopilot", autopilot], |m| m.backend = backend);
+        rig.peer.pump(Duration::from_millis(300));
+        rig.feed([1.0; 4], true, Duration::from_millis(400));
+        let s = rig.status();
+        let (seen, stats, _, bridge, _) = rig.stop();
+        // The peer decoded our PARAM_SETs (bytewise on PX4, C-cast on ArduPilot) into the values
+        // of the shipped config: its own table says so.
+        let want: Vec<(&str, f64)> = match backend {
+            MavBackend::Px4 => vec![
+                ("NAV_DLL_ACT", 6.0),
+                ("COM_DL_LOSS_T", 5.0),
+                ("COM_DLL_EXCEPT", 0.0),
+                ("COM_FAIL_ACT_T", 0.0),
+                ("COM_PREARM_MODE", 0.0),
+            ],
+            MavBackend::Ardupilot => vec![
+                ("SYSID_MYGCS", 1.0),
+                ("RC_OVERRIDE_TIME", 0.5),
+                ("FS_THR_ENABLE", 1.0),
+                ("SERVO_RC_FS_MSK", 15.0),
+            ],
+        };
+        for (name, v) in &want {
+            let got = stats["params"][name].as_f64();
+            assert!(
+                got.is_some_and(|g| (g - v).abs() < 1e-6),
+                "{autopilot}: {name} = {got:?}, want {v}"
+            );
+        }
+        assert_eq!(
+            frames(&seen, "PARAM_SET").len(),
+            want.len(),
+            "{autopilot}: each once"
+        );
+        // The arm went out after the last PARAM_SET (the echo confirmed it), exactly once.
+        let last_set = frames(&seen, "PARAM_SET")
+            .iter()
+            .map(|v| t_ns(v))
+            .max()
+            .unwrap();
+        let arm = commands(&seen, ARM_DISARM);
+        assert_eq!(arm.len(), 1, "{autopilot}");
+        assert!(
+            t_ns(arm[0]) > last_set,
+            "{autopilot}: armed before the last parameter"
+        );
+        assert_eq!(bridge.autopilot_armed(), Some(true), "{autopilot}");
+        assert_eq!(s.health(), Some(Health::Ok), "{autopilot}: {}", s.detail());
+    }
+}
+
+#[test]
+fn an_autopilot_that_does_not_confirm_its_failsafe_parameters_is_never_armed() {
+    for (mode, detail) in [
+        // Never answers: PX4 ignores a PARAM_SET for a name it does not have.
+        (
+            "ignore",
+            "arm refused: autopilot did not confirm NAV_DLL_ACT=6 (no PARAM_VALUE to 2 requests)",
+        ),
+        // Answers with its own value: a refused PARAM_SET.
+        (
+            "readonly",
+            "arm refused: autopilot has NAV_DLL_ACT = 0, needs 6",
+        ),
+    ] {
+        let mut rig = Rig::start(&["--params", mode], |m| {
+            m.ack_timeout_ms = 100.0;
+            m.command_retries = 1;
+        });
+        rig.peer.pump(Duration::from_millis(300));
+        rig.feed([10.0; 4], true, Duration::from_millis(600));
+        let s = rig.status();
+        let (seen, stats, _, bridge, _) = rig.stop();
+        assert!(
+            commands(&seen, ARM_DISARM).is_empty(),
+            "{mode}: an arm was sent"
+        );
+        assert_eq!(stats["armed"], false);
+        // Every setpoint was zero thrust.
+        assert!(
+            commands(&seen, DO_SET_ACTUATOR)
+                .iter()
+                .all(|c| f(c, "param1") == -1.0)
+        );
+        assert_eq!(s.health(), Some(Health::Fault), "{mode}");
+        assert_eq!(s.detail(), detail, "{mode}");
+        assert!(bridge.counters().arm_refused >= 1);
+    }
 }

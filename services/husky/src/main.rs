@@ -47,6 +47,10 @@ enum Command {
     /// Simulated ELMO drives for every configured drive, on the configured transports.
     CanSim(CanSimArgs),
     /// The MAVLink bridge process: EDF thrust to the Pixhawk, its attitude back as BodyState.
+    ///
+    /// Arms the fans only once the autopilot confirmed its failsafe parameters (mavlink.px4_params
+    /// or mavlink.ardupilot_params, docs/mavlink-bridge.md); an e-stop on husky/cmd/safety zeroes
+    /// the fans and disarms. SIGTERM/SIGINT: zero thrust, disarm, exit 0.
     MavlinkBridge(MavlinkBridgeArgs),
     /// The 2 kHz controller process (real-time, or --lockstep with the plant).
     Controller(husky::procs::ProcessArgs),

@@ -25,7 +25,8 @@ use std::time::{Duration, Instant};
 
 use husky_mavlink_bridge::monotonic_ns;
 use ipc_types::{
-    BodyState, Header, Message, NodeStatus, Pub, Source, Sub, ThrustCommand, body_valid,
+    BodyState, Header, Health, Message, NodeStatus, Pub, SafetyAction, SafetyCommand, Source, Sub,
+    ThrustCommand, body_valid,
 };
 use peer::*;
 
@@ -83,6 +84,11 @@ fn husky() -> Command {
 
 impl BridgeProcess {
     fn start(prefix: &str, url: &str) -> Self {
+        Self::start_with(prefix, url, &[])
+    }
+
+    /// With extra arguments (`--config FILE`).
+    fn start_with(prefix: &str, url: &str, extra: &[&str]) -> Self {
         let notify_path = temp_dir(prefix).join("notify.sock");
         let _ = std::fs::remove_file(&notify_path);
         let socket = UnixDatagram::bind(&notify_path).unwrap();
@@ -100,6 +106,7 @@ impl BridgeProcess {
         });
         let child = husky()
             .args(["mavlink-bridge", "--prefix", prefix, "--url", url])
+            .args(extra)
             .env("NOTIFY_SOCKET", &notify_path)
             // Pings every 100 ms while the loop ticks.
             .env("WATCHDOG_USEC", "200000")
@@ -157,6 +164,7 @@ impl BridgeProcess {
 /// The test's side of iceoryx2: the controller's publisher, the subscribers of `husky status`.
 struct Ipc {
     thrust: Pub<ThrustCommand>,
+    safety: Pub<SafetyCommand>,
     body: Sub<BodyState>,
     status: Sub<NodeStatus>,
     seq: u64,
@@ -169,6 +177,7 @@ impl Ipc {
     fn open(prefix: &str) -> Self {
         let node = husky_runtime::create_node(&config(prefix), "test").unwrap();
         let thrust = ipc_types::publisher(&ipc_types::thrust_command(&node).unwrap()).unwrap();
+        let safety = ipc_types::publisher(&ipc_types::safety_command(&node).unwrap()).unwrap();
         let body = ipc_types::subscriber(&ipc_types::body_state(&node).unwrap(), 1024).unwrap();
         let status = ipc_types::subscriber(
             &ipc_types::node_status(&node, "mavlink-bridge").unwrap(),
@@ -177,6 +186,7 @@ impl Ipc {
         .unwrap();
         Self {
             thrust,
+            safety,
             body,
             status,
             seq: 0,
@@ -208,6 +218,16 @@ impl Ipc {
         last
     }
 
+    /// Publishes `cmd` on husky/cmd/safety; returns when (CLOCK_MONOTONIC ns).
+    fn safety(&self, mut cmd: SafetyCommand) -> u64 {
+        let now = monotonic_ns();
+        if cmd.header.stamp_ns == 0 {
+            cmd.header = Header::new(Source::Software, 7, 1, now);
+        }
+        ipc_types::send(&self.safety, &cmd).unwrap();
+        now
+    }
+
     fn bodies(&self) -> Vec<BodyState> {
         let mut v = vec![];
         while let Ok(Some(s)) = self.body.receive() {
@@ -235,10 +255,22 @@ impl Ipc {
 
 /// Peer, bridge process and the test's iceoryx2 ports, up and talking.
 fn rig() -> (Peer, BridgeProcess, Ipc, String) {
+    rig_with(&[], "")
+}
+
+/// [`rig`] with peer arguments and a `[mavlink]` config overlay (empty: the shipped config).
+fn rig_with(peer_args: &[&str], mavlink_toml: &str) -> (Peer, BridgeProcess, Ipc, String) {
     let prefix = unique_prefix();
-    let peer = Peer::start(&[]);
+    let peer = Peer::start(peer_args);
     let ipc = Ipc::open(&prefix);
-    let bridge = BridgeProcess::start(&prefix, &format!("udpout:127.0.0.1:{}", peer.port));
+    let url = format!("udpout:127.0.0.1:{}", peer.port);
+    let bridge = if mavlink_toml.is_empty() {
+        BridgeProcess::start(&prefix, &url)
+    } else {
+        let cfg = temp_dir(&prefix).join("husky.toml");
+        std::fs::write(&cfg, format!("[mavlink]\n{mavlink_toml}\n")).unwrap();
+        BridgeProcess::start_with(&prefix, &url, &["--config", cfg.to_str().unwrap()])
+    };
     bridge.wait_notify("READY=1");
     (peer, bridge, ipc, prefix)
 }
@@ -498,4 +530,289 @@ fn bridge_process_refuses_a_bad_url_naming_it() {
         "{line}"
     );
     clean_up(&prefix);
+}
+
+/// The fake autopilot's fan reports (`{"event": "fans", "zero": ..}`).
+fn fan_reports(seen: &[serde_json::Value]) -> Vec<&serde_json::Value> {
+    seen.iter().filter(|v| v["event"] == "fans").collect()
+}
+
+/// SIGKILL of the bridge while armed and thrusting: nothing of the bridge runs any more, so only
+/// the autopilot can stop the fans, with the parameters the bridge set at start. Returns the
+/// time from the kill to the autopilot's fans at zero.
+fn sigkill_while_thrusting(peer_args: &[&str], mavlink_toml: &str, wait: Duration) -> Duration {
+    let (mut peer, mut bridge, mut ipc, prefix) = rig_with(peer_args, mavlink_toml);
+    peer.pump(Duration::from_millis(300));
+    ipc.feed(&mut peer, [10.0; 4], true, Duration::from_millis(800));
+    let spinning = fan_reports(&peer.seen)
+        .last()
+        .is_some_and(|f| f["zero"] == false);
+    assert!(
+        spinning,
+        "the fake autopilot's fans never spun: {:?}",
+        fan_reports(&peer.seen)
+    );
+    let killed = monotonic_ns();
+    bridge.signal(libc::SIGKILL);
+    let _ = bridge.child.wait();
+    // The controller goes on publishing: only the bridge is dead.
+    ipc.feed(&mut peer, [10.0; 4], true, wait);
+    let (seen, _) = peer.finish();
+    drop(ipc);
+    clean_up(&prefix);
+    let zero = fan_reports(&seen)
+        .into_iter()
+        .find(|f| t_ns(f) > killed && f["zero"] == true)
+        .unwrap_or_else(|| {
+            panic!(
+                "fans still spinning {} ms after the SIGKILL",
+                wait.as_millis()
+            )
+        });
+    assert!(
+        seen.iter().any(|v| v["event"] == "failsafe"),
+        "no failsafe reported by the autopilot"
+    );
+    Duration::from_nanos(t_ns(zero) - killed)
+}
+
+#[test]
+fn px4_stops_the_fans_within_5_s_of_a_sigkilled_bridge() {
+    // COM_DL_LOSS_T = 5 s after the last GCS heartbeat (1 Hz), COM_FAIL_ACT_T = 0: the autopilot
+    // disarms between 4 s (the last heartbeat came up to 1 s before the kill) and 5 s after it;
+    // 300 ms tolerance for the scheduling of three processes on two shared cores.
+    let dt = sigkill_while_thrusting(&[], "", Duration::from_millis(6500));
+    eprintln!("px4: fans at zero {} ms after SIGKILL", dt.as_millis());
+    assert!(
+        (Duration::from_millis(3900)..=Duration::from_millis(5300)).contains(&dt),
+        "{dt:?}"
+    );
+}
+
+#[test]
+fn ardupilot_stops_the_fans_within_1_s_of_a_sigkilled_bridge() {
+    // RC overrides at 100 Hz stop with the bridge; the RC failsafe starts 1 s after the last one
+    // and puts the SERVO_RC_FS_MSK outputs at trim (fans off); 300 ms tolerance as above.
+    let dt = sigkill_while_thrusting(
+        &["--autopilot", "ardupilot"],
+        "backend = \"ardupilot\"",
+        Duration::from_millis(2500),
+    );
+    eprintln!(
+        "ardupilot: fans at zero {} ms after SIGKILL",
+        dt.as_millis()
+    );
+    assert!(
+        (Duration::from_millis(900)..=Duration::from_millis(1300)).contains(&dt),
+        "{dt:?}"
+    );
+}
+
+#[test]
+fn bridge_process_refuses_to_arm_when_the_autopilot_does_not_confirm_its_failsafe() {
+    let (mut peer, bridge, mut ipc, prefix) = rig_with(&["--params", "readonly"], "");
+    peer.pump(Duration::from_millis(300));
+    ipc.feed(&mut peer, [10.0; 4], true, Duration::from_millis(1500));
+    let s = ipc.status();
+    stop_and_release(bridge, libc::SIGTERM, ipc, &prefix);
+    let (seen, _) = peer.finish();
+    assert_eq!(s.health(), Some(Health::Fault));
+    assert_eq!(
+        s.detail(),
+        "arm refused: autopilot has NAV_DLL_ACT = 0, needs 6"
+    );
+    assert!(
+        commands(&seen, ARM_DISARM)
+            .iter()
+            .all(|c| f(c, "param1") == 0.0),
+        "an arm went out"
+    );
+    assert!(fan_reports(&seen).iter().all(|f| f["zero"] == true));
+}
+
+/// Waits (collecting) until `pred` holds for a frame received after `after`; returns it.
+fn wait_for(
+    peer: &mut Peer,
+    after: u64,
+    d: Duration,
+    pred: impl Fn(&serde_json::Value) -> bool,
+) -> Option<serde_json::Value> {
+    let end = Instant::now() + d;
+    loop {
+        if let Some(v) = peer.seen.iter().find(|v| t_ns(v) > after && pred(v)) {
+            return Some(v.clone());
+        }
+        if Instant::now() > end {
+            return None;
+        }
+        peer.pump(Duration::from_millis(2));
+    }
+}
+
+fn is_zero_setpoint(v: &serde_json::Value) -> bool {
+    v["type"] == "COMMAND_LONG"
+        && v["fields"]["command"] == DO_SET_ACTUATOR
+        && f(v, "param1") == -1.0
+}
+
+fn is_arm(v: &serde_json::Value, p1: f64) -> bool {
+    v["type"] == "COMMAND_LONG" && v["fields"]["command"] == ARM_DISARM && f(v, "param1") == p1
+}
+
+#[test]
+fn estop_zeroes_the_fans_then_disarms_ignores_thrust_and_needs_an_armed_command_after_clear() {
+    let (mut peer, bridge, mut ipc, prefix) = rig();
+    peer.pump(Duration::from_millis(300));
+    let mut latencies = vec![];
+    for _ in 0..10 {
+        let t_arm = ipc.feed(&mut peer, [10.0; 4], true, Duration::from_millis(300));
+        let armed = peer
+            .seen
+            .iter()
+            .rev()
+            .find(|v| is_arm(v, 1.0) || is_arm(v, 0.0));
+        assert!(
+            armed.is_some_and(|v| is_arm(v, 1.0)),
+            "not armed before the e-stop"
+        );
+        assert!(t_arm > 0);
+        let sent = ipc.safety(SafetyCommand::new(SafetyAction::EStop, "test"));
+        // The controller goes on asking for thrust: ignored while latched.
+        let zero = wait_for(&mut peer, sent, Duration::from_secs(5), is_zero_setpoint)
+            .expect("a zero setpoint after the e-stop");
+        latencies.push(t_ns(&zero) - sent);
+        ipc.feed(&mut peer, [10.0; 4], true, Duration::from_millis(200));
+        let disarm = peer.seen.iter().find(|v| t_ns(v) > sent && is_arm(v, 0.0));
+        assert!(disarm.is_some(), "no disarm after the e-stop");
+        let after_zero = t_ns(&zero);
+        let thrust_after = peer
+            .seen
+            .iter()
+            .filter(|v| t_ns(v) > after_zero)
+            .filter(|v| v["fields"]["command"] == DO_SET_ACTUATOR && !is_zero_setpoint(v))
+            .count();
+        assert_eq!(thrust_after, 0, "thrust while the e-stop was latched");
+        assert!(
+            !peer.seen.iter().any(|v| t_ns(v) > sent && is_arm(v, 1.0)),
+            "armed while latched"
+        );
+        assert!(
+            ipc.status().detail().starts_with("e-stop latched"),
+            "{}",
+            ipc.status().detail()
+        );
+        // Clear: still disarmed, nothing spins, until the controller's next armed command.
+        let cleared = ipc.safety(SafetyCommand::new(SafetyAction::Clear, "test"));
+        peer.pump(Duration::from_millis(300));
+        assert!(
+            !peer
+                .seen
+                .iter()
+                .any(|v| t_ns(v) > cleared && is_arm(v, 1.0)),
+            "armed by a clear"
+        );
+        assert!(
+            peer.seen
+                .iter()
+                .filter(|v| t_ns(v) > cleared && v["fields"]["command"] == DO_SET_ACTUATOR)
+                .all(is_zero_setpoint)
+        );
+        let again = ipc.publish([10.0; 4], true);
+        assert!(
+            wait_for(&mut peer, again, Duration::from_secs(5), |v| is_arm(v, 1.0)).is_some(),
+            "the armed command after the clear did not arm"
+        );
+    }
+    stop_and_release(bridge, libc::SIGTERM, ipc, &prefix);
+    peer.finish();
+    latencies.sort_unstable();
+    let p50 = latencies[latencies.len() / 2];
+    let max = *latencies.last().unwrap();
+    eprintln!(
+        "e-stop publish -> zero setpoint datagram at the peer, {} tries: p50 {:.2} ms, max {:.2} ms",
+        latencies.len(),
+        p50 as f64 / 1e6,
+        max as f64 / 1e6
+    );
+    // One 10 ms loop period (the bridge reads the safety channel once per iteration) plus the
+    // scheduling of three processes on two shared cores: a bound on a hang, not a benchmark.
+    assert!(max < 100 * MS, "max {} ms", max / MS);
+}
+
+#[test]
+fn malformed_safety_messages_are_estops_to_the_bridge() {
+    let (mut peer, bridge, mut ipc, prefix) = rig();
+    peer.pump(Duration::from_millis(300));
+    let mut unknown = SafetyCommand::new(SafetyAction::Clear, "test");
+    unknown.action = 77;
+    let mut bad_source = SafetyCommand::new(SafetyAction::Clear, "test");
+    bad_source.header = Header::new(Source::Software, 7, 1, monotonic_ns());
+    bad_source.header.source = 99;
+    let mut zeroed = SafetyCommand::zeroed();
+    zeroed.header.stamp_ns = 1; // not re-stamped by `safety`: an all-zero message otherwise
+    zeroed.header.source = 0;
+    for (what, cmd) in [
+        ("unknown action", unknown),
+        ("bad source", bad_source),
+        ("zeroed", zeroed),
+    ] {
+        ipc.feed(&mut peer, [10.0; 4], true, Duration::from_millis(300));
+        assert!(
+            peer.seen
+                .iter()
+                .rev()
+                .find(|v| is_arm(v, 1.0) || is_arm(v, 0.0))
+                .is_some_and(|v| is_arm(v, 1.0)),
+            "{what}: not armed before"
+        );
+        let sent = ipc.safety(cmd);
+        assert!(
+            wait_for(&mut peer, sent, Duration::from_secs(5), is_zero_setpoint).is_some(),
+            "{what}: no zero setpoint"
+        );
+        assert!(
+            wait_for(&mut peer, sent, Duration::from_secs(5), |v| is_arm(v, 0.0)).is_some(),
+            "{what}: no disarm"
+        );
+        ipc.safety(SafetyCommand::new(SafetyAction::Clear, "test"));
+        peer.pump(Duration::from_millis(100));
+    }
+    stop_and_release(bridge, libc::SIGTERM, ipc, &prefix);
+    peer.finish();
+}
+
+#[test]
+fn bridge_process_on_sigterm_sends_zero_then_retransmits_the_disarm_until_its_ack() {
+    let (mut peer, bridge, mut ipc, prefix) = rig();
+    peer.pump(Duration::from_millis(300));
+    ipc.feed(&mut peer, [10.0; 4], true, Duration::from_millis(400));
+    // The autopilot stops answering: the disarm of the stop must be retransmitted, then given up.
+    peer.say("acks 0");
+    peer.pump(Duration::from_millis(50));
+    let term = monotonic_ns();
+    stop_and_release(bridge, libc::SIGTERM, ipc, &prefix);
+    let (seen, _) = peer.finish();
+    let after: Vec<&serde_json::Value> = seen.iter().filter(|v| t_ns(v) > term).collect();
+    let first_zero = after
+        .iter()
+        .position(|v| is_zero_setpoint(v))
+        .expect("a zero setpoint");
+    let disarms: Vec<usize> = (0..after.len())
+        .filter(|i| is_arm(after[*i], 0.0))
+        .collect();
+    // Shipped config: ack_timeout_ms 500, command_retries 3: one disarm and three retransmissions.
+    assert_eq!(disarms.len(), 4, "disarms after SIGTERM");
+    assert!(first_zero <= disarms[0], "zero thrust after the disarm");
+    let confirmations: Vec<u64> = disarms
+        .iter()
+        .map(|i| after[*i]["fields"]["confirmation"].as_u64().unwrap())
+        .collect();
+    assert_eq!(confirmations, [0, 1, 2, 3]);
+    assert!(
+        after
+            .iter()
+            .filter(|v| v["fields"]["command"] == DO_SET_ACTUATOR)
+            .all(|v| is_zero_setpoint(v)),
+        "thrust after SIGTERM"
+    );
 }
