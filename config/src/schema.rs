@@ -89,8 +89,13 @@ pub struct Ground {
 pub struct Sim {
     /// Publication rate, Hz (equal to the controller rate).
     pub rate_hz: f64,
-    /// RK4 sub-steps per tick.
+    /// RK4 sub-steps per tick (`integrator = "rk4"`).
     pub substeps: u32,
+    /// The plant's integrator: `"rk4"` (the smoothed Stribeck law, `substeps` RK4 sub-steps) or
+    /// `"stick-slip"` (true stick/slip Coulomb friction, `husky_model::contact`).
+    pub integrator: Integrator,
+    /// Sub-steps per tick of the stick-slip contact step (`integrator = "stick-slip"`).
+    pub stick_slip_substeps: u32,
     /// Joint drive loop bandwidth, Hz.
     pub drive_bandwidth_hz: f64,
     /// Joint drive loop damping ratio.
@@ -101,6 +106,36 @@ pub struct Sim {
     pub seed: u64,
     /// The simulated IMU's errors on BodyState (SimTruth stays truth).
     pub imu: SimImu,
+}
+
+/// The simulated plant's integrator (`sim.integrator`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Integrator {
+    /// Classical RK4 on the smoothed (`tanh`) Stribeck law: the reference.
+    Rk4,
+    /// The semi-implicit contact step with set-valued (true) Coulomb friction and a static peak.
+    StickSlip,
+}
+
+impl Integrator {
+    /// The name as written in the configuration.
+    pub fn name(self) -> &'static str {
+        match self {
+            Integrator::Rk4 => "rk4",
+            Integrator::StickSlip => "stick-slip",
+        }
+    }
+}
+
+impl Sim {
+    /// Sub-steps per tick of the configured integrator.
+    pub fn integrator_substeps(&self) -> u32 {
+        match self.integrator {
+            Integrator::Rk4 => self.substeps,
+            Integrator::StickSlip => self.stick_slip_substeps,
+        }
+    }
 }
 
 /// Errors the simulated plant adds to the IMU part of BodyState: orientation, body rates and

@@ -167,6 +167,12 @@ fn sim(c: &Config, v: &mut V) {
             format!("= {}: must be within [1, 1000]", s.substeps),
         );
     }
+    if s.stick_slip_substeps == 0 || s.stick_slip_substeps > 1000 {
+        v.add(
+            "sim.stick_slip_substeps",
+            format!("= {}: must be within [1, 1000]", s.stick_slip_substeps),
+        );
+    }
     v.positive("sim.drive_bandwidth_hz", s.drive_bandwidth_hz);
     v.positive("sim.drive_damping_ratio", s.drive_damping_ratio);
     v.positive("sim.command_timeout_ms", s.command_timeout_ms);

@@ -12,6 +12,7 @@
 //! | [`dynamics`] | the HROM in quasi-velocity form: M, h, J_i, thruster wrench | eqs. (4)-(5) |
 //! | [`ground`] | compliant ground with Stribeck friction, the RK4 stiffness bound | eq. (7) |
 //! | [`integrate`] | RK4 with the quaternion kept on the unit sphere | (paper: RK4) |
+//! | [`contact`] | the stick-slip step: set-valued Coulomb friction, semi-implicit | eq. (7), sgn exact |
 //!
 //! Conventions (MODEL.md section 1): SI units, world x forward, y left, z up, ground at z = 0;
 //! body frame at the CoM; `R` maps body to world; legs in the order FR, FL, BR, BL; joints per
@@ -22,6 +23,7 @@
 
 #![warn(missing_docs)]
 
+pub mod contact;
 pub mod dynamics;
 pub mod fmath;
 pub mod ground;

@@ -377,6 +377,10 @@ pub fn run(a: &RunArgs) -> anyhow::Result<std::process::ExitCode> {
         .map(|p| p.params().weight())
         .context("plant parameters")?;
     let mut summary = SummaryBuilder::new(config.ground.mu_coulomb, weight, dt);
+    summary.set_integrator(
+        config.sim.integrator.name(),
+        config.sim.integrator_substeps(),
+    );
     let mut hash = TelemetryHash::default();
     let mut pairing = Pairing::default();
     let mut tel_buf: Vec<ControllerTelemetry> = Vec::with_capacity(big);

@@ -328,6 +328,7 @@ pub fn run_with_plant_samples(
     let mut ctrl = Controller::new(config).map_err(|e| RunError::Controller(e.to_string()))?;
     let dt = 1.0 / config.controller.rate_hz;
     let mut summary = SummaryBuilder::new(config.ground.mu_coulomb, plant.params().weight(), dt);
+    summary.set_integrator(plant.integrator().name(), plant.substeps());
     let (mut js, mut bs, mut truth) = plant.sample();
     let ticks = (scenario.duration_s() / dt).round() as u64;
     let mut op = OperatorCommand::zeroed();

@@ -64,6 +64,10 @@ pub struct TickRecord {
 /// The summary table.
 #[derive(Debug, Clone, Copy, Default, PartialEq, serde::Serialize)]
 pub struct Summary {
+    /// The plant's integrator (`sim.integrator`: `"rk4"`, `"stick-slip"`); empty if not told.
+    pub integrator: &'static str,
+    /// Its sub-steps per plant tick.
+    pub substeps: u32,
     /// Ticks seen.
     pub ticks: u64,
     /// Ticks in the walk window.
@@ -148,6 +152,12 @@ impl SummaryBuilder {
             se_con: [0.0; 3],
             se_vel: [0.0; 3],
         }
+    }
+
+    /// Records which plant integrator ran, with its sub-steps per tick.
+    pub fn set_integrator(&mut self, name: &'static str, substeps: u32) {
+        self.s.integrator = name;
+        self.s.substeps = substeps;
     }
 
     /// Adds one tick.
@@ -254,6 +264,12 @@ impl Summary {
         let mut row = |k: &str, v: String| {
             o.push_str(&format!("  {k:<44} {v}\n"));
         };
+        if !self.integrator.is_empty() {
+            row(
+                "plant integrator",
+                format!("{}, {} sub-steps per tick", self.integrator, self.substeps),
+            );
+        }
         row("distance walked (x)", format!("{:.3} m", self.distance_m));
         row(
             "mean forward speed, last 5 s",

@@ -1,10 +1,25 @@
-//! The simulated Husky Carbon plant: the HROM with compliant ground and Stribeck friction,
-//! integrated with RK4 (MODEL.md sections 4-7), standing in for all the hardware.
+//! The simulated Husky Carbon plant: the HROM with compliant ground and Stribeck friction
+//! (MODEL.md sections 4-7), standing in for all the hardware.
 //!
 //! [`Plant::step`] takes the controller's [`JointCommand`] and [`ThrustCommand`] and advances one
-//! tick (`1 / sim.rate_hz`, 0.5 ms) in `sim.substeps` fixed RK4 sub-steps, then returns what the
-//! drives, the IMU and the truth channel publish. It is a pure core: no I/O, no clock, no
-//! allocation; the `husky plant-sim` process wires it to iceoryx2 and a timer.
+//! tick (`1 / sim.rate_hz`, 0.5 ms) in fixed sub-steps, then returns what the drives, the IMU and
+//! the truth channel publish. It is a pure core: no I/O, no clock, no allocation; the
+//! `husky plant-sim` process wires it to iceoryx2 and a timer.
+//!
+//! # Two integrators (`sim.integrator`, `docs/contact.md`)
+//! - `"rk4"`, the reference: the smoothed law (`tanh(v / eps)`) in `sim.substeps` RK4 sub-steps.
+//!   Everything below about the sub-step bound, [`Plant::stiffness_ratio`] and the RK4 stages
+//!   is about this one.
+//! - `"stick-slip"`: the set-valued Coulomb law with the static peak, in
+//!   `sim.stick_slip_substeps` sub-steps of [`husky_model::contact::step`]: RK4 drifts of the
+//!   smooth dynamics over `h/2`, a contact kick at the midpoint with the legs sampled at the
+//!   midpoint (foot heights) and the end (foot offsets and velocities), and the Stribeck
+//!   coefficient lagged at the foot velocities of the sub-step's start. Tick truth: the force is
+//!   the sum of the kicks' impulses over the tick divided by `Ts` (exactly what was applied),
+//!   the slip the trapezoid of the tangential foot speed at each sub-step's start and end while in
+//!   contact. The start state is the step's own equilibrium (`g h^2 / 8` above RK4's, the sag of
+//!   the first half drift), so a settled plant does not move. [`Plant::new`] refuses a sub-step
+//!   with `h omega_n > 1` ([`PlantError::ContactSubstepTooLong`]).
 //!
 //! # State and integration
 //! The body (`p, v, q, w`, [`husky_model::BodyState`]) and the 12 motor angles and rates. The
@@ -67,7 +82,8 @@ mod imu;
 pub mod process;
 mod trig;
 
-use husky_config::Config;
+use husky_config::{Config, Integrator};
+use husky_model::contact::{self, ContactSolver, FootContact, VERLET_STABILITY_LIMIT};
 use husky_model::dynamics::{BodyRate, quaternion_rate, thrust_body};
 use husky_model::ground::{
     GroundKernel, RK4_REAL_STABILITY_LIMIT, SubstepBound, contact_eigenvalue_bound, foot_mobility,
@@ -135,6 +151,23 @@ pub enum PlantError {
         stance_mask: u32,
         /// Its eigenvalue, 1/s.
         lambda: f64,
+        /// The fewest sub-steps per tick that satisfy the bound.
+        min_substeps: u32,
+    },
+    /// The stick-slip sub-step is too long for the ground spring (Stormer-Verlet accuracy).
+    #[error(
+        "sim.stick_slip_substeps = {substeps}: sub-step {h_us:.1} us exceeds 1 / omega_n = {bound_us:.1} us \
+         of the ground springs (omega_n {omega:.3e} rad/s; stable below 2 / omega_n); use at least {min_substeps}"
+    )]
+    ContactSubstepTooLong {
+        /// Configured sub-steps per tick.
+        substeps: u32,
+        /// The resulting sub-step, us.
+        h_us: f64,
+        /// The longest accepted sub-step, `1 / omega_n`, us.
+        bound_us: f64,
+        /// The highest natural frequency of the ground springs, rad/s.
+        omega: f64,
         /// The fewest sub-steps per tick that satisfy the bound.
         min_substeps: u32,
     },
@@ -240,6 +273,16 @@ pub struct Plant {
     epoch: u64,
     /// AVX2 present and allowed.
     avx2: bool,
+    /// `sim.integrator`.
+    integrator: Integrator,
+    /// The stick-slip kick's solver (its warm start is state).
+    solver: ContactSolver,
+    /// Highest natural frequency of the ground springs at the standing pose, rad/s.
+    omega_n: f64,
+    /// Gauss-Seidel sweeps of the last tick (stick-slip), summed over its sub-steps.
+    sweeps: u32,
+    /// Kicks since start whose solver stopped at the sweep cap.
+    unconverged: u64,
     // Truth of the last tick (or of the current state after `new` / `set_*`).
     foot_force: [Vector3<f64>; LEGS],
     slip: [f64; LEGS],
@@ -265,11 +308,32 @@ impl Plant {
         }
         let params = Params::from_config(config);
         let ts = 1.0 / config.sim.rate_hz;
-        let substeps = config.sim.substeps;
+        let integrator = config.sim.integrator;
+        let substeps = match integrator {
+            Integrator::Rk4 => config.sim.substeps,
+            Integrator::StickSlip => config.sim.stick_slip_substeps,
+        };
         let h = ts / f64::from(substeps);
         let stand = config.controller.body_height_m;
         let bound = stance_substep_bound(&params, stand, 1.0);
-        if options.contact && !options.allow_unstable_substep && h > bound.h_max {
+        let level = nalgebra::UnitQuaternion::identity();
+        let standing_feet = params.hip.map(|p| p + Vector3::new(0.0, 0.0, -stand));
+        let omega_n = contact::normal_frequency(&params, &level, &standing_feet);
+        let check = options.contact && !options.allow_unstable_substep;
+        // Half the stability limit: at least ~6 sub-steps per period of the stiffest spring mode.
+        if check
+            && integrator == Integrator::StickSlip
+            && h * omega_n > 0.5 * VERLET_STABILITY_LIMIT
+        {
+            return Err(PlantError::ContactSubstepTooLong {
+                substeps,
+                h_us: h * 1e6,
+                bound_us: 1e6 / omega_n,
+                omega: omega_n,
+                min_substeps: (ts * omega_n).ceil() as u32,
+            });
+        }
+        if check && integrator == Integrator::Rk4 && h > bound.h_max {
             return Err(PlantError::SubstepTooLong {
                 substeps,
                 h_us: h * 1e6,
@@ -297,7 +361,6 @@ impl Plant {
                 qd: [0.0; JOINTS],
             },
         );
-        let level = nalgebra::UnitQuaternion::identity();
         let mobility: [f64; LEGS] =
             core::array::from_fn(|i| foot_mobility(&params, &level, &legs.kin.foot(i)));
         let gravity = if options.gravity {
@@ -326,6 +389,11 @@ impl Plant {
             tick: 0,
             epoch: 1,
             avx2: options.avx2 && avx2_available(),
+            integrator,
+            solver: ContactSolver::new(&params.ground, params.mass),
+            omega_n,
+            sweeps: 0,
+            unconverged: 0,
             foot_force: [Vector3::zeros(); LEGS],
             slip: [0.0; LEGS],
             specific_force: -gravity,
@@ -345,8 +413,15 @@ impl Plant {
     fn settle(&mut self) {
         let kin = &self.legs.kin;
         let depth = -kin.r[2].iter().sum::<f64>() / LEGS as f64;
+        let g = -self.gravity.z;
         let sink = if self.options.contact {
-            self.params.mass * -self.gravity.z / (LEGS as f64 * self.params.ground.k)
+            let spring = self.params.mass * g / (LEGS as f64 * self.params.ground.k);
+            match self.integrator {
+                Integrator::Rk4 => spring,
+                // The stick-slip step's spring acts at the sub-step's midpoint, after a drift of
+                // h/2 that sinks the body g h^2 / 8: its equilibrium starts that much higher.
+                Integrator::StickSlip => spring - g * self.h * self.h / 8.0,
+            }
         } else {
             0.0
         };
@@ -443,6 +518,8 @@ impl Plant {
         let mut mid = self.legs;
         let mut cur = 0;
         let mut body = self.body;
+        let mut solver = self.solver;
+        let mut stats = (0u32, 0u64);
         for k in 0..self.substeps {
             let t = f64::from(k) * h;
             let (a, b) = bufs.split_at_mut(1);
@@ -463,17 +540,40 @@ impl Plant {
             trig::advance_all(&now.trig, &now.joints.q, &end.joints.q, &mut end.trig);
             mid.kin.fill(&self.params, &mid.trig, &mid.joints.qd);
             end.kin.fill(&self.params, &end.trig, &end.joints.qd);
-            let stages = [&now.kin, &mid.kin, &mid.kin, &end.kin];
-            body = rk4_step(
-                &body,
-                h,
-                #[inline(always)]
-                |stage, s| self.rate(s, stages[stage], &inputs, RK4_WEIGHTS[stage] * h, &mut sums),
-            );
+            match self.integrator {
+                Integrator::Rk4 => {
+                    let stages = [&now.kin, &mid.kin, &mid.kin, &end.kin];
+                    body = rk4_step(
+                        &body,
+                        h,
+                        #[inline(always)]
+                        |stage, s| {
+                            self.rate(s, stages[stage], &inputs, RK4_WEIGHTS[stage] * h, &mut sums)
+                        },
+                    );
+                }
+                Integrator::StickSlip => {
+                    let start = body;
+                    body = contact::step(
+                        &start,
+                        h,
+                        #[inline(always)]
+                        |s| self.smooth_rate(s, &inputs),
+                        #[inline(always)]
+                        |m, a| {
+                            let legs = [&now.kin, &mid.kin, &end.kin];
+                            self.kick(&mut solver, &start, legs, m, a, &mut sums, &mut stats)
+                        },
+                    );
+                }
+            }
             cur = 1 - cur;
         }
         debug_assert_eq!(RK4_NODES, [0.0, 0.5, 0.5, 1.0]);
         self.body = body;
+        self.solver = solver;
+        self.sweeps = stats.0;
+        self.unconverged += stats.1;
         // Exact trig again at the tick boundary: the increments' rounding never outlives a tick.
         self.legs = LegSample::exact(&self.params, bufs[cur].joints);
         self.tick += 1;
@@ -487,12 +587,91 @@ impl Plant {
             .body
             .q
             .inverse_transform_vector(&(accel - self.gravity));
-        let f_z = self.foot_force.map(|f| f.z);
-        let lambda = contact_eigenvalue_bound(&self.params, &self.mobility, &f_z);
-        self.stiffness_ratio = self.h * lambda / RK4_REAL_STABILITY_LIMIT;
-        if self.stiffness_ratio > 1.0 {
-            self.stiff_ticks += 1;
+        if self.integrator == Integrator::Rk4 {
+            let f_z = self.foot_force.map(|f| f.z);
+            let lambda = contact_eigenvalue_bound(&self.params, &self.mobility, &f_z);
+            self.stiffness_ratio = self.h * lambda / RK4_REAL_STABILITY_LIMIT;
+            if self.stiffness_ratio > 1.0 {
+                self.stiff_ticks += 1;
+            }
         }
+    }
+
+    /// The body's derivative without contact forces: gravity, thrust, the external force and the
+    /// gyroscopic term (the drift of the stick-slip step).
+    #[inline(always)]
+    fn smooth_rate(&self, s: &husky_model::BodyState, inputs: &TickInputs) -> BodyRate {
+        let p = &self.params;
+        let q = s.q.quaternion();
+        let (qx, qy, qz, qw) = (q.i, q.j, q.k, q.w);
+        // R e_z, the thrust direction.
+        let ez = Vector3::new(
+            2.0 * (qx * qz + qw * qy),
+            2.0 * (qy * qz - qw * qx),
+            1.0 - 2.0 * (qx * qx + qy * qy),
+        );
+        let force = self.ext_force + ez * inputs.thrust;
+        let tau = inputs.thrust_m - s.w.cross(&(p.inertia * s.w));
+        BodyRate {
+            p: s.v,
+            v: self.gravity + force * self.inv_mass,
+            q: quaternion_rate(&s.q, &s.w),
+            w: p.inertia_inv * tau,
+        }
+    }
+
+    /// The stick-slip kick at the midpoint state `m` (smooth rate `a` there) of the sub-step that
+    /// started at `start`, with the legs `[start, mid, end]` of that sub-step: sets up each foot
+    /// ([`FootContact`]), solves, accumulates impulses and slip, and returns `(dv world, dw body)`.
+    #[allow(clippy::too_many_arguments)]
+    #[inline(always)]
+    fn kick(
+        &self,
+        solver: &mut ContactSolver,
+        start: &husky_model::BodyState,
+        legs: [&Kin; 3],
+        m: &husky_model::BodyState,
+        a: &BodyRate,
+        sums: &mut TickSums,
+        stats: &mut (u32, u64),
+    ) -> (Vector3<f64>, Vector3<f64>) {
+        if !self.options.contact {
+            return (Vector3::zeros(), Vector3::zeros());
+        }
+        let h = self.h;
+        let [now, mid, end] = legs;
+        let mut feet = [FootContact::default(); LEGS];
+        let rs = start.q.to_rotation_matrix().into_inner();
+        let rm = m.q.to_rotation_matrix().into_inner();
+        let v_end = m.v + a.v * (0.5 * h);
+        let w_end = rm * (m.w + a.w * (0.5 * h));
+        for i in 0..LEGS {
+            let rho = rm * end.foot(i);
+            let u = v_end + w_end.cross(&rho) + rm * end.foot_rate(i);
+            let u0 = start.v + rs * (start.w.cross(&now.foot(i)) + now.foot_rate(i));
+            feet[i] = FootContact {
+                rho: rho.into(),
+                z: m.p.z + (rm * mid.foot(i)).z,
+                u_free: u.into(),
+                u_prev: [u0.x, u0.y],
+            };
+        }
+        let iw = rm * self.params.inertia_inv * rm.transpose();
+        let k = solver.solve(h, &iw, &feet);
+        stats.0 += k.sweeps;
+        stats.1 += u64::from(!k.converged);
+        for i in 0..LEGS {
+            let l = k.impulse[i];
+            for ax in 0..3 {
+                sums.impulse[ax][i] += l[ax];
+            }
+            if l[2] > 0.0 {
+                let (u0, u1) = (feet[i].u_prev, k.u_end[i]);
+                let slip = 0.5 * (u0[0].hypot(u0[1]) + u1[0].hypot(u1[1]));
+                sums.slip[i] += h * slip;
+            }
+        }
+        (Vector3::from(k.dv), rm.transpose() * Vector3::from(k.dw))
     }
 
     /// The body's derivative at stage state `s` with the legs at `kin`; accumulates `weight *`
@@ -698,6 +877,7 @@ impl Plant {
     /// Replaces the rigid-body state (the quaternion is used as given: it is unit by type).
     pub fn set_state(&mut self, state: husky_model::BodyState) {
         self.body = state;
+        self.solver.reset();
         self.refresh_instantaneous();
     }
 
@@ -717,6 +897,7 @@ impl Plant {
         let r = self.drives.clamp_reference(&Reference { q0: *q, qd: *qd });
         self.legs = LegSample::exact(&self.params, JointSample { q: r.q0, qd: r.qd });
         self.holding = false;
+        self.solver.reset();
         self.refresh_instantaneous();
     }
 
@@ -755,12 +936,35 @@ impl Plant {
         self.ts
     }
 
-    /// RK4 sub-steps per tick.
+    /// Sub-steps per tick of the configured integrator (`sim.substeps` for RK4,
+    /// `sim.stick_slip_substeps` for the stick-slip step).
     pub fn substeps(&self) -> u32 {
         self.substeps
     }
 
-    /// The RK4 sub-step, s.
+    /// The integrator that runs (`sim.integrator`).
+    pub fn integrator(&self) -> Integrator {
+        self.integrator
+    }
+
+    /// Highest natural frequency of the ground springs at the standing pose, rad/s
+    /// ([`husky_model::contact::normal_frequency`]); the stick-slip step needs `h omega_n <= 1`.
+    pub fn normal_frequency(&self) -> f64 {
+        self.omega_n
+    }
+
+    /// Gauss-Seidel sweeps of the contact solver in the last tick, over all its sub-steps
+    /// (stick-slip; 0 for RK4).
+    pub fn contact_sweeps(&self) -> u32 {
+        self.sweeps
+    }
+
+    /// Kicks since start whose contact solver stopped at its sweep cap before its tolerance.
+    pub fn unconverged_kicks(&self) -> u64 {
+        self.unconverged
+    }
+
+    /// The sub-step, s.
     pub fn substep_s(&self) -> f64 {
         self.h
     }

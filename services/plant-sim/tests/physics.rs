@@ -218,6 +218,7 @@ impl Creep {
 
 fn creep_under_push(substeps: u32, push: f64) -> Creep {
     let mut c = config();
+    c.sim.integrator = husky_config::Integrator::Rk4;
     c.sim.substeps = substeps;
     let mut plant = plant_with(
         &c,
@@ -277,7 +278,9 @@ fn the_same_creep_check_detects_chatter_above_the_stiffness_bound() {
 
 #[test]
 fn halving_the_substep_changes_a_trotting_second_by_less_than_1e5_m() {
-    let c = config();
+    // The RK4 reference (the stick-slip step's convergence: tests/stick_slip.rs).
+    let mut c = config();
+    c.sim.integrator = husky_config::Integrator::Rk4;
     let mut trot = Trot::new(&c);
     trot.sweep_m = 0.03;
     trot.lift_m = 0.015;

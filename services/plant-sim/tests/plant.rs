@@ -11,30 +11,44 @@ use nalgebra::Vector3;
 
 #[test]
 fn starts_standing_on_four_feet_settled() {
-    let plant = plant();
+    for integrator in [
+        husky_config::Integrator::Rk4,
+        husky_config::Integrator::StickSlip,
+    ] {
+        let mut c = config();
+        c.sim.integrator = integrator;
+        starts_settled(&c);
+    }
+}
+
+fn starts_settled(c: &husky_config::Config) {
+    let plant = plant_with(c, PlantOptions::default());
     let p = plant.params();
+    // The stick-slip step's springs act at the sub-step's midpoint, g h^2 / 8 below the start.
+    let h = plant.substep_s();
+    let sag = match c.sim.integrator {
+        husky_config::Integrator::Rk4 => 0.0,
+        husky_config::Integrator::StickSlip => p.g() * h * h / 8.0,
+    };
+    let depth = p.weight() / (4.0 * p.ground.k) - sag;
     let (joints, body, truth) = plant.sample();
     let fz: f64 = truth.foot_force.iter().map(|f| f[2]).sum();
-    assert_abs_diff_eq!(fz, p.weight(), epsilon = 1e-9);
+    assert_abs_diff_eq!(fz, 4.0 * p.ground.k * depth, epsilon = 1e-9);
     assert_eq!(truth.contact_mask, 0b1111);
     for i in 0..LEGS {
-        assert_abs_diff_eq!(truth.foot_force[i][2], p.weight() / 4.0, epsilon = 1e-9);
-        // Each foot m g / (4 k) deep, straight below its hip.
-        assert_abs_diff_eq!(
-            truth.foot_position[i][2],
-            -p.weight() / (4.0 * p.ground.k),
-            epsilon = 1e-12
-        );
+        assert_abs_diff_eq!(truth.foot_force[i][2], p.ground.k * depth, epsilon = 1e-9);
+        // Each foot m g / (4 k) deep (less the sag), straight below its hip.
+        assert_abs_diff_eq!(truth.foot_position[i][2], -depth, epsilon = 1e-12);
         assert_abs_diff_eq!(truth.foot_position[i][0], p.hip[i].x, epsilon = 1e-12);
     }
     assert_abs_diff_eq!(
         body.position[2],
-        config().controller.body_height_m - p.weight() / (4.0 * p.ground.k),
+        c.controller.body_height_m - depth,
         epsilon = 1e-12
     );
     assert_abs_diff_eq!(
         Vector3::from(body.specific_force),
-        Vector3::new(0.0, 0.0, p.g()),
+        Vector3::new(0.0, 0.0, 4.0 * p.ground.k * depth / p.mass),
         epsilon = 1e-9
     );
     assert_eq!(body.valid, body_valid::ALL);
@@ -50,6 +64,7 @@ fn starts_standing_on_four_feet_settled() {
 #[test]
 fn refuses_a_substep_above_the_friction_stiffness_bound() {
     let mut c = config();
+    c.sim.integrator = husky_config::Integrator::Rk4;
     c.sim.substeps = 12; // 41.7 us, the bound at the 0.48 m stance is ~35 us
     match husky_plant_sim::Plant::new(&c) {
         Err(PlantError::SubstepTooLong {
@@ -84,7 +99,8 @@ fn refuses_a_substep_above_the_friction_stiffness_bound() {
             ..Default::default()
         },
     );
-    let plant = plant();
+    c.sim.substeps = config().sim.substeps;
+    let plant = plant_with(&c, PlantOptions::default());
     assert!(plant.substep_margin() > 1.3, "{}", plant.substep_margin());
 }
 

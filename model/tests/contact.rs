@@ -1,0 +1,189 @@
+//! The stick-slip contact step against closed forms: one foot under the CoM of the robot's mass
+//! (a block on the compliant ground), held by static friction or sliding by the Stribeck law,
+//! and the step's order of convergence.
+
+use husky_config::Config;
+use husky_model::contact::{self, ContactSolver, FootContact};
+use husky_model::dynamics::{BodyRate, quaternion_rate};
+use husky_model::{BodyState, LEGS, Params};
+use nalgebra::{Matrix3, Vector3};
+
+/// A block of the robot's mass whose one foot is its CoM, under gravity and a constant
+/// horizontal force `push` (N), on the configured ground.
+struct Block {
+    params: Params,
+    solver: ContactSolver,
+    push: Vector3<f64>,
+    s: BodyState,
+}
+
+impl Block {
+    fn new(config: &Config, push_x: f64) -> Block {
+        let params = Params::from_config(config);
+        let solver = ContactSolver::new(&params.ground, params.mass);
+        // Settled: the spring carries m g.
+        let z = -params.weight() / params.ground.k;
+        Block {
+            solver,
+            push: Vector3::new(push_x, 0.0, 0.0),
+            s: BodyState::at_rest(Vector3::new(0.0, 0.0, z)),
+            params,
+        }
+    }
+
+    fn smooth(&self, s: &BodyState) -> BodyRate {
+        BodyRate {
+            p: s.v,
+            v: self.params.gravity + self.push / self.params.mass,
+            q: quaternion_rate(&s.q, &s.w),
+            w: Vector3::zeros(),
+        }
+    }
+
+    /// One sub-step of `h`; returns the impulse.
+    fn step(&mut self, h: f64) -> [f64; 3] {
+        let start = self.s;
+        let mut solver = self.solver;
+        let mut impulse = [0.0; 3];
+        let iw = Matrix3::identity() * 1e-9; // a point: no rotation (no lever arm anyway)
+        self.s = contact::step(
+            &start,
+            h,
+            |x| self.smooth(x),
+            |m, a| {
+                let mut feet = [FootContact {
+                    z: 1.0,
+                    ..FootContact::default()
+                }; LEGS];
+                let u = m.v + a.v * (0.5 * h);
+                feet[0] = FootContact {
+                    rho: [0.0; 3],
+                    z: m.p.z,
+                    u_free: u.into(),
+                    u_prev: [start.v.x, start.v.y],
+                };
+                let k = solver.solve(h, &iw, &feet);
+                impulse = k.impulse[0];
+                (Vector3::from(k.dv), Vector3::zeros())
+            },
+        );
+        self.solver = solver;
+        impulse
+    }
+}
+
+const H: f64 = 0.5e-3 / 2.0;
+
+#[test]
+fn a_foot_under_0_9_mu_s_f_n_sticks_and_carries_the_load() {
+    let c = Config::defaults();
+    let p = Params::from_config(&c);
+    let push = 0.9 * p.ground.mu_s * p.weight();
+    let mut b = Block::new(&c, push);
+    let x0 = b.s.p.x;
+    let mut max_v: f64 = 0.0;
+    let n = 8000; // 2 s
+    for _ in 0..n {
+        let l = b.step(H);
+        max_v = max_v.max(b.s.v.x.abs());
+        // The ground carries the push and the weight, every sub-step.
+        assert!((l[0] / H + push).abs() < 1e-6 * push, "f_x {}", l[0] / H);
+        // (The discrete equilibrium is g h^2 / 8 lower than the continuous one: the half-step
+        // drift before the kick; the 8e-4 N of difference rings down.)
+        assert!(
+            (l[2] / H - p.weight()).abs() < 2e-5 * p.weight(),
+            "{}",
+            l[2] / H
+        );
+    }
+    let creep = (b.s.p.x - x0).abs() / (n as f64 * H);
+    assert!(creep < 1e-6, "mean creep {creep:e} m/s");
+    assert!(max_v < 1e-6, "max |v_x| {max_v:e} m/s");
+    // The smoothed law of the RK4 reference carries the same load by creeping at eps atanh(0.9).
+    let smoothed = p.ground.creep_speed(push, p.weight()).unwrap();
+    assert!(smoothed > 1e-3, "{smoothed}");
+}
+
+/// `m dv/dt = F - s(v) m g - mu_v v` from rest, by RK4 at 1 us: the law's sliding rate.
+fn law_velocity(p: &Params, push: f64, t_end: f64) -> f64 {
+    let (m, n) = (p.mass, p.weight());
+    let g = &p.ground;
+    let a = |v: f64| (push - g.stribeck(v) * n - g.mu_v * v) / m;
+    let dt = 1e-6;
+    let mut v = 0.0;
+    for _ in 0..(t_end / dt).round() as usize {
+        let k1 = a(v);
+        let k2 = a(v + 0.5 * dt * k1);
+        let k3 = a(v + 0.5 * dt * k2);
+        let k4 = a(v + dt * k3);
+        v += dt / 6.0 * (k1 + 2.0 * k2 + 2.0 * k3 + k4);
+    }
+    v
+}
+
+#[test]
+fn a_foot_under_1_1_mu_s_f_n_slides_at_the_rate_of_the_stribeck_law() {
+    let c = Config::defaults();
+    let p = Params::from_config(&c);
+    let push = 1.1 * p.ground.mu_s * p.weight();
+    let checkpoints = [0.05, 0.1, 0.2, 0.4];
+    let law: Vec<f64> = checkpoints
+        .iter()
+        .map(|&t| law_velocity(&p, push, t))
+        .collect();
+    // Relative velocity errors at the checkpoints for sub-step h.
+    let errors = |h: f64| -> Vec<f64> {
+        let mut b = Block::new(&c, push);
+        let mut t = 0.0;
+        let mut out = Vec::new();
+        for (&checkpoint, &law) in checkpoints.iter().zip(&law) {
+            while t < checkpoint - 1e-12 {
+                b.step(h);
+                t += h;
+            }
+            out.push((b.s.v.x - law).abs() / law);
+        }
+        // Far past the Stribeck drop (v_s = 0.02 m/s): the friction is Coulomb's, it slides on.
+        assert!(b.s.v.x > 10.0 * p.ground.v_s, "{}", b.s.v.x);
+        out
+    };
+    let (coarse, fine) = (errors(H), errors(H / 4.0));
+    eprintln!("h {H}: {coarse:?}\nh {}: {fine:?}", H / 4.0);
+    for (c, f) in coarse.iter().zip(&fine) {
+        // First order in h (the lagged Stribeck coefficient): under 0.5 % at 250 us, a quarter
+        // of it at a quarter of the step.
+        assert!(*c < 5e-3, "{coarse:?}");
+        assert!(*f < 0.35 * c, "{coarse:?} vs {fine:?}");
+    }
+}
+
+/// A block launched at 0.3 m/s under a push of half the Coulomb force: it slides, decelerates
+/// through the Stribeck peak and sticks. Position after 0.5 s for sub-step `h`.
+fn launch(h: f64) -> f64 {
+    let c = Config::defaults();
+    let p = Params::from_config(&c);
+    let mut b = Block::new(&c, 0.5 * p.ground.mu_c * p.weight());
+    b.s.v.x = -0.3;
+    let n = (0.5 / h).round() as usize;
+    for _ in 0..n {
+        b.step(h);
+    }
+    assert!(b.s.v.x.abs() < 1e-9, "stuck at the end: {}", b.s.v.x);
+    b.s.p.x
+}
+
+#[test]
+fn stick_after_slide_converges_at_first_order() {
+    let reference = launch(0.5e-3 / 256.0);
+    let hs = [0.5e-3, 0.25e-3, 0.125e-3, 0.0625e-3];
+    let err: Vec<f64> = hs.iter().map(|&h| (launch(h) - reference).abs()).collect();
+    eprintln!("errors {err:?}");
+    for w in err.windows(2) {
+        let order = (w[0] / w[1]).log2();
+        assert!(
+            (0.8..1.3).contains(&order),
+            "observed order {order} (errors {err:?})"
+        );
+    }
+    assert!(err[0] < 1e-4, "{err:?}");
+}

@@ -1,0 +1,86 @@
+//! The paper's scenario on the stick-slip contact step (issue 19): agreement with the RK4
+//! reference at 160 sub-steps on the default ground, and the walk on stiff ground.
+
+use husky::scenario::{Scenario, run};
+use husky::summary::Summary;
+use husky_config::{Config, Integrator};
+
+fn sim(config: &Config) -> Summary {
+    let t = std::time::Instant::now();
+    let s = run(config, &Scenario::default(), |_| {}).expect("the configuration runs");
+    eprintln!(
+        "{} x {} ({:.1} s):\n{}",
+        s.integrator,
+        s.substeps,
+        t.elapsed().as_secs_f64(),
+        s.table()
+    );
+    s
+}
+
+fn stick_slip(k: f64) -> Config {
+    let mut c = Config::defaults();
+    c.sim.integrator = Integrator::StickSlip;
+    let k0 = c.ground.stiffness_n_m;
+    c.ground.damping_n_s_m *= (k / k0).sqrt();
+    c.ground.stiffness_n_m = k;
+    c
+}
+
+#[test]
+fn on_the_default_ground_it_matches_rk4_at_160_substeps() {
+    let mut reference = Config::defaults();
+    reference.sim.integrator = Integrator::Rk4;
+    reference.sim.substeps = 160;
+    let r = sim(&reference);
+    let s = sim(&stick_slip(1e4));
+    assert_eq!(s.integrator, "stick-slip");
+    assert_eq!(r.integrator, "rk4");
+    let rel = |a: f64, b: f64| (a - b).abs() / b.abs();
+    assert!(
+        rel(s.distance_m, r.distance_m) <= 0.01,
+        "distance {} vs {}",
+        s.distance_m,
+        r.distance_m
+    );
+    assert!(
+        (s.slip_pct - r.slip_pct).abs() <= 0.1,
+        "slip {} vs {}",
+        s.slip_pct,
+        r.slip_pct
+    );
+    assert!(
+        (s.cone_pct - r.cone_pct).abs() <= 0.1,
+        "cone {} vs {}",
+        s.cone_pct,
+        r.cone_pct
+    );
+    for ax in 0..3 {
+        eprintln!(
+            "observer RMSE axis {ax}: {} vs {} ({:.2} %)",
+            s.observer_rmse_n[ax],
+            r.observer_rmse_n[ax],
+            100.0 * rel(s.observer_rmse_n[ax], r.observer_rmse_n[ax])
+        );
+    }
+    assert!(
+        rel(s.observer_rmse_n[2], r.observer_rmse_n[2]) <= 0.02,
+        "observer RMSE z {} vs {}",
+        s.observer_rmse_n[2],
+        r.observer_rmse_n[2]
+    );
+}
+
+#[test]
+fn on_stiff_ground_of_1e5_and_1e6_n_m_the_scenario_walks_within_the_criteria() {
+    for k in [1e5, 1e6] {
+        let s = sim(&stick_slip(k));
+        assert!(s.distance_m >= 1.5, "k {k}: walked {} m", s.distance_m);
+        assert!(
+            (s.mean_speed_last_5s_m_s - 0.2).abs() < 0.02,
+            "k {k}: {s:?}"
+        );
+        assert!(s.slip_pct <= 1.0, "k {k}: slip {} %", s.slip_pct);
+        assert!(s.cone_pct <= 1.0, "k {k}: cone {} %", s.cone_pct);
+    }
+}

@@ -1,0 +1,308 @@
+//! The plant on the stick-slip contact step (`sim.integrator = "stick-slip"`, issue 19): stick
+//! under a push, slide beyond the static limit, energy on frictionless undamped ground and with
+//! damping and friction, rest on stiff grounds, convergence, and its agreement with RK4.
+
+mod common;
+
+use common::*;
+use husky_config::{Config, Integrator};
+use husky_model::{BodyState, LEGS};
+use husky_plant_sim::{Plant, PlantError, PlantOptions};
+use nalgebra::Vector3;
+
+fn stick_slip_config() -> Config {
+    let mut c = config();
+    c.sim.integrator = Integrator::StickSlip;
+    c
+}
+
+fn stick_slip_plant(c: &Config) -> Plant {
+    plant_with(c, PlantOptions::default())
+}
+
+/// Ground of stiffness `k` with the damping scaled to keep the default damping ratio.
+fn stiff(mut c: Config, k: f64) -> Config {
+    let k0 = c.ground.stiffness_n_m;
+    c.ground.damping_n_s_m *= (k / k0).sqrt();
+    c.ground.stiffness_n_m = k;
+    c
+}
+
+/// Largest horizontal speed of a foot over `ticks` ticks under a lateral push `push` (N) at
+/// the CoM, after 1 s of settling.
+fn feet_speed_under_push(c: &Config, push: f64, ticks: usize) -> (f64, Plant) {
+    let mut plant = plant_with(c, PlantOptions::default());
+    plant.set_external_force(Vector3::new(0.0, push, 0.0));
+    for _ in 0..2000 {
+        plant.step(&hold(), &no_thrust());
+    }
+    let f0 = plant.foot_positions();
+    for _ in 0..ticks {
+        plant.step(&hold(), &no_thrust());
+    }
+    let f1 = plant.foot_positions();
+    let t = ticks as f64 * plant.period_s();
+    let speed = (0..LEGS)
+        .map(|i| (f1[i] - f0[i]).xy().norm())
+        .fold(0.0, f64::max)
+        / t;
+    (speed, plant)
+}
+
+// The stick test of issue 19 on one loaded foot (0.9 and 1.1 mu_s f_n) is in
+// `model/tests/contact.rs`: on four feet a lateral push at the CoM tips this robot over before
+// it slides (its feet are 0.24 m apart under a CoM 0.48 m high: the light side unloads at
+// ~0.65 mu_s m g). Here the whole robot under half the static limit.
+#[test]
+fn a_push_of_half_mu_s_m_g_is_held_by_static_friction_without_creep() {
+    let c = stick_slip_config();
+    let p = husky_model::Params::from_config(&c);
+    let push = 0.5 * p.ground.mu_s * p.weight();
+    let (speed, plant) = feet_speed_under_push(&c, push, 4000);
+    eprintln!("stick-slip: feet creep at {speed:e} m/s");
+    assert!(speed < 1e-6, "feet creep at {speed:e} m/s");
+    // The feet carry the push (the tick-averaged forces balance it).
+    let (_, _, truth) = plant.sample();
+    let fy: f64 = truth.foot_force.iter().map(|f| f[1]).sum();
+    assert!(
+        (fy + push).abs() < 1e-3 * push,
+        "sum f_y {fy} vs push {push}"
+    );
+    assert!(plant.state().v.norm() < 1e-6, "{}", plant.state().v);
+    // The RK4 reference's smoothed law carries the same push by creeping.
+    let mut rk4 = config();
+    rk4.sim.integrator = Integrator::Rk4;
+    let (creep, _) = feet_speed_under_push(&rk4, push, 1000);
+    eprintln!("rk4: feet creep at {creep:e} m/s");
+    assert!(creep > 1e-4, "RK4 reference creeps at {creep:e} m/s");
+}
+
+fn frictionless_undamped(mut c: Config) -> Config {
+    c.ground.damping_n_s_m = 0.0;
+    c.ground.mu_coulomb = 0.0;
+    c.ground.mu_static = 0.0;
+    c.ground.mu_viscous_n_s_m = 0.0;
+    c
+}
+
+/// Dropped 3 cm with a roll and pitch rate and a sideways speed, legs held.
+fn drop(plant: &mut Plant) {
+    let mut s = *plant.state();
+    s.p.z += 0.03;
+    s.v = Vector3::new(0.05, -0.03, 0.0);
+    s.w = Vector3::new(0.6, -0.4, 0.2);
+    plant.set_state(s);
+}
+
+/// Largest |E - E0| over 10 s of a dropped body on frictionless undamped ground of stiffness
+/// `k`, relative to the bouncing energy (E0 minus the energy at rest), at `substeps`.
+fn bounce_energy_error(k: f64, substeps: u32) -> f64 {
+    let mut c = frictionless_undamped(stiff(stick_slip_config(), k));
+    c.sim.stick_slip_substeps = substeps;
+    let mut plant = stick_slip_plant(&c);
+    let rest = plant.energy();
+    drop(&mut plant);
+    let e0 = plant.energy();
+    let mut worst: f64 = 0.0;
+    let mut contacts = 0;
+    for _ in 0..20_000 {
+        let (_, _, t) = plant.step(&hold(), &no_thrust());
+        worst = worst.max((t.energy - e0).abs());
+        contacts += (t.contact_mask != 0) as u32;
+    }
+    assert!(
+        contacts > 500,
+        "k {k}: it bounced ({contacts} ticks in contact)"
+    );
+    worst / (e0 - rest)
+}
+
+#[test]
+fn frictionless_undamped_bouncing_keeps_its_energy_within_2_percent_over_10_s() {
+    // On the default ground: within 2 % of the bouncing energy at the default sub-step, and the
+    // error shrinks faster than the step (measured 1.1 %, 0.41 %, 0.12 %).
+    let errors: Vec<f64> = [2, 4, 8]
+        .iter()
+        .map(|&n| bounce_energy_error(1e4, n))
+        .collect();
+    eprintln!("k 1e4: relative energy error at 2, 4, 8 sub-steps {errors:?}");
+    assert!(errors[0] < 0.02, "{errors:?}");
+    assert!(
+        errors[1] < 0.5 * errors[0] && errors[2] < 0.5 * errors[1],
+        "{errors:?}"
+    );
+    // On undamped ground of 1e6 N/m the explicit contact set (a touchdown is found at the next
+    // midpoint, up to v h deep) does not keep the energy at few sub-steps: measured 167 %, 37 %
+    // and 9 % at 2, 4, 8. Not a bound; it converges (the damped ground the project uses is
+    // covered by the tests below).
+    let errors: Vec<f64> = [2, 4, 8]
+        .iter()
+        .map(|&n| bounce_energy_error(1e6, n))
+        .collect();
+    eprintln!("k 1e6: relative energy error at 2, 4, 8 sub-steps {errors:?}");
+    assert!(
+        errors[1] < 0.35 * errors[0] && errors[2] < 0.35 * errors[1],
+        "{errors:?}"
+    );
+}
+
+#[test]
+fn with_damping_the_energy_never_rises() {
+    let base = stick_slip_config();
+    let mut damped_only = frictionless_undamped(base.clone());
+    damped_only.ground.damping_n_s_m = base.ground.damping_n_s_m;
+    for (name, c) in [
+        ("damping, no friction", damped_only),
+        ("damping and friction", base.clone()),
+    ] {
+        let mut plant = stick_slip_plant(&c);
+        drop(&mut plant);
+        let mut e_prev = plant.energy();
+        let e0 = e_prev;
+        for k in 0..6000 {
+            let (_, _, t) = plant.step(&hold(), &no_thrust());
+            assert!(
+                t.energy <= e_prev + 1e-12 * e0.abs(),
+                "{name}: tick {k}: energy rose {e_prev} -> {}",
+                t.energy
+            );
+            e_prev = t.energy;
+        }
+    }
+    // On stiffer ground a touchdown between two midpoints is found one sub-step late (the contact
+    // set is explicit), which can show as a rise of O(k (v h)^2) in that tick; never above the
+    // start, and the run loses its energy.
+    for k in [1e5, 1e6] {
+        let mut plant = stick_slip_plant(&stiff(base.clone(), k));
+        drop(&mut plant);
+        let e0 = plant.energy();
+        let (mut max_rise, mut e_prev, mut e_max): (f64, f64, f64) = (0.0, e0, f64::MIN);
+        for _ in 0..6000 {
+            let e = plant.step(&hold(), &no_thrust()).2.energy;
+            max_rise = max_rise.max(e - e_prev);
+            e_max = e_max.max(e);
+            e_prev = e;
+        }
+        eprintln!(
+            "k {k}: largest rise in a tick {max_rise:e} J, lost {} J",
+            e0 - e_prev
+        );
+        assert!(e_max <= e0 + 1e-6, "k {k}: {e_max} above the start {e0}");
+        assert!(max_rise < 1e-5 * (e0 - e_prev), "k {k}: rise {max_rise:e}");
+    }
+}
+
+#[test]
+fn with_friction_on_an_undamped_ground_the_energy_ends_below_its_start() {
+    // Without the damper the normal springs ring and Verlet's bounded energy error shows tick by
+    // tick (the frictionless test's bound); friction only takes energy away over the run.
+    let mut c = stick_slip_config();
+    c.ground.damping_n_s_m = 0.0;
+    let mut plant = stick_slip_plant(&c);
+    drop(&mut plant);
+    let e0 = plant.energy();
+    let mut e = e0;
+    for _ in 0..6000 {
+        e = plant.step(&hold(), &no_thrust()).2.energy;
+    }
+    assert!(e < e0, "{e0} -> {e}");
+}
+
+#[test]
+fn at_rest_on_1e4_to_1e6_n_m_the_plant_is_stable_without_energy_growth_over_60_s() {
+    for k in [1e4, 1e5, 1e6] {
+        let c = stiff(stick_slip_config(), k);
+        let mut plant = stick_slip_plant(&c);
+        // Not quite at rest: 1 mm high and rolling, so there is something to settle.
+        let mut s = *plant.state();
+        s.p.z += 1e-3;
+        s.w = Vector3::new(0.05, 0.0, 0.0);
+        plant.set_state(s);
+        let e0 = plant.energy();
+        let mut e1 = e0;
+        let mut max_late = f64::NEG_INFINITY;
+        let mut max_rise: f64 = 0.0;
+        let mut e_prev = e0;
+        for t in 0..120_000 {
+            let (_, _, tr) = plant.step(&hold(), &no_thrust());
+            max_rise = max_rise.max(tr.energy - e_prev);
+            e_prev = tr.energy;
+            if t == 2000 {
+                e1 = tr.energy;
+            }
+            if t > 2000 {
+                max_late = max_late.max(tr.energy);
+            }
+        }
+        eprintln!("k {k}: largest rise in one tick {max_rise:e} J");
+        assert!(e1 < e0, "k {k}: {e0} -> {e1}");
+        assert!(
+            max_late <= e1 + 1e-12 * e1.abs(),
+            "k {k}: grew to {max_late} from {e1}"
+        );
+        assert!(plant.state().v.norm() < 1e-9 && plant.state().w.norm() < 1e-9);
+        let (_, _, t) = plant.sample();
+        let fz: f64 = t.foot_force.iter().map(|f| f[2]).sum();
+        let mg = plant.params().weight();
+        assert!((fz - mg).abs() < 1e-9 * mg, "k {k}: {fz} vs {mg}");
+    }
+}
+
+#[test]
+fn a_trotting_second_converges_at_first_order_in_the_substep() {
+    let c = stick_slip_config();
+    let mut trot = Trot::new(&c);
+    trot.sweep_m = 0.03;
+    trot.lift_m = 0.015;
+    let run = |substeps: u32| {
+        let mut cc = c.clone();
+        cc.sim.stick_slip_substeps = substeps;
+        let mut plant = stick_slip_plant(&cc);
+        for k in 0..2000 {
+            plant.step(&trot.command(k as f64 * 5e-4), &no_thrust());
+        }
+        assert!(
+            plant.unconverged_kicks() < 100,
+            "{}",
+            plant.unconverged_kicks()
+        );
+        let s: BodyState = *plant.state();
+        s.p
+    };
+    let reference = run(64);
+    let err: Vec<f64> = [2, 4, 8, 16]
+        .iter()
+        .map(|&n| (run(n) - reference).norm())
+        .collect();
+    eprintln!("trot errors {err:?}");
+    // Every halving helps; over the range (2 -> 16 sub-steps) the observed order is at least the
+    // claimed first (touchdowns and stick-slip events make single halvings irregular).
+    for w in err.windows(2) {
+        assert!(w[1] < w[0], "{err:?}");
+    }
+    let order = (err[0] / err[3]).log2() / 3.0;
+    assert!(order > 0.9, "observed order {order} (errors {err:?})");
+    assert!(err[0] < 1e-3, "{err:?}");
+}
+
+#[test]
+fn refuses_a_substep_too_long_for_the_ground_spring() {
+    let mut c = stiff(stick_slip_config(), 1e8);
+    c.sim.stick_slip_substeps = 1;
+    match Plant::new(&c) {
+        Err(PlantError::ContactSubstepTooLong {
+            substeps,
+            min_substeps,
+            ..
+        }) => {
+            assert_eq!(substeps, 1);
+            assert!(min_substeps > 1);
+        }
+        other => panic!("expected ContactSubstepTooLong, got {other:?}"),
+    }
+    // k = 1e6 N/m at one sub-step per tick is fine, and so is the RK4 key's 12 here.
+    let mut c = stiff(stick_slip_config(), 1e6);
+    c.sim.stick_slip_substeps = 1;
+    c.sim.substeps = 12;
+    assert!(Plant::new(&c).is_ok());
+}
