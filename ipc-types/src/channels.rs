@@ -51,6 +51,11 @@ pub const MAX_LOANED: usize = 2;
 /// publish an e-stop; every other channel has one publisher).
 pub const MAX_SAFETY_PUBLISHERS: usize = 8;
 
+/// Lockstep: how many JointState ticks a plant may run ahead of the recorder's
+/// [`RecordProgress`] before it waits (half of [`SUBSCRIBER_MAX_BUFFER`]: the recorder's
+/// buffers then never overflow).
+pub const RECORD_LAG_TICKS: u64 = (SUBSCRIBER_MAX_BUFFER / 2) as u64;
+
 /// Lockstep: the plant has published state k (event service name).
 pub const LOCKSTEP_STATE_EVENT: &str = "husky/lockstep/state";
 /// Lockstep: the controller has published command k (event service name).
@@ -126,6 +131,21 @@ pub fn open_channel_named<T: Message>(
     open_with_publishers::<T>(node, name, 1)
 }
 
+/// Opens (or creates) channel `name` of `T` with the QoS its owners give it (the safety
+/// channel's [`MAX_SAFETY_PUBLISHERS`], one publisher elsewhere): for a process that only
+/// listens to every channel (the recorder, `husky echo`).
+pub fn open_channel_as_owned<T: Message>(
+    node: &Node<Ipc>,
+    name: &str,
+) -> Result<Channel<T>, ChannelError> {
+    let max = if name == SafetyCommand::SERVICE {
+        MAX_SAFETY_PUBLISHERS
+    } else {
+        1
+    };
+    open_with_publishers::<T>(node, name, max)
+}
+
 fn open_with_publishers<T: Message>(
     node: &Node<Ipc>,
     name: &str,
@@ -196,6 +216,10 @@ pub fn sim_truth(node: &Node<Ipc>) -> Result<Channel<SimTruth>, ChannelError> {
 /// [`drain_safety`], never only the newest, and treat a malformed one as an e-stop.
 pub fn safety_command(node: &Node<Ipc>) -> Result<Channel<SafetyCommand>, ChannelError> {
     open_with_publishers::<SafetyCommand>(node, SafetyCommand::SERVICE, MAX_SAFETY_PUBLISHERS)
+}
+/// `husky/record/progress`: the recorder's [`RecordProgress`].
+pub fn record_progress(node: &Node<Ipc>) -> Result<Channel<RecordProgress>, ChannelError> {
+    open_channel(node)
 }
 /// `husky/status/<node_name>`.
 pub fn node_status(node: &Node<Ipc>, node_name: &str) -> Result<Channel<NodeStatus>, ChannelError> {

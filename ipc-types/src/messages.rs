@@ -655,6 +655,26 @@ pub struct SimTruth {
     pub reserved: u32,
 }
 
+/// How far the recorder has taken the plant's samples. Channel `husky/record/progress`,
+/// published by `husky record` after every pass over its subscribers that took a JointState.
+///
+/// A plant in lockstep (which runs as fast as the CPU lets it) reads it and waits while the
+/// recorder is more than [`RECORD_LAG_TICKS`](crate::RECORD_LAG_TICKS) ticks behind, so that
+/// no subscriber buffer of the recorder overflows: the recording has every tick even when the
+/// recorder is starved of CPU time. In real time nobody waits for it.
+#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend, Serialize, Deserialize)]
+#[repr(C)]
+#[type_name("husky.RecordProgress.v1")]
+pub struct RecordProgress {
+    /// Header; source Software (the recorder's own seq and epoch).
+    pub header: Header,
+    /// `header.epoch` of the newest JointState taken (0 = none yet).
+    pub joint_state_epoch: u64,
+    /// `header.seq` of the newest JointState taken. Every other channel is taken up to at
+    /// least the command answering JointState `joint_state_seq - 1`.
+    pub joint_state_seq: u64,
+}
+
 /// Health of a node. Raw value in [`NodeStatus::health`].
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 #[repr(u32)]
@@ -1195,6 +1215,27 @@ impl Message for SafetyCommand {
     }
 }
 
+impl Message for RecordProgress {
+    const SERVICE: &'static str = "husky/record/progress";
+    const NAME: &'static str = "record_progress";
+    fn header(&self) -> &Header {
+        &self.header
+    }
+    fn header_mut(&mut self) -> &mut Header {
+        &mut self.header
+    }
+    fn validate(&self) -> Result<(), ValidationError> {
+        self.header.validate()
+    }
+    fn zeroed() -> Self {
+        Self {
+            header: Header::default(),
+            joint_state_epoch: 0,
+            joint_state_seq: 0,
+        }
+    }
+}
+
 impl Message for NodeStatus {
     /// Prefix: the channel of a node is `husky/status/<node>` (see [`crate::status_service_name`]).
     const SERVICE: &'static str = "husky/status/";
@@ -1244,6 +1285,7 @@ const _: () = assert!(core::mem::size_of::<GrfEstimate>() == 32 + 48 + 96 + 96 +
 const _: () = assert!(core::mem::size_of::<ControllerTelemetry>() == 32 + 8 * 34);
 const _: () = assert!(core::mem::size_of::<SimTruth>() == 32 + 8 * 54 + 8);
 const _: () = assert!(core::mem::size_of::<SafetyCommand>() == 32 + 8 + 24);
+const _: () = assert!(core::mem::size_of::<RecordProgress>() == 32 + 16);
 const _: () = assert!(core::mem::size_of::<Counter>() == 32);
 const _: () = assert!(core::mem::size_of::<NodeStatus>() == 32 + 120 + 8 + 64 + 16 + 32 * 12);
 const _: () = assert!(core::mem::align_of::<JointState>() == 8);
@@ -1279,7 +1321,8 @@ mod margin {
     use serde::{Deserialize, Deserializer, Serializer};
 
     pub fn serialize<S: Serializer>(v: &f64, s: S) -> Result<S::Ok, S::Error> {
-        if *v == f64::INFINITY {
+        // A binary format (the recorder's protobuf) carries +inf as it is.
+        if *v == f64::INFINITY && s.is_human_readable() {
             s.serialize_none()
         } else {
             s.serialize_f64(*v)
@@ -1287,6 +1330,9 @@ mod margin {
     }
 
     pub fn deserialize<'de, D: Deserializer<'de>>(d: D) -> Result<f64, D::Error> {
+        if !d.is_human_readable() {
+            return f64::deserialize(d);
+        }
         Ok(Option::<f64>::deserialize(d)?.unwrap_or(f64::INFINITY))
     }
 }

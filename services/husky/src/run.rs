@@ -344,7 +344,10 @@ pub fn run(a: &RunArgs) -> anyhow::Result<std::process::ExitCode> {
                 &ipc_types::node_status(&node, crate::record::NODE_NAME)?,
                 4,
             )?;
-            let out = vec!["--out".to_string(), dir.display().to_string()];
+            let mut out = vec!["--out".to_string(), dir.display().to_string()];
+            if a.lockstep {
+                out.push("--lockstep".into());
+            }
             let mut r = Proc::spawn("record", &a.common, &out)?;
             if let Err(e) = wait_for_status(&rec_status, &mut r, &shutdown) {
                 r.stop();

@@ -151,14 +151,84 @@ impl Drop for Proc {
     }
 }
 
-/// The independent reader: the Python `mcap` package, summary and every message.
+/// The independent reader: the Python `mcap` package (with `mcap-protobuf-support` and Google's
+/// `protobuf` for the protobuf encoding), summary and every message, decoded with its schema.
+/// Per channel: counts, seq gaps per publisher, times against the header, and (argv[2] = "all")
+/// every message as a dict (doubles as their IEEE bits, so every bit is compared). JSON messages
+/// are checked against their JSON schema by a validator of the keywords the recorder writes.
 const MCAP_READER: &str = r#"
-import json, sys
+import json, struct, sys
 from mcap.reader import make_reader
+from mcap.decoder import DecoderFactory as Factory
+from mcap_protobuf.decoder import DecoderFactory
+
+class JsonFactory(Factory):
+    def decoder_for(self, message_encoding, schema):
+        return json.loads if message_encoding == "json" else None
+
+def bits(x):
+    return struct.unpack("<Q", struct.pack("<d", x))[0]
+
+def walk(m):
+    out = {}
+    for f in m.DESCRIPTOR.fields:
+        v = getattr(m, f.name)
+        rep = f.is_repeated if hasattr(f, "is_repeated") else f.label == f.LABEL_REPEATED
+        def one(x):
+            if f.type == f.TYPE_MESSAGE:
+                return walk(x)
+            if f.type == f.TYPE_DOUBLE:
+                return bits(x)
+            return x
+        out[f.name] = [one(x) for x in v] if rep else one(v)
+    return out
+
+def jwalk(v):
+    if isinstance(v, dict):
+        return {k: jwalk(x) for k, x in v.items()}
+    if isinstance(v, list):
+        return [jwalk(x) for x in v]
+    if isinstance(v, float):
+        return bits(v)
+    if v is None:
+        return bits(float("inf"))
+    return v
+
+def check(schema, v, path, errs):
+    t = schema.get("type")
+    types = t if isinstance(t, list) else ([t] if t else [])
+    ok = not types
+    for ty in types:
+        ok = ok or (ty == "object" and isinstance(v, dict)) \
+            or (ty == "array" and isinstance(v, list)) \
+            or (ty == "number" and isinstance(v, (int, float)) and not isinstance(v, bool)) \
+            or (ty == "integer" and isinstance(v, int) and not isinstance(v, bool)) \
+            or (ty == "string" and isinstance(v, str)) \
+            or (ty == "boolean" and isinstance(v, bool)) \
+            or (ty == "null" and v is None)
+    if not ok:
+        errs.append(f"{path}: {v!r} is not {t}")
+        return
+    if isinstance(v, dict):
+        for k in schema.get("required", []):
+            if k not in v:
+                errs.append(f"{path}.{k} missing")
+        for k, s in schema.get("properties", {}).items():
+            if k in v:
+                check(s, v[k], f"{path}.{k}", errs)
+    if isinstance(v, list):
+        if "minItems" in schema and len(v) < schema["minItems"] or \
+           "maxItems" in schema and len(v) > schema["maxItems"]:
+            errs.append(f"{path}: {len(v)} items")
+        for i, x in enumerate(v):
+            check(schema.get("items", {}), x, f"{path}[{i}]", errs)
+
 with open(sys.argv[1], "rb") as f:
-    reader = make_reader(f)
+    reader = make_reader(f, decoder_factories=[DecoderFactory(), JsonFactory()])
     summary = reader.get_summary()
-    out = {"summary": summary is not None, "channels": {}}
+    out = {"summary": summary is not None, "channels": {}, "metadata": {}}
+    for md in reader.iter_metadata():
+        out["metadata"][md.name] = dict(md.metadata)
     if summary is not None:
         for ch in summary.channels.values():
             sc = summary.schemas.get(ch.schema_id)
@@ -166,35 +236,58 @@ with open(sys.argv[1], "rb") as f:
                 "message_encoding": ch.message_encoding,
                 "schema_name": sc.name if sc else None,
                 "schema_encoding": sc.encoding if sc else None,
-                "schema": json.loads(sc.data) if sc else None,
+                "schema": json.loads(sc.data) if sc and sc.encoding == "jsonschema" else None,
                 "count": 0, "gaps": 0, "epochs": [], "first_seq": None,
-                "bad_times": 0, "bad_sequence": 0,
+                "bad_publish_time": 0, "bad_sequence": 0, "schema_errors": [],
+                "log_minus_stamp": None, "log_range": None, "messages": [],
             }
     last = {}
-    for schema, channel, message in reader.iter_messages():
+    for schema, channel, message, decoded in reader.iter_decoded_messages(log_time_order=False):
         c = out["channels"][channel.topic]
-        h = json.loads(message.data)["header"]
+        if channel.message_encoding == "json":
+            d = json.loads(message.data)
+            errs = []
+            check(c["schema"], d, "$", errs)
+            c["schema_errors"].extend(errs[:5])
+            full = jwalk(d)
+        else:
+            full = walk(decoded)
+        h = full["header"]
         c["count"] += 1
         if c["first_seq"] is None:
             c["first_seq"] = h["seq"]
         if h["epoch"] not in c["epochs"]:
             c["epochs"].append(h["epoch"])
-        prev = last.get(channel.topic)
-        if prev is not None and prev[0] == h["epoch"] and h["seq"] != prev[1] + 1:
+        key = (channel.topic, h["source"], h["epoch"])
+        prev = last.get(key)
+        if prev is not None and h["seq"] != prev + 1:
             c["gaps"] += 1
-        last[channel.topic] = (h["epoch"], h["seq"])
-        if message.log_time != h["stamp_ns"] or message.publish_time != h["stamp_ns"]:
-            c["bad_times"] += 1
+        last[key] = h["seq"]
+        if message.publish_time != h["stamp_ns"]:
+            c["bad_publish_time"] += 1
         if message.sequence != h["seq"] % (1 << 32):
             c["bad_sequence"] += 1
+        d = message.log_time - h["stamp_ns"]
+        r = c["log_minus_stamp"]
+        c["log_minus_stamp"] = [d, d] if r is None else [min(r[0], d), max(r[1], d)]
+        r = c["log_range"]
+        t = message.log_time
+        c["log_range"] = [t, t] if r is None else [min(r[0], t), max(r[1], t)]
+        if len(sys.argv) > 2 and sys.argv[2] == "all":
+            c["messages"].append(full)
 print(json.dumps(out))
 "#;
 
 fn read_with_python(mcap: &Path) -> Value {
+    read_with_python_args(mcap, &[])
+}
+
+fn read_with_python_args(mcap: &Path, args: &[&str]) -> Value {
     let out = Command::new(peer::python())
         .arg("-c")
         .arg(MCAP_READER)
         .arg(mcap)
+        .args(args)
         .stderr(Stdio::inherit())
         .output()
         .expect("python");
@@ -202,21 +295,53 @@ fn read_with_python(mcap: &Path) -> Value {
     serde_json::from_slice(&out.stdout).expect("reader JSON")
 }
 
-/// Every recorded channel is in the file, typed: JSON messages with a JSON schema named for the
-/// iceoryx2 type, every message's times and sequence from its header.
-fn assert_every_channel_typed(read: &Value) {
+/// Every recorded channel is in the file, typed: messages in `encoding` with the schema of
+/// their type, every message's publish time and sequence from its header, every JSON message
+/// valid against its schema, and one time base: real time (`lockstep` false) puts every log
+/// time at the header's stamp plus the file's one monotonic-to-Unix offset.
+fn assert_every_channel_typed(read: &Value, encoding: record::Encoding, lockstep: bool) {
     assert_eq!(read["summary"], true, "no MCAP summary");
+    let md = &read["metadata"][record::METADATA_NAME];
+    assert_eq!(md["encoding"], encoding.message_encoding(), "{md}");
+    let offset: i128 = md["monotonic_to_unix_ns"]
+        .as_str()
+        .expect("offset")
+        .parse()
+        .expect("offset number");
     for spec in record::channels() {
         let c = &read["channels"][&spec.topic];
         assert!(c.is_object(), "channel {} missing", spec.topic);
-        assert_eq!(c["message_encoding"], "json", "{}", spec.topic);
-        assert_eq!(c["schema_encoding"], "jsonschema", "{}", spec.topic);
-        assert_eq!(c["schema_name"], spec.kind.type_name(), "{}", spec.topic);
-        assert_eq!(c["schema"]["type"], "object", "{}", spec.topic);
-        assert!(c["schema"]["properties"]["header"].is_object());
-        assert_eq!(c["bad_times"], 0, "{}", spec.topic);
+        assert_eq!(
+            c["message_encoding"],
+            encoding.message_encoding(),
+            "{}",
+            spec.topic
+        );
+        assert_eq!(
+            c["schema_encoding"],
+            encoding.schema_encoding(),
+            "{}",
+            spec.topic
+        );
+        assert_eq!(
+            c["schema_name"],
+            encoding.schema_name(spec.kind),
+            "{}",
+            spec.topic
+        );
+        if encoding == record::Encoding::Json {
+            assert_eq!(c["schema"]["type"], "object", "{}", spec.topic);
+            assert!(c["schema"]["properties"]["header"].is_object());
+        }
+        assert_eq!(c["schema_errors"], serde_json::json!([]), "{}", spec.topic);
+        assert_eq!(c["bad_publish_time"], 0, "{}", spec.topic);
         assert_eq!(c["bad_sequence"], 0, "{}", spec.topic);
         assert_eq!(c["gaps"], 0, "{}: samples lost", spec.topic);
+        if !lockstep && let Some(d) = c["log_minus_stamp"].as_array() {
+            for x in d {
+                assert_eq!(x.as_i64().map(i128::from), Some(offset), "{}", spec.topic);
+            }
+        }
     }
 }
 
@@ -247,7 +372,8 @@ fn lockstep_run_recording_has_every_channel_with_schemas_and_every_tick() {
     assert_clean(&p);
 
     let read = read_with_python(&run_dir.join(record::MCAP_FILE));
-    assert_every_channel_typed(&read);
+    assert_every_channel_typed(&read, record::Encoding::Protobuf, true);
+    assert_one_lockstep_time_base(&read);
     let ch = |t: &str| &read["channels"][t];
     let count = |t: &str| ch(t)["count"].as_u64().unwrap();
     let plant = [
@@ -315,6 +441,43 @@ fn lockstep_run_recording_has_every_channel_with_schemas_and_every_tick() {
     }
 }
 
+/// Lockstep: one time base, the simulated clock from the recorder's start. The plant's and the
+/// controller's channels log at zero + their simulated stamp, the processes' status channels
+/// within the simulated span (where the simulation was when they arrived), not at uptime.
+fn assert_one_lockstep_time_base(read: &Value) {
+    let md = &read["metadata"][record::METADATA_NAME];
+    let zero: u64 = md["lockstep_zero_unix_ns"]
+        .as_str()
+        .unwrap_or_else(|| panic!("no lockstep zero in {md}"))
+        .parse()
+        .expect("number");
+    let js = &read["channels"][JointState::SERVICE];
+    let span = js["log_range"].as_array().expect("JointState log times");
+    let (lo, hi) = (span[0].as_u64().unwrap(), span[1].as_u64().unwrap());
+    assert!(lo >= zero && hi > lo, "{span:?} vs zero {zero}");
+    for spec in record::channels() {
+        let c = &read["channels"][&spec.topic];
+        if c["count"] == 0 {
+            continue;
+        }
+        let range = c["log_range"].as_array().expect("range");
+        if spec.kind.on_plant_clock() {
+            let d = c["log_minus_stamp"].as_array().expect("times");
+            assert_eq!(d[0].as_u64(), Some(zero), "{}", spec.topic);
+            assert_eq!(d[1].as_u64(), Some(zero), "{}", spec.topic);
+        } else {
+            for t in range {
+                let t = t.as_u64().unwrap();
+                assert!(
+                    t >= zero && t <= hi,
+                    "{}: {t} outside [{zero}, {hi}]",
+                    spec.topic
+                );
+            }
+        }
+    }
+}
+
 fn body_state(epoch: u64, seq: u64) -> BodyState {
     let mut m = BodyState::zeroed();
     m.header = Header::new(
@@ -340,7 +503,13 @@ fn mcap_messages<T: Message>(path: &Path, topic: &str) -> Vec<T> {
     for m in mcap::MessageStream::new(&bytes).expect("mcap stream") {
         let m = m.expect("mcap message");
         if m.channel.topic == topic {
-            out.push(serde_json::from_slice::<T>(&m.data).expect("message JSON"));
+            out.push(match m.channel.message_encoding.as_str() {
+                "json" => serde_json::from_slice::<T>(&m.data).expect("message JSON"),
+                _ => {
+                    let shape = record::proto::to_p(&T::zeroed()).expect("shape");
+                    record::proto::decode::<T>(&shape, &m.data).expect("message protobuf")
+                }
+            });
         }
     }
     out
@@ -456,7 +625,7 @@ fn sigterm_mid_recording_leaves_a_readable_mcap_with_its_summary() {
     assert!(plant.stop(libc::SIGTERM).success());
     assert_clean(&p);
     let read = read_with_python(&out.join(record::MCAP_FILE));
-    assert_every_channel_typed(&read);
+    assert_every_channel_typed(&read, record::Encoding::Protobuf, false);
     let n = read["channels"][BodyState::SERVICE]["count"]
         .as_u64()
         .unwrap();
@@ -530,11 +699,267 @@ fn live_view_accepts_a_websocket_client_and_advertises_every_channel() {
         let c = by_topic
             .get(&s.topic)
             .unwrap_or_else(|| panic!("{} not advertised: {got}", s.topic));
-        assert_eq!(c["encoding"], "json");
-        assert_eq!(c["schemaName"], s.kind.type_name());
-        assert_eq!(c["schemaEncoding"], "jsonschema");
+        assert_eq!(c["encoding"], "protobuf");
+        assert_eq!(c["schemaName"], s.kind.proto_name());
+        assert_eq!(c["schemaEncoding"], "protobuf");
     }
     assert!(specs.iter().any(|s| s.kind == Kind::NodeStatus));
     assert!(rec.stop(libc::SIGTERM).success(), "record did not exit 0");
     assert_clean(&p);
+}
+
+/// A message of `T` whose every field is set and distinct (non-integer doubles of both signs,
+/// an epoch above 2^53, text), the nullable fields (`erg_margin`) at +inf.
+fn distinct<T: Message>(k: u64, kind: Kind) -> T {
+    fn fill(v: &mut Value, i: &mut u64) {
+        match v {
+            Value::Object(m) => m.values_mut().for_each(|x| fill(x, i)),
+            Value::Array(a) => a.iter_mut().for_each(|x| fill(x, i)),
+            Value::Number(n) if n.is_f64() => {
+                *i += 1;
+                let sign = if *i % 2 == 0 { -1.0 } else { 1.0 };
+                *v = serde_json::json!(sign * (*i as f64 * 0.731 + 1.0 / 3.0));
+            }
+            Value::Number(_) => {
+                *i += 1;
+                *v = serde_json::json!(1000 + *i);
+            }
+            Value::String(_) => {
+                *i += 1;
+                *v = Value::String(format!("text {i}"));
+            }
+            _ => {}
+        }
+    }
+    let mut v = serde_json::to_value(T::zeroed()).expect("json");
+    let mut i = k * 1000;
+    fill(&mut v, &mut i);
+    v["header"]["epoch"] = serde_json::json!((1u64 << 60) + k);
+    v["header"]["seq"] = serde_json::json!(k);
+    for (nk, field, _) in record::NULLABLE {
+        if *nk == kind {
+            v[*field] = Value::Null;
+        }
+    }
+    serde_json::from_value(v).expect("filled message")
+}
+
+/// What the Python reader prints for `msg` (its `walk`/`jwalk`): doubles as their IEEE bits,
+/// null as +inf; in protobuf an array of arrays is a list of `{"values": row}`.
+fn expected<T: Message>(msg: &T, encoding: record::Encoding) -> Value {
+    fn conv(v: &Value, proto: bool) -> Value {
+        match v {
+            Value::Object(m) => {
+                Value::Object(m.iter().map(|(k, x)| (k.clone(), conv(x, proto))).collect())
+            }
+            Value::Array(a) => Value::Array(
+                a.iter()
+                    .map(|x| match x {
+                        Value::Array(_) if proto => serde_json::json!({"values": conv(x, proto)}),
+                        _ => conv(x, proto),
+                    })
+                    .collect(),
+            ),
+            Value::Number(n) if n.is_f64() => {
+                serde_json::json!(n.as_f64().expect("f64").to_bits())
+            }
+            Value::Null => serde_json::json!(f64::INFINITY.to_bits()),
+            x => x.clone(),
+        }
+    }
+    conv(
+        &serde_json::to_value(msg).expect("json"),
+        encoding == record::Encoding::Protobuf,
+    )
+}
+
+/// Sends one distinct message on `topic` as `T`; returns what the reader must print for it.
+fn send_distinct<T: Message>(
+    node: &iceoryx2::node::Node<ipc_types::Ipc>,
+    topic: &str,
+    k: u64,
+    kind: Kind,
+    encoding: record::Encoding,
+) -> (Value, Box<dyn std::any::Any>) {
+    use iceoryx2::port::update_connections::UpdateConnections;
+    let ch = ipc_types::open_channel_as_owned::<T>(node, topic).expect("channel");
+    let publisher = ipc_types::publisher(&ch).expect("publisher");
+    publisher.update_connections().expect("connections");
+    let m: T = distinct(k, kind);
+    ipc_types::send(&publisher, &m).expect("send");
+    (expected(&m, encoding), Box::new((publisher, ch)))
+}
+
+/// Every channel in `encoding`: one distinct message each, recorded, decoded by the Python
+/// reader with the file's schema, compared field by field (every bit) with the sent struct.
+fn every_field_round_trips(encoding: record::Encoding) {
+    let p = prefix();
+    let dir = TempDir::new();
+    let out = dir.0.join("rec");
+    let enc = match encoding {
+        record::Encoding::Protobuf => "protobuf",
+        record::Encoding::Json => "json",
+    };
+    let mut rec = Proc::start(
+        &p,
+        &[
+            "record",
+            "--encoding",
+            enc,
+            "--out",
+            out.to_str().expect("utf-8"),
+        ],
+    );
+    rec.line_starting(record::READY_LINE);
+    let node = husky_runtime::create_node(&config(&p), "test-publisher").expect("node");
+    let mut want = BTreeMap::new();
+    let mut keep = Vec::new();
+    for (k, spec) in record::channels().iter().enumerate() {
+        if spec.topic == ipc_types::status_service_name(record::NODE_NAME) {
+            continue; // the recorder's own
+        }
+        let k = k as u64 + 1;
+        let t = spec.topic.as_str();
+        let (v, held) = match spec.kind {
+            Kind::JointState => send_distinct::<JointState>(&node, t, k, spec.kind, encoding),
+            Kind::BodyState => send_distinct::<BodyState>(&node, t, k, spec.kind, encoding),
+            Kind::JointCommand => {
+                send_distinct::<ipc_types::JointCommand>(&node, t, k, spec.kind, encoding)
+            }
+            Kind::ThrustCommand => {
+                send_distinct::<ipc_types::ThrustCommand>(&node, t, k, spec.kind, encoding)
+            }
+            Kind::OperatorCommand => {
+                send_distinct::<ipc_types::OperatorCommand>(&node, t, k, spec.kind, encoding)
+            }
+            Kind::GrfEstimate => {
+                send_distinct::<ipc_types::GrfEstimate>(&node, t, k, spec.kind, encoding)
+            }
+            Kind::ControllerTelemetry => {
+                send_distinct::<ipc_types::ControllerTelemetry>(&node, t, k, spec.kind, encoding)
+            }
+            Kind::SimTruth => {
+                send_distinct::<ipc_types::SimTruth>(&node, t, k, spec.kind, encoding)
+            }
+            Kind::SafetyCommand => {
+                send_distinct::<ipc_types::SafetyCommand>(&node, t, k, spec.kind, encoding)
+            }
+            Kind::NodeStatus => send_distinct::<NodeStatus>(&node, t, k, spec.kind, encoding),
+        };
+        want.insert(spec.topic.clone(), v);
+        keep.push(held);
+    }
+    std::thread::sleep(Duration::from_millis(200));
+    assert!(rec.stop(libc::SIGTERM).success(), "record did not exit 0");
+    drop(keep);
+    drop(node);
+    assert_clean(&p);
+    let read = read_with_python_args(&out.join(record::MCAP_FILE), &["all"]);
+    assert_every_channel_typed(&read, encoding, false);
+    for (topic, v) in &want {
+        let got = &read["channels"][topic]["messages"];
+        assert_eq!(got.as_array().map(Vec::len), Some(1), "{topic}: {got}");
+        assert_eq!(&got[0], v, "{topic}");
+    }
+}
+
+#[test]
+fn every_field_of_every_channel_round_trips_through_python_protobuf() {
+    every_field_round_trips(record::Encoding::Protobuf);
+}
+
+#[test]
+fn every_json_message_matches_its_schema_and_round_trips_an_infinite_margin_too() {
+    every_field_round_trips(record::Encoding::Json);
+}
+
+/// Issue 15 item 6: in lockstep the recording has every tick, with two busy loops beside it
+/// and the recorder stopped (SIGSTOP) for longer than its buffers hold: the plant waits for it.
+#[test]
+fn lockstep_recording_has_every_tick_with_the_recorder_starved() {
+    let p = prefix();
+    let dir = TempDir::new();
+    let out = dir.0.join("rec");
+    let mut rec = Proc::start(
+        &p,
+        &[
+            "record",
+            "--lockstep",
+            "--out",
+            out.to_str().expect("utf-8"),
+        ],
+    );
+    rec.line_starting(record::READY_LINE);
+    let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+    let spinners: Vec<_> = (0..2)
+        .map(|_| {
+            let stop = std::sync::Arc::clone(&stop);
+            std::thread::spawn(move || {
+                let mut x = 0u64;
+                while !stop.load(Ordering::Relaxed) {
+                    x = std::hint::black_box(x.wrapping_mul(6364136223846793005).wrapping_add(1));
+                }
+            })
+        })
+        .collect();
+    let mut ctrl = Proc::start(&p, &["controller", "--lockstep"]);
+    let mut plant = Proc::start(&p, &["plant-sim", "--lockstep"]);
+    let node = husky_runtime::create_node(&config(&p), "probe").expect("node");
+    let js = ipc_types::subscriber(&ipc_types::joint_state(&node).unwrap(), 4).unwrap();
+    let wait_seq = |at_least: u64| {
+        let until = Instant::now() + PATIENCE;
+        while Instant::now() < until {
+            while let Ok(Some(s)) = js.receive() {
+                if s.payload().header.seq >= at_least {
+                    return s.payload().header.seq;
+                }
+            }
+            std::thread::sleep(Duration::from_millis(5));
+        }
+        panic!("the lockstep plant did not reach tick {at_least}");
+    };
+    let before = wait_seq(2000);
+    // The recorder stopped until the plant has run a buffer (1024 ticks) past it, or for 4.5 s
+    // (less than RECORD_WAIT_TIMEOUT): the plant must hold within RECORD_LAG_TICKS of it.
+    rec.signal(libc::SIGSTOP);
+    let stopped = Instant::now();
+    let mut newest = before;
+    while stopped.elapsed() < Duration::from_millis(4500)
+        && newest < before + ipc_types::SUBSCRIBER_MAX_BUFFER as u64 + 100
+    {
+        while let Ok(Some(s)) = js.receive() {
+            newest = newest.max(s.payload().header.seq);
+        }
+        std::thread::sleep(Duration::from_millis(5));
+    }
+    rec.signal(libc::SIGCONT);
+    assert!(
+        newest <= before + ipc_types::RECORD_LAG_TICKS + 50,
+        "the plant ran {} ticks past the stopped recorder",
+        newest - before
+    );
+    let after = wait_seq(newest + 2000);
+    drop(js);
+    drop(node);
+    assert!(plant.stop(libc::SIGTERM).success());
+    assert!(ctrl.stop(libc::SIGTERM).success());
+    stop.store(true, Ordering::Relaxed);
+    spinners.into_iter().for_each(|t| t.join().unwrap());
+    assert!(rec.stop(libc::SIGTERM).success(), "record did not exit 0");
+    assert_clean(&p);
+    let read = read_with_python(&out.join(record::MCAP_FILE));
+    assert_every_channel_typed(&read, record::Encoding::Protobuf, true);
+    assert_one_lockstep_time_base(&read);
+    let js = &read["channels"][JointState::SERVICE];
+    assert_eq!(js["first_seq"], 0, "{js}");
+    let n = js["count"].as_u64().unwrap();
+    assert!(n > after, "{n} JointStates for {after} ticks");
+    for t in [
+        ipc_types::JointCommand::SERVICE,
+        ipc_types::ControllerTelemetry::SERVICE,
+        ipc_types::SimTruth::SERVICE,
+    ] {
+        let c = read["channels"][t]["count"].as_u64().unwrap();
+        assert!(c + 1 >= n, "{t}: {c} of {n}");
+    }
 }

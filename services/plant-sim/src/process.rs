@@ -16,6 +16,11 @@
 //!   [`LOCKSTEP_COMMAND_TIMEOUT`] does not hang the plant: it steps with the watchdog's hold
 //!   commands and publishes the next state (so simulated time crawls at one tick per timeout
 //!   until a controller answers again).
+//! - Lockstep with a recorder (`husky record` publishes [`RecordProgress`]): before state k the
+//!   plant waits while the recorder has taken fewer than k - [`RECORD_LAG_TICKS`] JointStates,
+//!   so the recorder's 1024-sample buffers never overflow and the file has every tick however
+//!   starved the recorder is. A recorder that does not move for [`RECORD_WAIT_TIMEOUT`] is
+//!   not waited for again until it has caught up (logged; its loss is counted by the recorder).
 
 use std::time::Duration;
 
@@ -28,8 +33,8 @@ use husky_runtime::{
 use iceoryx2::prelude::CallbackProgression;
 use ipc_types::{
     BodyState, ChannelError, Counter, Health, JointCommand, JointMode, JointState,
-    LOCKSTEP_COMMAND_EVENT, LOCKSTEP_STATE_EVENT, Message, Pub, REALTIME_BUFFER, SimTruth, Source,
-    Sub, ThrustCommand,
+    LOCKSTEP_COMMAND_EVENT, LOCKSTEP_STATE_EVENT, Message, Pub, REALTIME_BUFFER, RECORD_LAG_TICKS,
+    RecordProgress, SimTruth, Source, Sub, ThrustCommand,
 };
 
 use crate::{Plant, PlantError};
@@ -40,6 +45,8 @@ pub const NODE_NAME: &str = "plant-sim";
 pub const LOCKSTEP_COMMAND_TIMEOUT: Duration = Duration::from_secs(1);
 /// Lockstep: the wait is sliced so that a stop request is seen at least this often.
 const LOCKSTEP_POLL: Duration = Duration::from_millis(100);
+/// Lockstep: longest wait for a recorder that is behind before the plant goes on without it.
+pub const RECORD_WAIT_TIMEOUT: Duration = Duration::from_secs(5);
 
 /// How the process runs.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
@@ -165,6 +172,68 @@ impl Outputs {
     }
 }
 
+/// Lockstep: the wait for a recorder that is behind (see the module docs).
+struct RecorderGate {
+    channel: ipc_types::Channel<RecordProgress>,
+    sub: Sub<RecordProgress>,
+    newest: Option<RecordProgress>,
+    /// Set after a wait timed out; cleared when the recorder has caught up.
+    given_up: bool,
+    /// Ticks the plant waited for the recorder.
+    waits: u64,
+}
+
+impl RecorderGate {
+    fn new(node: &iceoryx2::node::Node<ipc_types::Ipc>) -> Result<Self, ChannelError> {
+        let channel = ipc_types::record_progress(node)?;
+        let sub = ipc_types::subscriber(&channel, REALTIME_BUFFER)?;
+        Ok(Self {
+            channel,
+            sub,
+            newest: None,
+            given_up: false,
+            waits: 0,
+        })
+    }
+
+    fn caught_up(&mut self, epoch: u64, seq: u64) -> bool {
+        let _ = ipc_types::drain_newest(&self.sub, &mut self.newest);
+        self.newest.is_some_and(|p| {
+            p.joint_state_epoch == epoch && p.joint_state_seq + RECORD_LAG_TICKS >= seq
+        })
+    }
+
+    /// Returns once a recorder (if any) has taken JointState `seq - RECORD_LAG_TICKS` of
+    /// `epoch`, after [`RECORD_WAIT_TIMEOUT`], or on a stop request.
+    fn wait(&mut self, epoch: u64, seq: u64, stop: &dyn Fn() -> bool) {
+        use iceoryx2::service::port_factory::PortFactory;
+        if seq < RECORD_LAG_TICKS || self.caught_up(epoch, seq) {
+            self.given_up = false;
+            return;
+        }
+        if self.given_up || self.channel.dynamic_config().number_of_publishers() == 0 {
+            return;
+        }
+        self.waits += 1;
+        let from = std::time::Instant::now();
+        while !stop() {
+            std::thread::sleep(Duration::from_micros(100));
+            if self.caught_up(epoch, seq) {
+                return;
+            }
+            if from.elapsed() >= RECORD_WAIT_TIMEOUT {
+                tracing::warn!(
+                    "lockstep: the recorder is more than {RECORD_LAG_TICKS} ticks behind for \
+                     {RECORD_WAIT_TIMEOUT:?}; going on without waiting until it catches up \
+                     (it counts what it loses)"
+                );
+                self.given_up = true;
+                return;
+            }
+        }
+    }
+}
+
 fn update<'a>(c: &Commands, counters: &'a [Counter]) -> StatusUpdate<'a> {
     if c.holding {
         StatusUpdate {
@@ -251,9 +320,11 @@ pub fn run_with(
             .map_err(|e| ProcessError::Lockstep(format!("attach: {e:?}")))?;
         tracing::info!(epoch, "plant-sim ready (lockstep)");
         notify.ready()?;
+        let mut gate = RecorderGate::new(&node)?;
         let mut sample = plant.sample();
         let mut last_step_ns = 0u64;
         'run: while !shutdown.requested() {
+            gate.wait(epoch, sample.0.header.seq, &|| shutdown.requested());
             out.publish(&sample, None);
             let _ = notifier.notify();
             let waited_from = monotonic_ns();
@@ -300,6 +371,9 @@ pub fn run_with(
             recorder.record_sample(period_ns, now.saturating_sub(t0), 0);
             let counters = cmd.counters(plant.tick(), epoch);
             status.publish_if_due(now, &update(&cmd, &counters));
+        }
+        if gate.waits > 0 {
+            tracing::info!(ticks = gate.waits, "lockstep: waited for the recorder");
         }
     } else {
         let rt = apply_realtime(config.realtime.lock_memory, &config.realtime.plant);

@@ -5,6 +5,9 @@ use std::path::Path;
 
 use ipc_types::{BodyState, ControllerTelemetry, GrfEstimate, JointState, Message, SimTruth};
 
+use crate::record::Kind;
+use crate::record::proto::{self, P};
+
 /// Why a recording could not be read at all.
 #[derive(Debug, thiserror::Error)]
 pub enum LoadError {
@@ -49,7 +52,7 @@ pub struct RunData {
 
 impl RunData {
     /// Reads every message of the channels above from an MCAP recording (message encoding
-    /// `json`, data = the serde JSON of the ipc-types struct). Other channels are ignored.
+    /// `protobuf` or `json`, as `husky record` writes them). Other channels are ignored.
     ///
     /// A file that breaks after some messages (a recorder that was killed) gives the messages
     /// before the break and a warning; undecodable messages are counted in a warning per channel.
@@ -64,6 +67,14 @@ impl RunData {
             reason: e.to_string(),
         })?;
         let mut data = RunData::default();
+        let shapes = [
+            Kind::JointState,
+            Kind::BodyState,
+            Kind::GrfEstimate,
+            Kind::ControllerTelemetry,
+            Kind::SimTruth,
+        ]
+        .map(Kind::proto_shape);
         let mut bad = std::collections::BTreeMap::<String, (u64, String)>::new();
         for (messages, item) in stream.enumerate() {
             let msg = match item {
@@ -82,12 +93,15 @@ impl RunData {
                 }
             };
             let topic = msg.channel.topic.as_str();
+            let enc = msg.channel.message_encoding.as_str();
             let r = match topic {
-                JointState::SERVICE => decode(&msg.data, &mut data.joint_state),
-                BodyState::SERVICE => decode(&msg.data, &mut data.body_state),
-                GrfEstimate::SERVICE => decode(&msg.data, &mut data.grf),
-                ControllerTelemetry::SERVICE => decode(&msg.data, &mut data.telemetry),
-                SimTruth::SERVICE => decode(&msg.data, &mut data.truth),
+                JointState::SERVICE => decode(enc, &shapes[0], &msg.data, &mut data.joint_state),
+                BodyState::SERVICE => decode(enc, &shapes[1], &msg.data, &mut data.body_state),
+                GrfEstimate::SERVICE => decode(enc, &shapes[2], &msg.data, &mut data.grf),
+                ControllerTelemetry::SERVICE => {
+                    decode(enc, &shapes[3], &msg.data, &mut data.telemetry)
+                }
+                SimTruth::SERVICE => decode(enc, &shapes[4], &msg.data, &mut data.truth),
                 _ => Ok(()),
             };
             if let Err(e) = r {
@@ -138,8 +152,19 @@ fn ends<T: Message>(v: &[T]) -> Option<(u64, u64)> {
     Some((v.first()?.header().stamp_ns, v.last()?.header().stamp_ns))
 }
 
-fn decode<T: Message>(data: &[u8], out: &mut Vec<T>) -> Result<(), serde_json::Error> {
-    out.push(serde_json::from_slice::<T>(data)?);
+/// Decodes one message of either encoding of the recorder (`protobuf`, `json`).
+fn decode<T: Message>(
+    encoding: &str,
+    shape: &P,
+    data: &[u8],
+    out: &mut Vec<T>,
+) -> Result<(), String> {
+    let m = match encoding {
+        "protobuf" => proto::decode::<T>(shape, data).map_err(|e| e.to_string())?,
+        "json" => serde_json::from_slice::<T>(data).map_err(|e| e.to_string())?,
+        other => return Err(format!("message encoding {other:?} is not the recorder's")),
+    };
+    out.push(m);
     Ok(())
 }
 

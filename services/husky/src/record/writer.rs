@@ -1,0 +1,155 @@
+//! The writer thread and the MCAP file.
+
+use std::collections::BTreeMap;
+use std::fs::File;
+use std::io::{BufWriter, Write};
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::mpsc::Receiver;
+
+use anyhow::Context;
+
+use super::{CHUNK_SIZE, ChannelSpec, CsvSet, Encoding, Item, Live, TimeBase};
+
+/// Counters the writer thread shares with the progress line.
+#[derive(Debug, Default)]
+pub(crate) struct WriterProgress {
+    pub written: AtomicU64,
+    /// Message bytes before compression.
+    pub data_bytes: AtomicU64,
+    pub errors: AtomicU64,
+}
+
+/// The writer thread: serializes every sample, writes the MCAP (and CSV, and the live view),
+/// finishes the file when the queue closes. Returns the MCAP file's size.
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn writer_thread(
+    rx: Receiver<Item>,
+    mut mcap: mcap::Writer<BufWriter<File>>,
+    ids: Vec<u16>,
+    encoding: Encoding,
+    mut csv: Option<CsvSet>,
+    live: Option<Live>,
+    progress: Arc<WriterProgress>,
+    path: PathBuf,
+) -> anyhow::Result<u64> {
+    let mut buf = Vec::with_capacity(4096);
+    let mut first_err: Option<anyhow::Error> = None;
+    for item in rx {
+        let h = *item.msg.header();
+        buf.clear();
+        let r = (|| -> anyhow::Result<()> {
+            encoding.write(&item.msg, &mut buf)?;
+            let header = mcap::records::MessageHeader {
+                channel_id: ids[item.channel],
+                // The MCAP field is 32 bits; the full seq is in the message.
+                sequence: h.seq as u32,
+                log_time: item.log_time,
+                publish_time: h.stamp_ns,
+            };
+            mcap.write_to_known_channel(&header, &buf)?;
+            if let Some(l) = &live {
+                l.log(item.channel, &buf, item.log_time);
+            }
+            if let Some(c) = csv.as_mut() {
+                c.write(item.channel, &item.msg)?;
+            }
+            Ok(())
+        })();
+        match r {
+            Ok(()) => {
+                progress.written.fetch_add(1, Ordering::Relaxed);
+                progress
+                    .data_bytes
+                    .fetch_add(buf.len() as u64, Ordering::Relaxed);
+            }
+            Err(e) => {
+                // Keep draining the queue (the polling side must not block); report at the end.
+                if progress.errors.fetch_add(1, Ordering::Relaxed) == 0 {
+                    tracing::error!("recording: {e:#}");
+                    first_err = Some(e);
+                }
+            }
+        }
+    }
+    if let Some(l) = live {
+        l.stop();
+    }
+    let finished = mcap
+        .finish()
+        .map(|_| ())
+        .map_err(anyhow::Error::from)
+        .and_then(|()| Ok(mcap.into_inner().flush()?))
+        .with_context(|| format!("cannot finish {}", path.display()));
+    let csv_done = csv.as_mut().map_or(Ok(()), CsvSet::finish);
+    if let Some(e) = first_err {
+        return Err(e.context("writing the recording"));
+    }
+    finished?;
+    csv_done.context("writing the CSV files")?;
+    Ok(std::fs::metadata(&path).map(|m| m.len()).unwrap_or(0))
+}
+
+/// Creates the MCAP file with every channel, its schema and the `husky` metadata record.
+pub(crate) fn open_mcap(
+    path: &Path,
+    specs: &[ChannelSpec],
+    encoding: Encoding,
+    time: &TimeBase,
+) -> anyhow::Result<(mcap::Writer<BufWriter<File>>, Vec<u16>)> {
+    let f = File::create(path).with_context(|| format!("cannot create {}", path.display()))?;
+    let mut w = mcap::WriteOptions::new()
+        .compression(Some(mcap::Compression::Zstd))
+        .chunk_size(Some(CHUNK_SIZE))
+        .profile("")
+        .library(concat!("husky record ", env!("CARGO_PKG_VERSION")))
+        .create(BufWriter::new(f))
+        .with_context(|| format!("cannot write {}", path.display()))?;
+    let mut ids = Vec::with_capacity(specs.len());
+    let mut schema_ids: BTreeMap<String, u16> = BTreeMap::new();
+    for s in specs {
+        let name = encoding.schema_name(s.kind);
+        let sid = match schema_ids.get(&name) {
+            Some(id) => *id,
+            None => {
+                let data = encoding.schema_data(s.kind);
+                let id = w.add_schema(&name, encoding.schema_encoding(), &data)?;
+                schema_ids.insert(name, id);
+                id
+            }
+        };
+        ids.push(w.add_channel(sid, &s.topic, encoding.message_encoding(), &BTreeMap::new())?);
+    }
+    w.write_metadata(&metadata(encoding, time))?;
+    Ok((w, ids))
+}
+
+/// The name of the MCAP metadata record that says how the file was made.
+pub const METADATA_NAME: &str = "husky";
+
+/// The `husky` metadata record: the encoding and the time base (docs/recording.md).
+pub(crate) fn metadata(encoding: Encoding, time: &TimeBase) -> mcap::records::Metadata {
+    let mut m = BTreeMap::new();
+    m.insert("encoding".into(), encoding.message_encoding().into());
+    m.insert(
+        "log_time".into(),
+        match time.lockstep_zero_unix_ns {
+            Some(_) => "lockstep: Unix ns of the start + simulated time".into(),
+            None => "real time: header.stamp_ns (CLOCK_MONOTONIC) + monotonic_to_unix_ns".into(),
+        },
+    );
+    m.insert(
+        "monotonic_to_unix_ns".into(),
+        time.monotonic_to_unix_ns.to_string(),
+    );
+    if let Some(z) = time.lockstep_zero_unix_ns {
+        m.insert("lockstep_zero_unix_ns".into(), z.to_string());
+    }
+    m.insert("publish_time".into(), "header.stamp_ns".into());
+    m.insert("version".into(), env!("CARGO_PKG_VERSION").into());
+    mcap::records::Metadata {
+        name: METADATA_NAME.into(),
+        metadata: m,
+    }
+}
