@@ -56,7 +56,7 @@ while [ $# -gt 0 ]; do
     --can-link=*) links+=("${1#--can-link=}"); shift ;;
     --uninstall) uninstall=1; shift ;;
     --purge) purge=1; shift ;;
-    -h|--help) sed -n '2,36p' "$0" | sed 's/^# \{0,1\}//'; exit 0 ;;
+    -h|--help) sed -n '2,35p' "$0" | sed 's/^# \{0,1\}//'; exit 0 ;;
     *) echo "install.sh: unknown argument $1 (see --help)" >&2; exit 2 ;;
   esac
 done
@@ -141,8 +141,10 @@ if [ $uninstall -eq 1 ]; then
     if [ -d /tmp/iceoryx2 ]; then say "remove /tmp/iceoryx2/ (iceoryx2's files of the stopped units)"; run rm -rf /tmp/iceoryx2; fi
     [ -d /run/husky ] && { say "remove /run/husky/"; run rm -rf /run/husky; }
     [ -d /var/lib/husky ] && say "keep /var/lib/husky (recordings; remove it by hand)"
-    say "systemctl daemon-reload"
-    run systemctl daemon-reload || true
+    if [ -d /run/systemd/system ]; then
+      say "systemctl daemon-reload"
+      run systemctl daemon-reload
+    fi
   fi
   say "done$([ $dry -eq 1 ] && echo ' (dry run: nothing changed)')"
   exit 0
@@ -375,13 +377,14 @@ else
     run useradd --system --no-create-home --home-dir /nonexistent --shell /usr/sbin/nologin \
       --gid husky --groups dialout husky
   fi
+  # Now, not only at the next boot: /tmp/iceoryx2 and /run/husky for the service user.
+  say "systemd-tmpfiles --create /etc/tmpfiles.d/husky.conf"
+  run systemd-tmpfiles --create /etc/tmpfiles.d/husky.conf
   if [ -d /run/systemd/system ]; then
-    say "systemd-tmpfiles --create /etc/tmpfiles.d/husky.conf"
-    run systemd-tmpfiles --create /etc/tmpfiles.d/husky.conf
     say "systemctl daemon-reload"
     run systemctl daemon-reload
   else
-    say "skip systemd-tmpfiles and daemon-reload (systemd is not running here)"
+    say "skip daemon-reload (systemd is not running here)"
   fi
 fi
 

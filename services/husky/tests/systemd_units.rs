@@ -935,7 +935,7 @@ fn systemd_runs_the_swap_stop_before_start_in_both_directions() {
 
 /// The operators' access, as on the robot, in a private mount namespace (root only; nothing
 /// outside it changes): users and groups of the test's own (private copies of /etc/passwd,
-/// /etc/group, /etc/shadow), a fresh /tmp and /dev/shm, /tmp/iceoryx2 made by the installed
+/// /etc/group, /etc/shadow), a fresh /tmp, /run and /dev/shm, /tmp/iceoryx2 made by the installed
 /// tmpfiles.d file, the installed sudoers rule and binary. The service user `husky` runs the
 /// controller and the simulated plant; `huskyop` (in group husky) reads the status through
 /// `sudo -u husky`; `huskyout` (not in the group) is refused by sudo; without sudo the operator
@@ -958,6 +958,7 @@ echo 'huskyout:x:64993:' >> "$work/group"
 for u in husky huskyop huskyout; do echo "$u:!:19000:0:99999:7:::" >> "$work/shadow"; done
 mount -t tmpfs -o mode=1777 tmpfs /tmp
 mount -t tmpfs -o mode=1777 tmpfs /dev/shm
+mount -t tmpfs -o mode=0755 tmpfs /run
 mount -t tmpfs -o mode=0755 tmpfs /usr/local/bin
 cp "$work/husky" /usr/local/bin/husky
 [ -d /etc/sudoers.d ] || { echo "SKIP no /etc/sudoers.d (sudo's package makes it)"; exit 0; }
@@ -1096,9 +1097,8 @@ fn a_member_of_the_husky_group_reads_the_status_through_sudo_and_others_cannot()
 /// here) as the user `husky` of a private /etc/passwd, with /tmp/iceoryx2 from the installed
 /// tmpfiles.d file: controller, plant and recorder healthy in `husky status`, the recorder writes a
 /// recording only user and group can read, and `systemctl stop husky.target` stops all three.
-/// What differs from the system manager, and why: ProtectHome= is dropped (a user manager
-/// cannot mask /root and /home in this sandbox: 226/NAMESPACE), the recorder's
-/// WorkingDirectory= becomes `%S/husky` (a user manager's StateDirectory= is not under /var/lib),
+/// What differs from the system manager, and why: the recorder's WorkingDirectory= becomes
+/// `%S/husky` (a user manager's StateDirectory= is not under /var/lib),
 /// the manager's notify socket is opened to the service user (the system one is world-writable),
 /// and the config is the test's (its own iceoryx2 prefix, under the test's folder).
 const REAL: &str = r#"
@@ -1113,12 +1113,16 @@ grep -q '^husky:' "$work/passwd" || {
 }
 mount -t tmpfs -o mode=1777 tmpfs /tmp
 mount -t tmpfs -o mode=1777 tmpfs /dev/shm
-mkdir -p /run/systemd && mount -t tmpfs tmpfs /run/systemd && mkdir /run/systemd/system
+mount -t tmpfs -o mode=0755 tmpfs /run
+mkdir -p /run/systemd/system
+# The nodes PID 1 makes at boot, that ProtectHome= and ProtectKernelLogs= mount over what they hide.
+i=/run/systemd/inaccessible; mkdir -p $i/dir; touch $i/reg; mknod $i/chr c 0 0; mknod $i/blk b 0 0
+mkfifo $i/fifo; python3 -c "import socket; socket.socket(socket.AF_UNIX).bind('$i/sock')"; chmod 000 $i/*
 systemd-tmpfiles --create "$work/husky.conf"
 mkdir -p "$work/xdg" "$work/config/systemd/user" && chmod 700 "$work/xdg"
 export XDG_RUNTIME_DIR=$work/xdg XDG_CONFIG_HOME=$work/config
 for n in husky-controller.service husky-plant-sim.service husky-record.service husky.target husky-sim.target; do
-  sed -e "/^ProtectHome=/d" -e "s|^WorkingDirectory=/var/lib/husky|WorkingDirectory=%S/husky|" \
+  sed -e "s|^WorkingDirectory=/var/lib/husky|WorkingDirectory=%S/husky|" \
       -e "s|/usr/local/bin/husky|$bin|g" -e "s|/etc/husky/husky.toml|$work/husky.toml|g" \
       -e "s|^Restart=on-failure|Restart=no|" "$units/$n" > "$work/config/systemd/user/$n"
   case $n in *.service)
