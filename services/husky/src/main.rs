@@ -202,7 +202,7 @@ fn main() -> ExitCode {
         Command::Swap(a) => report("swap", husky::ops::swap(&a)),
         Command::Plot(a) => husky::plot::cli(&a),
         Command::MavlinkBridge(a) => {
-            let mut config = match load_config(a.config.as_deref()) {
+            let mut config = match load_config("mavlink-bridge", a.config.as_deref()) {
                 Ok(c) => c,
                 Err(code) => return code,
             };
@@ -230,7 +230,7 @@ fn main() -> ExitCode {
 }
 
 fn can_driver(a: CanDriverArgs) -> ExitCode {
-    let mut config = match load_config(a.config.as_deref()) {
+    let mut config = match load_config("can-driver", a.config.as_deref()) {
         Ok(c) => c,
         Err(code) => return code,
     };
@@ -258,7 +258,7 @@ fn can_driver(a: CanDriverArgs) -> ExitCode {
 }
 
 fn can_sim(a: CanSimArgs) -> ExitCode {
-    let config = match load_config(a.config.as_deref()) {
+    let config = match load_config("can-sim", a.config.as_deref()) {
         Ok(c) => c,
         Err(code) => return code,
     };
@@ -275,9 +275,9 @@ fn can_sim(a: CanSimArgs) -> ExitCode {
     }
 }
 
-fn load_config(path: Option<&std::path::Path>) -> Result<Config, ExitCode> {
+fn load_config(name: &str, path: Option<&std::path::Path>) -> Result<Config, ExitCode> {
     husky::startcheck::load(path).map_err(|e| {
-        errln!("{e}");
+        husky::procs::print_refusal(name, &e);
         ExitCode::from(EXIT_BAD_CONFIG)
     })
 }
@@ -290,7 +290,7 @@ fn sim(a: SimArgs) -> anyhow::Result<ExitCode> {
         }
         return Ok(ExitCode::SUCCESS);
     }
-    let mut config = match load_config(a.config.as_deref()) {
+    let mut config = match load_config("sim", a.config.as_deref()) {
         Ok(c) => c,
         Err(code) => return Ok(code),
     };

@@ -327,6 +327,11 @@ pub fn swap(a: &SwapArgs) -> anyhow::Result<()> {
         ("sim", Some(pid)) => bail!("a simulated plant is already running (pid {pid})"),
         ("sim", None) => {
             use std::os::unix::process::CommandExt;
+            // A pid file the plant would refuse (a symlink, another user's): say so now, before
+            // a plant is started that nobody could find or stop through it.
+            if let Err(why) = read_pid_file(&path) {
+                bail!("cannot use the pid file {why}; remove it first");
+            }
             let exe = std::env::current_exe().context("cannot find this executable")?;
             let log_path = plant_log_file(&config.ipc.prefix);
             let log = open_log(&log_path)?;
@@ -357,7 +362,7 @@ pub fn swap(a: &SwapArgs) -> anyhow::Result<()> {
                         None => bail!("husky plant-sim exited at start ({s})"),
                     }
                 }
-                if read_pid(&path) == Some(child.id() as i32) {
+                if read_pid_file(&path).ok().flatten() == Some(child.id() as i32) {
                     outln!(
                         "plant-sim started (pid {}, log {}); the controller re-initialises and stands",
                         child.id(),
@@ -367,7 +372,11 @@ pub fn swap(a: &SwapArgs) -> anyhow::Result<()> {
                 }
                 std::thread::sleep(Duration::from_millis(20));
             }
-            bail!("husky plant-sim did not start within 10 s")
+            // Not left running where nothing can find it.
+            // SAFETY: a plain kill(2) on our own, unreaped child.
+            unsafe { libc::kill(child.id() as libc::pid_t, libc::SIGTERM) };
+            let _ = child.wait();
+            bail!("husky plant-sim did not start within 10 s (stopped it again)")
         }
         (other, _) => bail!("--to {other}: expected sim or none"),
     }

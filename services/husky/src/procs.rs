@@ -31,9 +31,20 @@ pub struct Common {
 }
 
 impl Common {
-    /// The effective configuration, or one line per problem (what `husky check-config` and the
-    /// processes' start-time checks refuse: [`crate::startcheck`]).
+    /// The effective configuration, or one line per problem with its values. For operator
+    /// commands (`status`, `top`, `cmd`, `swap`), which start nothing: an operator may not
+    /// be able to read, say, the signing key file, and needs no start checks to read a status.
     pub fn load(&self) -> Result<Config, String> {
+        let mut c = Config::load(self.config.as_deref()).map_err(|e| e.to_string())?;
+        if let Some(p) = &self.prefix {
+            c.ipc.prefix = p.clone();
+        }
+        Ok(c)
+    }
+
+    /// [`Self::load`] plus everything a process refuses at start ([`crate::startcheck`]), for
+    /// the processes and `husky run`.
+    pub fn load_for_start(&self) -> Result<Config, String> {
         let mut c = crate::startcheck::load(self.config.as_deref()).map_err(|e| e.to_string())?;
         if let Some(p) = &self.prefix {
             c.ipc.prefix = p.clone();
@@ -68,6 +79,13 @@ pub struct ProcessArgs {
     /// Refuse to start (exit 1) without SCHED_FIFO and locked memory (`realtime.required`).
     #[arg(long)]
     pub realtime_required: bool,
+}
+
+/// Prints why process `name` refuses to start: each line as `husky NAME: ...`.
+pub fn print_refusal(name: &str, e: &dyn std::fmt::Display) {
+    for line in e.to_string().lines() {
+        crate::errln!("husky {name}: {line}");
+    }
 }
 
 /// `--realtime-required` (or `realtime.required`): exit 1 with one line when the process could
@@ -201,9 +219,11 @@ impl PidFile {
             }
             Ok(_) => {}
         }
-        std::fs::remove_file(path)
-            .and_then(|()| write(path))
-            .map_err(|e| format!("cannot replace the stale {}: {e}", path.display()))?;
+        match std::fs::remove_file(path) {
+            Err(e) if e.kind() != std::io::ErrorKind::NotFound => Err(e),
+            _ => write(path),
+        }
+        .map_err(|e| format!("cannot replace the stale {}: {e}", path.display()))?;
         Ok(Self(path.to_path_buf()))
     }
 }
@@ -221,10 +241,13 @@ fn start(
     args: &ProcessArgs,
     settings: impl Fn(&Config) -> &husky_config::RtProcess,
 ) -> Result<Config, std::process::ExitCode> {
-    let mut config = args.common.load().map_err(|e| {
-        crate::errln!("{e}");
+    let mut config = crate::startcheck::load(args.common.config.as_deref()).map_err(|e| {
+        print_refusal(name, &e);
         std::process::ExitCode::from(2)
     })?;
+    if let Some(p) = &args.common.prefix {
+        config.ipc.prefix = p.clone();
+    }
     require_realtime(name, args.realtime_required, &mut config, settings)?;
     husky_runtime::init_tracing(&config.logging).map_err(|e| {
         crate::errln!("husky {name}: {e}");

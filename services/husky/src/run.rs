@@ -291,7 +291,7 @@ fn wait_for_status(
 
 /// `husky run`. Returns the exit code (0 when every child stopped cleanly).
 pub fn run(a: &RunArgs) -> anyhow::Result<std::process::ExitCode> {
-    let config = a.common.load().map_err(anyhow::Error::msg)?;
+    let config = a.common.load_for_start().map_err(anyhow::Error::msg)?;
     if !(a.duration.is_finite() && a.duration > 0.0 && a.stand.is_finite() && a.stand >= 0.0) {
         bail!("--duration must be positive and --stand non-negative");
     }

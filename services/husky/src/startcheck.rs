@@ -1,6 +1,9 @@
 //! What the processes refuse at start, as configuration issues: one function that
-//! `husky check-config` and every subcommand that loads a configuration call
-//! ([`load`]), so that "ok" from check-config means the services start.
+//! `husky check-config`, every process subcommand (`controller`, `plant-sim`, `can-driver`,
+//! `can-sim`, `mavlink-bridge`, `sim`) and `husky run` call ([`load`]) before they start
+//! anything, so that "ok" from check-config means the services start. The operator commands
+//! (`status`, `top`, `cmd`, `swap`) check the values only: they start nothing, and an operator
+//! may not be allowed to read, say, the signing key file.
 //!
 //! [`husky_config::Config::validate`] holds the rules that need nothing but the values. This
 //! module adds the ones whose code lives in the process crates, by calling that code itself

@@ -699,10 +699,15 @@ fn a_pid_file_of_another_kind_is_not_trusted() {
 
 #[test]
 fn no_file_of_a_prefix_is_writable_by_others() {
+    let d = Dir::new("shm");
     let p = prefix();
     let mut c = husky_config::Config::defaults();
     c.ipc.prefix = p.clone();
-    let node = husky_runtime::create_node(&c, "probe").expect("node");
+    // `husky status` creates a node (and with it the prefix's management segment) and exits;
+    // the segment stays.
+    let o = output(husky(&["status", "--prefix", &p], &d.0), "status");
+    assert_eq!(o.status.code(), Some(0), "{}", text(&o.stderr));
+    // Judged before this test creates a node of its own (which would fix the mode itself).
     let left = husky_runtime::prefix_leftovers(&c);
     assert!(!left.management_segment.is_empty(), "no management segment");
     for f in left.management_segment.iter().chain(&left.other) {
@@ -714,7 +719,8 @@ fn no_file_of_a_prefix_is_writable_by_others() {
         // Was 0666 (iceoryx2 creates it with global access).
         assert_eq!(mode, 0o600, "{}", f.display());
     }
-    // A second node of the same prefix still opens it.
+    // Later nodes of the same prefix still open it.
+    let node = husky_runtime::create_node(&c, "probe").expect("node");
     let second = husky_runtime::create_node(&c, "probe2").expect("second node");
     drop((second, node));
     release(&p);
