@@ -621,8 +621,10 @@ impl BusMaster {
             return Err(CommandRejected::Invalid(e));
         }
         if self.estop || self.exit != ExitPhase::Running {
-            // Latched e-stop or exiting: the drives stay stopped whatever is commanded.
+            // Latched e-stop or exiting: the drives stay stopped whatever is commanded (the
+            // command still tells the watchdog that the controller is alive).
             self.counters.estop_ignored_commands += 1;
+            self.last_command_ns = Some(now_ns);
             return Ok(());
         }
         let hold = cmd.mode() == Some(JointMode::Hold);

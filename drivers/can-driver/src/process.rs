@@ -10,7 +10,7 @@
 //!
 //! Safety (docs/can-driver.md): the driver reads `husky/cmd/safety` ([`ipc_types::SafetyCommand`],
 //! every sample in order) into an [`EStopLatch`]: an e-stop (or anything malformed) latches
-//! every bus's e-stop (quick stop, then disable; JointCommands are not forwarded), a clear
+//! every bus's e-stop (quick stop, then disable; the buses ignore JointCommands), a clear
 //! releases it (the drives re-enable and hold where they are), a fault reset is passed to the
 //! buses unless the latch refuses it. Every way out of the process runs each bus's exit
 //! sequence (quick stop, disable, heartbeat consumer off, NMT pre-operational): a stop request
@@ -438,6 +438,11 @@ pub fn run_driver(config: &Config, opts: &DriverOptions) -> Result<(), ProcessEr
         &summary,
     );
 
+    // Every bus runs its exit sequence at once (joined below).
+    let t0 = std::time::Instant::now();
+    for t in &threads {
+        t.shared.request_stop();
+    }
     if let Err(e) = notify.stopping() {
         tracing::warn!("{e}");
     }
@@ -451,11 +456,6 @@ pub fn run_driver(config: &Config, opts: &DriverOptions) -> Result<(), ProcessEr
     monitor_stop.store(true, Ordering::Release);
     let _ = monitor.join();
     let mut first_err = result.err();
-    let t0 = std::time::Instant::now();
-    // Every bus runs its exit sequence at once, then each is joined.
-    for t in &threads {
-        t.shared.request_stop();
-    }
     for t in &mut threads {
         if let Some(e) = t.stop_and_join()
             && first_err.is_none()
@@ -585,9 +585,8 @@ fn drive_loop(
         let (drained, _) = ipc_types::drain_newest(cmd_sub, &mut newest);
         ipc_received += u64::from(drained.received);
         ipc_rejected += u64::from(drained.rejected);
-        if let Some(cmd) = newest
-            && !latched
-        {
+        // Forwarded while latched too (it feeds the watchdog); the buses ignore its targets.
+        if let Some(cmd) = newest {
             for t in threads.iter() {
                 t.shared.put_command(&cmd);
             }

@@ -432,7 +432,9 @@ impl<T: CanTransport> BusWorker<T> {
         let deadline = self.master.next_deadline_ns().unwrap_or(now + 1_000_000);
         loop {
             let now = clock.now_ns();
-            if now >= deadline || shared.stopped() {
+            // A stop request ends the wait, except in the exit sequence, which needs the answers.
+            let stop = shared.stopped() && self.master.exit_phase() == ExitPhase::Running;
+            if now >= deadline || stop {
                 return Ok(());
             }
             // An e-stop set meanwhile is taken at the next poll, the next SYNC: its RPDOs are

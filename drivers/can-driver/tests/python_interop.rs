@@ -289,3 +289,79 @@ net.disconnect()
         ]
     );
 }
+
+#[test]
+fn canopen_master_sees_our_simulated_drive_fault_when_its_heartbeat_stops() {
+    // The `canopen` stack plays the master: it sets the drive's heartbeat consumer 0x1016:01 on
+    // its own heartbeat (node 127, 100 ms), enables the drive by SDO, produces heartbeats, then
+    // falls silent. CiA 301/402: EMCY 0x8130 and the fault reaction (0x6007 = 1: Fault).
+    const PORT: u16 = 47413;
+    let stop = Arc::new(AtomicBool::new(false));
+    let mut t =
+        UdpMulticastTransport::open("py2", UdpMulticastConfig::loopback(DEFAULT_GROUP, PORT))
+            .unwrap();
+    let s2 = Arc::clone(&stop);
+    let sim = thread::spawn(move || {
+        let mut drives = [SimDrive::new(
+            NodeId::new(6).unwrap(),
+            SimDriveParams::default(),
+        )];
+        run_can_sim(
+            &mut t,
+            &mut drives,
+            &MonotonicClock,
+            &s2,
+            Duration::from_millis(1),
+        )
+    });
+    let mut p = Peer::spawn(
+        r#"
+import sys, time, canopen
+group, port = sys.argv[1], int(sys.argv[2])
+net = canopen.Network()
+net.connect(interface="udp_multicast", channel=group, port=port)
+loopback(net.bus._multicast._socket, group)
+node = canopen.RemoteNode(6, canopen.ObjectDictionary())
+net.add_node(node)
+states = []
+node.nmt.add_heartbeat_callback(lambda s: states.append(s))
+end = time.time() + 30
+while 0 not in states and time.time() < end:
+    node.nmt.send_command(0x82)
+    time.sleep(0.2)
+node.sdo.download(0x1016, 1, ((127 << 16) | 100).to_bytes(4, "little"))
+node.sdo.download(0x6007, 0, (1).to_bytes(2, "little"))
+hb = net.send_periodic(0x77F, b"\x05", 0.02)
+for cw in (0x06, 0x07, 0x0F):
+    node.sdo.download(0x6040, 0, cw.to_bytes(2, "little"))
+sw = int.from_bytes(node.sdo.upload(0x6041, 0), "little")
+print("enabled 0x%02X" % (sw & 0x6F), flush=True)
+time.sleep(0.5)
+print("emcy before", len(node.emcy.log), flush=True)
+hb.stop()
+t0 = time.time()
+e = node.emcy.wait(0x8130, timeout=5)
+dt = time.time() - t0
+print("emcy 0x%04X register 0x%02X" % (e.code, e.register), flush=True)
+print("in time", 0.07 <= dt < 0.3, flush=True)
+sw = int.from_bytes(node.sdo.upload(0x6041, 0), "little")
+print("fault 0x%02X" % (sw & 0x4F), flush=True)
+net.disconnect()
+"#,
+        &[&DEFAULT_GROUP.to_string(), &PORT.to_string()],
+    );
+    let lines: Vec<String> = (0..5).map(|_| p.line()).collect();
+    p.finish();
+    stop.store(true, Ordering::Release);
+    sim.join().unwrap().unwrap();
+    assert_eq!(
+        lines,
+        [
+            "enabled 0x27",
+            "emcy before 0",
+            "emcy 0x8130 register 0x11",
+            "in time True",
+            "fault 0x08",
+        ]
+    );
+}

@@ -54,9 +54,13 @@ impl Setup {
         // process tests' 20000.. and of the ephemeral range.
         assert!(n < 6, "more tests than ports per binary");
         let base = 10000 + (pid % 400) * 24 + n * 4;
+        // The drives' own heartbeat (0x1017, guarded by the master for two periods) at 500 ms:
+        // this shared machine stalls processes for 200 ms at times, and this file tests the
+        // master's heartbeat and the drives' consumer (shipped values), not the drives' heartbeat.
         let toml = format!(
             "[ipc]\nprefix = \"{prefix}\"\n\
-             [realtime]\nlock_memory = false\ncan = {{ priority = 0, cpus = [] }}\n{}",
+             [realtime]\nlock_memory = false\ncan = {{ priority = 0, cpus = [] }}\n\
+             [can]\nheartbeat_period_ms = 500\n{}",
             common::udp_can_buses(base)
         );
         let config_path = dir.join("husky.toml");
@@ -424,7 +428,7 @@ fn sigterm_quick_stops_disables_and_sets_every_drive_pre_operational_in_order() 
         let tail: Vec<u16> = seq.iter().copied().skip_while(|c| *c == 0x000F).collect();
         assert_eq!(tail, [0x0002, 0x0000], "node {n}: {seq:04X?}");
         let sdo = of(0x600 + n);
-        assert_eq!(sdo.len(), 1, "node {n}");
+        assert_eq!(sdo.len(), 1, "node {n}: {sdo:?}");
         assert_eq!(
             sdo[0].1.data(),
             &[0x23, 0x16, 0x10, 0x01, 0, 0, 0, 0],
@@ -441,6 +445,17 @@ fn sigterm_quick_stops_disables_and_sets_every_drive_pre_operational_in_order() 
         assert!(first_qs < first_dis && first_dis < sdo[0].0, "node {n}");
         assert!(last_rpdo <= nmt[0].0 && sdo[0].0 <= nmt[0].0, "node {n}");
         last_nmt = last_nmt.max(nmt[0].0);
+        if n == 1 {
+            let ms = |t: u64| (t - t_term) as f64 / 1e6;
+            println!(
+                "node 1 after SIGTERM: quick stop {:.1} ms, disable {:.1} ms, 0x1016 off {:.1} ms, \
+                 NMT {:.1} ms",
+                ms(first_qs),
+                ms(first_dis),
+                ms(sdo[0].0),
+                ms(nmt[0].0)
+            );
+        }
     }
     println!(
         "SIGTERM -> last NMT enter pre-operational on the bus: {:.1} ms (12 drives, 4 buses)",
@@ -520,7 +535,8 @@ fn sigkill_faults_every_drive_by_its_heartbeat_consumer_and_only_a_reset_request
          (consumer {CONSUMER_MS} ms)",
         percentile(&mut after.clone(), 0.5)
     );
-    assert!(after.iter().all(|a| *a > CONSUMER_MS), "{after:?}");
+    // Not before the consumer time (less the listener's own stamping jitter, a few ms).
+    assert!(after.iter().all(|a| *a > CONSUMER_MS - 10.0), "{after:?}");
     // The stated bound: the consumer time plus the simulation's 1 ms tick and loopback; the
     // margin is for this shared machine's scheduling.
     assert!(worst < CONSUMER_MS + 100.0, "{after:?}");
@@ -724,7 +740,7 @@ fn estop_and_malformed_safety_messages_quick_stop_then_disable_until_clear() {
         let frames = listen.frames();
         for (bus, n) in nodes() {
             let mut actual = None;
-            for (t, b, f) in frames.iter().filter(|(_, b, _)| *b == bus) {
+            for (t, _, f) in frames.iter().filter(|(_, b, _)| *b == bus) {
                 if f.id().raw() == 0x180 + n {
                     actual = Some(counts(f));
                 } else if f.id().raw() == 0x200 + n && *t > t_clear {
