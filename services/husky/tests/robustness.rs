@@ -511,10 +511,9 @@ fn fifo_permitted_here() -> bool {
     std::thread::spawn(|| {
         let param = libc::sched_param { sched_priority: 10 };
         // SAFETY: valid handle and parameter.
-        let ok =
-            unsafe { libc::pthread_setschedparam(libc::pthread_self(), libc::SCHED_FIFO, &param) }
-                == 0;
-        ok
+        let r =
+            unsafe { libc::pthread_setschedparam(libc::pthread_self(), libc::SCHED_FIFO, &param) };
+        r == 0
     })
     .join()
     .unwrap()
