@@ -371,7 +371,10 @@ fn body_sources(mcap_path: &std::path::Path) -> Vec<(u32, u64)> {
     for m in mcap::MessageStream::new(&bytes).expect("an MCAP file") {
         let m = m.expect("a readable message");
         if m.channel.topic == <ipc_types::BodyState as ipc_types::Message>::SERVICE {
-            let b: ipc_types::BodyState = serde_json::from_slice(&m.data).expect("BodyState JSON");
+            // The recorder's default encoding is protobuf (docs/recording.md).
+            let shape = husky::record::Kind::BodyState.proto_shape();
+            let b: ipc_types::BodyState =
+                husky::record::proto::decode(&shape, &m.data).expect("BodyState protobuf");
             v.push((b.header.source, b.header.epoch));
         }
     }

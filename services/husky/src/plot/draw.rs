@@ -89,7 +89,7 @@ impl Line {
         self.push(t1, y);
         self
     }
-    fn points(&self) -> impl Iterator<Item = &(f64, f64)> {
+    pub(crate) fn points(&self) -> impl Iterator<Item = &(f64, f64)> {
         self.segments.iter().flatten()
     }
 }

@@ -37,11 +37,23 @@ use nalgebra::{Quaternion, UnitQuaternion, Vector3};
 use data::at_or_before;
 pub use data::{LoadError, RunData};
 use draw::{LEG, LIMIT, Line, MODEL, OBSERVER, Panel, TRUTH};
+use plotters::style::RGBColor;
 
 use crate::summary::LOADED_N;
 
 const LEG_NAMES: [&str; 4] = ["FR", "FL", "BR", "BL"];
 const AXES: [&str; 3] = ["x", "y", "z"];
+/// Fig. 5's attitude: roll, pitch, yaw truth (dark) and BodyState (light), six distinct colours.
+const ANGLE_TRUTH: [RGBColor; 3] = [
+    RGBColor(8, 69, 148),
+    RGBColor(166, 54, 3),
+    RGBColor(0, 109, 44),
+];
+const ANGLE_MEASURED: [RGBColor; 3] = [
+    RGBColor(107, 174, 214),
+    RGBColor(253, 174, 107),
+    RGBColor(116, 196, 118),
+];
 
 /// What `husky plot` may override.
 #[derive(Debug, Clone, Default)]
@@ -272,8 +284,15 @@ fn fig5_body(c: &Ctx) -> Result<Fig, String> {
                     reference.gap();
                     continue;
                 }
-                est.push(c.t(m.header.stamp_ns), m.est_position[ax]);
                 reference.push(c.t(m.header.stamp_ns), m.body_ref[ax]);
+                // No estimate (the estimator is not initialised, e.g. after the plant stopped
+                // at shutdown): the controller sends zeros, with a zero covariance, which an
+                // initialised filter never has. A gap, not a drop to 0.
+                if m.est_covariance.iter().all(|v| *v == 0.0) {
+                    est.gap();
+                } else {
+                    est.push(c.t(m.header.stamp_ns), m.est_position[ax]);
+                }
             }
             Panel::new(
                 format!("Body CoM position {} (world)", AXES[ax]),
@@ -284,11 +303,13 @@ fn fig5_body(c: &Ctx) -> Result<Fig, String> {
         .collect();
     let mut att = Vec::new();
     for (i, name) in ["roll", "pitch", "yaw"].iter().enumerate() {
-        let mut truth = Line::new(format!("{name} (truth)"), LEG[i]);
+        // Truth in the dark shade of the angle's colour, BodyState in the light one: the
+        // legend shows colours, not dashes.
+        let mut truth = Line::new(format!("{name} (truth)"), ANGLE_TRUTH[i]);
         for m in &d.truth {
             truth.push(c.t(m.header.stamp_ns), euler_deg(&m.orientation)[i]);
         }
-        let mut meas = Line::new(format!("{name} (BodyState)"), LEG[i]).dashed();
+        let mut meas = Line::new(format!("{name} (BodyState)"), ANGLE_MEASURED[i]).dashed();
         for m in &d.body_state {
             if m.valid & body_valid::ORIENTATION != 0 {
                 meas.push(c.t(m.header.stamp_ns), euler_deg(&m.orientation)[i]);
@@ -659,4 +680,75 @@ pub fn cli(a: &PlotArgs) -> std::process::ExitCode {
         return ExitCode::FAILURE;
     }
     ExitCode::SUCCESS
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use ipc_types::{ControllerTelemetry, Message};
+
+    fn ctx(data: &RunData) -> Ctx<'_> {
+        let config = Config::defaults();
+        Ctx {
+            data,
+            params: Params::from_config(&config),
+            t0: 0,
+            t_end: 1.0,
+            mu: (0.25, "test".into()),
+            controller_mu: 0.25,
+        }
+    }
+
+    #[test]
+    fn fig5_estimate_has_a_gap_where_the_controller_has_no_estimate() {
+        let mut data = RunData::default();
+        for k in 0..20u64 {
+            let mut t = ControllerTelemetry::zeroed();
+            t.header.stamp_ns = k * 1_000_000;
+            t.mode = ControllerMode::Standing as u32;
+            // The last five: after the plant stopped, no estimate (zeros, zero covariance).
+            if k < 15 {
+                t.est_position = [0.0, 0.0, 0.48];
+                t.est_covariance = [1e-6; 6];
+            } else {
+                t.mode = ControllerMode::Hold as u32;
+            }
+            t.body_ref = [0.0, 0.0, 0.478];
+            data.telemetry.push(t);
+        }
+        let fig = fig5_body(&ctx(&data)).unwrap();
+        let z = &fig.rows[1][0];
+        let est = z
+            .lines
+            .iter()
+            .find(|l| l.label == "controller estimate")
+            .unwrap();
+        let ys: Vec<f64> = est.points().map(|p| p.1).collect();
+        assert_eq!(ys.len(), 15);
+        assert!(ys.iter().all(|y| *y == 0.48), "{ys:?}");
+    }
+
+    #[test]
+    fn fig5_attitude_lines_have_distinct_colours() {
+        let mut data = RunData::default();
+        let mut b = ipc_types::BodyState::zeroed();
+        b.valid = ipc_types::body_valid::ORIENTATION;
+        data.body_state.push(b);
+        data.truth.push(ipc_types::SimTruth::zeroed());
+        let fig = fig5_body(&ctx(&data)).unwrap();
+        let att = &fig.rows[1][1];
+        assert_eq!(att.lines.len(), 6);
+        let mut colours: Vec<_> = att.lines.iter().map(|l| l.color).collect();
+        colours.sort_by_key(|c| (c.0, c.1, c.2));
+        colours.dedup();
+        assert_eq!(
+            colours.len(),
+            6,
+            "{:?}",
+            att.lines
+                .iter()
+                .map(|l| (&l.label, l.color))
+                .collect::<Vec<_>>()
+        );
+    }
 }
