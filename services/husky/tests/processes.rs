@@ -139,8 +139,10 @@ impl Probe {
         ipc_types::send(&self.op, &operator(mode, vx, seq)).unwrap();
     }
 
-    /// The operator's Stand, then telemetry until the controller is Standing.
+    /// The operator's Stand, once the controller is up (it ignores commands stamped before its
+    /// start) and has a plant, then telemetry until the controller is Standing.
     fn stand(&self) -> ControllerTelemetry {
+        self.telemetry_until(|t| t.plant_epoch != 0 && t.mode().is_some_and(|m| m.is_passive()));
         self.send(OperatorMode::Stand, 0.0);
         self.telemetry_until(|t| t.mode() == Some(ControllerMode::Standing))
     }
