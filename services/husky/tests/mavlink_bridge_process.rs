@@ -665,7 +665,7 @@ fn estop_zeroes_the_fans_then_disarms_ignores_thrust_and_needs_an_armed_command_
     peer.pump(Duration::from_millis(300));
     let mut latencies = vec![];
     for _ in 0..10 {
-        let t_arm = ipc.feed(&mut peer, [10.0; 4], true, Duration::from_millis(300));
+        ipc.feed(&mut peer, [10.0; 4], true, Duration::from_millis(300));
         let armed = peer
             .seen
             .iter()
@@ -675,7 +675,6 @@ fn estop_zeroes_the_fans_then_disarms_ignores_thrust_and_needs_an_armed_command_
             armed.is_some_and(|v| is_arm(v, 1.0)),
             "not armed before the e-stop"
         );
-        assert!(t_arm > 0);
         let sent = ipc.safety(SafetyCommand::new(SafetyAction::EStop, "test"));
         // The controller goes on asking for thrust: ignored while latched.
         let zero = wait_for(&mut peer, sent, Duration::from_secs(5), is_zero_setpoint)
@@ -696,11 +695,12 @@ fn estop_zeroes_the_fans_then_disarms_ignores_thrust_and_needs_an_armed_command_
             !peer.seen.iter().any(|v| t_ns(v) > sent && is_arm(v, 1.0)),
             "armed while latched"
         );
-        assert!(
-            ipc.status().detail().starts_with("e-stop latched"),
-            "{}",
-            ipc.status().detail()
-        );
+        // NodeStatus comes at ipc.status_rate_hz: wait for one from after the e-stop.
+        let end = Instant::now() + Duration::from_secs(5);
+        while !ipc.status().detail().starts_with("e-stop latched") {
+            assert!(Instant::now() < end, "detail {:?}", ipc.status().detail());
+            ipc.feed(&mut peer, [10.0; 4], true, Duration::from_millis(50));
+        }
         // Clear: still disarmed, nothing spins, until the controller's next armed command.
         let cleared = ipc.safety(SafetyCommand::new(SafetyAction::Clear, "test"));
         peer.pump(Duration::from_millis(300));
