@@ -264,8 +264,12 @@ impl ContactSolver {
         let mut sweeps = 0;
         let mut converged = false;
         let mut polished = false;
-        while sweeps < self.max_sweeps {
-            if sweeps == PGS_SWEEPS_BEFORE_DIRECT && !polished {
+        // Two or more feet in contact: their tangential split is indeterminate, and Gauss-Seidel
+        // from a warm start keeps (and ratchets up) internal forces in that null space. The
+        // active-set solve fixes the split by the loads, without memory: always finish with it.
+        let several = active.iter().filter(|&&a| a).count() >= 2;
+        while sweeps < self.max_sweeps || (several && !polished) {
+            if (sweeps >= PGS_SWEEPS_BEFORE_DIRECT || (several && converged)) && !polished {
                 polished = true;
                 if let Some((v, om)) = self.direct(h, iw, feet, &active, &s, &mut lam) {
                     dv = v;
@@ -322,6 +326,9 @@ impl ContactSolver {
             }
             if change <= self.tolerance {
                 converged = true;
+                if several && !polished {
+                    continue;
+                }
                 break;
             }
         }
