@@ -27,7 +27,7 @@ pub struct Config {
     pub logging: Logging,
 }
 
-/// Robot parameters (MODEL.md section 2).
+/// Robot parameters (docs/model.md section 2).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct Robot {
@@ -63,7 +63,7 @@ pub struct Robot {
     pub max_thrust_n: f64,
 }
 
-/// Ground contact (paper eq. (7), MODEL.md section 6).
+/// Ground contact (paper eq. (7), docs/model.md section 6).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct Ground {
@@ -214,7 +214,7 @@ pub struct Controller {
     pub safety: Safety,
 }
 
-/// Gait (MODEL.md section 8.1-8.2).
+/// Gait (docs/model.md section 8.1-8.2).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct Gait {
@@ -240,7 +240,7 @@ pub struct Gait {
     pub landing_speed_m_s: f64,
 }
 
-/// Explicit Reference Governor (MODEL.md section 9).
+/// Explicit Reference Governor (docs/model.md section 9).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct Erg {
@@ -270,7 +270,7 @@ pub struct Erg {
     pub tracking_damping: f64,
 }
 
-/// Attitude PD (MODEL.md section 8.5).
+/// Attitude PD (docs/model.md section 8.5).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct Attitude {
@@ -280,7 +280,7 @@ pub struct Attitude {
     pub kd_n_m_s_per_rad: [f64; 2],
 }
 
-/// Thrust allocation (MODEL.md section 8.6).
+/// Thrust allocation (docs/model.md section 8.6).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct Allocation {
@@ -288,7 +288,7 @@ pub struct Allocation {
     pub bias_thrust_n: f64,
 }
 
-/// Momentum observer (MODEL.md section 10).
+/// Momentum observer (docs/model.md section 10).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct Observer {
@@ -325,7 +325,7 @@ pub struct Estimator {
     pub initial_gyro_bias_std_rad_s: f64,
 }
 
-/// Input supervision (ARCHITECTURE.md, "Safety and the hot swap").
+/// Input supervision (docs/architecture.md, "Safety and the hot swap").
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct Safety {

@@ -5,7 +5,7 @@
 //!
 //! QoS, for every publish-subscribe channel:
 //! - `max_publishers(1)`: a second plant, controller or driver cannot publish; its publisher is
-//!   refused at creation (ARCHITECTURE.md, "two plants are impossible by construction"). The
+//!   refused at creation (docs/architecture.md, "two plants are impossible by construction"). The
 //!   exceptions are the command channels of people: the safety channel
 //!   ([`MAX_SAFETY_PUBLISHERS`]) and the operator channel ([`MAX_OPERATOR_PUBLISHERS`]).
 //! - `history_size(1)`: a late subscriber gets the newest sample at once.

@@ -10,7 +10,7 @@
 //! rejects non-finite numbers, non-unit quaternions, unknown enumeration values and values outside
 //! their physical range. `validate` never allocates: it is called inside the 2 kHz tick.
 //!
-//! Conventions (`../shared/design/MODEL.md` section 1): SI units, world frame x forward, y left,
+//! Conventions (docs/model.md section 1): SI units, world frame x forward, y left,
 //! z up; legs in the order FR, FL, BR, BL; joints per leg hip-frontal, hip-sagittal, knee;
 //! quaternions as `[w, x, y, z]`, body to world; time stamps in ns of `CLOCK_MONOTONIC`.
 

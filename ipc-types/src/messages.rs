@@ -1,4 +1,4 @@
-//! The payloads of the channel table in `../shared/design/ARCHITECTURE.md`.
+//! The payloads of the channel table in docs/architecture.md.
 //!
 //! Layout rules: `#[repr(C)]`, fixed-size arrays only, explicit padding so that the size is a
 //! multiple of 8 and identical on every target, enumerations as raw `u32` with checked accessors.
@@ -495,7 +495,7 @@ pub struct GrfEstimate {
     pub reserved: u32,
 }
 
-/// Controller modes (ARCHITECTURE.md, "Safety and the hot swap").
+/// Controller modes (docs/architecture.md, "Safety and the hot swap").
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
 #[repr(u32)]
 pub enum ControllerMode {

@@ -1,4 +1,4 @@
-//! The HROM rigid body, paper eqs. (4)-(5), in quasi-velocity form (MODEL.md section 4).
+//! The HROM rigid body, paper eqs. (4)-(5), in quasi-velocity form (docs/model.md section 4).
 //!
 //! Generalised velocity `nu = [p_dot (world); omega (body)]`. With massless legs
 //!

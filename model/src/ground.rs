@@ -1,5 +1,5 @@
 //! Ground contact: paper eq. (7), a compliant ground with Stribeck friction per axis
-//! (MODEL.md section 6), and the RK4 stiffness bound it imposes (MODEL.md section 7).
+//! (docs/model.md section 6), and the RK4 stiffness bound it imposes (docs/model.md section 7).
 //!
 //! # The force on one foot
 //! With the foot at height `z` (penetration when `z <= 0`) and world velocity `(x', y', z')`:
@@ -38,7 +38,7 @@
 //! not alternate tick to tick, but the feet slip several times faster than the creep their forces
 //! need.) [`max_stable_substep`] is that single-mode bound.
 //!
-//! **MODEL.md section 7 counts one foot; the stiffest mode involves all stance feet.** When
+//! **docs/model.md section 7 counts one foot; the stiffest mode involves all stance feet.** When
 //! every stance foot slides sideways together (the body rolls over its feet), the frictional
 //! damping of all of them adds up on the same 0.29 kg mode: the total slope is
 //! `mu_s m g / eps` (about 2.4e4 N s/m at 8 kg) whatever the number of feet, and
@@ -269,7 +269,7 @@ impl GroundKernel {
 }
 
 /// The largest RK4 sub-step for a single friction mode of effective mass `m_eff` (kg) under
-/// normal load `f_z` (N): `2.785 m_eff / (mu_s f_z / eps + mu_v)`, s (MODEL.md section 7).
+/// normal load `f_z` (N): `2.785 m_eff / (mu_s f_z / eps + mu_v)`, s (docs/model.md section 7).
 /// See [`stance_substep_bound`] for the bound over a whole stance.
 pub fn max_stable_substep(params: &Params, m_eff: f64, f_z: f64) -> f64 {
     RK4_REAL_STABILITY_LIMIT * m_eff / params.ground.friction_slope(f_z)

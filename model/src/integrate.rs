@@ -1,5 +1,5 @@
 //! Fixed-step classical Runge-Kutta (RK4) for the rigid body, with the orientation kept on the
-//! unit quaternion sphere (MODEL.md section 7; the paper integrates with RK4).
+//! unit quaternion sphere (docs/model.md section 7; the paper integrates with RK4).
 //!
 //! The quaternion is integrated as `q_dot = q (x) [0, w] / 2` in R^4 and renormalised: every
 //! stage state is normalised before its rate is evaluated, and the step's result is normalised

@@ -1,5 +1,5 @@
 //! Leg kinematics: the paper's virtual leg (eq. (3)) and the 2-link motor space behind it
-//! (MODEL.md section 3).
+//! (docs/model.md section 3).
 //!
 //! # Virtual leg, paper eq. (3)
 //! The foot of leg i is at `p_F,i = p_B + R (p_h,i + d_i)` with

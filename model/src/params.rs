@@ -1,4 +1,4 @@
-//! Robot parameters (MODEL.md section 2), taken from the `robot` and `ground` tables of the
+//! Robot parameters (docs/model.md section 2), taken from the `robot` and `ground` tables of the
 //! configuration. Nothing is hard-coded: the lab replaces the plausible defaults of
 //! `config/husky.toml` with measured values.
 

@@ -1,4 +1,4 @@
-//! Paper eq. (7) against its closed form, and the RK4 stiffness bound of MODEL.md section 7.
+//! Paper eq. (7) against its closed form, and the RK4 stiffness bound of docs/model.md section 7.
 
 use approx::assert_relative_eq;
 use husky_config::Config;
@@ -93,7 +93,7 @@ fn creep_speed_carries_the_load() {
 
 #[test]
 fn single_mode_bound_reproduces_model_md_section_7() {
-    // MODEL.md: slope 0.3 x 40 N / 1e-3 = 1.2e4 N s/m on ~0.3 kg: bound ~70 us.
+    // docs/model.md: slope 0.3 x 40 N / 1e-3 = 1.2e4 N s/m on ~0.3 kg: bound ~70 us.
     let p = Params::from_config(&Config::defaults());
     let h = max_stable_substep(&p, 0.3, 40.0);
     assert!((h - 2.785 * 0.3 / (1.2e4 + 0.5)).abs() < 1e-8, "{h}");

@@ -9,7 +9,7 @@
 //!    bit 31 set (invalid), transmission type 1 (synchronous, every SYNC), mapping count 0, the
 //!    mapping entries, the mapping count, then the COB-ID with bit 31 clear. The PDOs this master
 //!    does not use are written invalid (ELMO's defaults map RPDO2/TPDO2 to its binary interpreter,
-//!    DRIVERS.md): RPDO1 = controlword + target position; TPDO1 = statusword + position actual;
+//!    docs/drivers.md): RPDO1 = controlword + target position; TPDO1 = statusword + position actual;
 //!    TPDO2 = velocity actual + torque actual when the bus budget allows.
 //! 4. Modes of operation 0x6060 = 8 (CSP), read back from 0x6061 (CiA 402 section 6.3).
 //! 5. Interpolation time period 0x60C2 = the SYNC period (CiA 402 section 9.3.2).

@@ -1,4 +1,4 @@
-//! Bus load from the configuration: physics, not taste (`DRIVERS.md`, CAN section).
+//! Bus load from the configuration: physics, not taste (`docs/drivers.md`, CAN section).
 //!
 //! A CAN 2.0A data frame with `n` data bytes has 47 + 8 n bits without stuffing (start of frame,
 //! 11-bit identifier, RTR, IDE, r0, DLC, data, CRC 15 + delimiter, ACK slot + delimiter, end of
@@ -161,7 +161,7 @@ mod tests {
 
     #[test]
     fn drivers_md_figures_with_8_byte_pdos() {
-        // DRIVERS.md counts every PDO as an 8-byte frame: 3 drives per bus, SYNC + 6 PDOs.
+        // docs/drivers.md counts every PDO as an 8-byte frame: 3 drives per bus, SYNC + 6 PDOs.
         let bits = |hz: f64| (f64::from(frame_bits_worst(0)) + 6.0 * 135.0) * hz / 1e6 * 100.0;
         assert!((bits(1000.0) - 86.5).abs() < 0.05);
         assert!((bits(500.0) - 43.25).abs() < 0.05);

@@ -2,7 +2,7 @@
 //!
 //! Standards: CiA 301 v4.2 (CANopen application layer: NMT, SYNC, EMCY, heartbeat, SDO, PDO)
 //! and CiA 402 / IEC 61800-7-201 (drive profile: power state machine, cyclic synchronous
-//! position mode). Facts and the bus-load arithmetic: `shared/design/DRIVERS.md`, CAN section.
+//! position mode). Facts and the bus-load arithmetic: docs/drivers.md, CAN section.
 //!
 //! Shape (STYLE.md, "pure core, I/O at the edge"):
 //! - [`master::BusMaster`]: the sans-I/O master of one bus (frames and time in, frames out).

@@ -16,7 +16,7 @@
 //!   to 1 ("fault signal", CiA 402 section 6.3), so a drive whose master falls silent goes to its
 //!   fault reaction on its own.
 //! - EMCY consumer (CiA 301 section 7.2.7): decoded, counted, kept per drive.
-//! - Command watchdog (ARCHITECTURE.md, "Safety"): no JointCommand for `command_hold_ms` holds
+//! - Command watchdog (docs/architecture.md, "Safety"): no JointCommand for `command_hold_ms` holds
 //!   the last target; for `quick_stop_ms` sends quick stop (CiA 402 controlword 0x02).
 //! - Targets: the actual position until the drive reports Operation Enabled; a hold target
 //!   (JointMode::Hold, or no command since enable) is latched from the first TPDO1 that reports

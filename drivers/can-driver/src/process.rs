@@ -1,7 +1,7 @@
 //! The two processes around the master core: `husky can-driver` ([`run_driver`]) and
 //! `husky can-sim` ([`run_sim`]).
 //!
-//! `husky can-driver` is the hardware half of the plant (ARCHITECTURE.md, "Channels"): it takes
+//! `husky can-driver` is the hardware half of the plant (docs/architecture.md, "Channels"): it takes
 //! JointCommand from `husky/cmd/joints` and publishes JointState (source Hardware, a new epoch
 //! per start) on `husky/plant/joint_state`, and its NodeStatus on `husky/status/can-driver`.
 //! One thread per bus runs a [`BusWorker`] (SYNC, PDOs, boot, watchdog); the main thread runs

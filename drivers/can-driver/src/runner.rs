@@ -32,7 +32,7 @@ pub trait Clock: Send + Sync {
     fn now_ns(&self) -> u64;
 }
 
-/// `CLOCK_MONOTONIC`, the clock every Header stamp uses (ARCHITECTURE.md).
+/// `CLOCK_MONOTONIC`, the clock every Header stamp uses (docs/architecture.md).
 #[derive(Debug, Clone, Copy, Default)]
 pub struct MonotonicClock;
 

@@ -33,7 +33,7 @@
 //!   Enabled the position follows that interpolated target with a first-order lag of time
 //!   constant `lag_s` (exact discretisation `1 - exp(-dt / lag)`); torque is proportional to the
 //!   following error. ELMO specifics: vendor id 0x9A, ELMO's default RPDO2/TPDO2 mapping of the
-//!   binary interpreter (0x2012/0x2013, DRIVERS.md).
+//!   binary interpreter (0x2012/0x2013, docs/drivers.md).
 //! - Injection for tests: an EMCY, a fault (Fault Reaction Active -> Fault, with its EMCY) whose
 //!   cause is gone at once or persists until cleared, a warning, silence of the heartbeat, or
 //!   silence of everything.

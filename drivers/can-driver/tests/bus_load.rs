@@ -1,4 +1,4 @@
-//! Configurations the bus cannot carry are refused, naming the numbers (DRIVERS.md arithmetic).
+//! Configurations the bus cannot carry are refused, naming the numbers (docs/drivers.md arithmetic).
 
 mod common;
 

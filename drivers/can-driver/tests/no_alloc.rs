@@ -1,4 +1,4 @@
-//! The cycle path allocates nothing (ARCHITECTURE.md, "no heap allocation inside a tick"):
+//! The cycle path allocates nothing (docs/architecture.md, "no heap allocation inside a tick"):
 //! a counting global allocator around the master's per-cycle calls, the UDP codec and the
 //! in-process transport, in steady state with 12 drives on 4 buses.
 

@@ -1,7 +1,7 @@
 //! The sans-I/O bridge core: ThrustCommands, MAVLink messages and time in; MAVLink messages,
 //! BodyState and status out. No sockets, no clock, no allocation after construction.
 //!
-//! What it does (`../shared/design/DRIVERS.md`, MAVLink section; issue 6):
+//! What it does (docs/drivers.md, MAVLink section; issue 6):
 //! - Thrust at `thrust_rate_hz` from the newest valid ThrustCommand, through the back-end:
 //!   - `px4`: COMMAND_LONG MAV_CMD_DO_SET_ACTUATOR. param1..6 drive the outputs mapped to
 //!     "Peripheral via Actuator Set 1..6"; each EDF's value goes to its `actuator_index`, the others
@@ -1121,7 +1121,7 @@ fn rc_override(
 }
 
 /// The next deadline of a periodic timer: one period on, or one period from now after an overrun
-/// (resynchronise instead of bursting, ARCHITECTURE.md "Time").
+/// (resynchronise instead of bursting, docs/architecture.md "Time").
 fn advance(next: u64, period: u64, now: u64) -> u64 {
     let n = next + period;
     if n <= now { now + period } else { n }

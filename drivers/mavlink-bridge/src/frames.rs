@@ -3,7 +3,7 @@
 //! PX4 and ArduPilot report attitude in aerospace conventions (MAVLink common.xml,
 //! ATTITUDE_QUATERNION: "quaternion components, w, x, y, z", the rotation from the body frame FRD,
 //! x forward / y right / z down, to the local frame NED, x north / y east / z down). Our frames
-//! (`../shared/design/MODEL.md` section 1, `ipc-types`): world x forward (north at zero yaw),
+//! (docs/model.md section 1, `ipc-types`): world x forward (north at zero yaw),
 //! y left, z up; body x forward, y left, z up; quaternions `[w, x, y, z]`, body to world.
 //!
 //! Both changes of frame are the same matrix `M = diag(1, -1, -1)`: NED -> ours-world and

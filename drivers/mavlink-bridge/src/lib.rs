@@ -1,9 +1,9 @@
 //! MAVLink bridge: EDF thrust setpoints to a PX4 or ArduPilot Pixhawk, attitude and IMU back.
 //!
-//! On the robot this is half of the "real plant" (`../shared/design/ARCHITECTURE.md`): it turns
+//! On the robot this is half of the "real plant" (docs/architecture.md): it turns
 //! the controller's [`ThrustCommand`](ipc_types::ThrustCommand) into what the autopilot obeys and
 //! publishes the autopilot's attitude as [`BodyState`](ipc_types::BodyState) with source Hardware.
-//! Protocol facts: `../shared/design/DRIVERS.md` (MAVLink section).
+//! Protocol facts: docs/drivers.md (MAVLink section).
 //!
 //! Layers, pure first (STYLE.md, "pure core, I/O at the edge"):
 //! - [`calibration`]: thrust in N -> actuator command or PWM, monotone piecewise-linear.

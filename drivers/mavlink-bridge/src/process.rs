@@ -1,7 +1,7 @@
 //! The `husky mavlink-bridge` process: the [`Bridge`] core and a [`Link`] wired to iceoryx2,
 //! systemd and the signals, around [`run_link_loop_with_status`].
 //!
-//! Channels (ARCHITECTURE.md, "Channels"): subscribes `husky/cmd/safety` (every sample, in order,
+//! Channels (docs/architecture.md, "Channels"): subscribes `husky/cmd/safety` (every sample, in order,
 //! through [`ipc_types::drain_safety`]: an e-stop, or anything malformed, latches
 //! [`Bridge::estop`]: zero thrust in the same loop iteration, then a disarm; a clear releases it,
 //! [`SafetyInput`]) and `husky/cmd/thrust` (every sample goes to

@@ -1,4 +1,4 @@
-//! The hot path allocates nothing (ARCHITECTURE.md, "no heap allocation inside a tick"): a
+//! The hot path allocates nothing (docs/architecture.md, "no heap allocation inside a tick"): a
 //! counting global allocator watches thrust in, poll, encode, decode, telemetry in and BodyState
 //! out, signed, after a warm-up. This file is its own test binary, so the allocator sees only it.
 

@@ -1,6 +1,6 @@
 //! Attitude PD on roll and pitch, and the closed-form allocation to the four EDFs.
 //!
-//! PD (MODEL.md section 8.5; paper section III-B): `[M_x, M_y] = Kp (Phi_ref - Phi) - Kd omega`.
+//! PD (docs/model.md section 8.5; paper section III-B): `[M_x, M_y] = Kp (Phi_ref - Phi) - Kd omega`.
 //! The paper prints `+ Kd Phidot`; that is anti-damping, so damping (`-Kd`) is used, on the body
 //! rates. Yaw cannot be made: every EDF thrusts along body +z, so no combination of thrusts gives
 //! a moment about body z (the allocation matrix has no yaw row).

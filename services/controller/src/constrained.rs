@@ -1,7 +1,7 @@
 //! The constrained-model ground-force estimate: the paper's baseline (section IV-B).
 //!
 //! The stance feet are assumed fixed: `J vdot + Jdot v = 0` with J the stacked stance Jacobians
-//! (3n x 6, `J_i = [I3, -R [r_i]x]`, MODEL.md section 4). With `M vdot + h = u_t + J^T lambda`:
+//! (3n x 6, `J_i = [I3, -R [r_i]x]`, docs/model.md section 4). With `M vdot + h = u_t + J^T lambda`:
 //!
 //! ```text
 //!   lambda = -(J M^-1 J^T)^+ (J M^-1 (u_t - h) + Jdot v)

@@ -1,5 +1,5 @@
 //! Explicit Reference Governor on the applied body velocity reference v_w
-//! (paper section III-A; Sihite et al., CDC 2021; Garone & Nicotra, TAC 2016; MODEL.md section 9).
+//! (paper section III-A; Sihite et al., CDC 2021; Garone & Nicotra, TAC 2016; docs/model.md section 9).
 //!
 //! The ERG sits on top of the pre-stabilised walking loop and moves the applied reference v_w
 //! toward the desired r only as fast as the predicted ground forces stay inside the friction
@@ -19,7 +19,7 @@
 //!
 //! *Body motion.* The legs are massless and position-driven and track their commands closely (40 Hz
 //! drive loops with velocity feed-forward), and the planted feet barely slip (the friction slope
-//! near zero slip is steep). MODEL.md section 9 (a) expects the body to follow the sweeping feet
+//! near zero slip is steep). docs/model.md section 9 (a) expects the body to follow the sweeping feet
 //! "almost at once". It does not: the sweep rocks the body on the compliant ground before it moves
 //! it. Sweeping all four legs of the default robot backward as a 0.05 m/s step makes the body pitch
 //! nose-down by 2.5 mrad (front feet unloaded by 5 N) and reach the sweep speed only after ~60 ms,

@@ -1,5 +1,5 @@
 //! Gait: the two-point diagonal trot, Raibert foot placement and smooth swing paths
-//! (MODEL.md section 8.1-8.2; paper section V: "diagonally opposite leg pairs are synchronized
+//! (docs/model.md section 8.1-8.2; paper section V: "diagonally opposite leg pairs are synchronized
 //! while the remaining are operated out of phase").
 //!
 //! Timing. After a four-foot stand phase of `stand_phase_s`, each leg runs a cycle of
@@ -20,7 +20,7 @@
 //! A path that only reaches zero vertical velocity exactly at its end point does not land softly:
 //! with the cubic approach of the bump, a target even 2 mm off the real surface is met at
 //! 0.2-0.5 m/s (seen in the closed loop: 80-160 N spikes that launched the body). A foot arriving
-//! at 0.5 m/s hits the 250 N s/m ground damper with a ~130 N spike (MODEL.md section 8.2).
+//! at 0.5 m/s hits the 250 N s/m ground damper with a ~130 N spike (docs/model.md section 8.2).
 
 use nalgebra::Vector3;
 

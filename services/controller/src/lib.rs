@@ -1,4 +1,4 @@
-//! The optimisation-free controller of Husky Carbon (paper Fig. 3; MODEL.md sections 8-11).
+//! The optimisation-free controller of Husky Carbon (paper Fig. 3; docs/model.md sections 8-11).
 //!
 //! [`Controller::step`] is a pure function of its inputs and its own state: the newest
 //! JointState, BodyState and OperatorCommand and the tick time in; JointCommand, ThrustCommand,
@@ -22,7 +22,7 @@
 //!    tracking error puts off it).
 //! 3. Stance legs by inverse kinematics from one body reference pose (position advancing at v_w,
 //!    level, fixed yaw) for every stance foot, so the stance commands are one rigid motion of the
-//!    body over its feet (MODEL.md section 8.3); the reference is kept within `max_ref_error_m` of
+//!    body over its feet (docs/model.md section 8.3); the reference is kept within `max_ref_error_m` of
 //!    the measured body. A foot's anchor at touchdown is taken in the reference frame from the
 //!    swing command, so the command is continuous through touchdown.
 //! 4. Attitude PD and thrust allocation ([`attitude`]).

@@ -1,6 +1,6 @@
 //! Conjugate momentum observer (paper section IV-A; De Luca & Mattone 2005; Haddadin et al. 2017).
 //!
-//! Generalised momentum in the quasi-velocity form of MODEL.md section 4: `p = M v` with
+//! Generalised momentum in the quasi-velocity form of docs/model.md section 4: `p = M v` with
 //! `v = [pdot_B (world); omega_B (body)]` and `M = blockdiag(m I3, I_B)`. M is constant (massless
 //! legs), so the paper's numerical `Mdot = (M_k - M_{k-1}) / Ts` is identically zero and
 //! `beta = h - Mdot v = h`; it is not computed. Then
@@ -134,7 +134,7 @@ impl MomentumObserver {
     }
 }
 
-/// The thrust wrench u_t = [R e_z sum T; sum p_t,j x e_z T_j] (MODEL.md section 4).
+/// The thrust wrench u_t = [R e_z sum T; sum p_t,j x e_z T_j] (docs/model.md section 4).
 pub fn thrust_wrench(
     q: &UnitQuaternion<f64>,
     thruster: &[Vector3<f64>; 4],

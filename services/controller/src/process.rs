@@ -1,5 +1,5 @@
 //! `husky controller`: [`Controller::step`] at `controller.rate_hz` on the iceoryx2 channels
-//! (ARCHITECTURE.md, "Channels" and "Time").
+//! (docs/architecture.md, "Channels" and "Time").
 //!
 //! Real-time mode (default): an absolute-deadline [`Cycle`]; every tick takes the newest valid
 //! sample of each plant input ([`ipc_types::drain_newest`], rejected samples counted and passed

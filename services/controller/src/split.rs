@@ -8,11 +8,11 @@
 //!   sum_i f_i = F,        sum_i rho_i x f_i = M
 //! ```
 //!
-//! and the smallest sum |f_i|^2. Used by the ERG's prediction model (MODEL.md section 9), by the
+//! and the smallest sum |f_i|^2. Used by the ERG's prediction model (docs/model.md section 9), by the
 //! momentum observer's per-foot estimate (section 10) and by the constrained-model baseline.
 //!
 //! - One foot: f = F; the moment cannot be carried by a point contact and is dropped.
-//! - Two feet: the stacked map is rank 5 (MODEL.md section 10): the squeeze along the support
+//! - Two feet: the stacked map is rank 5 (docs/model.md section 10): the squeeze along the support
 //!   line L = rho_2 - rho_1 is unobservable, and so is the moment about that line. Taking moments
 //!   about foot 1, `L x f_2 = M - rho_1 x F =: K`; the part of K along L cannot be carried (it is
 //!   the tipping moment about the support line, left to the thrusters) and is dropped; the

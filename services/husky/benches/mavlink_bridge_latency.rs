@@ -7,7 +7,7 @@
 //! DO_SET_ACTUATOR that carries the new thrust; latency = its reception time - the publish time,
 //! both CLOCK_MONOTONIC. Samples are spread over the bridge's thrust schedule by a pseudo-random
 //! pause, so the numbers include the wait for the next thrust slot (0 .. 1/thrust_rate_hz, by
-//! design: ARCHITECTURE.md "Time"); a second run at the highest rate the config allows (1 kHz)
+//! design: docs/architecture.md "Time"); a second run at the highest rate the config allows (1 kHz)
 //! shows how much of it is that wait. The path after the bridge takes the command is measured in
 //! isolation by `cargo bench -p husky-mavlink-bridge --bench thrust_latency`.
 //!

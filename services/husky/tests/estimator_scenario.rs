@@ -79,7 +79,7 @@ fn the_cone_criterion_holds_on_other_imu_noise_draws() {
 /// At lift-off the swing starts where the foot is: the first swing command of a leg is its
 /// measured joint angles (to the one tick of swing motion), not the last stance command, which
 /// leads the measured leg by the drives' tracking error (the plant's joints are 40 Hz position
-/// loops, MODEL.md section 5). Starting from the command made the loops close that gap while the
+/// loops, docs/model.md section 5). Starting from the command made the loops close that gap while the
 /// foot still carried its load: it was dragged over the ground and pushed the landing pair out
 /// of the cone (1.57 % against 0.81 % on the estimate with noise).
 #[test]

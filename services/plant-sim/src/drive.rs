@@ -1,4 +1,4 @@
-//! The joint drives of the simulated plant (MODEL.md section 5, paper eq. (6)).
+//! The joint drives of the simulated plant (docs/model.md section 5, paper eq. (6)).
 //!
 //! Each joint is an ideal position loop, `q_ddot = Kp (q_ref - q) + Kd (qd_ref - q_dot)`, with
 //! `Kp = w^2`, `Kd = 2 zeta w`, `w = 2 pi sim.drive_bandwidth_hz`, `zeta = sim.drive_damping_ratio`

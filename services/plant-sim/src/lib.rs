@@ -1,5 +1,5 @@
 //! The simulated Husky Carbon plant: the HROM with compliant ground and Stribeck friction
-//! (MODEL.md sections 4-7), standing in for all the hardware.
+//! (docs/model.md sections 4-7), standing in for all the hardware.
 //!
 //! [`Plant::step`] takes the controller's [`JointCommand`] and [`ThrustCommand`] and advances one
 //! tick (`1 / sim.rate_hz`, 0.5 ms) in fixed sub-steps, then returns what the drives, the IMU and
@@ -32,7 +32,7 @@
 //! # The sub-step
 //! The stiff part of this model is the smoothed friction (see `husky_model::ground`): at the
 //! default 0.48 m stance the largest eigenvalue of the friction loop is ~7.9e4 1/s, so RK4 is
-//! stable only below ~35 us (MODEL.md's ~70 us counts one foot; all stance feet slide together on
+//! stable only below ~35 us (docs/model.md's ~70 us counts one foot; all stance feet slide together on
 //! the same ~0.3 kg roll-sway mode). [`Plant::new`] computes the bound from the parameters
 //! ([`husky_model::ground::stance_substep_bound`] at the standing height, static load) and
 //! refuses a sub-step above it ([`PlantError::SubstepTooLong`]). The shipped default is 20
@@ -45,7 +45,7 @@
 //! times. Every tick the plant evaluates `h lambda / 2.785` from its average foot loads
 //! ([`Plant::stiffness_ratio`]) and counts the ticks above 1 ([`Plant::stiff_ticks`]); a gait
 //! that keeps that counter climbing needs more sub-steps (or the semi-implicit friction step that
-//! MODEL.md section 7 names as the better answer). The process should warn when
+//! docs/model.md section 7 names as the better answer). The process should warn when
 //! [`Plant::substep_margin`] is below 1.25 and publish the counter.
 //!
 //! Cost: about 80 rate evaluations per tick. The four feet are computed as arrays of four

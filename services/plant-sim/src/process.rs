@@ -1,4 +1,4 @@
-//! `husky plant-sim`: [`Plant::step`] on the channels the drivers use (ARCHITECTURE.md,
+//! `husky plant-sim`: [`Plant::step`] on the channels the drivers use (docs/architecture.md,
 //! "Channels", "Time", "Safety and the hot swap").
 //!
 //! - Publishes JointState, BodyState (source Sim, a new epoch per start) and SimTruth. The

@@ -1,4 +1,4 @@
-//! `Plant::step` allocates nothing (ARCHITECTURE.md: no heap allocation inside a tick).
+//! `Plant::step` allocates nothing (docs/architecture.md: no heap allocation inside a tick).
 
 mod common;
 

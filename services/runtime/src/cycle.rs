@@ -1,4 +1,4 @@
-//! The absolute-deadline cycle (ARCHITECTURE.md, "Time").
+//! The absolute-deadline cycle (docs/architecture.md, "Time").
 //!
 //! Deadlines lie on a fixed grid `start + k * period` of `CLOCK_MONOTONIC`, and the thread sleeps
 //! with `clock_nanosleep(CLOCK_MONOTONIC, TIMER_ABSTIME)` until the next one, so the time spent

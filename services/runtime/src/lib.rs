@@ -1,4 +1,4 @@
-//! What every Husky Carbon process shares (`../shared/design/ARCHITECTURE.md`, "Time" and
+//! What every Husky Carbon process shares (docs/architecture.md, "Time" and
 //! "Logging and telemetry"): the iceoryx2 node with the configured prefix and dead-node clean-up,
 //! the absolute-deadline cycle, real-time set-up, tracing, sd_notify, SIGINT/SIGTERM, loop
 //! statistics and the NodeStatus publisher.

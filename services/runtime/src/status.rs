@@ -24,7 +24,7 @@ pub struct StatusUpdate<'a> {
     pub counters: &'a [Counter],
 }
 
-/// A new epoch for a publishing process (ARCHITECTURE.md: "new for every start"): the
+/// A new epoch for a publishing process (docs/architecture.md: "new for every start"): the
 /// `CLOCK_REALTIME` ns at the call, mixed with the pid, never 0.
 pub fn new_epoch() -> u64 {
     let t = std::time::SystemTime::now()

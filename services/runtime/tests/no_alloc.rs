@@ -1,4 +1,4 @@
-//! The tick allocates nothing and logs nothing (ARCHITECTURE.md, "Performance budget").
+//! The tick allocates nothing and logs nothing (docs/architecture.md, "Performance budget").
 //!
 //! A counting global allocator counts the allocations of the test's own thread while a loop runs
 //! what a process runs inside its tick: the cycle's wait, a drain of an iceoryx2 subscriber,

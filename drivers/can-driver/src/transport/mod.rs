@@ -2,7 +2,7 @@
 //! - [`inproc`]: an in-process bus (several endpoints, deterministic), for tests and simulation;
 //! - [`socketcan`]: Linux SocketCAN (`can0`...), the robot;
 //! - [`udp_multicast`]: python-can's `udp_multicast` interface (one msgpack datagram per frame),
-//!   which the Python CAN tools and the `canopen` stack speak (DRIVERS.md).
+//!   which the Python CAN tools and the `canopen` stack speak (docs/drivers.md).
 //!
 //! A transport carries CAN 2.0A data frames only (the CANopen traffic of this master); remote,
 //! error, extended and CAN FD frames are dropped on receive and counted by the transport.

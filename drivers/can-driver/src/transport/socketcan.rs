@@ -1,4 +1,4 @@
-//! Linux SocketCAN (`can0`...) through the `socketcan` crate (DRIVERS.md: open fails with ENODEV
+//! Linux SocketCAN (`can0`...) through the `socketcan` crate (docs/drivers.md: open fails with ENODEV
 //! (19) when the interface does not exist and EAFNOSUPPORT (97) when the kernel has no CAN; the
 //! errno is tested, not the `io::ErrorKind`).
 //!

@@ -2,7 +2,7 @@
 //! one UDP datagram per CAN frame, the frame a msgpack map (`utils.pack_message`) with the keys,
 //! in this order, `timestamp` (float 64), `arbitration_id`, `is_extended_id`, `is_remote_frame`,
 //! `is_error_frame`, `channel` (nil), `dlc`, `data` (bin), `is_fd`, `bitrate_switch`,
-//! `error_state_indicator`. Group 239.74.163.2, port 43113, TTL 1, SO_REUSEADDR (DRIVERS.md).
+//! `error_state_indicator`. Group 239.74.163.2, port 43113, TTL 1, SO_REUSEADDR (docs/drivers.md).
 //!
 //! The encoding is byte-for-byte what msgpack-python's `packb(..., use_bin_type=True)` writes:
 //! a fixmap, fixstr keys, integers in their shortest form, `True`/`False`/`None` as 0xC3/0xC2/0xC0,
