@@ -640,7 +640,7 @@ fn wait_for(
     let end = Instant::now() + d;
     loop {
         if let Some(v) = peer.seen.iter().find(|v| t_ns(v) > after && pred(v)) {
-            return Some(v.clone());
+            return Some((*v).clone());
         }
         if Instant::now() > end {
             return None;
