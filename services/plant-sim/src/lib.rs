@@ -271,7 +271,8 @@ pub struct Plant {
     ext_force: Vector3<f64>,
     tick: u64,
     epoch: u64,
-    /// AVX2 present and allowed.
+    /// AVX2 present and allowed (read only on x86-64).
+    #[cfg_attr(not(target_arch = "x86_64"), allow(dead_code))]
     avx2: bool,
     /// `sim.integrator`.
     integrator: Integrator,
