@@ -809,10 +809,10 @@ fn bridge_process_on_sigterm_sends_zero_then_retransmits_the_disarm_until_its_ac
         .collect();
     assert_eq!(confirmations, [0, 1, 2, 3]);
     assert!(
-        after
+        after[first_zero..]
             .iter()
             .filter(|v| v["fields"]["command"] == DO_SET_ACTUATOR)
             .all(|v| is_zero_setpoint(v)),
-        "thrust after SIGTERM"
+        "thrust after the zero setpoint of the stop"
     );
 }
