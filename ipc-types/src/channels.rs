@@ -138,14 +138,18 @@ pub fn open_channel_named<T: Message>(
 }
 
 /// Opens (or creates) channel `name` of `T` with the QoS its owners give it (the safety
-/// channel's [`MAX_SAFETY_PUBLISHERS`], one publisher elsewhere): for a process that only
-/// listens to every channel (the recorder, `husky echo`).
+/// channel's [`MAX_SAFETY_PUBLISHERS`], the operator channel's [`MAX_OPERATOR_PUBLISHERS`],
+/// one publisher elsewhere): for a process that only listens to every channel (the recorder).
+/// A listener that opened a channel with another publisher count first would lock its owners
+/// out (iceoryx2 refuses to open a service with a different QoS).
 pub fn open_channel_as_owned<T: Message>(
     node: &Node<Ipc>,
     name: &str,
 ) -> Result<Channel<T>, ChannelError> {
     let max = if name == SafetyCommand::SERVICE {
         MAX_SAFETY_PUBLISHERS
+    } else if name == OperatorCommand::SERVICE {
+        MAX_OPERATOR_PUBLISHERS
     } else {
         1
     };

@@ -132,3 +132,24 @@ fn several_processes_publish_on_the_safety_channel_and_every_sample_is_applied_i
     }
     husky_runtime::release_prefix(&cfg).expect("release prefix");
 }
+
+#[test]
+fn a_listener_that_opens_a_channel_first_does_not_lock_its_owners_out() {
+    // The recorder starts before the stack: the channels it creates must take the owners' QoS.
+    let prefix = unique_prefix();
+    let cfg = config(&prefix);
+    {
+        let rec = husky_runtime::create_node(&cfg, "listener").expect("node");
+        let own = husky_runtime::create_node(&cfg, "owner").expect("node");
+        let _op = open_channel_as_owned::<OperatorCommand>(&rec, OperatorCommand::SERVICE)
+            .expect("listener opens the operator channel");
+        let _sf = open_channel_as_owned::<SafetyCommand>(&rec, SafetyCommand::SERVICE)
+            .expect("listener opens the safety channel");
+        let _js = open_channel_as_owned::<JointState>(&rec, JointState::SERVICE)
+            .expect("listener opens the joint state");
+        operator_command(&own).expect("the controller still opens the operator channel");
+        safety_command(&own).expect("the safety channel still opens");
+        joint_state(&own).expect("the plant still opens the joint state");
+    }
+    husky_runtime::release_prefix(&cfg).expect("release prefix");
+}

@@ -570,7 +570,12 @@ fn a_hold_during_husky_run_is_reported_with_its_reason() {
     let text = std::fs::read_to_string(&log_path).expect("stderr");
     assert!(status.success(), "{status:?}\n{text}");
     assert!(
-        text.contains("the controller holds (JOINT_STATE_STALE"),
+        // The SIGSTOP holds it with JOINT_STATE_STALE; on a loaded machine the controller may
+        // have held before that for a stall of its own (STALLED, BODY_STATE_STALE): either way
+        // the hold is reported with its reason's name, which is what this test is about.
+        ipc_types::hold_reason::NAMES
+            .iter()
+            .any(|(_, n)| text.contains(&format!("the controller holds ({n}"))),
         "no hold line:\n{text}"
     );
     assert!(

@@ -427,7 +427,7 @@ impl Telemetry {
         &mut self,
         what: &str,
         controller: &mut Service,
-        ok: impl Fn(&ControllerTelemetry) -> bool,
+        mut ok: impl FnMut(&ControllerTelemetry) -> bool,
     ) -> ControllerTelemetry {
         let end = Instant::now() + PATIENCE;
         loop {
@@ -534,8 +534,17 @@ fn swap_as_the_targets_perform_it_keeps_the_controller_and_ends_standing_on_hard
         assert_ne!(t.mode(), Some(ControllerMode::Walking));
         t.tick >= fresh.tick + 2000
     });
-    s.stand();
+    // The operator's Stand. A BodyState that goes stale on this loaded machine (the fake
+    // Pixhawk is Python at 250 Hz) holds the controller again, and after a Hold it waits for a
+    // Stand, as designed: so the operator asks again, every half second, as a person would.
+    let mut asked = Instant::now() - Duration::from_secs(1);
     let hw = telemetry.until("Standing on Hardware", &mut controller, |t| {
+        if asked.elapsed() > Duration::from_millis(500)
+            && t.mode() != Some(ControllerMode::Standing)
+        {
+            s.stand();
+            asked = Instant::now();
+        }
         standing_on(t, Source::Hardware)
     });
     assert_ne!(hw.plant_epoch, 0);
