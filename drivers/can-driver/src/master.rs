@@ -400,7 +400,7 @@ impl Params {
 
 /// What the cycle makes of the drives beyond the command watchdog.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
-enum Stop {
+enum StopMode {
     /// Normal operation.
     No,
     /// Latched e-stop: quick stop per drive until stopped, then disable voltage.
@@ -801,10 +801,10 @@ impl BusMaster {
         out.push(sync_frame());
         let p = self.p;
         let stop = match (self.exit, self.estop) {
-            (ExitPhase::QuickStop, _) => Stop::QuickStop,
-            (ExitPhase::Running, true) => Stop::EStop,
-            (ExitPhase::Running, false) => Stop::No,
-            _ => Stop::Disable,
+            (ExitPhase::QuickStop, _) => StopMode::QuickStop,
+            (ExitPhase::Running, true) => StopMode::EStop,
+            (ExitPhase::Running, false) => StopMode::No,
+            _ => StopMode::Disable,
         };
         // The bus reports the most severe watchdog state applied to a running drive.
         let mut wd = Watchdog::Fresh;
@@ -1271,7 +1271,7 @@ impl Drive {
         &mut self,
         now: u64,
         wd: Watchdog,
-        stop: Stop,
+        stop: StopMode,
         p: &Params,
         c: &mut BusCounters,
         out: &mut Outbox,
@@ -1294,7 +1294,7 @@ impl Drive {
         // The boot ends in Operation Enabled; in Fault (left for the operator's reset); or
         // disabled, under a latched e-stop or the exit.
         if self.phase == DrivePhase::Booting
-            && (state == Some(DriveState::OperationEnabled) || faulted || stop != Stop::No)
+            && (state == Some(DriveState::OperationEnabled) || faulted || stop != StopMode::No)
         {
             self.phase = DrivePhase::Running;
             self.step = self.plan.steps().len();
@@ -1332,22 +1332,22 @@ impl Drive {
                 self.problem = None;
             }
             match stop {
-                Stop::QuickStop => {
+                StopMode::QuickStop => {
                     self.confirmed = self.stopped();
                     controlword::QUICK_STOP
                 }
-                Stop::Disable => {
+                StopMode::Disable => {
                     self.confirmed = self.disabled();
                     controlword::DISABLE_VOLTAGE
                 }
-                Stop::EStop if !self.confirmed => {
+                StopMode::EStop if !self.confirmed => {
                     // Quick stop until stopped, then disable voltage for as long as latched.
                     self.confirmed = self.stopped();
                     controlword::QUICK_STOP
                 }
-                Stop::EStop => controlword::DISABLE_VOLTAGE,
-                Stop::No if watchdog_stop => controlword::QUICK_STOP,
-                Stop::No => state
+                StopMode::EStop => controlword::DISABLE_VOLTAGE,
+                StopMode::No if watchdog_stop => controlword::QUICK_STOP,
+                StopMode::No => state
                     .and_then(controlword_towards_enabled)
                     .unwrap_or(controlword::DISABLE_VOLTAGE),
             }
@@ -1358,7 +1358,7 @@ impl Drive {
         let free = state == Some(DriveState::OperationEnabled)
             && !booting
             && !watchdog_stop
-            && stop == Stop::No;
+            && stop == StopMode::No;
         if !free {
             self.target = self.position;
         } else {

@@ -250,7 +250,12 @@ fn a_silent_master_leaves_every_drive_in_its_fault_reaction_within_the_consumer_
 
 /// A drive's resting positions: a standing leg (hip frontal 0.05, hip sagittal -0.4, knee 0.63).
 fn resting(joint: usize) -> f64 {
-    [0.05, -0.4, 0.63][joint % 3] * if joint / 3 % 2 == 0 { 1.0 } else { -1.0 }
+    [0.05, -0.4, 0.63][joint % 3]
+        * if (joint / 3).is_multiple_of(2) {
+            1.0
+        } else {
+            -1.0
+        }
 }
 
 #[test]

@@ -271,9 +271,12 @@ fn a_stand_before_the_inputs_are_fresh_waits_for_them_and_a_new_epoch_cancels_it
     assert_eq!(l.ctrl.mode(), ControllerMode::Hold);
 }
 
+/// A named way to bring the loop into a mode.
+type Setup = (&'static str, fn() -> Loop);
+
 #[test]
 fn the_estop_from_every_state_reaches_the_outputs_at_once_and_only_a_clear_then_a_stand_ends_it() {
-    let states: [(&str, fn() -> Loop); 4] = [
+    let states: [Setup; 4] = [
         ("Idle", || {
             let mut l = Loop::new();
             l.run(0.5);

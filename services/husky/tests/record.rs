@@ -717,7 +717,7 @@ fn distinct<T: Message>(k: u64, kind: Kind) -> T {
             Value::Array(a) => a.iter_mut().for_each(|x| fill(x, i)),
             Value::Number(n) if n.is_f64() => {
                 *i += 1;
-                let sign = if *i % 2 == 0 { -1.0 } else { 1.0 };
+                let sign = if (*i).is_multiple_of(2) { -1.0 } else { 1.0 };
                 *v = serde_json::json!(sign * (*i as f64 * 0.731 + 1.0 / 3.0));
             }
             Value::Number(_) => {
