@@ -188,6 +188,11 @@ pub enum JointMode {
     Track = 1,
     /// Hold the joints where they are (targets ignored).
     Hold = 2,
+    /// The controller's e-stop is latched: the drives quick stop, then disable, and stay so for
+    /// as long as the commands say EStop (targets ignored). A driver that starts under a latched
+    /// e-stop (the hot swap) learns it from this, not only from the safety channel, whose
+    /// e-stop sample left with the process that sent it.
+    EStop = 3,
 }
 
 impl JointMode {
@@ -196,6 +201,7 @@ impl JointMode {
         match v {
             1 => Some(Self::Track),
             2 => Some(Self::Hold),
+            3 => Some(Self::EStop),
             _ => None,
         }
     }
@@ -227,10 +233,23 @@ impl JointCommand {
     }
 }
 
+/// Bit flags of [`ThrustCommand::flags`].
+pub mod thrust_flags {
+    /// The controller is in EStop: the fans stay at zero and disarmed, and a bridge that has not
+    /// seen the e-stop on the safety channel (one started under a latched e-stop, as in a hot
+    /// swap) latches it until the flag falls (the controller's clear). With it `armed` is 0 and
+    /// every thrust 0.
+    pub const ESTOP: u32 = 1 << 0;
+    /// Every defined bit.
+    pub const ALL: u32 = ESTOP;
+}
+
 /// Thrust setpoints of the four EDFs. Channel `husky/cmd/thrust`.
+///
+/// v2: the v1 padding word is [`ThrustCommand::flags`] ([`thrust_flags`]).
 #[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend, Serialize, Deserialize)]
 #[repr(C)]
-#[type_name("husky.ThrustCommand.v1")]
+#[type_name("husky.ThrustCommand.v2")]
 pub struct ThrustCommand {
     /// Header; source Software.
     pub header: Header,
@@ -238,8 +257,15 @@ pub struct ThrustCommand {
     pub thrust_n: [f64; THRUSTERS],
     /// 1 when the EDFs should be armed, 0 otherwise.
     pub armed: u32,
-    /// Padding, always 0.
-    pub reserved: u32,
+    /// [`thrust_flags`].
+    pub flags: u32,
+}
+
+impl ThrustCommand {
+    /// Whether the controller says the e-stop is latched ([`thrust_flags::ESTOP`]).
+    pub fn estop(&self) -> bool {
+        self.flags & thrust_flags::ESTOP != 0
+    }
 }
 
 /// What the operator asks of the controller. Raw value in [`OperatorCommand::mode`].
@@ -548,7 +574,7 @@ impl ControllerMode {
         Self::EStop,
     ];
     /// True in the modes that command nothing that moves (Idle, Hold, EStop): joints
-    /// [`JointMode::Hold`], thrust zero, disarmed.
+    /// [`JointMode::Hold`] (EStop: [`JointMode::EStop`]), thrust zero, disarmed.
     pub fn is_passive(self) -> bool {
         matches!(self, Self::Idle | Self::Hold | Self::EStop)
     }
@@ -1012,6 +1038,12 @@ impl Message for ThrustCommand {
     fn validate(&self) -> Result<(), ValidationError> {
         self.header.validate()?;
         check_enum("thrust_command.armed", self.armed, self.armed <= 1)?;
+        check_enum(
+            "thrust_command.flags",
+            self.flags,
+            self.flags & !thrust_flags::ALL == 0
+                && !(self.estop() && (self.armed != 0 || self.thrust_n.iter().any(|&t| t != 0.0))),
+        )?;
         for (i, t) in self.thrust_n.iter().enumerate() {
             check_range("thrust_command.thrust_n", Some(i), *t, 0.0, MAX_THRUST_N)?;
         }
@@ -1022,7 +1054,7 @@ impl Message for ThrustCommand {
             header: Header::default(),
             thrust_n: [0.0; THRUSTERS],
             armed: 0,
-            reserved: 0,
+            flags: 0,
         }
     }
 }

@@ -627,7 +627,9 @@ impl BusMaster {
             self.last_command_ns = Some(now_ns);
             return Ok(());
         }
-        let hold = cmd.mode() == Some(JointMode::Hold);
+        // EStop is never tracked: the process latches the e-stop from it (set_estop) before the
+        // command reaches here; should it come first, it holds.
+        let hold = matches!(cmd.mode(), Some(JointMode::Hold | JointMode::EStop));
         if !hold {
             for d in &self.drives {
                 if d.cfg

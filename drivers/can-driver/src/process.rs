@@ -39,8 +39,8 @@ use husky_runtime::{
     watchdog_interval,
 };
 use ipc_types::{
-    ChannelError, Counter, EStopLatch, Header, Health, JOINTS, JointCommand, JointState, Message,
-    NodeStatus, REALTIME_BUFFER, SafetyCommand, Source,
+    ChannelError, Counter, EStopLatch, Header, Health, JOINTS, JointCommand, JointMode, JointState,
+    Message, NodeStatus, REALTIME_BUFFER, SafetyCommand, Source,
 };
 
 use crate::bus_config::{BusConfig, BusConfigError, bus_configs};
@@ -565,12 +565,23 @@ fn drive_loop(
     let mut publish_failures = 0u64;
     let mut latch = EStopLatch::new();
     let mut latched = false;
+    // The newest command says EStop: the controller's e-stop is latched (it reaches a driver
+    // that started after the e-stop was sent, e.g. in a hot swap).
+    let mut commanded_estop = false;
     while !shutdown.requested() {
         let tick = cycle.wait();
         // Safety first: every sample, in order, before any command.
         ipc_types::drain_safety(safety_sub, &mut latch);
-        if latch.latched() != latched {
-            latched = latch.latched();
+        let mut newest = None;
+        let (drained, _) = ipc_types::drain_newest(cmd_sub, &mut newest);
+        ipc_received += u64::from(drained.received);
+        ipc_rejected += u64::from(drained.rejected);
+        if let Some(cmd) = &newest {
+            commanded_estop = cmd.mode() == Some(JointMode::EStop);
+        }
+        let estop = latch.latched() || commanded_estop;
+        if estop != latched {
+            latched = estop;
             for t in threads.iter() {
                 t.shared.set_estop(latched);
             }
@@ -581,10 +592,6 @@ fn drive_loop(
                 t.shared.request_fault_reset();
             }
         }
-        let mut newest = None;
-        let (drained, _) = ipc_types::drain_newest(cmd_sub, &mut newest);
-        ipc_received += u64::from(drained.received);
-        ipc_rejected += u64::from(drained.rejected);
         // Forwarded while latched too (it feeds the watchdog); the buses ignore its targets.
         if let Some(cmd) = newest {
             for t in threads.iter() {
@@ -608,7 +615,7 @@ fn drive_loop(
             }
         }
         write_node_status(&snaps, &mut node_status);
-        write_safety_status(&latch, &mut node_status);
+        write_safety_status(&latch, latched, &mut node_status);
         for c in node_status.counters.iter_mut() {
             if c.name() == "rejected_commands" {
                 // Commands refused by validate() here never reach a bus: count them too.

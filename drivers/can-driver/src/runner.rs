@@ -219,14 +219,16 @@ pub fn write_node_status(buses: &[BusSnapshot], status: &mut NodeStatus) {
     status.set_detail(line.as_str());
 }
 
-/// Fills the last two NodeStatus counters (`estops`, `resets_refused`: fault resets the latch
-/// refused while an e-stop was latched) and, while the e-stop is latched, health Warning with
-/// a detail line that says so (unless a drive problem is already a Fault).
-pub fn write_safety_status(latch: &EStopLatch, status: &mut NodeStatus) {
-    status.counters[BUS_STATUS_COUNTERS] = Counter::new("estops", latch.estops());
+/// Fills the last two NodeStatus counters (`estop`: 1 while the drives are e-stopped, by the
+/// latch or by the controller's EStop command, which `husky estop` reads as a confirmation;
+/// `resets_refused`: fault resets the latch refused while an e-stop was latched) and, while
+/// e-stopped, health Warning with a detail line that says so (unless a drive problem is
+/// already a Fault). The number of e-stops received is in the exit log line.
+pub fn write_safety_status(latch: &EStopLatch, estopped: bool, status: &mut NodeStatus) {
+    status.counters[BUS_STATUS_COUNTERS] = Counter::new("estop", u64::from(estopped));
     status.counters[BUS_STATUS_COUNTERS + 1] =
         Counter::new("resets_refused", latch.refused_resets());
-    if latch.latched() && status.health() != Some(Health::Fault) {
+    if estopped && status.health() != Some(Health::Fault) {
         status.health = Health::Warning as u32;
         status.set_detail("e-stop latched: drives quick-stopped and disabled");
     }

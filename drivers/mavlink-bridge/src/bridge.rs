@@ -18,7 +18,9 @@
 //! - An e-stop ([`Bridge::estop`], from the safety channel): zero thrust at once, then a disarm
 //!   (acknowledged and retransmitted like any command); ThrustCommands are ignored while it is
 //!   latched; after [`Bridge::clear_estop`] the bridge stays disarmed until a ThrustCommand asks
-//!   for `armed = 1` again.
+//!   for `armed = 1` again. A ThrustCommand with [`ipc_types::thrust_flags::ESTOP`] (the
+//!   controller in EStop) latches the same e-stop, and its fall (the controller's clear) releases
+//!   one taken that way: a bridge started under a latched e-stop (a hot swap) is latched too.
 //! - At start (and again after the autopilot link comes back) MAV_CMD_SET_MESSAGE_INTERVAL for
 //!   ATTITUDE_QUATERNION and HIGHRES_IMU, one at a time (an ACK names the command, not the
 //!   message, so two outstanding requests could not be told apart).
@@ -413,6 +415,11 @@ pub struct Bridge {
     // safety
     params: ParamCheck,
     estop: bool,
+    /// The e-stop was taken from the safety channel ([`Bridge::estop`]), not only from the
+    /// ThrustCommand's flag: only a clear on the safety channel releases it.
+    safety_estop: bool,
+    /// The newest valid ThrustCommand's [`ipc_types::thrust_flags::ESTOP`].
+    commanded_estop: bool,
     clear_requested: bool,
     // status
     counters: BridgeCounters,
@@ -427,6 +434,8 @@ impl Bridge {
         Self {
             params: cfg.params.clone(),
             estop: false,
+            safety_estop: false,
+            commanded_estop: false,
             clear_requested: false,
             cfg,
             epoch,
@@ -485,6 +494,14 @@ impl Bridge {
         // The controller is alive either way: its silence, not an e-stop, drives the failsafes.
         self.last_command_ns = now_ns;
         self.failsafe = Failsafe::None;
+        if cmd.estop() != self.commanded_estop {
+            self.commanded_estop = cmd.estop();
+            if self.commanded_estop {
+                self.latch_estop(now_ns);
+            } else if !self.safety_estop {
+                self.release_estop();
+            }
+        }
         if self.estop {
             self.counters.thrust_estopped += 1;
             return Ok(());
@@ -522,6 +539,12 @@ impl Bridge {
     /// arm but the autopilot says it is armed). Latched until [`Bridge::clear_estop`].
     pub fn estop(&mut self, now_ns: u64) {
         self.counters.estops += 1;
+        self.safety_estop = true;
+        self.latch_estop(now_ns);
+    }
+
+    /// Zero thrust now, then a disarm; latched.
+    fn latch_estop(&mut self, now_ns: u64) {
         let newly = !self.estop;
         self.estop = true;
         self.clear_requested = false;
@@ -545,6 +568,11 @@ impl Bridge {
     /// this: the next ThrustCommand with `armed = 1` arms (the controller sends one only after
     /// an operator's Stand).
     pub fn clear_estop(&mut self) {
+        self.safety_estop = false;
+        self.release_estop();
+    }
+
+    fn release_estop(&mut self) {
         if self.estop {
             self.clear_requested = true;
         }
@@ -1127,20 +1155,23 @@ fn advance(next: u64, period: u64, now: u64) -> u64 {
     if n <= now { now + period } else { n }
 }
 
-/// The NodeStatus counters of the bridge process: link drops, bridge events, send errors.
-/// Twelve slots (`ipc_types::STATUS_COUNTERS`); the full sets stay available from
-/// [`crate::Decoder::counters`] and [`Bridge::counters`].
+/// The NodeStatus counters of the bridge process: link drops, bridge events, send errors, and
+/// `estop` (1 while the e-stop is latched: `husky estop` reads it as the bridge's
+/// confirmation). Twelve slots (`ipc_types::STATUS_COUNTERS`); the full sets stay available
+/// from [`crate::Decoder::counters`] and [`Bridge::counters`].
 pub fn status_counters(
     rx: &crate::DecodeCounters,
     b: &BridgeCounters,
     tx_errors: u64,
+    estop: bool,
 ) -> [Counter; ipc_types::STATUS_COUNTERS] {
     [
         Counter::new("rx_frames", rx.frames),
         Counter::new("rx_bad_crc", rx.bad_crc + rx.truncated),
         Counter::new("rx_garbage_bytes", rx.garbage_bytes + rx.overflow_bytes),
-        Counter::new("rx_mavlink1", rx.mavlink1),
-        Counter::new("rx_wrong_system", rx.wrong_system),
+        // Frames dropped as not ours: MAVLink 1, or from another system.
+        Counter::new("rx_ignored", rx.mavlink1 + rx.wrong_system),
+        Counter::new("estop", u64::from(estop)),
         Counter::new("rx_unsigned", rx.unsigned),
         Counter::new("rx_bad_signature", rx.bad_signature),
         Counter::new("rx_bad_data", rx.bad_payload + b.telemetry_invalid),
@@ -1166,7 +1197,7 @@ impl Bridge {
         tx_errors: u64,
         status: &mut ipc_types::NodeStatus,
     ) {
-        let counters = status_counters(rx, &self.counters, tx_errors);
+        let counters = status_counters(rx, &self.counters, tx_errors, self.estop);
         let (health, detail) = self.status(now_ns);
         status.health = health as u32;
         status.set_detail(detail);

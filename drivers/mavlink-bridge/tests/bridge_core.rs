@@ -843,3 +843,78 @@ fn estop_disarms_an_autopilot_that_says_armed_even_when_the_bridge_did_not_arm_i
         Some([1000; 4])
     );
 }
+
+fn estop_cmd() -> ThrustCommand {
+    let mut c = cmd([0.0; 4], false);
+    c.flags = ipc_types::thrust_flags::ESTOP;
+    c
+}
+
+/// A bridge started under a latched e-stop (a hot swap) never saw it on the safety channel: the
+/// controller's EStop flag latches it, and its fall (the controller's clear) releases it. An
+/// e-stop from the safety channel is released only by the safety channel's clear.
+#[test]
+fn the_controllers_estop_flag_latches_a_bridge_that_missed_the_estop() {
+    let mut b = ready(&section(MavBackend::Px4));
+    b.on_mavlink(&AUTOPILOT, &heartbeat(true), T0);
+    b.on_thrust_command(&estop_cmd(), T0).unwrap();
+    assert!(b.estop_latched());
+    let out: Vec<MavMessage> = b.poll(T0).iter().cloned().collect();
+    assert_eq!(thrust_of(&out), Some(-1.0), "zero thrust at once");
+    assert_eq!(
+        commands(&out, MavCmd::MAV_CMD_COMPONENT_ARM_DISARM)[0].param1,
+        0.0,
+        "an armed autopilot is disarmed"
+    );
+    assert_eq!(b.counters().estops, 0, "not an operator's e-stop");
+    b.on_mavlink(
+        &AUTOPILOT,
+        &ack(
+            MavCmd::MAV_CMD_COMPONENT_ARM_DISARM,
+            MavResult::MAV_RESULT_ACCEPTED,
+        ),
+        T0 + MS,
+    );
+    // The flag falls (the controller is in Hold after the clear): released, still disarmed.
+    b.on_thrust_command(&cmd([0.0; 4], false), T0 + 10 * MS)
+        .unwrap();
+    b.poll(T0 + 10 * MS);
+    assert!(!b.estop_latched());
+    // An armed command arms again.
+    b.on_thrust_command(&cmd([10.0; 4], true), T0 + 20 * MS)
+        .unwrap();
+    let out: Vec<MavMessage> = b.poll(T0 + 20 * MS).iter().cloned().collect();
+    assert_eq!(
+        commands(&out, MavCmd::MAV_CMD_COMPONENT_ARM_DISARM)[0].param1,
+        1.0
+    );
+
+    // From the safety channel: the flag's fall does not release it.
+    let mut b = ready(&section(MavBackend::Px4));
+    b.estop(T0);
+    b.on_thrust_command(&estop_cmd(), T0 + MS).unwrap();
+    b.on_thrust_command(&cmd([0.0; 4], false), T0 + 2 * MS)
+        .unwrap();
+    b.poll(T0 + 3 * MS);
+    assert!(
+        b.estop_latched(),
+        "released by the controller, not the clear"
+    );
+    b.clear_estop();
+    b.poll(T0 + 4 * MS);
+    assert!(!b.estop_latched());
+}
+
+#[test]
+fn an_estop_flag_with_thrust_or_armed_is_invalid() {
+    let mut c = estop_cmd();
+    assert!(c.validate().is_ok());
+    c.armed = 1;
+    assert!(c.validate().is_err());
+    let mut c = estop_cmd();
+    c.thrust_n[2] = 1.0;
+    assert!(c.validate().is_err());
+    let mut c = estop_cmd();
+    c.flags |= 1 << 7;
+    assert!(c.validate().is_err(), "an unknown flag");
+}

@@ -475,8 +475,8 @@ fn wrong_system_mavlink1_garbage_and_truncated_frames_are_dropped_and_counted() 
     rig.peer.pump(Duration::from_millis(300));
     let s = rig.status();
     let (_, _, link, _, bodies) = rig.stop();
-    assert_eq!(counter(&s, "rx_wrong_system"), 3);
-    assert_eq!(counter(&s, "rx_mavlink1"), 3);
+    // 3 from another system, 3 in MAVLink 1.
+    assert_eq!(counter(&s, "rx_ignored"), 6);
     assert!(
         counter(&s, "rx_garbage_bytes") >= 200,
         "{}",

@@ -935,6 +935,8 @@ impl Controller {
         if running && c.joints == JointMode::Track {
             joints.mode = JointMode::Track as u32;
             joints.velocity = self.qd_cmd;
+        } else if c.joints == JointMode::EStop {
+            joints.mode = JointMode::EStop as u32;
         } else {
             joints.mode = JointMode::Hold as u32;
         }
@@ -944,6 +946,9 @@ impl Controller {
             thrust.thrust_n = self.thrust_now;
         }
         thrust.armed = u32::from(running && c.armed);
+        if self.sm.mode == ControllerMode::EStop {
+            thrust.flags = ipc_types::thrust_flags::ESTOP;
+        }
 
         let mut grf = GrfEstimate::zeroed();
         grf.header = hdr;

@@ -183,8 +183,9 @@ pub enum Thrust {
 /// What a mode commands.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct Commands {
-    /// The JointCommand's mode: Track (positions and velocities of the control law) or Hold
-    /// (the drives hold where they are; the targets are ignored).
+    /// The JointCommand's mode: Track (positions and velocities of the control law), Hold
+    /// (the drives hold where they are; the targets are ignored) or EStop (the drives quick
+    /// stop and disable; the targets are ignored).
     pub joints: JointMode,
     /// The ThrustCommand's setpoints.
     pub thrust: Thrust,
@@ -201,8 +202,13 @@ pub fn commands(mode: ControllerMode) -> Commands {
             thrust: Thrust::Attitude,
             armed: true,
         },
-        Idle | Hold | EStop => Commands {
+        Idle | Hold => Commands {
             joints: JointMode::Hold,
+            thrust: Thrust::Zero,
+            armed: false,
+        },
+        EStop => Commands {
+            joints: JointMode::EStop,
             thrust: Thrust::Zero,
             armed: false,
         },

@@ -161,6 +161,7 @@ fn every_mode_commands_what_the_table_says() {
         let joints = match row[1].as_str() {
             "Hold" => JointMode::Hold,
             "Track" => JointMode::Track,
+            "EStop" => JointMode::EStop,
             other => panic!("{other}"),
         };
         let thrust = match row[2].as_str() {
@@ -174,7 +175,7 @@ fn every_mode_commands_what_the_table_says() {
         // The passive modes are exactly those that move nothing.
         assert_eq!(
             m.is_passive(),
-            c.joints == JointMode::Hold && c.thrust == Thrust::Zero && !c.armed,
+            c.joints != JointMode::Track && c.thrust == Thrust::Zero && !c.armed,
             "{}",
             row[0]
         );

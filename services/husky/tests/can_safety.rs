@@ -692,7 +692,7 @@ fn estop_and_malformed_safety_messages_quick_stop_then_disable_until_clear() {
                 ctl.send(JointMode::Hold, &target);
                 if ctl.statuses().iter().any(|s| {
                     counter(s, "resets_refused") == Some(1)
-                        && counter(s, "estops").is_some_and(|e| e >= 1)
+                        && counter(s, "estop") == Some(1)
                         && s.detail().contains("e-stop latched")
                 }) {
                     break;

@@ -98,9 +98,14 @@ impl Loop {
     }
 }
 
-/// Passive: joints held where they are, thrust zero, disarmed.
+/// Passive: joints held where they are (EStop: e-stopped), thrust zero, disarmed.
 fn assert_passive(out: &Outputs, what: &str) {
-    assert_eq!(out.joints.mode, JointMode::Hold as u32, "{what}: joints");
+    let joints = if out.telemetry.mode == ControllerMode::EStop as u32 {
+        JointMode::EStop
+    } else {
+        JointMode::Hold
+    };
+    assert_eq!(out.joints.mode, joints as u32, "{what}: joints");
     assert_eq!(out.joints.velocity, [0.0; 12], "{what}: joint velocities");
     assert_eq!(out.thrust.thrust_n, [0.0; 4], "{what}: thrust");
     assert_eq!(out.thrust.armed, 0, "{what}: armed");

@@ -9,7 +9,7 @@
 //!   qd_cmd (t - t_k)`, `qd_ref = qd_cmd` (a drive's interpolated-position mode). A controller
 //!   that sends consistent (position, velocity) pairs is tracked without lag; with `qd_cmd = 0` it is
 //!   a plain step. `torque_ff` has no meaning for an ideal position loop on a massless leg and is
-//!   ignored. `JointMode::Hold` (and an unknown mode) holds the positions latched when the hold began.
+//!   ignored. `JointMode::Hold`, `JointMode::EStop` (and an unknown mode) hold the positions latched when the hold began.
 //! - **Integration.** The tracking error `e = q - q_ref` obeys `e_ddot = -Kp e - Kd e_dot`, so the
 //!   plant advances it exactly with the matrix exponential `exp(A tau)`, precomputed for the half
 //!   and the full sub-step. The body's RK4 samples the joints at its stage times from this exact
