@@ -165,6 +165,10 @@ struct Loop {
     state_source_logged: bool,
     /// The plant (JointState epoch, BodyState epoch) whose state source was last logged.
     logged_plant: Option<(u64, u64)>,
+    /// The newest plant sample refused since the last warning about it.
+    last_rejection: Option<ipc_types::ValidationError>,
+    /// When that warning was last given (at most one a second), and the refusals counted then.
+    rejection_logged: Option<(u64, u64)>,
 }
 
 impl Loop {
@@ -172,8 +176,11 @@ impl Loop {
     /// samples rejected in this drain.
     fn drain(&mut self, p: &Ports) -> u32 {
         let ds = ipc_types::drain_safety(&p.safety, &mut self.latch);
-        let (dj, _) = ipc_types::drain_newest(&p.js, &mut self.js);
-        let (db, _) = ipc_types::drain_newest(&p.bs, &mut self.bs);
+        let (dj, ej) = ipc_types::drain_newest(&p.js, &mut self.js);
+        let (db, eb) = ipc_types::drain_newest(&p.bs, &mut self.bs);
+        if let Some(e) = eb.or(ej) {
+            self.last_rejection = Some(e);
+        }
         let mut dop = 0u32;
         while let Ok(Some(sample)) = p.op.receive() {
             dop += 1;
@@ -218,6 +225,27 @@ impl Loop {
     /// Says once, after the tick, why the controller holds when its state source cannot work,
     /// and, once per plant (its JointState and BodyState epochs), where the body position and
     /// velocity come from.
+    /// After the tick's outputs are out: a warning naming the newest refused plant sample's
+    /// field and value (the Hold's INVALID_INPUT), at most once a second.
+    fn log_rejection(&mut self, now_ns: u64) {
+        let Some(e) = self.last_rejection else {
+            return;
+        };
+        if self
+            .rejection_logged
+            .is_some_and(|(t, _)| now_ns.saturating_sub(t) < 1_000_000_000)
+        {
+            return;
+        }
+        let since = self.rejected - self.rejection_logged.map_or(0, |(_, n)| n);
+        self.rejection_logged = Some((now_ns, self.rejected));
+        self.last_rejection = None;
+        tracing::warn!(
+            refused = since,
+            "plant sample refused (hold: invalid input): {e}"
+        );
+    }
+
     fn log_state_source(&mut self, out: &Outputs) {
         let t = &out.telemetry;
         // A plant is the JointState's (source, epoch) of the telemetry and the BodyState's: the
@@ -353,6 +381,8 @@ pub fn run(config: &Config, opts: Options) -> Result<(), ProcessError> {
         send_failures: 0,
         state_source_logged: false,
         logged_plant: None,
+        last_rejection: None,
+        rejection_logged: None,
     };
     let notify = SdNotify::from_env();
     let _watchdog = match watchdog_interval() {
@@ -419,6 +449,7 @@ pub fn run(config: &Config, opts: Options) -> Result<(), ProcessError> {
                 last = Some(lp.step(&ports, monotonic_ns(), rejected, now_mono));
             }
             stepped_estop = lp.latch.latched();
+            lp.log_rejection(now_mono);
             let (h, detail, mode) = health(last.as_ref());
             let counters = lp.counters(last.as_ref());
             status.publish_if_due(
@@ -442,6 +473,7 @@ pub fn run(config: &Config, opts: Options) -> Result<(), ProcessError> {
             let out = lp.step(&ports, tick.wake_ns, rejected, tick.wake_ns);
             recorder.record(&tick, monotonic_ns().saturating_sub(tick.wake_ns));
             lp.log_state_source(&out);
+            lp.log_rejection(tick.wake_ns);
             last = Some(out);
             let (h, detail, mode) = health(last.as_ref());
             let counters = lp.counters(last.as_ref());
