@@ -141,7 +141,7 @@ struct CanSimArgs {
     #[arg(long, short)]
     config: Option<PathBuf>,
     /// Where a joint's simulated drive rests at power-on: JOINT=RAD (joint 0..11), comma
-    /// separated or repeated, e.g. `--initial-position 2=0.63,5=-0.63`; others rest at 0.
+    /// separated or repeated, e.g. `--initial-position 2=0.63,5=0.63`; others rest at 0.
     #[arg(long, value_name = "JOINT=RAD", value_delimiter = ',', value_parser = joint_position)]
     initial_position: Vec<(usize, f64)>,
 }

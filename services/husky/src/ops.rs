@@ -306,6 +306,10 @@ pub fn cmd(config: &husky_config::Config, a: &CmdArgs, op: OperatorCommand) -> a
         ipc_types::SUBSCRIBER_MAX_BUFFER,
     )?;
     let publisher = ipc_types::publisher(&ipc_types::operator_command(&n)?)?;
+    // Telemetry from before the send (the channel's history, the ticks while the publisher was
+    // made) proves nothing: a command whose publisher is gone before the controller read it is
+    // lost with it.
+    while let Ok(Some(_)) = tel.receive() {}
     let reached = send_counted(&publisher, &op)?;
     if reached == 0 {
         bail!(
@@ -390,6 +394,9 @@ pub fn safety(config: &husky_config::Config, action: SafetyAction) -> anyhow::Re
         );
     }
     if action == SafetyAction::ResetFaults {
+        // Keep the sample (and the publisher) for two status intervals: every live driver reads
+        // the safety channel every cycle, many times over by then.
+        std::thread::sleep(status_wait(config));
         outln!(
             "sent reset-faults to {reached} subscriber(s) (the drivers reset drives whose fault is gone; refused while the e-stop is latched)"
         );
