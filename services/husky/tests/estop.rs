@@ -3,19 +3,23 @@
 //! iceoryx2 prefix per test, nothing of it left behind.
 //!
 //! - `husky estop` from every controller state (Idle, Standing, Walking, Hold) reaches the
-//!   controller's outputs (mode EStop, joints held, thrust zero, disarmed) and the simulated
+//!   controller's outputs (mode EStop, joints EStop, thrust zero, disarmed) and the simulated
 //!   plant (its latch, in its NodeStatus); `husky estop --clear` leaves the controller passive
 //!   until a Stand. The time from the command to the controller's first EStop tick is printed.
 //! - `husky cmd` and `husky estop` with nobody subscribed exit 1; two `husky cmd` 20 ms apart
 //!   both work; a mode-only command keeps the velocity; non-finite values are refused (exit 2).
 
-use std::process::{Child, Command, Output, Stdio};
+mod common;
+
+use std::process::{Command, Output, Stdio};
 use std::sync::atomic::{AtomicU32, Ordering};
 use std::time::{Duration, Instant};
 
 use ipc_types::{
     ControllerMode, ControllerTelemetry, JointMode, NodeStatus, Sub, ThrustCommand, hold_reason,
 };
+
+use common::{Proc, text};
 
 const EXE: &str = env!("CARGO_BIN_EXE_husky");
 /// Generous: only to stop a hung test, never a performance bound.
@@ -36,10 +40,30 @@ fn config(prefix: &str) -> husky_config::Config {
     c
 }
 
+/// The configuration of every process here: the defaults with staleness limits that a loaded
+/// 2-core machine's stalls do not reach (these tests are about operator commands and the
+/// e-stop, not about the 5 ms limit; the stall test below stalls the controller for longer).
+fn config_file() -> &'static str {
+    static PATH: std::sync::OnceLock<String> = std::sync::OnceLock::new();
+    PATH.get_or_init(|| {
+        let path = format!(
+            "{}/estop_{}.toml",
+            env!("CARGO_TARGET_TMPDIR"),
+            std::process::id()
+        );
+        std::fs::write(
+            &path,
+            "[controller.safety]\nstale_after_ms = 100.0\nbody_stale_after_ms = 200.0\n",
+        )
+        .expect("test config");
+        path
+    })
+}
+
 fn husky(prefix: &str, args: &[&str]) -> Command {
     let mut c = Command::new(EXE);
     c.args(args)
-        .args(["--prefix", prefix])
+        .args(["--config", config_file(), "--prefix", prefix])
         .env_remove("NOTIFY_SOCKET")
         .env("RUST_LOG", "warn")
         .stdin(Stdio::null());
@@ -51,58 +75,21 @@ fn run(prefix: &str, args: &[&str]) -> Output {
     husky(prefix, args).output().expect("run husky")
 }
 
-fn text(o: &Output) -> String {
-    format!(
-        "status {:?}\nstdout: {}\nstderr: {}",
-        o.status,
-        String::from_utf8_lossy(&o.stdout),
-        String::from_utf8_lossy(&o.stderr)
-    )
-}
-
-/// A child that is SIGKILLed if the test panics.
-struct Proc(Child);
-
-impl Proc {
-    fn start(prefix: &str, args: &[&str]) -> Self {
-        Self(
-            husky(prefix, args)
-                .stdout(Stdio::null())
-                .stderr(Stdio::inherit())
-                .spawn()
-                .expect("spawn husky"),
-        )
-    }
-    fn signal(&self, sig: i32) {
-        // SAFETY: kill(2) on our own, unreaped child.
-        assert_eq!(unsafe { libc::kill(self.0.id() as i32, sig) }, 0);
-    }
-    fn terminate(&mut self) -> std::process::ExitStatus {
-        self.signal(libc::SIGTERM);
-        let until = Instant::now() + PATIENCE;
-        while Instant::now() < until {
-            if let Some(s) = self.0.try_wait().expect("try_wait") {
-                return s;
-            }
-            std::thread::sleep(Duration::from_millis(5));
-        }
-        panic!("child {} did not exit", self.0.id());
-    }
-}
-
-impl Drop for Proc {
-    fn drop(&mut self) {
-        if self.0.try_wait().ok().flatten().is_none() {
-            let _ = self.0.kill();
-            let _ = self.0.wait();
-        }
-    }
-}
-
 fn assert_clean(prefix: &str) {
     if let Err(left) = husky_runtime::release_prefix(&config(prefix)) {
         panic!("left behind under {prefix}: {left:#?}");
     }
+}
+
+/// A `husky` process of this test (its stderr shown with the test's).
+fn start(prefix: &str, args: &[&str]) -> Proc {
+    Proc(
+        husky(prefix, args)
+            .stdout(Stdio::null())
+            .stderr(Stdio::inherit())
+            .spawn()
+            .expect("spawn husky"),
+    )
 }
 
 fn counter(s: &NodeStatus, name: &str) -> u64 {
@@ -172,15 +159,15 @@ impl Probe {
     }
 
     /// Every joint and thrust command stamped at or after `from_ns`, for the next 50 ticks,
-    /// holds and is zero and disarmed.
-    fn assert_commands_passive(&self, from_ns: u64, what: &str) {
+    /// has joint mode `joints` (Hold, or EStop while e-stopped) and is zero and disarmed.
+    fn assert_commands_passive(&self, from_ns: u64, joints_mode: JointMode, what: &str) {
         let (mut joints, mut thrusts) = (0, 0);
         let until = Instant::now() + PATIENCE;
         while (joints < 50 || thrusts < 50) && Instant::now() < until {
             while let Ok(Some(s)) = self.jc.receive() {
                 let j = s.payload();
                 if j.header.stamp_ns >= from_ns {
-                    assert_eq!(j.mode, JointMode::Hold as u32, "{what}: joints");
+                    assert_eq!(j.mode, joints_mode as u32, "{what}: joints");
                     joints += 1;
                 }
             }
@@ -228,7 +215,7 @@ fn estop_and_clear(p: &str, probe: &Probe, state: &str) -> f64 {
         .unwrap_or_else(|| panic!("{state}: no time in {out}"));
     let first = probe.telemetry_until("EStop", |t| t.mode() == Some(ControllerMode::EStop));
     assert_ne!(first.hold_reason & hold_reason::ESTOP, 0);
-    probe.assert_commands_passive(first.header.stamp_ns, state);
+    probe.assert_commands_passive(first.header.stamp_ns, JointMode::EStop, state);
     let st = probe.plant_until(|s| counter(s, "estop") == 1);
     assert!(st.detail().contains("e-stop"), "{}", st.detail());
     // Latched: a Stand does nothing.
@@ -255,7 +242,7 @@ fn estop_and_clear(p: &str, probe: &Probe, state: &str) -> f64 {
         );
         t.header.stamp_ns > held.header.stamp_ns + 300_000_000
     });
-    probe.assert_commands_passive(held.header.stamp_ns, state);
+    probe.assert_commands_passive(held.header.stamp_ns, JointMode::Hold, state);
     ms
 }
 
@@ -263,8 +250,8 @@ fn estop_and_clear(p: &str, probe: &Probe, state: &str) -> f64 {
 fn the_estop_from_every_state_reaches_the_controller_and_the_plant() {
     let p = prefix();
     let probe = Probe::new(&p);
-    let mut ctrl = Proc::start(&p, &["controller"]);
-    let mut plant = Proc::start(&p, &["plant-sim"]);
+    let mut ctrl = start(&p, &["controller"]);
+    let mut plant = start(&p, &["plant-sim"]);
     let mut times = Vec::new();
     // Idle: the plant is up, nobody has said Stand.
     probe.telemetry_until("Idle with a plant", |t| {
@@ -283,10 +270,23 @@ fn the_estop_from_every_state_reaches_the_controller_and_the_plant() {
         t.header.stamp_ns > w.header.stamp_ns + 500_000_000
     });
     times.push(estop_and_clear(&p, &probe, "Walking"));
-    // Hold: the controller's loop stalls (SIGSTOP 50 ms, its own missed deadlines).
+    // An e-stop mid-trot leaves two feet in the air with the joints held and no thrust: the
+    // robot may tip over its diagonal, and the controller rightly refuses to stand a robot
+    // tilted past `max_tilt_rad`. As an operator rights the robot, the plant starts again (a
+    // new epoch: the controller holds, passive, until the Stand).
+    let old_epoch = probe
+        .telemetry_until("a plant", |t| t.plant_epoch != 0)
+        .plant_epoch;
+    assert!(plant.terminate().success());
+    plant = start(&p, &["plant-sim"]);
+    probe.telemetry_until("Hold on the new plant", |t| {
+        t.plant_epoch != 0 && t.plant_epoch != old_epoch && t.mode() == Some(ControllerMode::Hold)
+    });
+    // Hold: the controller's loop stalls (SIGSTOP 300 ms, its own missed deadlines beyond
+    // the 100 ms staleness limit of these tests).
     stand(&p, &probe);
     ctrl.signal(libc::SIGSTOP);
-    std::thread::sleep(Duration::from_millis(50));
+    std::thread::sleep(Duration::from_millis(300));
     ctrl.signal(libc::SIGCONT);
     probe.telemetry_until("Hold after the stall", |t| {
         t.mode() == Some(ControllerMode::Hold)
@@ -339,8 +339,8 @@ fn operator_commands_with_nobody_listening_exit_1_and_bad_values_exit_2() {
 fn two_cmds_20_ms_apart_both_work_and_a_mode_only_command_keeps_the_velocity() {
     let p = prefix();
     let probe = Probe::new(&p);
-    let mut ctrl = Proc::start(&p, &["controller"]);
-    let mut plant = Proc::start(&p, &["plant-sim"]);
+    let mut ctrl = start(&p, &["controller"]);
+    let mut plant = start(&p, &["plant-sim"]);
     probe.telemetry_until("a plant", |t| t.plant_epoch != 0);
     stand(&p, &probe);
     let a = husky(&p, &["cmd", "--vx", "0.25"])
