@@ -30,7 +30,7 @@
 # the CAN interfaces the driver waits for, and one systemd-networkd file per SocketCAN bus with
 # its bit rate (/etc/systemd/network/80-husky-IFACE.network). Also: tmpfiles.d for iceoryx2's
 # folder (/tmp/iceoryx2, made at boot for the service user), modules-load.d for SocketCAN, a
-# sudoers rule for the `husky` group (`sudo -u husky husky status|top|cmd|estop`), the README
+# sudoers rule for the `husky` group (`sudo -u husky husky status|top|cmd|estop|echo|hz`), the README
 # and the bring-up guide where the units' Documentation= points (/usr/local/share/doc/husky),
 # and the system user and group `husky`.
 set -euo pipefail
@@ -351,7 +351,7 @@ cat > "$tmp/sudoers" <<EOF
 # service user, whose shared memory they use:  sudo -u husky husky status
 # (iceoryx2 0.10 makes every file and shared-memory segment owner-only, so group membership alone
 # cannot open them).
-%husky ALL=(husky) NOPASSWD: $bindir/husky status, $bindir/husky status *, $bindir/husky top, $bindir/husky top *, $bindir/husky cmd *, $bindir/husky estop, $bindir/husky estop *
+%husky ALL=(husky) NOPASSWD: $bindir/husky status, $bindir/husky status *, $bindir/husky top, $bindir/husky top *, $bindir/husky cmd *, $bindir/husky estop, $bindir/husky estop *, $bindir/husky echo *, $bindir/husky hz *
 EOF
 if command -v visudo >/dev/null && ! visudo -cqf "$tmp/sudoers"; then
   die "the sudoers rule does not parse (visudo -c)"

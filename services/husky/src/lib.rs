@@ -3,6 +3,7 @@
 
 #![warn(missing_docs)]
 
+pub mod introspect;
 pub mod ops;
 pub mod out;
 pub mod plot;

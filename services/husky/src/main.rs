@@ -76,9 +76,21 @@ enum Command {
     /// With no arguments: the compiled-in config, 1.5 s stand, 10 s walk at 0.2 m/s in real time.
     Run(husky::run::RunArgs),
     /// Print the status of every live node (health, mode, loop statistics, counters, age).
+    ///
+    /// --json: the same as one JSON document (enums by name, epochs as strings). Exit 1 when
+    /// no node reported within two status intervals.
     Status(husky::ops::StatusArgs),
     /// `husky status`, refreshed every second until Ctrl-C.
     Top(husky::ops::StatusArgs),
+    /// Print one channel's samples as they arrive (pretty JSON, or --json: JSON Lines).
+    ///
+    /// CHANNEL: a service name (husky/plant/joint_state), a recording's CSV name (joint_state,
+    /// status_controller) or the end of a service name (status/controller); `--list` lists them. -n N stops after N
+    /// samples; --timeout S exits 1 when nothing came for S seconds.
+    Echo(husky::introspect::EchoArgs),
+    /// Print one channel's rate once a second, from the publishers' stamps: Hz, interval mean,
+    /// min, max, std, and samples lost (gaps in header.seq).
+    Hz(husky::introspect::HzArgs),
     /// Send one operator command (velocity and/or mode, or a fault reset) to the controller.
     ///
     /// Exit 1 when nobody is subscribed or no controller ticks after it; exit 2 for a value it
@@ -235,6 +247,8 @@ fn main() -> ExitCode {
         }),
         Command::Status(a) => report("status", husky::ops::status(&a)),
         Command::Top(a) => report("top", husky::ops::top(&a)),
+        Command::Echo(a) => report("echo", husky::introspect::echo(&a)),
+        Command::Hz(a) => report("hz", husky::introspect::hz(&a)),
         Command::Cmd(a) => husky::ops::cmd_main(&a),
         Command::Estop(a) => husky::ops::estop_main(&a),
         Command::Swap(a) => report("swap", husky::ops::swap(&a)),

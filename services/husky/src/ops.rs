@@ -1,7 +1,8 @@
 //! Operator commands: `husky status`, `husky top`, `husky cmd`, `husky swap`.
 //!
 //! - `status` reads `husky/status/<node>` of every known node once (waiting up to two status
-//!   intervals) and prints health, mode, loop statistics, counters and age.
+//!   intervals) and prints health, mode, loop statistics, counters and age (`--json`: as JSON,
+//!   [`crate::introspect::status_json`]). Exit 1 when no node reported.
 //! - `top` does the same every second until Ctrl-C.
 //! - `cmd` publishes one OperatorCommand (the operator channel takes several publishers, so it
 //!   works beside `husky run` and another `husky cmd`; the controller applies every command in
@@ -50,6 +51,10 @@ pub struct StatusArgs {
     #[command(flatten)]
     /// `--config` and `--prefix`.
     pub common: Common,
+    /// JSON instead of the table: `{"nodes": [...]}` with enums by name and epochs as strings
+    /// (`husky top --json`: one such line a second).
+    #[arg(long)]
+    pub json: bool,
 }
 
 /// Arguments of `husky cmd`.
@@ -212,10 +217,20 @@ pub fn status(a: &StatusArgs) -> anyhow::Result<()> {
     let config = a.common.load().map_err(anyhow::Error::msg)?;
     let n = node(&config, "status")?;
     let subs = status_subs(&n)?;
-    out!(
-        "{}",
-        format_status(&read_statuses(&subs, status_wait(&config)))
-    );
+    let rows = read_statuses(&subs, status_wait(&config));
+    if a.json {
+        let v = crate::introspect::status_json(&rows, husky_runtime::monotonic_ns());
+        out!("{}\n", serde_json::to_string_pretty(&v)?);
+    } else {
+        out!("{}", format_status(&rows));
+    }
+    if rows.iter().all(|(_, s)| s.is_none()) {
+        bail!(
+            "no node is running under prefix {:?} (none published a status within {:?})",
+            config.ipc.prefix,
+            status_wait(&config)
+        );
+    }
     Ok(())
 }
 
@@ -226,9 +241,17 @@ pub fn top(a: &StatusArgs) -> anyhow::Result<()> {
     let n = node(&config, "top")?;
     let subs = status_subs(&n)?;
     while !shutdown.requested() {
-        let table = format_status(&read_statuses(&subs, Duration::from_secs(1)));
-        // Clear the screen and home the cursor. Nobody reading (a closed pipe): stop.
-        if !crate::out::print_stdout(format_args!("\x1b[2J\x1b[H{table}")) {
+        let rows = read_statuses(&subs, Duration::from_secs(1));
+        let shown = if a.json {
+            let v = crate::introspect::status_json(&rows, husky_runtime::monotonic_ns());
+            crate::out::print_stdout(format_args!("{v}\n"))
+        } else {
+            // Clear the screen and home the cursor.
+            let table = format_status(&rows);
+            crate::out::print_stdout(format_args!("\x1b[2J\x1b[H{table}"))
+        };
+        // Nobody reading (a closed pipe): stop.
+        if !shown {
             break;
         }
     }

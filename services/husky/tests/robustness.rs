@@ -207,7 +207,8 @@ fn printing_subcommands_meet_a_closed_stdout_quietly() {
             &["sim", "--no-csv", "--duration", "0.1", "--stand", "0.1"],
             0,
         ),
-        (&["status", "--prefix", &p], 0),
+        // Nothing runs under this prefix: exit 1 (said on stderr), but no panic on the pipe.
+        (&["status", "--prefix", &p], 1),
         // Refreshes forever on a terminal; with nobody reading it stops at once.
         (&["top", "--prefix", &p], 0),
     ];
@@ -705,7 +706,13 @@ fn no_file_of_a_prefix_is_writable_by_others() {
     // `husky status` creates a node (and with it the prefix's management segment) and exits;
     // the segment stays.
     let o = output(husky(&["status", "--prefix", &p], &d.0), "status");
-    assert_eq!(o.status.code(), Some(0), "{}", text(&o.stderr));
+    // Nothing runs under the prefix: exit 1, saying so.
+    assert_eq!(o.status.code(), Some(1), "{}", text(&o.stderr));
+    assert!(
+        text(&o.stderr).contains("no node is running"),
+        "{}",
+        text(&o.stderr)
+    );
     // Judged before this test creates a node of its own (which would fix the mode itself).
     let left = husky_runtime::prefix_leftovers(&c);
     assert!(!left.management_segment.is_empty(), "no management segment");
