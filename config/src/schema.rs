@@ -25,6 +25,8 @@ pub struct Config {
     pub mavlink: Mavlink,
     /// Logging.
     pub logging: Logging,
+    /// The recorder's disk use.
+    pub record: Record,
 }
 
 /// Robot parameters (docs/model.md section 2).
@@ -685,6 +687,21 @@ pub enum LogFormat {
     Terminal,
     /// The systemd journal.
     Journald,
+}
+
+/// The recorder's disk use (`husky record`; docs/recording.md, "Disk guard").
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Record {
+    /// The runs folder: a run without `--out` goes to `<runs_dir>/<UTC time>`; the quota
+    /// covers the runs in it. Relative to the working directory.
+    pub runs_dir: String,
+    /// Total size of the runs in `runs_dir`, GB (1e9 bytes): the oldest runs are removed
+    /// first, never the current one. 0: no quota.
+    pub quota_gb: f64,
+    /// Free space of the recording's file system below this, MB (1e6 bytes): the recording
+    /// stops, its file finished and readable. 0: no limit.
+    pub min_free_mb: f64,
 }
 
 /// Logging.

@@ -52,7 +52,20 @@ pub(crate) fn validate(c: &Config) -> Vec<ConfigIssue> {
     can(c, &mut v);
     mavlink(c, &mut v);
     logging(c, &mut v);
+    record(c, &mut v);
     v.0
+}
+
+fn record(c: &Config, v: &mut V) {
+    let r = &c.record;
+    v.non_negative("record.quota_gb", r.quota_gb);
+    v.non_negative("record.min_free_mb", r.min_free_mb);
+    if r.runs_dir.trim().is_empty() {
+        v.add(
+            "record.runs_dir",
+            "is empty: a folder for the runs (\"runs\")",
+        );
+    }
 }
 
 fn robot(c: &Config, v: &mut V) {

@@ -323,7 +323,10 @@ pub fn run(a: &RunArgs) -> anyhow::Result<std::process::ExitCode> {
     let run_dir = if a.no_record {
         None
     } else {
-        let dir = a.out.clone().unwrap_or_else(crate::record::default_run_dir);
+        let dir = a
+            .out
+            .clone()
+            .unwrap_or_else(|| crate::record::default_run_dir(&config.record.runs_dir));
         std::fs::create_dir_all(&dir)
             .with_context(|| format!("cannot create {}", dir.display()))?;
         Some(dir)

@@ -31,6 +31,7 @@
 //! `(source, epoch)` in the headers; each is logged.
 
 mod csv;
+pub mod disk;
 mod kinds;
 mod live;
 mod poll;
@@ -181,6 +182,10 @@ pub struct RecordReport {
     pub written: u64,
     /// Size of the MCAP file, bytes.
     pub mcap_bytes: u64,
+    /// Older runs removed for `record.quota_gb`.
+    pub runs_removed: u64,
+    /// Why the disk guard stopped the recording early (free space, quota), if it did.
+    pub disk_stop: Option<String>,
 }
 
 impl RecordReport {
@@ -194,12 +199,13 @@ impl RecordReport {
     }
 }
 
-/// `runs/<UTC time>` (`runs/20261213T021500Z`), with `-2`, `-3`, ... if it already exists.
-pub fn default_run_dir() -> PathBuf {
+/// `<runs_dir>/<UTC time>` (`runs/20261213T021500Z`), with `-2`, `-3`, ... if it already
+/// exists (`record.runs_dir`).
+pub fn default_run_dir(runs_dir: &str) -> PathBuf {
     let secs = std::time::SystemTime::now()
         .duration_since(std::time::UNIX_EPOCH)
         .map_or(0, |d| d.as_secs());
-    let base = PathBuf::from("runs").join(utc_stamp(secs));
+    let base = PathBuf::from(runs_dir).join(utc_stamp(secs));
     let mut dir = base.clone();
     let mut n = 2;
     while dir.exists() {
@@ -248,8 +254,16 @@ pub fn record(a: &RecordArgs) -> anyhow::Result<RecordReport> {
     };
     let shutdown = husky_runtime::install_shutdown_handler()?;
     let notify = husky_runtime::SdNotify::from_env();
-    let out = a.out.clone().unwrap_or_else(default_run_dir);
+    let out = a
+        .out
+        .clone()
+        .unwrap_or_else(|| default_run_dir(&config.record.runs_dir));
+    // A disk that is already full records nothing (not even an empty run folder).
+    if let Some(why) = disk::refuse_start(&out, &config.record) {
+        bail!("not recording into {}: {why}", out.display());
+    }
     std::fs::create_dir_all(&out).with_context(|| format!("cannot create {}", out.display()))?;
+    let mut guard = disk::DiskGuard::new(&out, &config.record, Instant::now());
     let specs = channels();
     let mcap_path = out.join(MCAP_FILE);
     let time = TimeBase::now(a.lockstep);
@@ -316,12 +330,25 @@ pub fn record(a: &RecordArgs) -> anyhow::Result<RecordReport> {
     let mut next_progress = started + PROGRESS_INTERVAL;
     let mut last_written = 0u64;
     let mut sent_ok = true;
+    let mut disk_stop: Option<String> = None;
+    if !guard.has_quota() {
+        tracing::info!(
+            "no quota covers {} (record.quota_gb covers the runs in record.runs_dir = {:?})",
+            out.display(),
+            config.record.runs_dir
+        );
+    }
     while sent_ok && !shutdown.requested() && duration.is_none_or(|d| started.elapsed() < d) {
         let (n, ok) = poller.poll_all(&mut taps, &specs, &tx, SUBSCRIBER_MAX_BUFFER);
         sent_ok = ok;
         let now = Instant::now();
+        if let disk::Verdict::Stop(why) = guard.check(now) {
+            tracing::error!("recording {why}; the file is finished and stays readable");
+            disk_stop = Some(why);
+            break;
+        }
         open_due(&node, &specs, &mut taps, now);
-        let counters = counters(&taps, &progress);
+        let counters = counters(&taps, &progress, guard.removed);
         let lost: u64 = taps.iter().map(|t| t.lost).sum();
         let health = if progress.errors.load(Ordering::Relaxed) > 0 {
             Health::Fault
@@ -360,13 +387,46 @@ pub fn record(a: &RecordArgs) -> anyhow::Result<RecordReport> {
             std::thread::sleep(POLL_INTERVAL);
         }
     }
-    let _ = notify.stopping();
+    if disk_stop.is_none() {
+        let _ = notify.stopping();
+    }
     // What was pending at the stop: at most one full buffer per channel (a publisher that goes on
     // publishing must not keep the recorder from stopping).
     if sent_ok {
         poller.poll_all(&mut taps, &specs, &tx, SUBSCRIBER_MAX_BUFFER);
     }
-    let counters = counters(&taps, &progress);
+    let counters = counters(&taps, &progress, guard.removed);
+    drop(tx);
+    let mcap_bytes = match writer.join() {
+        Ok(r) => r?,
+        Err(_) => bail!("the writer thread panicked"),
+    };
+    if let Some(why) = &disk_stop {
+        // The file is finished. Stay, saying why, until told to go (or --duration): a recorder
+        // that exited would be restarted into a new run on the same full disk.
+        for t in &mut taps {
+            t.tap = None;
+        }
+        while !shutdown.requested() && duration.is_none_or(|d| started.elapsed() < d) {
+            status.publish_if_due(
+                husky_runtime::monotonic_ns(),
+                &husky_runtime::StatusUpdate {
+                    health: Health::Fault,
+                    mode: 0,
+                    detail: why,
+                    counters: &counters,
+                },
+            );
+            if let Some(w) = watchdog
+                && Instant::now() >= next_watchdog
+            {
+                let _ = notify.watchdog();
+                next_watchdog = Instant::now() + w;
+            }
+            std::thread::sleep(Duration::from_millis(50));
+        }
+        let _ = notify.stopping();
+    }
     status.publish_now(
         husky_runtime::monotonic_ns(),
         &husky_runtime::StatusUpdate {
@@ -376,11 +436,6 @@ pub fn record(a: &RecordArgs) -> anyhow::Result<RecordReport> {
             counters: &counters,
         },
     );
-    drop(tx);
-    let mcap_bytes = match writer.join() {
-        Ok(r) => r?,
-        Err(_) => bail!("the writer thread panicked"),
-    };
     let report = RecordReport {
         channels: specs
             .iter()
@@ -394,13 +449,16 @@ pub fn record(a: &RecordArgs) -> anyhow::Result<RecordReport> {
             .collect(),
         written: progress.written.load(Ordering::Relaxed),
         mcap_bytes,
+        runs_removed: guard.removed,
+        disk_stop,
     };
     Ok(report)
 }
 
-fn counters(taps: &[Tapped], progress: &WriterProgress) -> [Counter; 5] {
+fn counters(taps: &[Tapped], progress: &WriterProgress, runs_removed: u64) -> [Counter; 6] {
     let sum = |f: fn(&Tapped) -> u64| taps.iter().map(f).sum::<u64>();
     [
+        Counter::new("runs_removed", runs_removed),
         Counter::new("received", sum(|t| t.received)),
         Counter::new("lost", sum(|t| t.lost)),
         Counter::new("written", progress.written.load(Ordering::Relaxed)),
@@ -425,6 +483,16 @@ pub fn main(a: &RecordArgs) -> std::process::ExitCode {
             );
             for c in r.channels.iter().filter(|c| c.lost > 0) {
                 crate::errln!("husky record: {}: {} samples lost", c.topic, c.lost);
+            }
+            if r.runs_removed > 0 {
+                crate::errln!(
+                    "husky record: {} older run(s) removed for record.quota_gb",
+                    r.runs_removed
+                );
+            }
+            if let Some(why) = &r.disk_stop {
+                crate::errln!("husky record: the recording {why}");
+                return std::process::ExitCode::FAILURE;
             }
             std::process::ExitCode::SUCCESS
         }
