@@ -702,6 +702,40 @@ pub struct Record {
     /// Free space of the recording's file system below this, MB (1e6 bytes): the recording
     /// stops, its file finished and readable. 0: no limit.
     pub min_free_mb: f64,
+    /// The live view (`--live`) sends each channel at most this often, Hz (the file keeps every
+    /// message). 0: every message.
+    pub live_max_hz: f64,
+    /// Per-channel exceptions to `live_max_hz`: `"topic=Hz"` (0: every message).
+    pub live_channel_hz: Vec<String>,
+}
+
+impl Record {
+    /// The live view's limit of `topic`, Hz (0: none); `Err` names a malformed entry of
+    /// `live_channel_hz`.
+    pub fn live_hz(&self, topic: &str) -> Result<f64, String> {
+        for e in &self.live_channel_hz {
+            let (t, hz) = parse_live_entry(e)?;
+            if t == topic {
+                return Ok(hz);
+            }
+        }
+        Ok(self.live_max_hz)
+    }
+}
+
+/// One `live_channel_hz` entry: `"topic=Hz"`.
+pub fn parse_live_entry(e: &str) -> Result<(&str, f64), String> {
+    let (t, hz) = e
+        .split_once('=')
+        .ok_or_else(|| format!("{e:?}: expected \"topic=Hz\""))?;
+    let hz: f64 = hz
+        .trim()
+        .parse()
+        .map_err(|_| format!("{e:?}: {hz:?} is not a number of Hz"))?;
+    if !(hz.is_finite() && hz >= 0.0) || t.trim().is_empty() {
+        return Err(format!("{e:?}: a topic and a rate >= 0 Hz"));
+    }
+    Ok((t.trim(), hz))
 }
 
 /// Logging.

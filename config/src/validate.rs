@@ -60,6 +60,12 @@ fn record(c: &Config, v: &mut V) {
     let r = &c.record;
     v.non_negative("record.quota_gb", r.quota_gb);
     v.non_negative("record.min_free_mb", r.min_free_mb);
+    v.non_negative("record.live_max_hz", r.live_max_hz);
+    for (i, e) in r.live_channel_hz.iter().enumerate() {
+        if let Err(why) = crate::parse_live_entry(e) {
+            v.add(format!("record.live_channel_hz[{i}]"), why);
+        }
+    }
     if r.runs_dir.trim().is_empty() {
         v.add(
             "record.runs_dir",

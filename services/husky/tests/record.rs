@@ -963,3 +963,127 @@ fn lockstep_recording_has_every_tick_with_the_recorder_starved() {
         assert!(c + 1 >= n, "{t}: {c} of {n}");
     }
 }
+
+const WS_RATES: &str = r#"
+import json, struct, sys, time
+from websockets.sync.client import connect
+url, subprotocol, seconds = sys.argv[1], sys.argv[2], float(sys.argv[3])
+topics = sys.argv[4:]
+with connect(url, subprotocols=[subprotocol], max_size=None) as ws:
+    ids = {}
+    while len(ids) < len(topics):
+        m = ws.recv(timeout=60)
+        if isinstance(m, bytes):
+            continue
+        j = json.loads(m)
+        if j.get("op") == "advertise":
+            for c in j["channels"]:
+                if c["topic"] in topics:
+                    ids[c["topic"]] = c["id"]
+    subs = [{"id": k, "channelId": ids[t]} for k, t in enumerate(topics)]
+    ws.send(json.dumps({"op": "subscribe", "subscriptions": subs}))
+    stamps = {t: [] for t in topics}
+    nbytes = 0
+    end = time.monotonic() + seconds
+    while time.monotonic() < end:
+        try:
+            m = ws.recv(timeout=1)
+        except TimeoutError:
+            continue
+        if isinstance(m, bytes) and m[0] == 1:
+            sub, t = struct.unpack_from("<IQ", m, 1)
+            stamps[topics[sub]].append(t)
+            nbytes += len(m)
+    out = {}
+    for t, s in stamps.items():
+        d = [b - a for a, b in zip(s, s[1:])]
+        out[t] = {"n": len(s), "min_dt_ns": min(d) if d else None}
+    print(json.dumps({"topics": out, "bytes_per_s": nbytes / seconds}))
+"#;
+
+/// The live view under its limits: a 2 kHz channel at `record.live_max_hz` (50), one with an
+/// exception at its own (`live_channel_hz`, 100), judged by the log times the client receives:
+/// never two messages of a channel closer than the limit's interval.
+#[test]
+fn live_view_sends_each_channel_at_most_at_its_limit() {
+    let p = prefix();
+    let dir = TempDir::new();
+    let cfg = dir.0.join("live.toml");
+    std::fs::write(
+        &cfg,
+        "[record]\nlive_max_hz = 50.0\nlive_channel_hz = [\"husky/plant/body_state=100\"]\n",
+    )
+    .expect("config");
+    let cfg_s = cfg.to_str().expect("utf-8");
+    let mut plant = Proc::start(&p, &["plant-sim", "--config", cfg_s]);
+    let out = dir.0.join("rec");
+    let mut rec = Proc::start(
+        &p,
+        &[
+            "record",
+            "--config",
+            cfg_s,
+            "--live",
+            "127.0.0.1:0",
+            "--out",
+            out.to_str().expect("utf-8"),
+        ],
+    );
+    let line = rec.line_starting(record::LIVE_LINE);
+    let addr = line
+        .strip_prefix(record::LIVE_LINE)
+        .expect("address")
+        .trim()
+        .to_string();
+    rec.line_starting(record::READY_LINE);
+    let o = Command::new(peer::python())
+        .arg("-c")
+        .arg(WS_RATES)
+        .arg(format!("ws://{addr}"))
+        .arg(record::FOXGLOVE_SUBPROTOCOL)
+        .arg("4")
+        .args(["husky/plant/joint_state", "husky/plant/body_state"])
+        .stderr(Stdio::inherit())
+        .output()
+        .expect("python");
+    assert!(o.status.success(), "the WebSocket client failed");
+    let got: Value = serde_json::from_slice(&o.stdout).expect("client JSON");
+    eprintln!("live view at the limits: {got}");
+    for (topic, hz) in [
+        ("husky/plant/joint_state", 50.0),
+        ("husky/plant/body_state", 100.0),
+    ] {
+        let t = &got["topics"][topic];
+        let n = t["n"].as_u64().expect("n");
+        // 4 s at the limit is 4 * hz; the plant at 2 kHz keeps the channel full.
+        assert!(n as f64 >= 2.0 * hz, "{topic}: {n} messages in 4 s: {got}");
+        assert!(
+            n as f64 <= 4.0 * hz + 2.0,
+            "{topic}: {n} messages in 4 s: {got}"
+        );
+        let min_dt = t["min_dt_ns"].as_u64().expect("min_dt_ns");
+        assert!(
+            min_dt as f64 >= 1e9 / hz - 1.0,
+            "{topic}: two messages {min_dt} ns apart under a {hz} Hz limit"
+        );
+    }
+    assert!(rec.stop(libc::SIGTERM).success(), "record did not exit 0");
+    assert!(plant.stop(libc::SIGTERM).success());
+    // The file keeps every message.
+    let bytes = std::fs::read(out.join(record::MCAP_FILE)).expect("mcap");
+    let summary = mcap::Summary::read(&bytes)
+        .expect("summary")
+        .expect("finished");
+    let js = summary
+        .channels
+        .values()
+        .find(|c| c.topic == "husky/plant/joint_state")
+        .expect("joint_state");
+    let n = summary
+        .stats
+        .as_ref()
+        .expect("stats")
+        .channel_message_counts[&js.id];
+    assert!(n > 4000, "{n} JointStates in the file");
+    assert_clean(&p);
+}

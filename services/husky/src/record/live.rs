@@ -6,12 +6,37 @@ use anyhow::Context;
 
 use super::{ChannelSpec, Encoding};
 
-/// The live view: a Foxglove WebSocket server with one channel per recorded channel.
+/// The live view: a Foxglove WebSocket server with one channel per recorded channel, each
+/// sent at most at its rate limit (`record.live_max_hz`, `record.live_channel_hz`).
 pub(crate) struct Live {
     /// Held for the server's and the channels' lifetime (they only keep a weak reference).
     _context: Arc<foxglove::Context>,
     server: foxglove::WebSocketServerHandle,
     channels: Vec<Arc<foxglove::RawChannel>>,
+    /// Per channel: the shortest interval between two messages sent, ns (0: every one), and
+    /// the log time before which the next one is dropped.
+    interval_ns: Vec<u64>,
+    next_ns: Vec<u64>,
+}
+
+/// The live view's message interval of `limit_hz` (0: none), ns.
+pub(crate) fn interval_ns(limit_hz: f64) -> u64 {
+    if limit_hz > 0.0 {
+        (1e9 / limit_hz).round() as u64
+    } else {
+        0
+    }
+}
+
+/// Whether a message at `log_time` goes out under an interval of `interval` ns, `next` being
+/// the earliest time the next one may (updated when it goes).
+pub(crate) fn admit(next: &mut u64, interval: u64, log_time: u64) -> bool {
+    if log_time < *next {
+        return false;
+    }
+    // From the message's own time: a gap does not let a burst through afterwards.
+    *next = log_time.saturating_add(interval);
+    true
 }
 
 impl Live {
@@ -19,8 +44,15 @@ impl Live {
     pub fn port(&self) -> u16 {
         self.server.port()
     }
-    /// Sends one message of `channel` with the file's log time.
-    pub fn log(&self, channel: usize, data: &[u8], log_time: u64) {
+    /// Sends one message of `channel` with the file's log time, unless its rate limit drops it.
+    pub fn log(&mut self, channel: usize, data: &[u8], log_time: u64) {
+        if !admit(
+            &mut self.next_ns[channel],
+            self.interval_ns[channel],
+            log_time,
+        ) {
+            return;
+        }
         self.channels[channel].log_with_meta(
             data,
             foxglove::PartialMetadata {
@@ -46,7 +78,13 @@ pub(crate) fn start_live(
     addr: &str,
     specs: &[ChannelSpec],
     encoding: Encoding,
+    limits: &husky_config::Record,
 ) -> anyhow::Result<Live> {
+    let interval_ns = specs
+        .iter()
+        .map(|s| limits.live_hz(&s.topic).map(interval_ns))
+        .collect::<Result<Vec<u64>, String>>()
+        .map_err(|e| anyhow::anyhow!("record.live_channel_hz: {e}"))?;
     let (host, port) = addr
         .rsplit_once(':')
         .and_then(|(h, p)| Some((h.trim_matches(['[', ']']), p.parse::<u16>().ok()?)))
@@ -77,5 +115,29 @@ pub(crate) fn start_live(
         _context: ctx,
         server,
         channels,
+        next_ns: vec![0; interval_ns.len()],
+        interval_ns,
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_2_khz_stream_under_a_50_hz_limit_keeps_every_40th_message() {
+        let iv = interval_ns(50.0);
+        assert_eq!(iv, 20_000_000);
+        let mut next = 0;
+        let kept: Vec<u64> = (0..4000u64)
+            .map(|k| k * 500_000)
+            .filter(|&t| admit(&mut next, iv, t))
+            .collect();
+        // 2 s of 2 kHz: 100 messages, 20 ms apart.
+        assert_eq!(kept.len(), 100);
+        assert!(kept.windows(2).all(|w| w[1] - w[0] == 20_000_000));
+        // No limit: all of them.
+        let mut next = 0;
+        assert!((0..100).all(|k| admit(&mut next, interval_ns(0.0), k)));
+    }
 }

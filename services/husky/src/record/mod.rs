@@ -278,7 +278,7 @@ pub fn record(a: &RecordArgs) -> anyhow::Result<RecordReport> {
     };
     let live = match &a.live {
         Some(addr) => {
-            let l = start_live(addr, &specs, a.encoding)?;
+            let l = start_live(addr, &specs, a.encoding, &config.record)?;
             let host = addr.rsplit_once(':').map_or("127.0.0.1", |(h, _)| h);
             crate::errln!("{LIVE_LINE}{host}:{}", l.port());
             Some(l)

@@ -30,7 +30,7 @@ pub(crate) fn writer_thread(
     ids: Vec<u16>,
     encoding: Encoding,
     mut csv: Option<CsvSet>,
-    live: Option<Live>,
+    mut live: Option<Live>,
     progress: Arc<WriterProgress>,
     path: PathBuf,
 ) -> anyhow::Result<u64> {
@@ -49,7 +49,7 @@ pub(crate) fn writer_thread(
                 publish_time: h.stamp_ns,
             };
             mcap.write_to_known_channel(&header, &buf)?;
-            if let Some(l) = &live {
+            if let Some(l) = live.as_mut() {
                 l.log(item.channel, &buf, item.log_time);
             }
             if let Some(c) = csv.as_mut() {
