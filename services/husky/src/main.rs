@@ -183,9 +183,15 @@ struct SimArgs {
     /// Desired lateral velocity r, m/s.
     #[arg(long, default_value_t = 0.0, allow_negative_numbers = true)]
     vy: f64,
-    /// Ground Coulomb friction (the plant's; the controller keeps its own belief).
+    /// The ground's sliding (Coulomb) friction coefficient; its static (Stribeck peak) one
+    /// follows with the configured ratio `ground.mu_static / ground.mu_coulomb` (0.30 / 0.25)
+    /// unless --mu-static is given. The plant's ground only: the controller keeps its own belief,
+    /// `controller.mu`.
     #[arg(long)]
     mu: Option<f64>,
+    /// The ground's static (Stribeck peak) friction coefficient, at least the sliding one.
+    #[arg(long, value_name = "MU")]
+    mu_static: Option<f64>,
     /// Run with the raw reference (ERG off), for the A/B comparison.
     #[arg(long)]
     no_erg: bool,
@@ -336,8 +342,25 @@ fn sim(a: SimArgs) -> anyhow::Result<ExitCode> {
         Err(code) => return Ok(code),
     };
     if let Some(mu) = a.mu {
+        if !(mu.is_finite() && mu > 0.0) {
+            anyhow::bail!("--mu must be a positive number, got {mu}");
+        }
+        let ratio = if config.ground.mu_coulomb > 0.0 {
+            config.ground.mu_static / config.ground.mu_coulomb
+        } else {
+            1.0
+        };
         config.ground.mu_coulomb = mu;
-        config.ground.mu_static = config.ground.mu_static.max(mu);
+        config.ground.mu_static = mu * ratio;
+    }
+    if let Some(mu_s) = a.mu_static {
+        if !(mu_s.is_finite() && mu_s >= config.ground.mu_coulomb) {
+            anyhow::bail!(
+                "--mu-static must be at least the sliding coefficient {}, got {mu_s}",
+                config.ground.mu_coulomb
+            );
+        }
+        config.ground.mu_static = mu_s;
     }
     if a.no_erg {
         config.controller.erg.enabled = false;
@@ -359,6 +382,16 @@ fn sim(a: SimArgs) -> anyhow::Result<ExitCode> {
     }
     if !(a.duration.is_finite() && a.duration > 0.0 && a.stand.is_finite() && a.stand >= 0.0) {
         anyhow::bail!("--duration must be positive and --stand non-negative");
+    }
+    let v_max = config.controller.erg.v_max_m_s;
+    for (name, v) in [("--vx", a.vx), ("--vy", a.vy)] {
+        if v.abs() > v_max {
+            errln!(
+                "husky sim: warning: {name} {v} m/s is beyond controller.erg.v_max_m_s = {v_max} m/s: \
+                 the controller clamps its reference to {} m/s (ERG on or off)",
+                v.signum() * v_max
+            );
+        }
     }
     let sc = Scenario {
         stand_s: a.stand,
@@ -446,7 +479,7 @@ fn sim(a: SimArgs) -> anyhow::Result<ExitCode> {
         outln!("{}", serde_json::to_string_pretty(&summary)?);
     } else {
         outln!(
-            "Scenario: stand {:.1} s, walk {:.1} s at r = ({}, {}) m/s{}, ground mu = {}, ERG {}, K_O = {}",
+            "Scenario: stand {:.1} s, walk {:.1} s at r = ({}, {}) m/s{}, ground mu = {} (static {}), controller mu = {}, ERG {}, K_O = {}",
             sc.stand_s,
             sc.walk_s,
             a.vx,
@@ -456,6 +489,8 @@ fn sim(a: SimArgs) -> anyhow::Result<ExitCode> {
                 Profile::Step => String::new(),
             },
             config.ground.mu_coulomb,
+            config.ground.mu_static,
+            config.controller.mu,
             if config.controller.erg.enabled {
                 "on"
             } else {
