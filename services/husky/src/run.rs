@@ -386,6 +386,11 @@ pub fn run(a: &RunArgs) -> anyhow::Result<std::process::ExitCode> {
         config.sim.integrator.name(),
         config.sim.integrator_substeps(),
     );
+    summary.set_ground(
+        config.ground.mu_coulomb,
+        config.ground.mu_static,
+        config.controller.mu,
+    );
     let mut hash = TelemetryHash::default();
     let mut pairing = Pairing::default();
     let mut tel_buf: Vec<ControllerTelemetry> = Vec::with_capacity(big);

@@ -329,6 +329,11 @@ pub fn run_with_plant_samples(
     let dt = 1.0 / config.controller.rate_hz;
     let mut summary = SummaryBuilder::new(config.ground.mu_coulomb, plant.params().weight(), dt);
     summary.set_integrator(plant.integrator().name(), plant.substeps());
+    summary.set_ground(
+        config.ground.mu_coulomb,
+        config.ground.mu_static,
+        config.controller.mu,
+    );
     let (mut js, mut bs, mut truth) = plant.sample();
     let ticks = (scenario.duration_s() / dt).round() as u64;
     let mut op = OperatorCommand::zeroed();

@@ -5,23 +5,32 @@
 //! what the processes published (`husky run`), so both report the same way.
 //!
 //! Definitions:
-//! - *walk window*: from the tick the controller first reports Walking to the end of the run.
+//! - *walk window*: from the first tick in which the controller's gait has a foot in the air
+//!   (the first lift-off, the end of the gait's four-foot stand phase) to the end of the run. The
+//!   stand before it (the stand-up and the gait's `stand_phase_s`) is not walking.
 //! - *distance*: body x at the end minus body x at the start of the walk window.
 //! - *mean forward speed*: mean body x-velocity over the last 5 s of the run.
-//! - *stance sample*: one foot at one tick, in the walk window, that the controller's gait has in
-//!   stance and that carries at least [`LOADED_N`] of true normal force. A scheduled stance foot
-//!   with almost no load (the first millisecond of a touchdown, the last of a lift-off) has no
-//!   meaningful friction ratio.
-//! - *slip share*: stance samples whose tangential speed exceeds 1 cm/s, excluding the first
+//! - *loaded sample*: one foot at one tick, in the walk window, that carries at least
+//!   [`LOADED_N`] of true normal force, whatever the controller's gait says: the ground's point
+//!   of view. A foot that lands before its stance begins, or is still loaded after its lift-off,
+//!   counts. Its *touchdown* is the tick its true load rises to [`LOADED_N`].
+//! - *slip share*: loaded samples whose tangential speed exceeds 1 cm/s, excluding the first
 //!   [`TOUCHDOWN_EXCLUSION_S`] (20 ms) after each touchdown; the start of walking, where the ERG
 //!   does its work, is included.
-//! - *cone share*: stance samples with max(|f_x|, |f_y|) > mu f_z (mu: the ground's Coulomb
-//!   coefficient, the paper's mu = 0.25), touchdowns included.
+//! - *cone share*: loaded samples with max(|f_x|, |f_y|) > mu f_z (the friction pyramid, the
+//!   paper's and the ground model's per-axis law) and, beside it, with |f_t| = hypot(f_x, f_y) >
+//!   mu f_z (the Euclidean cone). mu: the ground's Coulomb coefficient (`ground.mu_coulomb`, the
+//!   paper's mu = 0.25), touchdowns included.
+//! - *scheduled figures* (the summary's second line, its definitions before issue 18): the same
+//!   slip and pyramid shares over the samples that the gait has in stance and that carry at least
+//!   [`LOADED_N`]; touchdown is the rise of the stance bit.
 //! - *estimation*: RMSE over the walk window of the total ground force (x, y, z) of the observer
 //!   and of the constrained model against the plant's truth (tick-averaged forces).
 //! - *velocity estimate*: RMSE over the walk window of the controller's estimated body velocity
 //!   (x = forward, y, z; world frame) against the plant's truth. The estimator runs whatever
 //!   `controller.state_source` says, so this is reported for both.
+//! - *ground*: the ground that ran (`ground.mu_coulomb`, `ground.mu_static`) and the controller's
+//!   belief (`controller.mu`), recorded with the figures ([`SummaryBuilder::set_ground`]).
 
 /// Smallest true normal force for a stance foot to count, N.
 pub const LOADED_N: f64 = 2.0;
@@ -84,14 +93,30 @@ pub struct Summary {
     pub min_height_m: f64,
     /// Final v_w, m/s.
     pub final_v_w_m_s: f64,
-    /// Stance samples counted for slip.
+    /// Loaded samples counted for slip (every foot carrying at least [`LOADED_N`]).
     pub slip_samples: u64,
-    /// Share of stance samples slipping, %.
+    /// Share of loaded samples slipping, %.
     pub slip_pct: f64,
-    /// Stance samples counted for the cone.
+    /// Loaded samples counted for the cone.
     pub cone_samples: u64,
-    /// Share of stance samples outside the cone, %.
+    /// Share of loaded samples outside the friction pyramid, %.
     pub cone_pct: f64,
+    /// Share of loaded samples outside the Euclidean cone, %.
+    pub cone_euclid_pct: f64,
+    /// Scheduled stance samples counted for slip (the definition before issue 18).
+    pub scheduled_slip_samples: u64,
+    /// Share of scheduled stance samples slipping, %.
+    pub scheduled_slip_pct: f64,
+    /// Scheduled stance samples counted for the cone.
+    pub scheduled_cone_samples: u64,
+    /// Share of scheduled stance samples outside the friction pyramid, %.
+    pub scheduled_cone_pct: f64,
+    /// The ground's sliding (Coulomb) coefficient that ran (the cone is judged at it).
+    pub ground_mu_coulomb: f64,
+    /// The ground's static (Stribeck peak) coefficient that ran.
+    pub ground_mu_static: f64,
+    /// The controller's belief of mu (`controller.mu`).
+    pub controller_mu: f64,
     /// Observer RMSE of the total ground force (x, y, z), N.
     pub observer_rmse_n: [f64; 3],
     /// Constrained-model RMSE of the total ground force (x, y, z), N.
@@ -120,8 +145,14 @@ pub struct SummaryBuilder {
     ring_len: usize,
     since_td: [f64; 4],
     prev_mask: u32,
+    since_load: [f64; 4],
+    prev_loaded: [bool; 4],
+    walk_started: bool,
     slip_n: u64,
     cone_n: u64,
+    cone_e_n: u64,
+    sched_slip_n: u64,
+    sched_cone_n: u64,
     se_obs: [f64; 3],
     se_con: [f64; 3],
     se_vel: [f64; 3],
@@ -146,8 +177,14 @@ impl SummaryBuilder {
             ring_len: 0,
             since_td: [f64::INFINITY; 4],
             prev_mask: 0b1111,
+            since_load: [f64::INFINITY; 4],
+            prev_loaded: [true; 4],
+            walk_started: false,
             slip_n: 0,
             cone_n: 0,
+            cone_e_n: 0,
+            sched_slip_n: 0,
+            sched_cone_n: 0,
             se_obs: [0.0; 3],
             se_con: [0.0; 3],
             se_vel: [0.0; 3],
@@ -158,6 +195,13 @@ impl SummaryBuilder {
     pub fn set_integrator(&mut self, name: &'static str, substeps: u32) {
         self.s.integrator = name;
         self.s.substeps = substeps;
+    }
+
+    /// Records the ground that ran (sliding and static mu) and the controller's belief of mu.
+    pub fn set_ground(&mut self, mu_coulomb: f64, mu_static: f64, controller_mu: f64) {
+        self.s.ground_mu_coulomb = mu_coulomb;
+        self.s.ground_mu_static = mu_static;
+        self.s.controller_mu = controller_mu;
     }
 
     /// Adds one tick.
@@ -180,7 +224,20 @@ impl SummaryBuilder {
             }
         }
         self.prev_mask = r.stance_mask;
-        if !(r.walking || self.x0.is_some()) {
+        for leg in 0..4 {
+            let loaded = r.foot_force[leg][2] >= LOADED_N;
+            if loaded && !self.prev_loaded[leg] {
+                self.since_load[leg] = 0.0;
+            } else {
+                self.since_load[leg] += self.dt;
+            }
+            self.prev_loaded[leg] = loaded;
+        }
+        // The walk starts at the first lift-off, not at the gait's four-foot stand phase.
+        if r.walking && r.stance_mask & 0b1111 != 0b1111 {
+            self.walk_started = true;
+        }
+        if !self.walk_started {
             return;
         }
         if self.x0.is_none() {
@@ -190,17 +247,24 @@ impl SummaryBuilder {
         s.walk_ticks += 1;
         for leg in 0..4 {
             let f = r.foot_force[leg];
-            if r.stance_mask & (1 << leg) == 0 || f[2] < LOADED_N {
+            if f[2] < LOADED_N {
                 continue;
             }
+            let pyramid = f[0].abs().max(f[1].abs()) > self.mu * f[2];
+            let slipping = r.slip_speed[leg] > SLIP_SPEED;
             s.cone_samples += 1;
-            if f[0].abs().max(f[1].abs()) > self.mu * f[2] {
-                self.cone_n += 1;
-            }
-            if self.since_td[leg] >= TOUCHDOWN_EXCLUSION_S {
+            self.cone_n += u64::from(pyramid);
+            self.cone_e_n += u64::from(f[0].hypot(f[1]) > self.mu * f[2]);
+            if self.since_load[leg] >= TOUCHDOWN_EXCLUSION_S {
                 s.slip_samples += 1;
-                if r.slip_speed[leg] > SLIP_SPEED {
-                    self.slip_n += 1;
+                self.slip_n += u64::from(slipping);
+            }
+            if r.stance_mask & (1 << leg) != 0 {
+                s.scheduled_cone_samples += 1;
+                self.sched_cone_n += u64::from(pyramid);
+                if self.since_td[leg] >= TOUCHDOWN_EXCLUSION_S {
+                    s.scheduled_slip_samples += 1;
+                    self.sched_slip_n += u64::from(slipping);
                 }
             }
         }
@@ -237,6 +301,9 @@ impl SummaryBuilder {
         };
         s.slip_pct = pct(self.slip_n, s.slip_samples);
         s.cone_pct = pct(self.cone_n, s.cone_samples);
+        s.cone_euclid_pct = pct(self.cone_e_n, s.cone_samples);
+        s.scheduled_slip_pct = pct(self.sched_slip_n, s.scheduled_slip_samples);
+        s.scheduled_cone_pct = pct(self.sched_cone_n, s.scheduled_cone_samples);
         let w = s.walk_ticks.max(1) as f64;
         for ax in 0..3 {
             s.observer_rmse_n[ax] = (self.se_obs[ax] / w).sqrt();
@@ -287,13 +354,35 @@ impl Summary {
             ),
         );
         row("min body height", format!("{:.3} m", self.min_height_m));
+        if self.ground_mu_coulomb > 0.0 {
+            row(
+                "ground mu sliding / static; controller's mu",
+                format!(
+                    "{} / {}; {}",
+                    self.ground_mu_coulomb, self.ground_mu_static, self.controller_mu
+                ),
+            );
+        }
         row(
-            "slip: stance samples > 1 cm/s (20 ms after td excl.)",
+            "slip: loaded feet > 1 cm/s (20 ms after td excl.)",
             format!("{:.3} % of {}", self.slip_pct, self.slip_samples),
         );
         row(
-            "cone: stance samples max(|fx|,|fy|) > mu fz",
-            format!("{:.3} % of {}", self.cone_pct, self.cone_samples),
+            "cone: loaded feet, pyramid | Euclidean",
+            format!(
+                "{:.3} % | {:.3} % of {}",
+                self.cone_pct, self.cone_euclid_pct, self.cone_samples
+            ),
+        );
+        row(
+            "scheduled stance feet only: slip | pyramid",
+            format!(
+                "{:.3} % of {} | {:.3} % of {}",
+                self.scheduled_slip_pct,
+                self.scheduled_slip_samples,
+                self.scheduled_cone_pct,
+                self.scheduled_cone_samples
+            ),
         );
         row(
             "observer RMSE total force x, y, z",

@@ -1,6 +1,9 @@
 //! The state estimator (issue: "state estimation for the real robot"): the paper's scenario with
 //! the controller on its own estimate and a noisy simulated IMU; a hop on the thrusters with all
 //! feet in the air; truth refused on hardware.
+//!
+//! Slip and cone are judged as before issue 18, over the scheduled stance feet (the summary's
+//! `scheduled_*` figures); over every loaded foot: `operating_range.rs`, docs/operating-range.md.
 
 use husky::scenario::{Scenario, run, run_with_plant_samples};
 use husky::summary::Summary;
@@ -38,8 +41,16 @@ fn paper_scenario_on_the_estimate_with_imu_noise_walks_and_the_observer_tracks()
     assert!(s.distance_m >= 1.5, "walked {} m", s.distance_m);
     assert!(s.max_roll_deg < 10.0 && s.max_pitch_deg < 10.0, "{s:?}");
     assert!((s.mean_speed_last_5s_m_s - 0.2).abs() < 0.02, "{s:?}");
-    assert!(s.slip_pct <= 1.0, "slip {} %", s.slip_pct);
-    assert!(s.cone_pct <= 1.0, "cone {} %", s.cone_pct);
+    assert!(
+        s.scheduled_slip_pct <= 1.0,
+        "slip {} %",
+        s.scheduled_slip_pct
+    );
+    assert!(
+        s.scheduled_cone_pct <= 1.0,
+        "cone {} %",
+        s.scheduled_cone_pct
+    );
     assert!(
         s.velocity_rmse_m_s[0] <= 0.03,
         "forward velocity RMSE {} m/s",
@@ -70,8 +81,16 @@ fn the_cone_criterion_holds_on_other_imu_noise_draws() {
             "seed {seed}: walked {} m",
             s.distance_m
         );
-        assert!(s.slip_pct <= 1.0, "seed {seed}: slip {} %", s.slip_pct);
-        assert!(s.cone_pct <= 1.0, "seed {seed}: cone {} %", s.cone_pct);
+        assert!(
+            s.scheduled_slip_pct <= 1.0,
+            "seed {seed}: slip {} %",
+            s.scheduled_slip_pct
+        );
+        assert!(
+            s.scheduled_cone_pct <= 1.0,
+            "seed {seed}: cone {} %",
+            s.scheduled_cone_pct
+        );
         assert!(s.velocity_rmse_m_s[0] <= 0.03, "seed {seed}: {s:?}");
     }
 }

@@ -1,5 +1,8 @@
 //! The paper's scenario, in numbers (issue: "the optimisation-free controller and the ground-force
 //! estimators"): the controller library and the plant library in lockstep, as `husky sim` runs them.
+//!
+//! Slip and cone are judged as before issue 18, over the scheduled stance feet (the summary's
+//! `scheduled_*` figures); over every loaded foot: `operating_range.rs`, docs/operating-range.md.
 
 use husky::scenario::{Profile, Scenario, run};
 use husky::summary::Summary;
@@ -23,8 +26,16 @@ fn paper_scenario_walks_without_slip_inside_the_cone_and_the_observer_tracks() {
         s.final_v_w_m_s
     );
     assert!((s.mean_speed_last_5s_m_s - 0.2).abs() < 0.02, "{s:?}");
-    assert!(s.slip_pct <= 1.0, "slip {} %", s.slip_pct);
-    assert!(s.cone_pct <= 1.0, "cone {} %", s.cone_pct);
+    assert!(
+        s.scheduled_slip_pct <= 1.0,
+        "slip {} %",
+        s.scheduled_slip_pct
+    );
+    assert!(
+        s.scheduled_cone_pct <= 1.0,
+        "cone {} %",
+        s.scheduled_cone_pct
+    );
     // Observer: total vertical force RMSE at most 5 % of m g; the constrained model at least twice it.
     assert!(
         s.observer_rmse_z_pct_mg <= 5.0,
@@ -54,18 +65,21 @@ fn erg_prevents_the_slip_and_cone_violations_of_an_aggressive_reference() {
     off_cfg.controller.erg.enabled = false;
     let off = sim(&off_cfg, &scenario);
     eprintln!("ERG on:\n{}\nERG off:\n{}", on.table(), off.table());
-    assert!(on.slip_pct <= 1.0 && on.cone_pct <= 1.0, "ERG on: {on:?}");
     assert!(
-        off.slip_pct >= on.slip_pct + 1.0,
-        "slip off {} vs on {}",
-        off.slip_pct,
-        on.slip_pct
+        on.scheduled_slip_pct <= 1.0 && on.scheduled_cone_pct <= 1.0,
+        "ERG on: {on:?}"
     );
     assert!(
-        off.cone_pct >= 5.0 * on.cone_pct.max(0.1),
+        off.scheduled_slip_pct >= on.scheduled_slip_pct + 1.0,
+        "slip off {} vs on {}",
+        off.scheduled_slip_pct,
+        on.scheduled_slip_pct
+    );
+    assert!(
+        off.scheduled_cone_pct >= 5.0 * on.scheduled_cone_pct.max(0.1),
         "cone off {} vs on {}",
-        off.cone_pct,
-        on.cone_pct
+        off.scheduled_cone_pct,
+        on.scheduled_cone_pct
     );
 }
 

@@ -1,5 +1,8 @@
 //! The paper's scenario on the stick-slip contact step (issue 19): agreement with the RK4
 //! reference at 160 sub-steps on the default ground, and the walk on stiff ground.
+//!
+//! Slip and cone are judged as before issue 18, over the scheduled stance feet (the summary's
+//! `scheduled_*` figures); over every loaded foot: `operating_range.rs`, docs/operating-range.md.
 
 use husky::scenario::{Scenario, run};
 use husky::summary::Summary;
@@ -44,16 +47,19 @@ fn on_the_default_ground_it_matches_rk4_at_160_substeps_in_distance_slip_and_obs
         r.distance_m
     );
     assert!(
-        (s.slip_pct - r.slip_pct).abs() <= 0.1,
+        (s.scheduled_slip_pct - r.scheduled_slip_pct).abs() <= 0.1,
         "slip {} vs {}",
-        s.slip_pct,
-        r.slip_pct
+        s.scheduled_slip_pct,
+        r.scheduled_slip_pct
     );
     // NOT met (issue 19): the cone share, 74.9 % against the reference's 0.052 %. The stance
     // feet are not exactly kinematically consistent (sub-mm/s relative motion from the drives'
     // tracking); the smoothed law absorbs that by creep at a fraction of mu f_n, the true Coulomb
     // law only by sliding at the full s(v) f_n ~ 0.3 f_n > mu_c f_n. Recorded, not asserted.
-    eprintln!("cone {} % vs the reference's {} %", s.cone_pct, r.cone_pct);
+    eprintln!(
+        "cone {} % vs the reference's {} %",
+        s.scheduled_cone_pct, r.scheduled_cone_pct
+    );
     for ax in 0..3 {
         eprintln!(
             "observer RMSE axis {ax}: {} vs {} ({:.2} %)",
@@ -79,8 +85,12 @@ fn on_stiff_ground_of_1e5_and_1e6_n_m_the_scenario_walks_without_slip() {
             (s.mean_speed_last_5s_m_s - 0.2).abs() < 0.02,
             "k {k}: {s:?}"
         );
-        assert!(s.slip_pct <= 1.0, "k {k}: slip {} %", s.slip_pct);
+        assert!(
+            s.scheduled_slip_pct <= 1.0,
+            "k {k}: slip {} %",
+            s.scheduled_slip_pct
+        );
         // NOT met: the cone share (73 % at 1e5; see the agreement test for why).
-        eprintln!("k {k}: cone {} %", s.cone_pct);
+        eprintln!("k {k}: cone {} %", s.scheduled_cone_pct);
     }
 }

@@ -1,0 +1,307 @@
+//! The controller over its operating range (issue 18): `husky sim` runs as the operator runs it,
+//! judged from its per-tick CSV by the reader in `csv_reader/` (independent of the summary code):
+//! slip and cone shares over every foot that carries load, the options at the edge of the range
+//! (`--vx` beyond `v_max`, `--mu`), and the ERG's invariant. Runtimes: docs/operating-range.md.
+
+mod csv_reader;
+
+use std::path::PathBuf;
+use std::process::Command;
+
+use csv_reader::Run;
+
+/// A scratch directory of this process, removed on drop.
+struct Scratch(PathBuf);
+
+impl Scratch {
+    fn new(tag: &str) -> Self {
+        let d = std::env::temp_dir().join(format!("husky_test_{}_{tag}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&d);
+        std::fs::create_dir_all(&d).expect("scratch directory");
+        Self(d)
+    }
+}
+
+impl Drop for Scratch {
+    fn drop(&mut self) {
+        let _ = std::fs::remove_dir_all(&self.0);
+    }
+}
+
+/// What one `husky sim` run left: its CSV, its JSON summary and its stderr.
+struct Sim {
+    run: Run,
+    summary: serde_json::Value,
+    stderr: String,
+}
+
+fn husky_sim(tag: &str, args: &[&str]) -> Sim {
+    let d = Scratch::new(tag);
+    let csv = d.0.join("run.csv");
+    let out = Command::new(env!("CARGO_BIN_EXE_husky"))
+        .arg("sim")
+        .args(args)
+        .arg("--json")
+        .arg("--csv")
+        .arg(&csv)
+        .output()
+        .expect("husky sim runs");
+    let stderr = String::from_utf8_lossy(&out.stderr).into_owned();
+    assert!(out.status.success(), "husky sim {args:?}: {stderr}");
+    let summary = serde_json::from_slice(&out.stdout).expect("a JSON summary");
+    Sim {
+        run: Run::read(&csv),
+        summary,
+        stderr,
+    }
+}
+
+fn num(v: &serde_json::Value, key: &str) -> f64 {
+    v[key]
+        .as_f64()
+        .unwrap_or_else(|| panic!("summary has no number {key}: {v}"))
+}
+
+/// The summary and the independent reader agree on the loaded-feet figures of the same run (the
+/// CSV's 4-decimal forces and the 20 ms window counted in rows may move a sample or two).
+#[test]
+fn csv_reader_agrees_with_the_summary() {
+    let s = husky_sim("agree", &["--duration", "3"]);
+    let f = s.run.figures(0.25);
+    eprintln!("{f:?}\n{:#}", s.summary);
+    assert!(f.loaded > 10_000, "{f:?}");
+    let n = num(&s.summary, "cone_samples");
+    assert!((f.loaded as f64 - n).abs() <= 2.0, "{f:?} vs {n}");
+    let tol = 200.0 / n; // two samples, in %
+    for (mine, key) in [
+        (f.pyramid_pct, "cone_pct"),
+        (f.cone_pct, "cone_euclid_pct"),
+        (f.slip_pct, "slip_pct"),
+    ] {
+        let theirs = num(&s.summary, key);
+        assert!(
+            (mine - theirs).abs() <= tol,
+            "{key}: reader {mine} vs summary {theirs}"
+        );
+    }
+    assert!((f.distance_m - num(&s.summary, "distance_m")).abs() < 1e-5);
+    // The loaded feet are more than the scheduled ones: the landing foot carries load early.
+    assert!(
+        f.loaded as f64 > num(&s.summary, "scheduled_cone_samples"),
+        "{f:?}"
+    );
+    // The walk window starts at the first lift-off, not at the gait's four-foot stand phase.
+    let k0 = s.run.walk_start().expect("it walked");
+    let t0 = s.run.get(k0, "t");
+    assert!((t0 - 2.0).abs() < 0.01, "walk starts at {t0} s");
+    assert_eq!(s.run.len(), 9000);
+}
+
+/// `--vx` beyond `controller.erg.v_max_m_s` runs, clamped, and says so naming v_max.
+#[test]
+fn a_reference_beyond_v_max_is_named() {
+    let s = husky_sim(
+        "vmax",
+        &["--duration", "0.1", "--stand", "0.1", "--vx", "0.8"],
+    );
+    assert!(
+        s.stderr.contains("v_max_m_s = 0.5") && s.stderr.contains("--vx 0.8"),
+        "{}",
+        s.stderr
+    );
+    let s = husky_sim(
+        "vmax_ok",
+        &["--duration", "0.1", "--stand", "0.1", "--vx", "0.5"],
+    );
+    assert!(!s.stderr.contains("v_max"), "{}", s.stderr);
+}
+
+/// `--mu` moves the ground's static coefficient with its sliding one (their ratio, 0.30 / 0.25),
+/// leaves the controller's belief alone, and the summary records the ground that ran.
+#[test]
+fn mu_sets_the_ground_sliding_and_static_coefficients_together() {
+    let s = husky_sim(
+        "mu",
+        &["--duration", "0.1", "--stand", "0.1", "--mu", "0.15"],
+    );
+    assert!((num(&s.summary, "ground_mu_coulomb") - 0.15).abs() < 1e-12);
+    assert!((num(&s.summary, "ground_mu_static") - 0.18).abs() < 1e-12);
+    assert!((num(&s.summary, "controller_mu") - 0.25).abs() < 1e-12);
+    let s = husky_sim(
+        "mu_s",
+        &[
+            "--duration",
+            "0.1",
+            "--stand",
+            "0.1",
+            "--mu",
+            "0.15",
+            "--mu-static",
+            "0.2",
+        ],
+    );
+    assert!((num(&s.summary, "ground_mu_static") - 0.2).abs() < 1e-12);
+}
+
+/// A configuration file laid over the defaults, in the scratch directory `d`.
+fn config_file(d: &Scratch, name: &str, toml: &str) -> String {
+    let p = d.0.join(name);
+    std::fs::write(&p, toml).expect("config file");
+    p.to_string_lossy().into_owned()
+}
+
+/// Runs `husky sim ARGS` (a walk of `walk_s` seconds after the default stand) and returns the
+/// reader's figures at ground friction `mu`, printed for the test log.
+fn judged(tag: &str, walk_s: f64, args: &[&str], mu: f64) -> csv_reader::Figures {
+    let dur = walk_s.to_string();
+    let mut a = vec!["--duration", dur.as_str()];
+    a.extend_from_slice(args);
+    let s = husky_sim(tag, &a);
+    let f = s.run.figures(mu);
+    eprintln!("husky sim {a:?}: {f:?}");
+    f
+}
+
+/// Walk length of the speed rows, s: the ramp and three and a half seconds of steady walking.
+const WALK_S: f64 = 4.0;
+
+/// The bar's rows that the controller meets today (docs/operating-range.md): slip and Euclidean
+/// cone at most 1 % over every loaded foot, judged from the CSV. The paper's 10 s walk (over a
+/// 4 s walk the start weighs more: 1.02 % cone at 0.2 m/s): 3 runs of 11.5 s simulated, ~3 s
+/// each in the test profile.
+#[test]
+fn the_rows_within_the_bar_over_every_loaded_foot() {
+    let d = Scratch::new("belief");
+    let belief = config_file(&d, "belief.toml", "[controller]\nmu = 0.15\n");
+    for (tag, args, mu) in [
+        ("vx0.2", vec!["--vx", "0.2"], 0.25),
+        ("vy0.2", vec!["--vx", "0", "--vy", "0.2"], 0.25),
+        // Ground 0.15 / 0.18, the controller believes 0.15: judged at the ground's 0.15.
+        (
+            "mu0.15",
+            vec!["--mu", "0.15", "--config", belief.as_str()],
+            0.15,
+        ),
+    ] {
+        let f = judged(tag, 10.0, &args, mu);
+        assert!(f.walk_rows > 18_000 && f.loaded > 40_000, "{tag}: {f:?}");
+        assert!(f.slip_pct <= 1.0 && f.cone_pct <= 1.0, "{tag}: {f:?}");
+        assert!(
+            f.pyramid_pct <= f.cone_pct,
+            "{tag}: the pyramid is inside the cone"
+        );
+        // Observer total z RMSE at most 1 % of m g, the constrained model at least 5x worse.
+        assert!(f.observer_rmse_z <= 0.01 * 8.0 * 9.81, "{tag}: {f:?}");
+        assert!(
+            f.constrained_rmse_z >= 5.0 * f.observer_rmse_z,
+            "{tag}: {f:?}"
+        );
+    }
+}
+
+/// The A/B stays visible over every loaded foot: from 0.3 m/s up, the raw reference (`--no-erg`)
+/// slips and leaves the cone clearly more than the governed one. 6 runs of 5.5 s simulated.
+#[test]
+fn without_the_erg_every_speed_from_0_3_m_s_is_clearly_worse() {
+    for vx in ["0.3", "0.4", "0.5"] {
+        let on = judged(&format!("on{vx}"), WALK_S, &["--vx", vx], 0.25);
+        let off = judged(&format!("off{vx}"), WALK_S, &["--vx", vx, "--no-erg"], 0.25);
+        assert!(
+            off.slip_pct >= on.slip_pct + 1.0,
+            "--vx {vx}: slip off {} vs on {}",
+            off.slip_pct,
+            on.slip_pct
+        );
+        assert!(
+            off.cone_pct >= 3.0 * on.cone_pct && off.pyramid_pct >= 3.0 * on.pyramid_pct,
+            "--vx {vx}: cone off {off:?} vs on {on:?}"
+        );
+    }
+}
+
+/// The ERG's invariant over a walking run (0.4 m/s, where its prediction is often negative): in
+/// every row in which the applied reference v_w moved, the margin the governor predicted for that
+/// move (`erg_margin`, the same row) is non-negative. 5.5 s simulated.
+#[test]
+fn the_governed_reference_moves_only_on_a_non_negative_predicted_margin() {
+    let s = husky_sim("invariant", &["--duration", "4", "--vx", "0.4"]);
+    let moves = s.run.v_w_moves();
+    assert!(moves.len() > 300, "v_w moved in {} rows", moves.len());
+    let bad: Vec<(f64, f64)> = moves
+        .iter()
+        .map(|&k| (s.run.get(k, "t"), s.run.get(k, "erg_margin")))
+        .filter(|&(_, h)| h < 0.0 || h.is_nan())
+        .collect();
+    assert!(
+        bad.is_empty(),
+        "v_w moved on a negative prediction (t, margin): {bad:?}"
+    );
+    // The prediction is not trivially positive here: it is negative in some walking rows.
+    let k0 = s.run.walk_start().expect("it walked");
+    let negative = (k0..s.run.len())
+        .filter(|&k| s.run.get(k, "erg_margin") < 0.0)
+        .count();
+    eprintln!(
+        "{} moves, {negative} walking rows with a negative prediction",
+        moves.len()
+    );
+}
+
+/// The bar's rows the controller does not meet yet (issue 18; figures in
+/// docs/operating-range.md). `cargo nextest run --run-ignored only -E 'binary(operating_range)'`.
+#[test]
+#[ignore = "issue 18: the bar is not met yet at 0.3-0.5 m/s, --square 2 and on the estimate"]
+fn the_rows_not_yet_within_the_bar() {
+    let d = Scratch::new("seeds");
+    let mut failed = Vec::new();
+    let mut rows: Vec<(String, Vec<String>, f64, f64)> = ["0.3", "0.4", "0.5"]
+        .iter()
+        .map(|v| {
+            (
+                format!("vx{v}"),
+                vec!["--vx".into(), v.to_string()],
+                1.0,
+                WALK_S,
+            )
+        })
+        .collect();
+    // Two and a half periods of the square reference (one period is within the bar).
+    rows.push((
+        "square2".into(),
+        vec!["--square".into(), "2".into()],
+        1.0,
+        10.0,
+    ));
+    for seed in 1..=3 {
+        let cfg = config_file(
+            &d,
+            &format!("seed{seed}.toml"),
+            &format!("[sim]\nseed = {seed}\n"),
+        );
+        rows.push((
+            format!("estimate seed {seed}"),
+            [
+                "--state-source",
+                "estimate",
+                "--imu-noise",
+                "--config",
+                cfg.as_str(),
+            ]
+            .map(String::from)
+            .to_vec(),
+            1.5,
+            WALK_S,
+        ));
+    }
+    for (tag, args, cone_bar, walk_s) in &rows {
+        let a: Vec<&str> = args.iter().map(String::as_str).collect();
+        let f = judged(&tag.replace(' ', "_"), *walk_s, &a, 0.25);
+        if f.slip_pct > 1.0 || f.cone_pct > *cone_bar {
+            failed.push(format!(
+                "{tag}: slip {:.3} %, cone {:.3} %",
+                f.slip_pct, f.cone_pct
+            ));
+        }
+    }
+    assert!(failed.is_empty(), "{failed:#?}");
+}
