@@ -26,7 +26,8 @@
 //! overshooting by 40 % at ~100 ms, while the feet slip under 1 mm/s (the pitch-translation mode
 //! of the body on the ground springs: ~4 Hz on four feet, ~3 Hz on a diagonal pair, damping ratio
 //! ~0.3 from the ground dampers). So the prediction models the body following its reference through
-//! that mode, per horizontal axis, with `E = p_ref - p` and `Edot = v_w - v`:
+//! that mode, per horizontal axis, with `E = p_ref - p` and `Edot = v_w - v` (the controller passes
+//! the part of `p_ref - p` its stance legs have yet to take up; docs/model.md section 9):
 //!
 //! ```text
 //!   Eddot + 2 zeta omega Edot + omega^2 E = 0,     a_body = omega^2 E + 2 zeta omega Edot
@@ -136,7 +137,8 @@ pub struct PredState {
     pub p: Vector3<f64>,
     /// CoM horizontal velocity (world), m/s.
     pub v: [f64; 2],
-    /// Reference tracking error E = p_ref - p (world, horizontal), m.
+    /// Reference tracking error E = p_ref - p (world, horizontal), m: what the stance legs have
+    /// yet to carry the body (the controller's `stance_tracking_error`).
     pub e: [f64; 2],
     /// Thrust force (world), N.
     pub thrust_force: Vector3<f64>,

@@ -699,6 +699,33 @@ impl Controller {
         }
     }
 
+    /// The ERG's tracking error E (docs/model.md section 9): how far the stance legs have yet to
+    /// carry the body: the mean over the stance feet of `R r_meas - R_ref r_cmd` (the measured foot
+    /// vector in the world less the one its last command puts under the reference pose,
+    /// horizontal), which is `(p_ref - p) + (foot - anchor)`. With every anchor exactly under its
+    /// foot this is `p_ref - p` (the pitch of the body rocking on the ground included); unlike
+    /// `p_ref - p` it does not count an offset the anchors were taken with (a touchdown anchor is
+    /// the swing command in the reference frame, so a reference running ahead of the body, as
+    /// after a raw step of r, carries into the anchors and stays there without loading any foot).
+    fn stance_tracking_error(&self, m: &Meas) -> [f64; 2] {
+        let mut e = [0.0; 2];
+        let mut n = 0.0;
+        for leg in 0..LEGS {
+            if self.swing[leg].is_some() {
+                continue;
+            }
+            let d = m.q * m.r_body[leg] - self.q_ref * self.r_cmd[leg];
+            e[0] += d.x;
+            e[1] += d.y;
+            n += 1.0;
+        }
+        if n > 0.0 {
+            [e[0] / n, e[1] / n]
+        } else {
+            [self.p_ref.x - m.p.x, self.p_ref.y - m.p.y]
+        }
+    }
+
     fn control(&mut self, m: &Meas) {
         // Stance anchors settle to the stance level after touchdown (time constant, s).
         const ANCHOR_SETTLE_S: f64 = 0.05;
@@ -801,7 +828,7 @@ impl Controller {
         // --- ERG ---
         let v_w_prev = self.erg.v_w();
         if walking {
-            let e = [self.p_ref.x - m.p.x, self.p_ref.y - m.p.y];
+            let e = self.stance_tracking_error(m);
             let tw = thrust_wrench(&m.q, &self.params.thruster, &thrust);
             let pred = PredState {
                 p: m.p,
