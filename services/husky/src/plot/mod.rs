@@ -16,7 +16,7 @@
 //! | `fig7_cone.png` | fig. 7 | per leg, friction-cone ratio \|f_t\| / f_n of the stance foot (truth and observer) against mu |
 //! | `fig8_legs.png` | fig. 8 | virtual-leg angles gamma (frontal), phi (sagittal) and length l per leg, from JointState |
 //! | `fig9_grf.png` | fig. 9 | total ground force x, y, z and per-foot z force: truth, momentum observer, constrained model |
-//! | `fig10_erg.png` | fig. 10 | ERG: desired r and applied v_w (x, y), the constraint margin min h and Delta |
+//! | `fig10_erg.png` | fig. 10 | ERG: desired r and applied v_w (x, y), the predicted constraint margin min h against the measured one (truth: min over the loaded feet of mu f_z - max(\|f_x\|, \|f_y\|)), and Delta |
 //!
 //! A stance sample for fig. 7 is what the summary counts (`summary.rs`): the controller's gait
 //! has the foot in stance and its normal force is at least [`crate::summary::LOADED_N`]; other
@@ -607,17 +607,34 @@ fn fig10_erg(c: &Ctx) -> Result<Fig, String> {
             )
         })
         .collect();
-    let mut margin = Line::new("min h over the horizon (inf: none)", OBSERVER);
+    let mut margin = Line::new("predicted: min h over the horizon (inf: none)", OBSERVER);
     let mut delta = Line::new("Delta", MODEL);
     for m in &d.telemetry {
         let t = c.t(m.header.stamp_ns);
         margin.push(t, m.erg_margin);
         delta.push(t, m.erg_delta);
     }
+    // What the ground measured: min over the loaded feet of mu f_z - max(|f_x|, |f_y|) (the ERG's
+    // friction rows, at the ground's mu; truth, so only in simulation).
+    let mu = c.mu.0;
+    let mut measured = Line::new(
+        format!("measured: loaded feet (f_n >= {LOADED_N} N), mu = {mu}"),
+        TRUTH,
+    );
+    for m in &d.truth {
+        let h = m
+            .foot_force
+            .iter()
+            .filter(|f| f[2] >= LOADED_N)
+            .map(|f| mu * f[2] - f[0].abs().max(f[1].abs()))
+            .fold(f64::NAN, f64::min);
+        measured.push(c.t(m.header.stamp_ns), h);
+    }
     let h = Panel::new(
-        "Constraint margin",
+        "Constraint margin: the ERG's prediction and the ground's",
         "h [N]",
         vec![
+            measured,
             margin,
             Line::new("h = 0 (constraint boundary)", LIMIT)
                 .dashed()
@@ -628,7 +645,7 @@ fn fig10_erg(c: &Ctx) -> Result<Fig, String> {
     Ok(Fig {
         title: "Fig. 10  Explicit Reference Governor".into(),
         rows: vec![vel, vec![h, delta]],
-        uses_truth: false,
+        uses_truth: true,
     })
 }
 
