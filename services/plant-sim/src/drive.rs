@@ -8,7 +8,15 @@
 //! - **Reference.** A command holds for one tick as a first-order hold: `q_ref(t) = q_cmd +
 //!   qd_cmd (t - t_k)`, `qd_ref = qd_cmd` (a drive's interpolated-position mode). A controller
 //!   that sends consistent (position, velocity) pairs is tracked without lag; with `qd_cmd = 0` it is
-//!   a plain step. `torque_ff` has no meaning for an ideal position loop on a massless leg and is
+//!   a plain step.
+//! - **CSP drives** (the simulated robot, `husky robot-sim`): the position reference is the
+//!   drive's interpolated target, `q_ref(t) = q0 + s (t - t_k)` with `s` its rate, and the rate
+//!   reference is the velocity offset the master sent, `qd_ref = v_ff` (0 when none is sent):
+//!   `q_ddot = Kp (q_ref - q) + Kd (v_ff - q_dot)`. With `v_ff = s` this is the plant-sim loop
+//!   above. Otherwise the error `e = q - q_ref` obeys `e_ddot = -Kp e - Kd e_dot + Kd (v_ff - s)`,
+//!   whose constant forcing shifts the equilibrium to `e* = Kd (v_ff - s) / Kp`: a drive given
+//!   no feed-forward lags a target moving at `s` by `2 zeta s / w` (the following error of a
+//!   position loop). Advanced exactly as `e* + exp(A tau) (e - e*, e_dot)`. `torque_ff` has no meaning for an ideal position loop on a massless leg and is
 //!   ignored. `JointMode::Hold` (and an unknown mode) holds the positions latched when the hold began.
 //! - **Integration.** The tracking error `e = q - q_ref` obeys `e_ddot = -Kp e - Kd e_dot`, so the
 //!   plant advances it exactly with the matrix exponential `exp(A tau)`, precomputed for the half
@@ -30,6 +38,8 @@ pub(crate) struct Drives {
     phi_half: Matrix2<f64>,
     /// `exp(A h)`.
     phi_full: Matrix2<f64>,
+    /// `Kd / Kp`: the equilibrium error per unit of `v_ff - s`.
+    kd_over_kp: f64,
     q_min: [f64; JOINTS],
     q_max: [f64; JOINTS],
     rate_max: f64,
@@ -42,11 +52,12 @@ pub(crate) struct JointSample {
     pub qd: [f64; JOINTS],
 }
 
-/// The reference of one tick: `q_ref(t) = q0 + qd (t - t_k)`.
+/// The reference of one tick: `q_ref(t) = q0 + qd (t - t_k)`, rate reference `ff`.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub(crate) struct Reference {
     pub q0: [f64; JOINTS],
     pub qd: [f64; JOINTS],
+    pub ff: [f64; JOINTS],
 }
 
 impl Drives {
@@ -65,6 +76,7 @@ impl Drives {
         Drives {
             phi_half: (a * (0.5 * h)).exp(),
             phi_full: (a * h).exp(),
+            kd_over_kp: kd / kp,
             q_min,
             q_max,
             rate_max: params.max_joint_rate,
@@ -77,6 +89,7 @@ impl Drives {
         for j in 0..JOINTS {
             out.q0[j] = r.q0[j].clamp(self.q_min[j], self.q_max[j]);
             out.qd[j] = r.qd[j].clamp(-self.rate_max, self.rate_max);
+            out.ff[j] = r.ff[j].clamp(-self.rate_max, self.rate_max);
         }
         out
     }
@@ -98,18 +111,21 @@ impl Drives {
         let (f00, f01, f10, f11) = (f[(0, 0)], f[(0, 1)], f[(1, 0)], f[(1, 1)]);
         let (tm, te) = (t + 0.5 * h, t + h);
         // Local arrays: nothing can alias them, so the loops vectorise.
-        let (x_q, x_qd, q0, qd0) = (x.q, x.qd, r.q0, r.qd);
+        let (x_q, x_qd, q0, qd0, ff) = (x.q, x.qd, r.q0, r.qd, r.ff);
+        let c = self.kd_over_kp;
         let mut m = JointSample {
             q: [0.0; JOINTS],
             qd: [0.0; JOINTS],
         };
         let mut n = m;
         for j in 0..JOINTS {
-            let e = x_q[j] - (q0[j] + qd0[j] * t);
+            // The equilibrium error (exactly 0 when ff == qd, the plant-sim reference).
+            let es = c * (ff[j] - qd0[j]);
+            let e = x_q[j] - (q0[j] + qd0[j] * t) - es;
             let ed = x_qd[j] - qd0[j];
-            m.q[j] = q0[j] + qd0[j] * tm + (p00 * e + p01 * ed);
+            m.q[j] = q0[j] + qd0[j] * tm + (es + (p00 * e + p01 * ed));
             m.qd[j] = qd0[j] + (p10 * e + p11 * ed);
-            n.q[j] = q0[j] + qd0[j] * te + (f00 * e + f01 * ed);
+            n.q[j] = q0[j] + qd0[j] * te + (es + (f00 * e + f01 * ed));
             n.qd[j] = qd0[j] + (f10 * e + f11 * ed);
         }
         self.project(&mut m);

@@ -103,6 +103,17 @@ use imu::ImuNoise;
 
 pub use husky_model::BodyState as RigidBodyState;
 
+/// The joint references of CSP drives for one tick ([`Plant::step_csp`]), joint units.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct CspTargets {
+    /// The interpolated target at the tick's start, rad.
+    pub position: [f64; JOINTS],
+    /// The interpolated target's rate over the tick, rad/s.
+    pub rate: [f64; JOINTS],
+    /// The velocity feed-forward (the drive's velocity offset), rad/s.
+    pub feed_forward: [f64; JOINTS],
+}
+
 /// Switches for the physics tests: what a configuration cannot express.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct PlantOptions {
@@ -472,29 +483,62 @@ impl Plant {
 
     /// [`Plant::step`] without building the outputs.
     pub fn advance(&mut self, joints: &JointCommand, thrust: &ThrustCommand) {
+        let reference = self.reference(joints);
+        self.advance_reference(&reference, thrust);
+    }
+
+    /// Advances one tick with the joints driven by CSP drives (the simulated robot): per joint
+    /// the drive's interpolated target and its rate, and the velocity feed-forward (the
+    /// velocity offset; 0 when none is sent). See `drive.rs` for the loop. Non-finite values
+    /// hold the joint where it is. Returns the new sample.
+    pub fn step_csp(
+        &mut self,
+        targets: &CspTargets,
+        thrust: &ThrustCommand,
+    ) -> (JointState, BodyState, SimTruth) {
+        let mut r = Reference {
+            q0: targets.position,
+            qd: targets.rate,
+            ff: targets.feed_forward,
+        };
+        for j in 0..JOINTS {
+            if !(r.q0[j].is_finite() && r.qd[j].is_finite() && r.ff[j].is_finite()) {
+                r.q0[j] = self.legs.joints.q[j];
+                r.qd[j] = 0.0;
+                r.ff[j] = 0.0;
+            }
+        }
+        // A later JointCommand Hold latches afresh.
+        self.holding = false;
+        let r = self.drives.clamp_reference(&r);
+        self.advance_reference(&r, thrust);
+        self.sample()
+    }
+
+    fn advance_reference(&mut self, reference: &Reference, thrust: &ThrustCommand) {
         if let Some(imu) = &mut self.imu {
             imu.draw();
         }
         #[cfg(target_arch = "x86_64")]
         if self.avx2 {
             // SAFETY: `avx2` was detected on this CPU when the plant was built.
-            unsafe { self.advance_avx2(joints, thrust) };
+            unsafe { self.advance_avx2(reference, thrust) };
             return;
         }
-        self.advance_portable(joints, thrust);
+        self.advance_portable(reference, thrust);
     }
 
     /// The same code compiled for AVX2 (four lanes, three-operand instructions). No FMA: every
     /// operation rounds exactly as in the portable build, so the results are the same bits.
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx2")]
-    fn advance_avx2(&mut self, joints: &JointCommand, thrust: &ThrustCommand) {
-        self.advance_portable(joints, thrust);
+    fn advance_avx2(&mut self, reference: &Reference, thrust: &ThrustCommand) {
+        self.advance_portable(reference, thrust);
     }
 
     #[inline(always)]
-    fn advance_portable(&mut self, joints: &JointCommand, thrust: &ThrustCommand) {
-        let reference = self.reference(joints);
+    fn advance_portable(&mut self, reference: &Reference, thrust: &ThrustCommand) {
+        let reference = *reference;
         let mut t_n = [0.0; LEGS];
         if thrust.armed == 1 {
             for (t, &c) in t_n.iter_mut().zip(&thrust.thrust_n) {
@@ -772,6 +816,7 @@ impl Plant {
                 self.drives.clamp_reference(&Reference {
                     q0: cmd.position,
                     qd: cmd.velocity,
+                    ff: cmd.velocity,
                 })
             }
             _ => {
@@ -782,6 +827,7 @@ impl Plant {
                 Reference {
                     q0: self.hold_target,
                     qd: [0.0; JOINTS],
+                    ff: [0.0; JOINTS],
                 }
             }
         }
@@ -895,7 +941,11 @@ impl Plant {
     /// Replaces the joint state (clamped into the ranges and the rate limit); a following
     /// `Hold` latches these positions.
     pub fn set_joints(&mut self, q: &[f64; JOINTS], qd: &[f64; JOINTS]) {
-        let r = self.drives.clamp_reference(&Reference { q0: *q, qd: *qd });
+        let r = self.drives.clamp_reference(&Reference {
+            q0: *q,
+            qd: *qd,
+            ff: *qd,
+        });
         self.legs = LegSample::exact(&self.params, JointSample { q: r.q0, qd: r.qd });
         self.holding = false;
         self.solver.reset();

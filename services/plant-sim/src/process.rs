@@ -78,9 +78,13 @@ pub enum ProcessError {
     /// An event port or the lockstep wait.
     #[error("lockstep: {0}")]
     Lockstep(String),
+    /// The front end could not start (its transports, its configuration).
+    #[error("{0}")]
+    FrontEnd(String),
 }
 
-fn plant_publisher<T: Message>(ch: &ipc_types::Channel<T>) -> Result<Pub<T>, ProcessError> {
+/// A publisher of a plant channel; a channel that has one already is [`ProcessError::AnotherPlant`].
+pub fn plant_publisher<T: Message>(ch: &ipc_types::Channel<T>) -> Result<Pub<T>, ProcessError> {
     ipc_types::publisher(ch).map_err(|e| match e {
         ChannelError::PublisherTaken { .. } => ProcessError::AnotherPlant(e),
         other => ProcessError::Channel(other),
@@ -272,77 +276,138 @@ fn update<'a>(c: &Commands, counters: &'a [Counter]) -> StatusUpdate<'a> {
     }
 }
 
-/// Runs the plant process until SIGINT/SIGTERM. Call with tracing already initialised.
-pub fn run(config: &Config, opts: Options) -> Result<(), ProcessError> {
-    run_with(config, opts, || {})
+/// What the plant is connected to: the process shell ([`run_front_end`]) owns the node, the
+/// plant, the real-time cycle, the loop statistics, NodeStatus, sd_notify, the watchdog and
+/// shutdown; a front end owns the plant's inputs and outputs. `husky plant-sim` is the
+/// iceoryx2 front end of this module (JointCommand and ThrustCommand in; JointState, BodyState
+/// and SimTruth out); `husky robot-sim` puts the simulated robot's drives and autopilot there.
+pub trait FrontEnd {
+    /// Before the first tick (real time), at `now_ns`.
+    fn start(&mut self, plant: &Plant, now_ns: u64);
+    /// One real-time tick at `now_ns` (the cycle's wake time): take the inputs, step the plant
+    /// once, hand its outputs on. Must not allocate, log or block.
+    fn tick(&mut self, plant: &mut Plant, now_ns: u64);
+    /// The NodeStatus to publish now.
+    fn status(&mut self, ticks: u64, epoch: u64) -> StatusUpdate<'_>;
+    /// Every way out of the loop (a stop request, an error): leave nothing moving.
+    fn stop(&mut self, plant: &mut Plant, now_ns: u64);
+    /// Lockstep with the controller; only the iceoryx2 front end has it.
+    fn lockstep(&mut self, _ctx: LockstepContext<'_>) -> Result<(), ProcessError> {
+        Err(ProcessError::Lockstep(
+            "this front end runs in real time only".into(),
+        ))
+    }
 }
 
-/// [`run`], calling `on_ready` once the plant owns its channels (before the loop starts).
-pub fn run_with(
-    config: &Config,
-    opts: Options,
-    on_ready: impl FnOnce(),
-) -> Result<(), ProcessError> {
-    let shutdown = install_shutdown_handler()?;
-    let node = create_node(config, NODE_NAME)?;
-    let mut plant = Plant::new(config)?;
-    let epoch = new_epoch();
-    plant.set_epoch(epoch);
-    let mut out = Outputs {
-        js: plant_publisher(&ipc_types::joint_state(&node)?)?,
-        bs: plant_publisher(&ipc_types::body_state(&node)?)?,
-        truth: plant_publisher(&ipc_types::sim_truth(&node)?)?,
-        failures: 0,
-    };
-    let mut hold_joints = JointCommand::zeroed();
-    hold_joints.header.source = Source::Sim as u32;
-    hold_joints.mode = JointMode::Hold as u32;
-    let mut cmd = Commands {
-        jc_sub: ipc_types::subscriber(&ipc_types::joint_command(&node)?, REALTIME_BUFFER)?,
-        tc_sub: ipc_types::subscriber(&ipc_types::thrust_command(&node)?, REALTIME_BUFFER)?,
-        safety_sub: ipc_types::subscriber(&ipc_types::safety_command(&node)?, 64)?,
-        latch: EStopLatch::new(),
-        jc: None,
-        tc: None,
-        jc_at_ns: None,
-        tc_at_ns: None,
-        timeout_ns: (config.sim.command_timeout_ms * 1e6) as u64,
-        hold_joints,
-        zero_thrust: ThrustCommand::zeroed(),
-        holding: true,
-        trips: 0,
-        rejected: 0,
-    };
-    on_ready();
-    let period = Duration::from_secs_f64(1.0 / config.sim.rate_hz);
-    let stats = start_loop_stats(NODE_NAME, period)?;
-    let mut recorder = stats.recorder;
-    let mut status = StatusPublisher::new(
-        &node,
-        config,
-        NODE_NAME,
-        Source::Sim,
-        epoch,
-        Some(stats.reader.clone()),
-    )?;
-    let notify = SdNotify::from_env();
-    let _watchdog = match watchdog_interval() {
-        Some(every) => {
-            let r = stats.reader.clone();
-            Some(spawn_watchdog(notify.clone(), every, move || r.ticks())?)
-        }
-        None => None,
-    };
-    if opts.lockstep {
+/// What the shell lends a front end for lockstep.
+#[allow(missing_debug_implementations)]
+pub struct LockstepContext<'a> {
+    /// The process's node.
+    pub node: &'a iceoryx2::node::Node<ipc_types::Ipc>,
+    /// The plant.
+    pub plant: &'a mut Plant,
+    /// This start's epoch.
+    pub epoch: u64,
+    /// Shutdown.
+    pub shutdown: &'a husky_runtime::Shutdown,
+    /// sd_notify.
+    pub notify: &'a SdNotify,
+    /// The loop statistics.
+    pub recorder: &'a mut husky_runtime::TickRecorder,
+    /// NodeStatus.
+    pub status: &'a mut StatusPublisher,
+}
+
+/// The iceoryx2 front end of `husky plant-sim` (module docs).
+struct IpcFrontEnd {
+    out: Outputs,
+    cmd: Commands,
+    counters: [Counter; 6],
+}
+
+impl IpcFrontEnd {
+    fn new(
+        node: &iceoryx2::node::Node<ipc_types::Ipc>,
+        config: &Config,
+    ) -> Result<Self, ProcessError> {
+        let out = Outputs {
+            js: plant_publisher(&ipc_types::joint_state(node)?)?,
+            bs: plant_publisher(&ipc_types::body_state(node)?)?,
+            truth: plant_publisher(&ipc_types::sim_truth(node)?)?,
+            failures: 0,
+        };
+        let mut hold_joints = JointCommand::zeroed();
+        hold_joints.header.source = Source::Sim as u32;
+        hold_joints.mode = JointMode::Hold as u32;
+        let cmd = Commands {
+            jc_sub: ipc_types::subscriber(&ipc_types::joint_command(node)?, REALTIME_BUFFER)?,
+            tc_sub: ipc_types::subscriber(&ipc_types::thrust_command(node)?, REALTIME_BUFFER)?,
+            safety_sub: ipc_types::subscriber(&ipc_types::safety_command(node)?, 64)?,
+            latch: EStopLatch::new(),
+            jc: None,
+            tc: None,
+            jc_at_ns: None,
+            tc_at_ns: None,
+            timeout_ns: (config.sim.command_timeout_ms * 1e6) as u64,
+            hold_joints,
+            zero_thrust: ThrustCommand::zeroed(),
+            holding: true,
+            trips: 0,
+            rejected: 0,
+        };
+        let counters = cmd.counters(0, 0);
+        Ok(Self { out, cmd, counters })
+    }
+}
+
+impl FrontEnd for IpcFrontEnd {
+    fn start(&mut self, plant: &Plant, now_ns: u64) {
+        // The initial state at once, so a controller sees the plant from the first tick.
+        self.out.publish(&plant.sample(), Some(now_ns));
+    }
+
+    fn tick(&mut self, plant: &mut Plant, now_ns: u64) {
+        self.cmd.drain(now_ns);
+        let (j, t) = self.cmd.current(now_ns);
+        let (j, t) = (*j, *t);
+        let sample = plant.step(&j, &t);
+        self.out.publish(&sample, Some(monotonic_ns()));
+    }
+
+    fn status(&mut self, ticks: u64, epoch: u64) -> StatusUpdate<'_> {
+        self.counters = self.cmd.counters(ticks, epoch);
+        update(&self.cmd, &self.counters)
+    }
+
+    fn stop(&mut self, plant: &mut Plant, _now_ns: u64) {
+        tracing::info!(
+            ticks = plant.tick(),
+            watchdog_trips = self.cmd.trips,
+            send_failures = self.out.failures,
+            "plant-sim stopped"
+        );
+    }
+
+    fn lockstep(&mut self, ctx: LockstepContext<'_>) -> Result<(), ProcessError> {
+        let LockstepContext {
+            node,
+            plant,
+            epoch,
+            shutdown,
+            notify,
+            recorder,
+            status,
+        } = ctx;
+        let (out, cmd) = (&mut self.out, &mut self.cmd);
         let ipc_types::LockstepPorts { listener, notifier } =
-            ipc_types::lockstep_ports(&node, LOCKSTEP_COMMAND_EVENT, LOCKSTEP_STATE_EVENT)?;
+            ipc_types::lockstep_ports(node, LOCKSTEP_COMMAND_EVENT, LOCKSTEP_STATE_EVENT)?;
         let waitset = create_waitset()?;
         let _guard = waitset
             .attach_notification(&listener)
             .map_err(|e| ProcessError::Lockstep(format!("attach: {e:?}")))?;
         tracing::info!(epoch, "plant-sim ready (lockstep)");
         notify.ready()?;
-        let mut gate = RecorderGate::new(&node)?;
+        let mut gate = RecorderGate::new(node)?;
         let mut sample = plant.sample();
         let mut last_step_ns = 0u64;
         'run: while !shutdown.requested() {
@@ -392,46 +457,112 @@ pub fn run_with(
             last_step_ns = now;
             recorder.record_sample(period_ns, now.saturating_sub(t0), 0);
             let counters = cmd.counters(plant.tick(), epoch);
-            status.publish_if_due(now, &update(&cmd, &counters));
+            status.publish_if_due(now, &update(cmd, &counters));
         }
         if gate.waits > 0 {
             tracing::info!(ticks = gate.waits, "lockstep: waited for the recorder");
         }
-    } else {
-        let rt = apply_realtime(config.realtime.lock_memory, &config.realtime.plant);
-        tracing::info!(epoch, "plant-sim ready (real-time, {period:?}); {rt}");
-        notify.ready()?;
-        let mut cycle = Cycle::new(period)?;
-        // The initial state at once, so a controller sees the plant from the first tick.
-        out.publish(&plant.sample(), Some(monotonic_ns()));
-        while !shutdown.requested() {
-            let tick = cycle.wait();
-            cmd.drain(tick.wake_ns);
-            let (j, t) = cmd.current(tick.wake_ns);
-            let (j, t) = (*j, *t);
-            let sample = plant.step(&j, &t);
-            out.publish(&sample, Some(monotonic_ns()));
-            recorder.record(&tick, monotonic_ns().saturating_sub(tick.wake_ns));
-            let counters = cmd.counters(plant.tick(), epoch);
-            status.publish_if_due(tick.wake_ns, &update(&cmd, &counters));
-        }
+        Ok(())
     }
-    let counters = cmd.counters(plant.tick(), epoch);
+}
+
+/// Runs the plant process until SIGINT/SIGTERM. Call with tracing already initialised.
+pub fn run(config: &Config, opts: Options) -> Result<(), ProcessError> {
+    run_with(config, opts, || {})
+}
+
+/// [`run`], calling `on_ready` once the plant owns its channels (before the loop starts).
+pub fn run_with(
+    config: &Config,
+    opts: Options,
+    on_ready: impl FnOnce(),
+) -> Result<(), ProcessError> {
+    run_front_end(
+        config,
+        opts,
+        NODE_NAME,
+        Source::Sim,
+        |node, _plant, _epoch| IpcFrontEnd::new(node, config),
+        on_ready,
+    )
+}
+
+/// The process shell with the front end `make` builds (given the node, the plant and the
+/// epoch of this start), under node and status name `node_name`; `on_ready` once the front end
+/// exists (its channels are ours), before the loop starts. Runs until SIGINT/SIGTERM, then
+/// [`FrontEnd::stop`] and a last NodeStatus (Stopping).
+pub fn run_front_end<F: FrontEnd>(
+    config: &Config,
+    opts: Options,
+    node_name: &'static str,
+    source: Source,
+    make: impl FnOnce(&iceoryx2::node::Node<ipc_types::Ipc>, &mut Plant, u64) -> Result<F, ProcessError>,
+    on_ready: impl FnOnce(),
+) -> Result<(), ProcessError> {
+    let shutdown = install_shutdown_handler()?;
+    let node = create_node(config, node_name)?;
+    let mut plant = Plant::new(config)?;
+    let epoch = new_epoch();
+    plant.set_epoch(epoch);
+    let mut front = make(&node, &mut plant, epoch)?;
+    on_ready();
+    let period = Duration::from_secs_f64(1.0 / config.sim.rate_hz);
+    let stats = start_loop_stats(node_name, period)?;
+    let mut recorder = stats.recorder;
+    let mut status = StatusPublisher::new(
+        &node,
+        config,
+        node_name,
+        source,
+        epoch,
+        Some(stats.reader.clone()),
+    )?;
+    let notify = SdNotify::from_env();
+    let _watchdog = match watchdog_interval() {
+        Some(every) => {
+            let r = stats.reader.clone();
+            Some(spawn_watchdog(notify.clone(), every, move || r.ticks())?)
+        }
+        None => None,
+    };
+    let result = if opts.lockstep {
+        front.lockstep(LockstepContext {
+            node: &node,
+            plant: &mut plant,
+            epoch,
+            shutdown: &shutdown,
+            notify: &notify,
+            recorder: &mut recorder,
+            status: &mut status,
+        })
+    } else {
+        (|| -> Result<(), ProcessError> {
+            let rt = apply_realtime(config.realtime.lock_memory, &config.realtime.plant);
+            tracing::info!(epoch, "{node_name} ready (real-time, {period:?}); {rt}");
+            notify.ready()?;
+            let mut cycle = Cycle::new(period)?;
+            front.start(&plant, monotonic_ns());
+            while !shutdown.requested() {
+                let tick = cycle.wait();
+                front.tick(&mut plant, tick.wake_ns);
+                recorder.record(&tick, monotonic_ns().saturating_sub(tick.wake_ns));
+                status.publish_if_due(tick.wake_ns, &front.status(plant.tick(), epoch));
+            }
+            Ok(())
+        })()
+    };
+    front.stop(&mut plant, monotonic_ns());
+    let ticks = plant.tick();
+    let stopping = front.status(ticks, epoch);
     status.publish_now(
         monotonic_ns(),
         &StatusUpdate {
             health: Health::Stopping,
             mode: 0,
             detail: "stopping",
-            counters: &counters,
+            counters: stopping.counters,
         },
     );
     notify.stopping()?;
-    tracing::info!(
-        ticks = plant.tick(),
-        watchdog_trips = cmd.trips,
-        send_failures = out.failures,
-        "plant-sim stopped"
-    );
-    Ok(())
+    result
 }

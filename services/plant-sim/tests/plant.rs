@@ -176,6 +176,49 @@ fn drives_track_a_ramp_without_lag() {
 }
 
 #[test]
+fn csp_drives_lag_a_ramp_by_the_following_error_without_feed_forward() {
+    // A CSP drive's target moves at s; its position loop q'' = Kp (q_ref - q) + Kd (v_ff - q')
+    // settles at q_ref - q = Kd (s - v_ff) / Kp = 2 zeta (s - v_ff) / w: 2 s / w without the
+    // velocity offset (critically damped), none with v_ff = s.
+    let w = 2.0 * std::f64::consts::PI * config().sim.drive_bandwidth_hz;
+    let rate = 2.0;
+    for (ff, lag) in [(0.0, 2.0 * rate / w), (rate, 0.0), (0.5 * rate, rate / w)] {
+        let mut plant = free_plant();
+        let q0 = *plant.joint_positions();
+        let mut t = husky_plant_sim::CspTargets {
+            position: q0,
+            rate: [0.0; JOINTS],
+            feed_forward: [0.0; JOINTS],
+        };
+        t.rate[4] = rate;
+        t.feed_forward[4] = ff;
+        for k in 0..400 {
+            t.position[4] = q0[4] + rate * k as f64 * 5e-4;
+            plant.step_csp(&t, &no_thrust());
+        }
+        let target = q0[4] + rate * 400.0 * 5e-4;
+        assert_abs_diff_eq!(plant.joint_positions()[4], target - lag, epsilon = 1e-9);
+        assert_abs_diff_eq!(plant.joint_velocities()[4], rate, epsilon = 1e-9);
+        assert_eq!(plant.joint_positions()[3], q0[3]);
+    }
+    // A step of the target with no rate is the critically damped step response, as plant-sim's.
+    let mut plant = free_plant();
+    let q0 = *plant.joint_positions();
+    let mut t = husky_plant_sim::CspTargets {
+        position: q0,
+        rate: [0.0; JOINTS],
+        feed_forward: [0.0; JOINTS],
+    };
+    t.position[1] += 0.1;
+    for _ in 0..40 {
+        plant.step_csp(&t, &no_thrust());
+        let tt = plant.time_s();
+        let expected = q0[1] + 0.1 * (1.0 - (1.0 + w * tt) * (-w * tt).exp());
+        assert_abs_diff_eq!(plant.joint_positions()[1], expected, epsilon = 1e-12);
+    }
+}
+
+#[test]
 fn hold_keeps_the_positions_latched_when_it_began() {
     let mut plant = plant();
     let mut target = *plant.joint_positions();
