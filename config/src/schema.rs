@@ -502,6 +502,9 @@ pub struct Can {
     pub command_hold_ms: f64,
     /// Command watchdog: quick stop after, ms.
     pub quick_stop_ms: f64,
+    /// Send the JointCommand's velocity as the CSP velocity offset 0x60B1 (RPDO2) when the bus
+    /// budget allows it (docs/can-driver.md, "Bus load"); false: position only.
+    pub velocity_offset: bool,
     /// Buses.
     pub bus: Vec<CanBus>,
     /// Drives.

@@ -9,8 +9,9 @@
 //!    bit 31 set (invalid), transmission type 1 (synchronous, every SYNC), mapping count 0, the
 //!    mapping entries, the mapping count, then the COB-ID with bit 31 clear. The PDOs this master
 //!    does not use are written invalid (ELMO's defaults map RPDO2/TPDO2 to its binary interpreter,
-//!    docs/drivers.md): RPDO1 = controlword + target position; TPDO1 = statusword + position actual;
-//!    TPDO2 = velocity actual + torque actual when the bus budget allows.
+//!    docs/drivers.md): RPDO1 = controlword + target position; RPDO2 = velocity offset 0x60B1
+//!    when the bus budget allows (and `can.velocity_offset`); TPDO1 = statusword + position
+//!    actual; TPDO2 = velocity actual + torque actual when the bus budget allows.
 //! 4. Modes of operation 0x6060 = 8 (CSP), read back from 0x6061 (CiA 402 section 6.3).
 //! 5. Interpolation time period 0x60C2 = the SYNC period (CiA 402 section 9.3.2).
 //! 6. NMT start, wait for the first TPDO1, then the CiA 402 walk to Operation Enabled.
@@ -23,7 +24,7 @@ use crate::cia301::{
 use crate::cia402::{
     ABORT_CONNECTION_OPTION, CONTROLWORD, INTERPOLATION_PERIOD_INDEX, INTERPOLATION_PERIOD_VALUE,
     MODE_CSP, MODES_OF_OPERATION, MODES_OF_OPERATION_DISPLAY, POSITION_ACTUAL, STATUSWORD,
-    TARGET_POSITION, TORQUE_ACTUAL, VELOCITY_ACTUAL, interpolation_period,
+    TARGET_POSITION, TORQUE_ACTUAL, VELOCITY_ACTUAL, VELOCITY_OFFSET, interpolation_period,
 };
 use crate::frame::{CobId, NodeId, ObjectIndex};
 use crate::sdo::SdoError;
@@ -162,6 +163,7 @@ impl BootPlan {
         heartbeat_ms: u16,
         consumer: Option<(NodeId, u16)>,
         tpdo2: bool,
+        velocity_offset: bool,
     ) -> Option<Self> {
         let (ip_value, ip_index) = interpolation_period(period_us)?;
         let mut b = Builder(Vec::with_capacity(48));
@@ -195,7 +197,18 @@ impl BootPlan {
             rpdo(0),
             &[(CONTROLWORD, 16), (TARGET_POSITION, 32)],
         );
-        for k in 1..4 {
+        let first_unused_rpdo = if velocity_offset {
+            b.pdo(
+                RPDO_COMM_BASE + 1,
+                RPDO_MAP_BASE + 1,
+                rpdo(1),
+                &[(VELOCITY_OFFSET, 32)],
+            );
+            2
+        } else {
+            1
+        };
+        for k in first_unused_rpdo..4 {
             b.disable(RPDO_COMM_BASE + k as u16, rpdo(k));
         }
         b.pdo(
@@ -275,7 +288,7 @@ mod tests {
     #[test]
     fn plan_follows_the_bit_31_sequence_for_rpdo1() {
         let n = NodeId::new(2).unwrap();
-        let p = BootPlan::new(n, 2000, 100, None, true).unwrap();
+        let p = BootPlan::new(n, 2000, 100, None, true, false).unwrap();
         let w: Vec<_> = p
             .steps()
             .iter()
@@ -305,7 +318,7 @@ mod tests {
     #[test]
     fn without_tpdo2_it_is_disabled_and_not_mapped() {
         let n = NodeId::new(2).unwrap();
-        let p = BootPlan::new(n, 2000, 100, None, false).unwrap();
+        let p = BootPlan::new(n, 2000, 100, None, false, false).unwrap();
         assert!(p.steps().contains(&BootStep::Write {
             object: ObjectIndex::new(0x1801, 1),
             value: 0x8000_0282,
@@ -319,7 +332,36 @@ mod tests {
     }
 
     #[test]
+    fn velocity_offset_is_rpdo2_mapped_to_0x60b1() {
+        let n = NodeId::new(2).unwrap();
+        let p = BootPlan::new(n, 2000, 100, None, true, true).unwrap();
+        let w: Vec<_> = p
+            .steps()
+            .iter()
+            .filter_map(|s| match s {
+                BootStep::Write { object, value, .. }
+                    if object.index == 0x1401 || object.index == 0x1601 =>
+                {
+                    Some((object.index, object.sub, *value))
+                }
+                _ => None,
+            })
+            .collect();
+        assert_eq!(
+            w,
+            [
+                (0x1401, 1, 0x8000_0302),
+                (0x1401, 2, 1),
+                (0x1601, 0, 0),
+                (0x1601, 1, 0x60B1_0020),
+                (0x1601, 0, 1),
+                (0x1401, 1, 0x0000_0302),
+            ]
+        );
+    }
+
+    #[test]
     fn unrepresentable_period_gives_no_plan() {
-        assert!(BootPlan::new(NodeId::new(1).unwrap(), 1001, 100, None, true).is_none());
+        assert!(BootPlan::new(NodeId::new(1).unwrap(), 1001, 100, None, true, true).is_none());
     }
 }

@@ -92,6 +92,8 @@ pub struct BusConfig {
     pub exit_timeout_ms: u32,
     /// Worst-case bus-load limit, percent.
     pub load_limit_pct: f64,
+    /// Map the velocity offset 0x60B1 in RPDO2 when the load allows (`can.velocity_offset`).
+    pub velocity_offset: bool,
 }
 
 impl BusConfig {
@@ -167,6 +169,7 @@ pub fn bus_configs(c: &Config) -> Result<Vec<BusConfig>, BusConfigError> {
             heartbeat_consumer_ms,
             exit_timeout_ms: k.exit_timeout_ms,
             load_limit_pct: k.load_limit_pct,
+            velocity_offset: k.velocity_offset,
         });
     }
     for (i, d) in k.drive.iter().enumerate() {

@@ -8,13 +8,25 @@
 //! "Controller Area Network (CAN) schedulability analysis", Real-Time Systems 35, 2007, eq. 1).
 //! An 8-byte frame: 111 bits unstuffed, 135 worst case.
 //!
-//! Per cycle this master sends SYNC (0 bytes) and one RPDO1 per drive (controlword + target
-//! position, 6 bytes); each drive answers TPDO1 (statusword + actual position, 6 bytes) and,
-//! where the budget allows, TPDO2 (actual velocity + actual torque, 6 bytes). Heartbeats
-//! (1 byte per drive per heartbeat period) are added. Load = worst-case bits per second / bit rate.
+//! Per cycle this master sends SYNC (0 bytes), one RPDO1 per drive (controlword + target
+//! position, 6 bytes) and, where the budget allows, one RPDO2 per drive (the velocity offset
+//! 0x60B1, the CSP velocity feed-forward, 4 bytes); each drive answers TPDO1 (statusword + actual
+//! position, 6 bytes) and, where the budget allows, TPDO2 (actual velocity + actual torque, 6
+//! bytes). Heartbeats (1 byte per drive per heartbeat period) are added. Load = worst-case bits
+//! per second / bit rate.
+//!
+//! What goes first when the budget is short ([`plan_bus_load`]): TPDO2, then the velocity offset.
+//! The velocity offset is what the controller commands (without it a CSP drive lags a moving
+//! target by its position loop's following error); TPDO2's velocity can be differentiated from
+//! TPDO1's position, and its torque is telemetry. At the shipped layout (3 drives, 500 Hz,
+//! 1 Mbit/s, 100 ms heartbeats) everything fits: (55 + 3 (115 + 95 + 115 + 115)) 500 + 1950 =
+//! 689,450 bit/s, 68.9 % of the 70 % limit (54.7 % without the velocity offset, 51.7 % without
+//! TPDO2, 37.4 % with neither).
 
 /// Data bytes of RPDO1 (controlword u16 + target position i32).
 pub const RPDO1_BYTES: usize = 6;
+/// Data bytes of RPDO2 (velocity offset i32).
+pub const RPDO2_BYTES: usize = 4;
 /// Data bytes of TPDO1 (statusword u16 + position actual i32).
 pub const TPDO1_BYTES: usize = 6;
 /// Data bytes of TPDO2 (velocity actual i32 + torque actual i16).
@@ -52,16 +64,19 @@ pub struct BusLoad {
     pub load_pct: f64,
     /// Whether TPDO2 is counted.
     pub tpdo2: bool,
+    /// Whether RPDO2 (the velocity offset) is counted.
+    pub velocity_offset: bool,
 }
 
 /// Worst-case load of `drives` drives at `cycle_hz` on a `bitrate` bus with heartbeats every
-/// `heartbeat_ms`, with or without TPDO2.
+/// `heartbeat_ms`, with or without TPDO2 and RPDO2 (the velocity offset).
 pub fn bus_load(
     drives: usize,
     cycle_hz: f64,
     bitrate: u32,
     heartbeat_ms: u32,
     tpdo2: bool,
+    velocity_offset: bool,
 ) -> BusLoad {
     let per_drive = frame_bits_worst(RPDO1_BYTES)
         + frame_bits_worst(TPDO1_BYTES)
@@ -69,9 +84,14 @@ pub fn bus_load(
             frame_bits_worst(TPDO2_BYTES)
         } else {
             0
+        }
+        + if velocity_offset {
+            frame_bits_worst(RPDO2_BYTES)
+        } else {
+            0
         };
     let bits_per_cycle = frame_bits_worst(SYNC_BYTES) + drives as u32 * per_drive;
-    let frames_per_cycle = 1 + drives as u32 * if tpdo2 { 3 } else { 2 };
+    let frames_per_cycle = 1 + drives as u32 * (2 + u32::from(tpdo2) + u32::from(velocity_offset));
     let heartbeat_bits_per_s = if heartbeat_ms == 0 {
         0.0
     } else {
@@ -87,6 +107,7 @@ pub fn bus_load(
         bitrate,
         load_pct: 100.0 * bits_per_s / f64::from(bitrate.max(1)),
         tpdo2,
+        velocity_offset,
     }
 }
 
@@ -116,8 +137,10 @@ pub struct BusLoadError {
     pub limit_pct: f64,
 }
 
-/// Plans one bus: TPDO2 when the load with it stays within `limit_pct`, without it when that
-/// fits, else the error naming the numbers.
+/// Plans one bus: the first layout whose load stays within `limit_pct` of, in this order, the
+/// velocity offset (when `velocity_offset` asks for it) and TPDO2, the velocity offset without
+/// TPDO2, and neither; else the error naming the numbers of the smallest layout.
+#[allow(clippy::too_many_arguments)]
 pub fn plan_bus_load(
     bus: usize,
     interface: &str,
@@ -126,15 +149,20 @@ pub fn plan_bus_load(
     bitrate: u32,
     heartbeat_ms: u32,
     limit_pct: f64,
+    velocity_offset: bool,
 ) -> Result<BusLoad, BusLoadError> {
-    let with = bus_load(drives, cycle_hz, bitrate, heartbeat_ms, true);
-    if with.load_pct <= limit_pct {
-        return Ok(with);
+    let layouts: &[(bool, bool)] = if velocity_offset {
+        &[(true, true), (false, true), (false, false)]
+    } else {
+        &[(true, false), (false, false)]
+    };
+    for &(tpdo2, vo) in layouts {
+        let l = bus_load(drives, cycle_hz, bitrate, heartbeat_ms, tpdo2, vo);
+        if l.load_pct <= limit_pct {
+            return Ok(l);
+        }
     }
-    let without = bus_load(drives, cycle_hz, bitrate, heartbeat_ms, false);
-    if without.load_pct <= limit_pct {
-        return Ok(without);
-    }
+    let without = bus_load(drives, cycle_hz, bitrate, heartbeat_ms, false, false);
     Err(BusLoadError {
         bus,
         interface: interface.to_string(),
@@ -170,19 +198,29 @@ mod tests {
     }
 
     #[test]
-    fn default_layout_fits_with_tpdo2() {
-        let l = plan_bus_load(0, "can0", 3, 500.0, 1_000_000, 100, 70.0).unwrap();
-        assert!(l.tpdo2);
+    fn default_layout_fits_with_the_velocity_offset_and_tpdo2() {
+        assert_eq!(frame_bits_worst(4), 95);
+        let l = plan_bus_load(0, "can0", 3, 500.0, 1_000_000, 100, 70.0, true).unwrap();
+        assert!(l.tpdo2 && l.velocity_offset);
+        assert_eq!(l.frames_per_cycle, 13);
+        // (55 + 3 * (115 + 95 + 115 + 115)) * 500 + 3 * 65 * 10 = 689,450 bit/s.
+        assert!((l.load_pct - 68.945).abs() < 1e-9, "{}", l.load_pct);
+        // Without the velocity offset: (55 + 9 * 115) * 500 + 1950 = 546,950 bit/s.
+        let l = plan_bus_load(0, "can0", 3, 500.0, 1_000_000, 100, 70.0, false).unwrap();
+        assert!(l.tpdo2 && !l.velocity_offset);
         assert_eq!(l.frames_per_cycle, 10);
-        // (55 + 9 * 115) * 500 + 3 * 65 * 10 = 546,950 bit/s.
         assert!((l.load_pct - 54.695).abs() < 1e-9, "{}", l.load_pct);
     }
 
     #[test]
-    fn tpdo2_is_dropped_before_refusing() {
-        // 1 kHz, 3 drives: 109 % with TPDO2, 74.7 % without: over 70, under 80.
-        let l = plan_bus_load(0, "can0", 3, 1000.0, 1_000_000, 100, 80.0).unwrap();
-        assert!(!l.tpdo2);
-        assert!(plan_bus_load(0, "can0", 3, 1000.0, 1_000_000, 100, 70.0).is_err());
+    fn tpdo2_goes_first_then_the_velocity_offset_then_refusal() {
+        // 500 Hz, 3 drives, limit 60 %: 68.9 % with both, 51.7 % with the velocity offset only.
+        let l = plan_bus_load(0, "can0", 3, 500.0, 1_000_000, 100, 60.0, true).unwrap();
+        assert!(!l.tpdo2 && l.velocity_offset);
+        assert!((l.load_pct - 51.695).abs() < 1e-9, "{}", l.load_pct);
+        // 1 kHz, 3 drives: 138 % with both, 103 % with the offset, 74.7 % with neither.
+        let l = plan_bus_load(0, "can0", 3, 1000.0, 1_000_000, 100, 80.0, true).unwrap();
+        assert!(!l.tpdo2 && !l.velocity_offset);
+        assert!(plan_bus_load(0, "can0", 3, 1000.0, 1_000_000, 100, 70.0, true).is_err());
     }
 }

@@ -44,6 +44,9 @@ pub const TARGET_POSITION: ObjectIndex = ObjectIndex::new(0x607A, 0);
 pub const INTERPOLATION_PERIOD_VALUE: ObjectIndex = ObjectIndex::new(0x60C2, 1);
 /// Interpolation time index (i8, power of ten of seconds).
 pub const INTERPOLATION_PERIOD_INDEX: ObjectIndex = ObjectIndex::new(0x60C2, 2);
+/// Velocity offset (i32, velocity units: counts/s with the factor group at 1): in CSP the
+/// velocity feed-forward added to the position loop's output (CiA 402 section 9.3).
+pub const VELOCITY_OFFSET: ObjectIndex = ObjectIndex::new(0x60B1, 0);
 /// Target velocity (i32, counts/s).
 pub const TARGET_VELOCITY: ObjectIndex = ObjectIndex::new(0x60FF, 0);
 

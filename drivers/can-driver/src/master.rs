@@ -2,8 +2,10 @@
 //!
 //! What it does, and where each rule comes from:
 //! - SYNC producer (CiA 301 section 7.2.5) at the bus's cycle; after each SYNC one RPDO1 per
-//!   running drive (controlword + target position). Synchronous RPDOs are actuated at the next
-//!   SYNC, TPDOs sampled at each SYNC (CiA 301 section 7.2.2.2).
+//!   running drive (controlword + target position) and, when the bus plan has room for it
+//!   ([`crate::busload`]), one RPDO2 (the velocity offset 0x60B1: the JointCommand's velocity,
+//!   the CSP velocity feed-forward; 0 whenever the target is not the command's). Synchronous
+//!   RPDOs are actuated at the next SYNC, TPDOs sampled at each SYNC (CiA 301 section 7.2.2.2).
 //! - Boot per drive ([`crate::boot`]): NMT reset communication, boot-up, SDO configuration with
 //!   the COB-ID bit-31 sequence, CSP, interpolation period, NMT start, first TPDO1, then the
 //!   CiA 402 walk to Operation Enabled (fault reset first if in Fault). Any failure retries the
@@ -295,6 +297,8 @@ pub struct DriveStatus {
     pub torque_permille: i16,
     /// Target position in the last RPDO1, counts.
     pub target_counts: i32,
+    /// Velocity offset in the last RPDO2, counts/s (0 when RPDO2 is not mapped).
+    pub velocity_offset_counts_s: i32,
     /// Controlword in the last RPDO1.
     pub controlword: u16,
     /// Last EMCY.
@@ -335,6 +339,7 @@ struct Drive {
     velocity: f64,
     torque: i16,
     target: i32,
+    velocity_offset: i32,
     controlword: u16,
     command: Target,
     /// A TPDO1 reporting Operation Enabled arrived since the drive last left that state.
@@ -365,8 +370,8 @@ enum Target {
     None,
     /// JointMode::Hold: hold (latched after enable, or when Hold starts).
     Hold,
-    /// JointMode::Track: this target, counts.
-    Track(i32),
+    /// JointMode::Track: this target, counts, and this velocity offset, counts/s.
+    Track(i32, i32),
 }
 
 /// Timing and policy the drives share.
@@ -379,6 +384,7 @@ struct Params {
     hold_ns: u64,
     quick_stop_ns: u64,
     tpdo2: bool,
+    velocity_offset: bool,
     master_node: NodeId,
     master_heartbeat_ns: u64,
     /// Each of the three waiting exit phases gets a third of `can.exit_timeout_ms`.
@@ -454,6 +460,7 @@ impl BusMaster {
             cfg.bitrate,
             u32::from(cfg.heartbeat_period_ms),
             cfg.load_limit_pct,
+            cfg.velocity_offset,
         )?;
         let period_us = cfg.period_us();
         let mut by_node = [NO_DRIVE; 128];
@@ -465,6 +472,7 @@ impl BusMaster {
                 cfg.heartbeat_period_ms,
                 Some((cfg.master_node, cfg.heartbeat_consumer_ms)),
                 load.tpdo2,
+                load.velocity_offset,
             )
             .ok_or(MasterError::Period {
                 bus: cfg.bus,
@@ -487,6 +495,7 @@ impl BusMaster {
                 hold_ns: ms_to_ns(cfg.command_hold_ms),
                 quick_stop_ns: ms_to_ns(cfg.quick_stop_ms),
                 tpdo2: load.tpdo2,
+                velocity_offset: load.velocity_offset,
                 master_node: cfg.master_node,
                 master_heartbeat_ns: u64::from(cfg.master_heartbeat_ms) * 1_000_000,
                 exit_phase_ns: u64::from(cfg.exit_timeout_ms) * 1_000_000 / 3,
@@ -628,6 +637,7 @@ impl BusMaster {
             return Ok(());
         }
         let hold = cmd.mode() == Some(JointMode::Hold);
+        let p_vo = self.p.velocity_offset;
         if !hold {
             for d in &self.drives {
                 if d.cfg
@@ -652,7 +662,14 @@ impl BusMaster {
                     d.hold_target = None;
                 }
             } else if let Some(t) = d.cfg.scaling.rad_to_counts(cmd.position[d.cfg.joint.get()]) {
-                d.command = Target::Track(t);
+                let w = d
+                    .cfg
+                    .scaling
+                    .rad_per_s_to_counts_per_s(cmd.velocity[d.cfg.joint.get()])
+                    .round();
+                // Finite (validated); saturated into the object's i32.
+                let v = w.clamp(f64::from(i32::MIN), f64::from(i32::MAX)) as i32;
+                d.command = Target::Track(t, if p_vo { v } else { 0 });
             }
         }
         self.last_mode_hold = hold;
@@ -902,6 +919,7 @@ impl Drive {
             velocity: 0.0,
             torque: 0,
             target: 0,
+            velocity_offset: 0,
             controlword: 0,
             command: Target::None,
             enabled_tpdo: false,
@@ -1276,7 +1294,6 @@ impl Drive {
         c: &mut BusCounters,
         out: &mut Outbox,
     ) {
-        let _ = p;
         if self.phase == DrivePhase::Running {
             if self.tpdo1_this_cycle {
                 self.missed_cycles = 0;
@@ -1359,12 +1376,17 @@ impl Drive {
             && !booting
             && !watchdog_stop
             && stop == StopMode::No;
+        // The velocity offset is the command's only while its target is followed.
+        self.velocity_offset = 0;
         if !free {
             self.target = self.position;
         } else {
             match self.command {
-                Target::Track(t) if wd == Watchdog::Fresh => self.target = t,
-                Target::Track(_) => {}
+                Target::Track(t, v) if wd == Watchdog::Fresh => {
+                    self.target = t;
+                    self.velocity_offset = v;
+                }
+                Target::Track(..) => {}
                 Target::None | Target::Hold => {
                     if self.hold_target.is_none() && self.enabled_tpdo {
                         self.hold_target = Some(self.position);
@@ -1380,6 +1402,12 @@ impl Drive {
             CobId::for_node(RPDO_FUNCTION[0], self.cfg.node),
             [w[0], w[1], t[0], t[1], t[2], t[3]],
         ));
+        if p.velocity_offset {
+            out.push(CanFrame::from_array(
+                CobId::for_node(RPDO_FUNCTION[1], self.cfg.node),
+                self.velocity_offset.to_le_bytes(),
+            ));
+        }
     }
 
     fn flags(&self) -> u32 {
@@ -1423,6 +1451,7 @@ impl Drive {
             velocity_counts_s: self.velocity,
             torque_permille: self.torque,
             target_counts: self.target,
+            velocity_offset_counts_s: self.velocity_offset,
             controlword: self.controlword,
             last_emcy: self.last_emcy,
             problem: self.problem,

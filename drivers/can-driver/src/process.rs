@@ -182,7 +182,12 @@ fn load_summary(opened: &[OpenedBus], limit_pct: f64) -> String {
             m.bus(),
             m.interface(),
             l.load_pct,
-            if l.tpdo2 { "" } else { " (no TPDO2)" }
+            match (l.velocity_offset, l.tpdo2) {
+                (true, true) => " (velocity offset, TPDO2)",
+                (true, false) => " (velocity offset, no TPDO2)",
+                (false, true) => " (no velocity offset)",
+                (false, false) => " (no velocity offset, no TPDO2)",
+            }
         );
     }
     s

@@ -21,7 +21,7 @@ use crate::frame::Outbox;
 use crate::master::{
     BUS_STATUS_COUNTERS, BusCounters, BusMaster, DriveProblem, ExitPhase, MasterError, Watchdog,
 };
-use crate::sim::{SimDrive, SimDriveParams};
+use crate::sim::{Motion, SimDrive, SimDriveParams};
 use crate::transport::socketcan::SocketCanTransport;
 use crate::transport::udp_multicast::{UdpMulticastConfig, UdpMulticastTransport};
 use crate::transport::{CanTransport, TransportError};
@@ -465,6 +465,16 @@ pub fn sim_drives(cfg: &BusConfig) -> Vec<SimDrive> {
 /// Simulated drives for the nodes of `cfg`, each at rest at `initial_rad[joint]` (its absolute
 /// encoder reads it from power-on), reporting the configured rated torque.
 pub fn sim_drives_at(cfg: &BusConfig, initial_rad: &[f64; JOINTS]) -> Vec<SimDrive> {
+    sim_drives_with(cfg, initial_rad, Motion::Lag)
+}
+
+/// [`sim_drives_at`] with the given motion model ([`Motion::External`]: the simulated robot's
+/// physics moves the joints).
+pub fn sim_drives_with(
+    cfg: &BusConfig,
+    initial_rad: &[f64; JOINTS],
+    motion: Motion,
+) -> Vec<SimDrive> {
     cfg.drives
         .iter()
         .map(|d| {
@@ -474,6 +484,7 @@ pub fn sim_drives_at(cfg: &BusConfig, initial_rad: &[f64; JOINTS]) -> Vec<SimDri
                 SimDriveParams {
                     initial_position_counts: d.scaling.rad_to_counts(rad).unwrap_or(0),
                     rated_torque_mnm: d.rated_torque_mnm,
+                    motion,
                     ..SimDriveParams::default()
                 },
             )

@@ -29,11 +29,20 @@
 //!   option code 6 (stay in Quick Stop Active, transition 16 allowed), fault reset on the rising
 //!   edge of controlword bit 7.
 //! - Motion: in CSP the drive interpolates linearly from the previous target to the new one over
-//!   the interpolation period 0x60C2 (CiA 402 section 9.3.2, linear interpolation); in Operation
-//!   Enabled the position follows that interpolated target with a first-order lag of time
-//!   constant `lag_s` (exact discretisation `1 - exp(-dt / lag)`); torque is proportional to the
-//!   following error. ELMO specifics: vendor id 0x9A, ELMO's default RPDO2/TPDO2 mapping of the
-//!   binary interpreter (0x2012/0x2013, docs/drivers.md).
+//!   the interpolation period 0x60C2 (CiA 402 section 9.3.2, linear interpolation). Two models of
+//!   what follows that target ([`Motion`]):
+//!   - [`Motion::Lag`] (the default, for the protocol tests): in Operation Enabled the position
+//!     follows the interpolated target with a first-order lag of time constant `lag_s` (exact
+//!     discretisation `1 - exp(-dt / lag)`); torque is proportional to the following error.
+//!   - [`Motion::External`] (the simulated robot, `husky robot-sim`): the drive moves nothing
+//!     itself. [`SimDrive::csp_reference`] hands the interpolated target, its rate over the
+//!     caller's step and the velocity offset 0x60B1 (the CSP velocity feed-forward, CiA 402
+//!     section 9.3) to a physics model of the joint, which runs the drive's position loop on them
+//!     and gives the actual position, velocity and torque back with [`SimDrive::set_actual`].
+//!     Outside Operation Enabled the reference is the position the drive stopped at, with no
+//!     rate and no feed-forward (a disabled or quick-stopped joint is held where it is).
+//! - ELMO specifics: vendor id 0x9A, ELMO's default RPDO2/TPDO2 mapping of the binary
+//!   interpreter (0x2012/0x2013, docs/drivers.md).
 //! - Injection for tests: an EMCY, a fault (Fault Reaction Active -> Fault, with its EMCY) whose
 //!   cause is gone at once or persists until cleared, a warning, silence of the heartbeat, or
 //!   silence of everything.
@@ -57,6 +66,30 @@ const STATUS_CSP_FOLLOWING: u16 = 1 << 12;
 /// Statusword bit 10: target reached.
 const STATUS_TARGET_REACHED: u16 = 1 << 10;
 
+/// What moves a simulated drive's position (module docs, "Motion").
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum Motion {
+    /// A first-order lag behind the interpolated target, computed by the drive itself.
+    #[default]
+    Lag,
+    /// A physics model outside: [`SimDrive::csp_reference`] out, [`SimDrive::set_actual`] in.
+    External,
+}
+
+/// What a drive in CSP asks of its joint over the next step ([`SimDrive::csp_reference`]),
+/// counts and counts/s.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct CspReference {
+    /// The drive is in Operation Enabled (its position loop acts on the target).
+    pub enabled: bool,
+    /// The interpolated target position now (the hold position when not enabled).
+    pub position_counts: f64,
+    /// The interpolated target's rate over the step (its chord: exact at both ends), counts/s.
+    pub rate_counts_s: f64,
+    /// The velocity offset 0x60B1 in force (0 when not enabled), counts/s.
+    pub velocity_offset_counts_s: f64,
+}
+
 /// Parameters of a simulated drive.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct SimDriveParams {
@@ -70,6 +103,8 @@ pub struct SimDriveParams {
     pub torque_permille_per_count: f64,
     /// Rated torque 0x6076, mN m.
     pub rated_torque_mnm: u32,
+    /// What moves the position.
+    pub motion: Motion,
 }
 
 impl Default for SimDriveParams {
@@ -80,6 +115,7 @@ impl Default for SimDriveParams {
             boot_delay_ns: 2_000_000,
             torque_permille_per_count: 0.05,
             rated_torque_mnm: 1000,
+            motion: Motion::Lag,
         }
     }
 }
@@ -166,6 +202,7 @@ fn default_od(node: NodeId, p: &SimDriveParams) -> Vec<Entry> {
         e(0x6077, 0, 2, Ro, true, 0),
         e(0x6078, 0, 2, Ro, true, 0),
         e(0x607A, 0, 4, Rw, true, pos),
+        e(0x60B1, 0, 4, Rw, true, 0),
         e(0x60C2, 0, 1, Ro, false, 2),
         e(0x60C2, 1, 1, Rw, false, 1),
         e(0x60C2, 2, 1, Rw, false, (-3i8) as u8 as u32),
@@ -276,6 +313,70 @@ impl SimDrive {
     /// RPDOs actuated so far.
     pub fn rpdos_applied(&self) -> u64 {
         self.rpdos_applied
+    }
+    /// The velocity offset 0x60B1 last written, counts/s.
+    pub fn velocity_offset_counts_s(&self) -> i32 {
+        self.get(ObjectIndex::new(0x60B1, 0)) as i32
+    }
+
+    /// [`Motion::External`]: what the drive's position loop acts on from `now_ns` to
+    /// `now_ns + step_ns` (module docs). In [`Motion::Lag`] the same, for inspection.
+    pub fn csp_reference(&self, now_ns: u64, step_ns: u64) -> CspReference {
+        if self.state != DriveState::OperationEnabled {
+            return CspReference {
+                enabled: false,
+                position_counts: f64::from(self.target),
+                rate_counts_s: 0.0,
+                velocity_offset_counts_s: 0.0,
+            };
+        }
+        let a = self.interpolated_target(now_ns);
+        let b = self.interpolated_target(now_ns.saturating_add(step_ns));
+        CspReference {
+            enabled: true,
+            position_counts: a,
+            rate_counts_s: if step_ns == 0 {
+                0.0
+            } else {
+                (b - a) * 1e9 / step_ns as f64
+            },
+            velocity_offset_counts_s: f64::from(self.velocity_offset_counts_s()),
+        }
+    }
+
+    /// [`Motion::External`]: the joint's actual position (counts, not rounded: the encoder
+    /// reports it rounded), velocity (counts/s) and torque (per mille of rated torque) now.
+    /// Ignored in [`Motion::Lag`].
+    pub fn set_actual(
+        &mut self,
+        position_counts: f64,
+        velocity_counts_s: f64,
+        torque_permille: i16,
+    ) {
+        if self.params.motion != Motion::External || !position_counts.is_finite() {
+            return;
+        }
+        self.position = position_counts;
+        self.velocity = if velocity_counts_s.is_finite() {
+            velocity_counts_s
+        } else {
+            0.0
+        };
+        self.torque = torque_permille;
+    }
+
+    /// The motion model.
+    pub fn motion(&self) -> Motion {
+        self.params.motion
+    }
+
+    /// The drive's own disable (its enable input dropped, the power stage off): Switch On
+    /// Disabled from any state but Fault, holding where it is. For the simulated robot's way out.
+    pub fn disable(&mut self) {
+        if !self.state.is_fault() {
+            self.state = DriveState::SwitchOnDisabled;
+        }
+        self.hold_position();
     }
     /// A value of the object dictionary, as the SDO server would upload it.
     pub fn od_value(&self, obj: ObjectIndex) -> Option<u32> {
@@ -412,6 +513,10 @@ impl SimDrive {
         }
         let dt = (now - last) as f64 * 1e-9;
         self.last_ns = Some(now);
+        if self.params.motion == Motion::External {
+            // Position, velocity and torque come from the physics (set_actual).
+            return;
+        }
         let before = self.position;
         let target = self.interpolated_target(now);
         if self.state == DriveState::OperationEnabled {

@@ -48,6 +48,14 @@ impl JointScaling {
     pub fn counts_to_rad(&self, counts: i32) -> f64 {
         (i64::from(counts) - self.zero_offset_counts) as f64 / self.counts_per_rad
     }
+    /// Counts (not rounded: a model's continuous position) to joint angle.
+    pub fn counts_f64_to_rad(&self, counts: f64) -> f64 {
+        (counts - self.zero_offset_counts as f64) / self.counts_per_rad
+    }
+    /// Joint angle to counts, not rounded (a model's continuous position).
+    pub fn rad_to_counts_f64(&self, rad: f64) -> f64 {
+        self.zero_offset_counts as f64 + rad * self.counts_per_rad
+    }
     /// Counts/s to joint rad/s.
     pub fn counts_per_s_to_rad_per_s(&self, v: f64) -> f64 {
         v / self.counts_per_rad

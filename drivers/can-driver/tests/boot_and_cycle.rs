@@ -56,17 +56,20 @@ fn twelve_drives_on_four_buses_boot_to_operation_enabled_and_are_configured() {
         assert_eq!(s.od_value(ObjectIndex::new(0x1017, 0)), Some(100));
         assert_eq!(s.od_value(ObjectIndex::new(0x1A01, 1)), Some(0x606C_0020));
         assert_eq!(s.od_value(ObjectIndex::new(0x1A01, 2)), Some(0x6077_0010));
-        // ELMO's binary-interpreter RPDO2 is switched off.
+        // ELMO's binary-interpreter RPDO2 is remapped to the velocity offset 0x60B1, and valid.
         let node = u32::from(s.node().get());
-        assert_eq!(
-            s.od_value(ObjectIndex::new(0x1401, 1)),
-            Some(0x8000_0300 + node)
-        );
+        assert_eq!(s.od_value(ObjectIndex::new(0x1401, 1)), Some(0x300 + node));
+        assert_eq!(s.od_value(ObjectIndex::new(0x1601, 0)), Some(1));
+        assert_eq!(s.od_value(ObjectIndex::new(0x1601, 1)), Some(0x60B1_0020));
         let d = rig.drive(j);
         assert_eq!(d.phase, DrivePhase::Running);
         assert_eq!(d.flags, drive_status::ENABLED, "joint {j}");
     }
-    assert!(rig.masters.iter().all(|m| m.load().tpdo2));
+    assert!(
+        rig.masters
+            .iter()
+            .all(|m| m.load().tpdo2 && m.load().velocity_offset)
+    );
     assert!(rig.problems().is_empty(), "{:?}", rig.problems());
 }
 

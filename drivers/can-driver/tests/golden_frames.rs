@@ -159,7 +159,16 @@ fn pdo_mapping_writes_follow_the_bit_31_sequence_byte_for_byte() {
         [0x2F, 0x00, 0x1A, 0x00, 0x02, 0x00, 0x00, 0x00], // 0x1A00:00 = 2
         [0x23, 0x00, 0x18, 0x01, 0x81, 0x01, 0x00, 0x00], // 0x1800:01 = 0x181
     ];
-    for golden in [&rpdo1[..], &tpdo1[..]] {
+    // RPDO2: the velocity offset 0x60B1 (CiA 402 section 9.3, INTEGER32), COB-ID 0x300 + node.
+    let rpdo2: [[u8; 8]; 6] = [
+        [0x23, 0x01, 0x14, 0x01, 0x01, 0x03, 0x00, 0x80], // 0x1401:01 = 0x80000301 (invalid)
+        [0x2F, 0x01, 0x14, 0x02, 0x01, 0x00, 0x00, 0x00], // 0x1401:02 = 1 (synchronous)
+        [0x2F, 0x01, 0x16, 0x00, 0x00, 0x00, 0x00, 0x00], // 0x1601:00 = 0
+        [0x23, 0x01, 0x16, 0x01, 0x20, 0x00, 0xB1, 0x60], // 0x1601:01 = 0x60B10020 velocity offset
+        [0x2F, 0x01, 0x16, 0x00, 0x01, 0x00, 0x00, 0x00], // 0x1601:00 = 1
+        [0x23, 0x01, 0x14, 0x01, 0x01, 0x03, 0x00, 0x00], // 0x1401:01 = 0x301 (valid)
+    ];
+    for golden in [&rpdo1[..], &rpdo2[..], &tpdo1[..]] {
         let start = sent
             .iter()
             .position(|f| *f == golden[0])
@@ -204,6 +213,55 @@ fn controlword_walk_to_operation_enabled() {
         let f = rpdo.iter().find(|f| f.data()[0] == cw).unwrap();
         assert_eq!(f.data(), &[cw, 0x00, 0x56, 0x34, 0x12, 0x00]);
     }
+}
+
+#[test]
+fn rpdo2_carries_the_commanded_velocity_as_the_velocity_offset() {
+    // 0x60B1 INTEGER32 little-endian in velocity units (counts/s): the shipped drives count
+    // 131072 per motor revolution through a 9:1 gear, 131072 * 9 / (2 pi) = 187,745.33 counts
+    // per joint rad, so 1.5 rad/s is 281,620.2 -> 281,620 counts/s = 0x00044C14, and -0.25 rad/s
+    // is -46,936.7 -> -46,937.
+    let mut rig = Rig::new("");
+    rig.boot();
+    // Until a command: 0 with every RPDO1.
+    let before = rig.frames(0, 0x301, 0);
+    assert!(!before.is_empty());
+    assert!(
+        before.iter().all(|f| f.data() == [0, 0, 0, 0]),
+        "{before:?}"
+    );
+    let mut cmd = common::track([0.1; ipc_types::JOINTS]);
+    cmd.velocity[0] = 1.5;
+    cmd.velocity[1] = -0.25;
+    rig.streaming = Some(cmd);
+    let t0 = rig.now_ns;
+    rig.run_ms(10.0);
+    let f = *rig.frames(0, 0x301, t0).last().unwrap();
+    assert_eq!(f.data(), 281_620i32.to_le_bytes());
+    assert_eq!(f.data(), [0x14, 0x4C, 0x04, 0x00]);
+    let f = *rig.frames(1, 0x302, t0).last().unwrap();
+    assert_eq!(f.data(), (-46_937i32).to_le_bytes());
+    // The simulated drive took it.
+    assert_eq!(rig.sim(0).velocity_offset_counts_s(), 281_620);
+    // A Hold: the offset is 0 again.
+    let mut hold = cmd;
+    hold.mode = ipc_types::JointMode::Hold as u32;
+    rig.streaming = Some(hold);
+    let t1 = rig.now_ns;
+    rig.run_ms(10.0);
+    assert_eq!(
+        rig.frames(0, 0x301, t1).last().unwrap().data(),
+        [0, 0, 0, 0]
+    );
+    // Position only (`can.velocity_offset = false`): no RPDO2, and RPDO2 configured invalid.
+    let mut rig = Rig::new("[can]\nvelocity_offset = false\n");
+    rig.boot();
+    rig.streaming = Some(cmd);
+    rig.run_ms(10.0);
+    assert!(rig.frames(0, 0x301, 0).is_empty());
+    let sent = sdo_requests(&rig);
+    assert!(sent.contains(&[0x23, 0x01, 0x14, 0x01, 0x01, 0x03, 0x00, 0x80]));
+    assert!(!sent.iter().any(|f| f[1] == 0x01 && f[2] == 0x16));
 }
 
 #[test]

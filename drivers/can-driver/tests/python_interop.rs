@@ -365,3 +365,121 @@ net.disconnect()
         ]
     );
 }
+
+#[test]
+fn canopen_reads_our_rpdo_mapping_and_decodes_the_velocity_offset_we_send() {
+    // Our master boots our simulated drive (node 5) and streams a command (0.1 rad, 1.5 rad/s
+    // on joint 0). The `canopen` SDO client then reads the PDO configuration the master wrote
+    // into the drive (0x1400/0x1401 COB-IDs, 0x1600/0x1601 mappings: CiA 301 section 7.4.8)
+    // and python decodes the next RPDO frames by that mapping, with the CiA 402 data types
+    // (0x6040 UNSIGNED16, 0x607A and 0x60B1 INTEGER32). The shipped drive scaling:
+    // 131072 * 9 / (2 pi) counts per joint rad.
+    use husky_can_driver::runner::{BusShared, BusWorker};
+    use ipc_types::{Header, JointCommand, JointMode, Message, Source};
+    const PORT: u16 = 47414;
+    let overlay = format!(
+        "[[can.bus]]\ninterface = \"py3\"\nbitrate = 1000000\ncycle_hz = 500.0\n\
+         transport = \"udp_multicast\"\nudp_port = {PORT}\n\
+         [[can.drive]]\nnode_id = 5\nbus = 0\njoint = 0\n"
+    );
+    let config = husky_config::Config::from_toml_str(&overlay, "test").unwrap();
+    let cfg = husky_can_driver::bus_configs(&config).unwrap().remove(0);
+    let stop = Arc::new(AtomicBool::new(false));
+    let cfg_s = cfg.clone();
+    let s2 = Arc::clone(&stop);
+    let sim = thread::spawn(move || {
+        let mut t =
+            UdpMulticastTransport::open("py3s", UdpMulticastConfig::loopback(DEFAULT_GROUP, PORT))
+                .unwrap();
+        let mut drives = husky_can_driver::runner::sim_drives(&cfg_s);
+        run_can_sim(
+            &mut t,
+            &mut drives,
+            &MonotonicClock,
+            &s2,
+            Duration::from_millis(1),
+        )
+    });
+    let shared = BusShared::new();
+    let sh = Arc::clone(&shared);
+    let master_t =
+        UdpMulticastTransport::open("py3m", UdpMulticastConfig::loopback(DEFAULT_GROUP, PORT))
+            .unwrap();
+    let mut worker = BusWorker::new(&cfg, master_t).unwrap();
+    let master = thread::spawn(move || worker.run(&MonotonicClock, &sh));
+    let s3 = Arc::clone(&stop);
+    let sh = Arc::clone(&shared);
+    let commander = thread::spawn(move || {
+        let mut c = JointCommand::zeroed();
+        c.header = Header::new(Source::Software, 1, 0, 0);
+        c.mode = JointMode::Track as u32;
+        c.position[0] = 0.1;
+        c.velocity[0] = 1.5;
+        while !s3.load(Ordering::Acquire) {
+            sh.put_command(&c);
+            thread::sleep(Duration::from_millis(2));
+        }
+    });
+    let mut p = Peer::spawn(
+        r#"
+import sys, time, threading, canopen
+group, port = sys.argv[1], int(sys.argv[2])
+net = canopen.Network()
+net.connect(interface="udp_multicast", channel=group, port=port)
+loopback(net.bus._multicast._socket, group)
+node = canopen.RemoteNode(5, canopen.ObjectDictionary())
+net.add_node(node)
+TYPES = {0x6040: (2, False), 0x607A: (4, True), 0x60B1: (4, True)}
+seen = {}
+got = threading.Event()
+def on_rpdo(can_id, data, timestamp):
+    seen[can_id] = bytes(data)
+    if 0x205 in seen and 0x305 in seen and seen[0x205][:2] == b"\x0f\x00":
+        got.set()
+net.subscribe(0x205, on_rpdo)
+net.subscribe(0x305, on_rpdo)
+# The master has booted the drive once it is enabled and tracking.
+got.wait(30)
+mappings = {}
+for comm, mapping in ((0x1400, 0x1600), (0x1401, 0x1601)):
+    cob = int.from_bytes(node.sdo.upload(comm, 1), "little")
+    ttype = int.from_bytes(node.sdo.upload(comm, 2), "little")
+    n = int.from_bytes(node.sdo.upload(mapping, 0), "little")
+    entries = [int.from_bytes(node.sdo.upload(mapping, s), "little") for s in range(1, n + 1)]
+    print("pdo 0x%X valid %s type %d map %s" % (cob & 0x7FF, cob >> 31 == 0, ttype,
+          ",".join("0x%08X" % e for e in entries)), flush=True)
+    mappings[cob & 0x7FF] = entries
+got.clear()
+seen.clear()
+got.wait(10)
+for cob in sorted(mappings):
+    data, at = seen[cob], 0
+    for e in mappings[cob]:
+        index, bits = e >> 16, e & 0xFF
+        size, signed = TYPES[index]
+        assert bits == 8 * size
+        print("0x%04X = %d" % (index, int.from_bytes(data[at:at + size], "little", signed=signed)), flush=True)
+        at += size
+net.disconnect()
+"#,
+        &[&DEFAULT_GROUP.to_string(), &PORT.to_string()],
+    );
+    let lines: Vec<String> = (0..5).map(|_| p.line()).collect();
+    p.finish();
+    stop.store(true, Ordering::Release);
+    shared.request_stop();
+    commander.join().unwrap();
+    master.join().unwrap().unwrap();
+    sim.join().unwrap().unwrap();
+    // 0.1 rad = 18,774.7 -> 18,775 counts; 1.5 rad/s = 281,620.2 -> 281,620 counts/s.
+    assert_eq!(
+        lines,
+        [
+            "pdo 0x205 valid True type 1 map 0x60400010,0x607A0020",
+            "pdo 0x305 valid True type 1 map 0x60B10020",
+            "0x6040 = 15",
+            "0x607A = 18775",
+            "0x60B1 = 281620",
+        ]
+    );
+}
