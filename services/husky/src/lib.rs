@@ -8,6 +8,7 @@ pub mod out;
 pub mod plot;
 pub mod procs;
 pub mod record;
+pub mod robot_sim;
 pub mod run;
 pub mod scenario;
 pub mod startcheck;

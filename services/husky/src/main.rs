@@ -61,6 +61,13 @@ enum Command {
     Controller(husky::procs::ProcessArgs),
     /// The simulated plant process: JointState, BodyState, SimTruth at 2 kHz; command watchdog.
     PlantSim(husky::procs::ProcessArgs),
+    /// The simulated robot behind the robot's protocols: the plant's joints as simulated ELMO
+    /// drives on the configured CAN buses, its fans behind a simulated autopilot; SimTruth.
+    ///
+    /// Run `husky can-driver` and `husky mavlink-bridge` against it (`husky run --hil` does it
+    /// all). The drives power on at the plant's standing joint angles. SIGUSR1 faults the drive
+    /// of --fault-joint. SIGTERM/SIGINT: drives disabled, fans off, exit 0 (docs/hil.md).
+    RobotSim(RobotSimArgs),
     /// Record every channel into DIR/recording.mcap (and CSV; --live: a Foxglove WebSocket view).
     ///
     /// Subscribes to every channel of the stack (plant, commands, estimates, telemetry, simulated
@@ -130,6 +137,18 @@ struct CanDriverArgs {
     /// iceoryx2 prefix (overrides ipc.prefix).
     #[arg(long)]
     prefix: Option<String>,
+    /// Refuse to start (exit 1) without SCHED_FIFO and locked memory (`realtime.required`).
+    #[arg(long)]
+    realtime_required: bool,
+}
+
+#[derive(Debug, clap::Args)]
+struct RobotSimArgs {
+    #[command(flatten)]
+    common: husky::procs::Common,
+    /// The joint (0..11) whose simulated drive faults on SIGUSR1.
+    #[arg(long, default_value_t = 0)]
+    fault_joint: usize,
     /// Refuse to start (exit 1) without SCHED_FIFO and locked memory (`realtime.required`).
     #[arg(long)]
     realtime_required: bool,
@@ -228,6 +247,7 @@ fn main() -> ExitCode {
         Command::CanSim(a) => can_sim(a),
         Command::Controller(a) => husky::procs::controller(&a),
         Command::PlantSim(a) => husky::procs::plant_sim(&a),
+        Command::RobotSim(a) => robot_sim(a),
         Command::Record(a) => husky::record::main(&a),
         Command::Run(a) => husky::run::run(&a).unwrap_or_else(|e| {
             errln!("husky run: {e:#}");
@@ -290,6 +310,36 @@ fn can_driver(a: CanDriverArgs) -> ExitCode {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
             errln!("husky can-driver: {e}");
+            ExitCode::FAILURE
+        }
+    }
+}
+
+fn robot_sim(a: RobotSimArgs) -> ExitCode {
+    let mut config = match load_config("robot-sim", a.common.config.as_deref()) {
+        Ok(c) => c,
+        Err(code) => return code,
+    };
+    if let Some(p) = a.common.prefix {
+        config.ipc.prefix = p;
+    }
+    if let Err(code) =
+        husky::procs::require_realtime("robot-sim", a.realtime_required, &mut config, |c| {
+            &c.realtime.plant
+        })
+    {
+        return code;
+    }
+    if let Err(e) = husky_runtime::init_tracing(&config.logging) {
+        errln!("husky robot-sim: {e}");
+    }
+    let opts = husky::robot_sim::RobotOptions {
+        fault_joint: a.fault_joint,
+    };
+    match husky::robot_sim::run(&config, opts, None, || {}) {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            errln!("husky robot-sim: {e}");
             ExitCode::FAILURE
         }
     }

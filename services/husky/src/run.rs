@@ -26,6 +26,15 @@
 //!
 //! The operator channel takes several publishers: a `husky cmd` during the run reaches the
 //! controller too (a Stop stops the walk; the run does not send the Walk again).
+//!
+//! `--hil`: the robot's own path (docs/hil.md). Instead of `husky plant-sim` the run starts
+//! `husky robot-sim` (the same plant behind simulated CAN drives and a simulated autopilot),
+//! then `husky can-driver` and `husky mavlink-bridge` against it, unchanged: the controller
+//! sees JointState and BodyState of source Hardware and runs on its estimator. The drives must
+//! boot and the bridge must confirm the autopilot's failsafe parameters before the inputs are
+//! fresh, so the scenario's clock starts when the controller starts to stand (its first
+//! telemetry out of Idle), not at the plant's first sample; the summary has the same
+//! definitions, scored from SimTruth.
 
 use std::collections::VecDeque;
 use std::io::IsTerminal;
@@ -81,6 +90,11 @@ pub struct RunArgs {
     /// The run directory (default: runs/<UTC time>): recording.mcap, summary.json.
     #[arg(long, value_name = "DIR", conflicts_with = "no_record")]
     pub out: Option<std::path::PathBuf>,
+    /// The robot's own path: `husky robot-sim` + `husky can-driver` + `husky mavlink-bridge`
+    /// instead of `husky plant-sim` (the config's CAN buses on `udp_multicast`, its MAVLink
+    /// URL on UDP; docs/hil.md).
+    #[arg(long, conflicts_with = "lockstep")]
+    pub hil: bool,
 }
 
 /// FNV-1a over the deterministic fields of the telemetry (everything but epochs and
@@ -306,7 +320,12 @@ pub fn run(a: &RunArgs) -> anyhow::Result<std::process::ExitCode> {
     let grf_sub = ipc_types::subscriber(&ipc_types::grf_estimate(&node)?, big)?;
     let truth_sub = ipc_types::subscriber(&ipc_types::sim_truth(&node)?, big)?;
     let ctrl_status = ipc_types::subscriber(&ipc_types::node_status(&node, "controller")?, 4)?;
-    let plant_status = ipc_types::subscriber(&ipc_types::node_status(&node, "plant-sim")?, 4)?;
+    let plant_name = if a.hil {
+        crate::robot_sim::NODE_NAME
+    } else {
+        husky_plant_sim::process::NODE_NAME
+    };
+    let plant_status = ipc_types::subscriber(&ipc_types::node_status(&node, plant_name)?, 4)?;
     // Not starved by the children under load (a lost telemetry sample is a hole in the summary).
     let _ = husky_runtime::apply_realtime(
         false,
@@ -368,7 +387,17 @@ pub fn run(a: &RunArgs) -> anyhow::Result<std::process::ExitCode> {
             let now = husky_runtime::monotonic_ns();
             ipc_types::send(&op_pub, &operator(OperatorMode::Stand, 0.0, seq, now))?;
         }
-        procs.push(Proc::spawn("plant-sim", &a.common, &step_args)?);
+        if a.hil {
+            // The robot first (its drives must listen when the driver boots them), then the
+            // drivers against it.
+            procs.push(Proc::spawn("robot-sim", &a.common, &[])?);
+            let n = procs.len() - 1;
+            wait_for_status(&plant_status, &mut procs[n], &shutdown)?;
+            procs.push(Proc::spawn("can-driver", &a.common, &[])?);
+            procs.push(Proc::spawn("mavlink-bridge", &a.common, &[])?);
+        } else {
+            procs.push(Proc::spawn("plant-sim", &a.common, &step_args)?);
+        }
         Ok(())
     })();
     if let Err(e) = started {
@@ -429,10 +458,17 @@ pub fn run(a: &RunArgs) -> anyhow::Result<std::process::ExitCode> {
         }
         while let Ok(Some(s)) = truth_sub.receive() {
             let tr = *s.payload();
-            if t0_ns.is_none() {
+            if t0_ns.is_none() && !a.hil {
                 t0_ns = Some(if a.lockstep { 0 } else { tr.header.stamp_ns });
             }
             pairing.truth.push_back(tr);
+        }
+        if a.hil && t0_ns.is_none() {
+            // The scenario starts with the stand-up (module docs).
+            t0_ns = tel_buf
+                .iter()
+                .find(|t| t.mode().is_some_and(|m| m != ControllerMode::Idle))
+                .map(|t| t.header.stamp_ns);
         }
         for tel in &tel_buf {
             let Some(t0) = t0_ns else { continue };
@@ -566,6 +602,10 @@ pub fn run(a: &RunArgs) -> anyhow::Result<std::process::ExitCode> {
             hold_reason::describe(*reason)
         );
     }
+    let holds_json: Vec<_> = holds
+        .iter()
+        .map(|(t, r)| serde_json::json!({"t_s": t, "hold_reason": r, "names": hold_reason::describe(*r)}))
+        .collect();
     if let Some(dir) = &run_dir {
         let path = dir.join("summary.json");
         let v = serde_json::json!({
@@ -577,17 +617,11 @@ pub fn run(a: &RunArgs) -> anyhow::Result<std::process::ExitCode> {
                 "walk_s": a.duration,
                 "vx_m_s": a.vx,
                 "lockstep": a.lockstep,
+                "hil": a.hil,
             },
             "telemetry_hash": format!("{:016x}", hash.value()),
             "missed": pairing.missed,
-            "holds": holds
-                .iter()
-                .map(|(t, r)| serde_json::json!({
-                    "t_s": t,
-                    "hold_reason": r,
-                    "names": hold_reason::describe(*r),
-                }))
-                .collect::<Vec<_>>(),
+            "holds": holds_json,
             "recording": crate::record::MCAP_FILE,
         });
         std::fs::write(&path, serde_json::to_string_pretty(&v)? + "\n")
@@ -614,11 +648,17 @@ pub fn run(a: &RunArgs) -> anyhow::Result<std::process::ExitCode> {
             "summary": s,
             "telemetry_hash": format!("{:016x}", hash.value()),
             "missed": pairing.missed,
+            "holds": holds_json,
         });
         crate::outln!("{}", serde_json::to_string_pretty(&v)?);
     } else {
         crate::outln!(
-            "Scenario over IPC: stand {:.1} s, walk {:.1} s at r = {} m/s, ground mu = {}",
+            "Scenario over {}: stand {:.1} s, walk {:.1} s at r = {} m/s, ground mu = {}",
+            if a.hil {
+                "the hardware path (CAN + MAVLink, simulated robot)"
+            } else {
+                "IPC"
+            },
             a.stand,
             a.duration,
             a.vx,

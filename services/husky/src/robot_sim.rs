@@ -1,0 +1,376 @@
+//! `husky robot-sim`: the simulated robot behind the robot's own protocols (docs/hil.md).
+//!
+//! The HROM plant of `husky plant-sim`, in the same process shell
+//! ([`husky_plant_sim::process::run_front_end`]: node, plant, real-time cycle, loop statistics,
+//! NodeStatus, sd_notify, watchdog, shutdown), with another front end:
+//!
+//! - **Joints**: one simulated ELMO drive per configured drive ([`husky_can_driver::sim`], the
+//!   NMT/SDO/CiA 402 state machine, heartbeats and fault injection of `husky can-sim`) on the
+//!   configured CAN transports, in [`Motion::External`]: each tick the drive's interpolated CSP
+//!   target (0x60C2), its rate over the tick and the velocity offset 0x60B1 drive the plant's
+//!   joint loop ([`husky_plant_sim::Plant::step_csp`]: a position loop with the velocity
+//!   feed-forward when one is sent), and the plant's joint angle, rate and torque are the
+//!   drive's actual position, velocity and torque. The drives power on at the plant's joint
+//!   angles (a standing leg's, not zero), so a master that enables them finds the legs where
+//!   they are.
+//! - **Fans**: the plant's thrust comes from an [`Autopilot`] (the simulated Pixhawk on
+//!   MAVLink, which turns the bridge's actuator commands back into Newtons), which is handed
+//!   the plant's BodyState (attitude, rates, specific force, with the IMU model of `sim.imu`)
+//!   every tick. Without one the fans never spin.
+//! - **Truth**: SimTruth on iceoryx2, as `husky plant-sim` publishes it; JointState and
+//!   BodyState are not published (the CAN driver and the MAVLink bridge do that, source
+//!   Hardware). Another plant's SimTruth publisher refuses the start, as two plants are refused.
+//!
+//! Each tick, in order: every frame waiting on every bus goes to its drives (before the drives'
+//! timers, so a stalled simulation does not take its own stall for a silent master), the
+//! drives are polled (heartbeats, boot, faults) and their answers sent; the plant steps with
+//! the drives' references and the autopilot's thrust; the new joint state goes back into the
+//! drives, the new body state into the autopilot, and SimTruth out. Nothing allocates; sockets
+//! are non-blocking.
+//!
+//! Way out (SIGTERM, SIGINT, an error): every drive disables (Switch On Disabled, holding where
+//! it is), the autopilot disarms and its fans stop, and one last tick runs with the joints held
+//! and no thrust, so the last SimTruth shows the robot at rest. SIGUSR1 injects a drive fault
+//! (EMCY 0x2310, over-current; a fault reset clears it) into the drive of joint `--fault-joint`:
+//! the test of the controller's Hold on a faulted drive.
+
+use std::sync::atomic::{AtomicBool, Ordering};
+
+use husky_can_driver::sim::{Motion, SimDrive};
+use husky_can_driver::transport::{CanTransport, TransportError};
+use husky_can_driver::units::JointScaling;
+use husky_can_driver::{Outbox, bus_configs, runner};
+use husky_config::Config;
+use husky_plant_sim::process::{FrontEnd, Options, ProcessError, plant_publisher, run_front_end};
+use husky_plant_sim::{CspTargets, Plant};
+use husky_runtime::{StatusUpdate, monotonic_ns};
+use ipc_types::{
+    BodyState, Counter, Health, JOINTS, JointState, Message, Pub, SimTruth, Source, THRUSTERS,
+    ThrustCommand,
+};
+
+/// The node name (and `husky/status/robot-sim`).
+pub const NODE_NAME: &str = "robot-sim";
+/// Frames taken from one bus in one tick at most (a flood must not stall the physics): a bus
+/// cycle is SYNC + 3 x 2 RPDOs, plus SDO and NMT during boot.
+const MAX_FRAMES_PER_TICK: usize = 64;
+/// The EMCY code of the fault SIGUSR1 injects (CiA 301 Table 21: continuous over-current).
+pub const INJECTED_FAULT_EMCY: u16 = 0x2310;
+
+/// The simulated autopilot as the robot sees it: the one place the Pixhawk side plugs in.
+pub trait Autopilot {
+    /// At `now_ns`, after the plant's tick: `body` is what its IMU and attitude estimate
+    /// measure (the plant's BodyState). Returns the four fan thrusts for the next tick, N.
+    fn poll(&mut self, now_ns: u64, body: &BodyState) -> [f64; THRUSTERS];
+    /// The way out: disarmed, fans off.
+    fn stop(&mut self, now_ns: u64);
+    /// Datagrams received and send errors so far (NodeStatus).
+    fn counters(&self) -> (u64, u64);
+}
+
+/// One bus of simulated drives.
+struct SimBus {
+    transport: Box<dyn CanTransport>,
+    drives: Vec<SimDrive>,
+    /// Per drive: its joint and scaling.
+    joints: Vec<(usize, JointScaling)>,
+    errors: u64,
+    frames_rx: u64,
+}
+
+impl SimBus {
+    fn pump(&mut self, now_ns: u64, out: &mut Outbox) {
+        for _ in 0..MAX_FRAMES_PER_TICK {
+            match self.transport.try_recv() {
+                Ok(Some(f)) => {
+                    self.frames_rx += 1;
+                    for d in &mut self.drives {
+                        d.handle_frame(&f, now_ns, out);
+                    }
+                    self.flush(out);
+                }
+                Ok(None) => break,
+                Err(TransportError::Closed { .. }) | Err(_) => {
+                    self.errors += 1;
+                    break;
+                }
+            }
+        }
+        for d in &mut self.drives {
+            d.poll(now_ns, out);
+        }
+        self.flush(out);
+    }
+
+    fn flush(&mut self, out: &mut Outbox) {
+        for f in out.frames() {
+            if self.transport.send(f).is_err() {
+                // A lost frame is what a real bus does under errors; the master's timeouts cope.
+                self.errors += 1;
+            }
+        }
+        out.clear();
+    }
+}
+
+/// Options of `husky robot-sim`.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct RobotOptions {
+    /// The joint whose drive faults on SIGUSR1.
+    pub fault_joint: usize,
+}
+
+static FAULT_REQUEST: AtomicBool = AtomicBool::new(false);
+
+extern "C" fn on_sigusr1(_: libc::c_int) {
+    FAULT_REQUEST.store(true, Ordering::Release);
+}
+
+fn install_fault_signal() -> Result<(), ProcessError> {
+    // SAFETY: the handler only stores to an atomic (async-signal-safe).
+    let r = unsafe { libc::signal(libc::SIGUSR1, on_sigusr1 as *const () as libc::sighandler_t) };
+    if r == libc::SIG_ERR {
+        return Err(ProcessError::FrontEnd(format!(
+            "cannot install the SIGUSR1 handler: {}",
+            std::io::Error::last_os_error()
+        )));
+    }
+    Ok(())
+}
+
+/// The simulated robot's front end (module docs).
+struct Robot {
+    buses: Vec<SimBus>,
+    autopilot: Option<Box<dyn Autopilot>>,
+    truth: Pub<SimTruth>,
+    out: Outbox,
+    thrust: ThrustCommand,
+    targets: CspTargets,
+    period_ns: u64,
+    fault_joint: usize,
+    faults_injected: u64,
+    send_failures: u64,
+    counters: [Counter; 10],
+}
+
+impl Robot {
+    /// The drives' references for the tick from `now_ns`.
+    fn references(&mut self, now_ns: u64, plant: &Plant) {
+        let q = plant.joint_positions();
+        for j in 0..JOINTS {
+            // A joint without a drive holds where it is.
+            self.targets.position[j] = q[j];
+            self.targets.rate[j] = 0.0;
+            self.targets.feed_forward[j] = 0.0;
+        }
+        for b in &self.buses {
+            for (d, (j, s)) in b.drives.iter().zip(&b.joints) {
+                let r = d.csp_reference(now_ns, self.period_ns);
+                self.targets.position[*j] = s.counts_f64_to_rad(r.position_counts);
+                self.targets.rate[*j] = s.counts_per_s_to_rad_per_s(r.rate_counts_s);
+                self.targets.feed_forward[*j] =
+                    s.counts_per_s_to_rad_per_s(r.velocity_offset_counts_s);
+            }
+        }
+    }
+
+    fn feed_back(&mut self, js: &JointState) {
+        for b in &mut self.buses {
+            for (d, (j, s)) in b.drives.iter_mut().zip(&b.joints) {
+                d.set_actual(
+                    s.rad_to_counts_f64(js.position[*j]),
+                    s.rad_per_s_to_counts_per_s(js.velocity[*j]),
+                    s.nm_to_permille(js.torque[*j]),
+                );
+            }
+        }
+    }
+
+    fn drives(&self) -> impl Iterator<Item = &SimDrive> {
+        self.buses.iter().flat_map(|b| b.drives.iter())
+    }
+}
+
+impl FrontEnd for Robot {
+    fn start(&mut self, plant: &Plant, _now_ns: u64) {
+        let (js, _, _) = plant.sample();
+        self.feed_back(&js);
+    }
+
+    fn tick(&mut self, plant: &mut Plant, now_ns: u64) {
+        if FAULT_REQUEST.swap(false, Ordering::AcqRel) {
+            let fj = self.fault_joint;
+            for b in &mut self.buses {
+                for (d, (j, _)) in b.drives.iter_mut().zip(&b.joints) {
+                    if *j == fj {
+                        d.inject_fault(INJECTED_FAULT_EMCY);
+                        self.faults_injected += 1;
+                    }
+                }
+            }
+        }
+        for b in &mut self.buses {
+            b.pump(now_ns, &mut self.out);
+        }
+        self.references(now_ns, plant);
+        let (js, bs, mut truth) = plant.step_csp(&self.targets, &self.thrust);
+        self.feed_back(&js);
+        if let Some(a) = self.autopilot.as_mut() {
+            let t = a.poll(now_ns, &bs);
+            self.thrust.thrust_n = t;
+            self.thrust.armed = 1;
+        }
+        truth.header.stamp_ns = monotonic_ns();
+        if ipc_types::send(&self.truth, &truth).is_err() {
+            self.send_failures += 1;
+        }
+    }
+
+    fn status(&mut self, ticks: u64, epoch: u64) -> StatusUpdate<'_> {
+        let total = self.drives().count() as u64;
+        let enabled = self
+            .drives()
+            .filter(|d| d.state() == husky_can_driver::cia402::DriveState::OperationEnabled)
+            .count() as u64;
+        let faulted = self.drives().filter(|d| d.state().is_fault()).count() as u64;
+        let rpdos: u64 = self.drives().map(SimDrive::rpdos_applied).sum();
+        let frames: u64 = self.buses.iter().map(|b| b.frames_rx).sum();
+        let errors: u64 = self.buses.iter().map(|b| b.errors).sum();
+        let (mav_rx, mav_err) = self.autopilot.as_ref().map_or((0, 0), |a| a.counters());
+        self.counters = [
+            Counter::new("drives_enabled", enabled),
+            Counter::new("drives_faulted", faulted),
+            Counter::new("rpdos_applied", rpdos),
+            Counter::new("can_frames_rx", frames),
+            Counter::new("can_errors", errors),
+            Counter::new("mavlink_rx", mav_rx),
+            Counter::new("mavlink_errors", mav_err),
+            Counter::new("faults_injected", self.faults_injected),
+            Counter::new("sim_ticks", ticks),
+            Counter::new("epoch", epoch),
+        ];
+        let (health, detail) = if faulted > 0 {
+            (Health::Fault, "a simulated drive is in CiA 402 Fault")
+        } else if errors > 0 || mav_err > 0 || self.send_failures > 0 {
+            (Health::Warning, "transport errors (see the counters)")
+        } else if enabled == total {
+            (Health::Ok, "")
+        } else {
+            (
+                Health::Starting,
+                "waiting for a CAN master to enable the drives",
+            )
+        };
+        StatusUpdate {
+            health,
+            mode: 0,
+            detail,
+            counters: &self.counters,
+        }
+    }
+
+    fn stop(&mut self, plant: &mut Plant, now_ns: u64) {
+        for b in &mut self.buses {
+            for d in &mut b.drives {
+                d.disable();
+            }
+        }
+        if let Some(a) = self.autopilot.as_mut() {
+            a.stop(now_ns);
+        }
+        self.thrust = ThrustCommand::zeroed();
+        self.references(now_ns, plant);
+        let (_, _, mut truth) = plant.step_csp(&self.targets, &self.thrust);
+        truth.header.stamp_ns = monotonic_ns();
+        let _ = ipc_types::send(&self.truth, &truth);
+        tracing::info!(
+            ticks = plant.tick(),
+            faults_injected = self.faults_injected,
+            send_failures = self.send_failures,
+            "robot-sim stopped: drives disabled, fans off"
+        );
+    }
+}
+
+/// Builds the simulated autopilot once the plant exists (given the config, the plant and now).
+pub type MakeAutopilot = dyn Fn(&Config, &Plant, u64) -> Result<Box<dyn Autopilot>, String>;
+
+/// `husky robot-sim` until SIGINT/SIGTERM; `autopilot` makes the simulated autopilot once the
+/// plant exists (given the config, the plant and now), `None`: no fans.
+pub fn run(
+    config: &Config,
+    opts: RobotOptions,
+    autopilot: Option<&MakeAutopilot>,
+    on_ready: impl FnOnce(),
+) -> Result<(), ProcessError> {
+    if opts.fault_joint >= JOINTS {
+        return Err(ProcessError::FrontEnd(format!(
+            "--fault-joint {}: the joint must be 0..{}",
+            opts.fault_joint,
+            JOINTS - 1
+        )));
+    }
+    install_fault_signal()?;
+    let period_ns = (1e9 / config.sim.rate_hz).round() as u64;
+    run_front_end(
+        config,
+        Options::default(),
+        NODE_NAME,
+        Source::Sim,
+        |node, plant, _epoch| {
+            let truth = plant_publisher(&ipc_types::sim_truth(node)?)?;
+            let cfgs = bus_configs(config).map_err(|e| ProcessError::FrontEnd(e.to_string()))?;
+            let q0 = *plant.joint_positions();
+            let mut buses = Vec::with_capacity(cfgs.len());
+            for cfg in &cfgs {
+                let transport = runner::open_transport(cfg)
+                    .map_err(|e| ProcessError::FrontEnd(e.to_string()))?;
+                buses.push(SimBus {
+                    transport,
+                    drives: runner::sim_drives_with(cfg, &q0, Motion::External),
+                    joints: cfg
+                        .drives
+                        .iter()
+                        .map(|d| (d.joint.get(), d.scaling))
+                        .collect(),
+                    errors: 0,
+                    frames_rx: 0,
+                });
+            }
+            let autopilot = match autopilot {
+                Some(make) => {
+                    Some(make(config, plant, monotonic_ns()).map_err(ProcessError::FrontEnd)?)
+                }
+                None => None,
+            };
+            let drives: usize = buses.iter().map(|b| b.drives.len()).sum();
+            tracing::info!(
+                "robot-sim: {drives} simulated drives on {} buses at the plant's joint angles, {}",
+                buses.len(),
+                if autopilot.is_some() {
+                    "simulated autopilot on MAVLink"
+                } else {
+                    "no autopilot (fans off)"
+                }
+            );
+            Ok(Robot {
+                buses,
+                autopilot,
+                truth,
+                out: Outbox::new(),
+                thrust: ThrustCommand::zeroed(),
+                targets: CspTargets {
+                    position: q0,
+                    rate: [0.0; JOINTS],
+                    feed_forward: [0.0; JOINTS],
+                },
+                period_ns,
+                fault_joint: opts.fault_joint,
+                faults_injected: 0,
+                send_failures: 0,
+                counters: [Counter::new("epoch", 0); 10],
+            })
+        },
+        on_ready,
+    )
+}

@@ -1,0 +1,411 @@
+//! The robot's own path, closed in simulation (docs/hil.md): `husky run --hil` brings up the
+//! controller, `husky robot-sim` (the plant behind simulated ELMO drives on four python-can
+//! `udp_multicast` buses and a simulated Pixhawk on MAVLink UDP), and the real `husky
+//! can-driver` and `husky mavlink-bridge` against it. The test watches from outside: iceoryx2
+//! (JointState, BodyState, NodeStatus) and the CAN buses themselves (a listener on the
+//! multicast group, as a CAN analyser on the wire).
+//!
+//! Each test has its own iceoryx2 prefix (`husky_hil<pid>_<n>_`), its own four CAN UDP ports
+//! and MAVLink port.
+
+mod common;
+
+use std::collections::HashMap;
+use std::io::Read;
+use std::path::PathBuf;
+use std::process::{Child, Command, Stdio};
+use std::sync::atomic::{AtomicBool, AtomicU32, Ordering};
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+
+use husky_can_driver::transport::CanTransport;
+use husky_can_driver::transport::udp_multicast::{UdpMulticastConfig, UdpMulticastTransport};
+use husky_config::Config;
+use ipc_types::{BodyState, JointState, NodeStatus, Source};
+
+const BIN: &str = env!("CARGO_BIN_EXE_husky");
+/// Only to stop a hung test, never a performance bound.
+const PATIENCE: Duration = Duration::from_secs(120);
+
+static N: AtomicU32 = AtomicU32::new(0);
+
+struct Setup {
+    prefix: String,
+    dir: PathBuf,
+    config_path: PathBuf,
+    can_base: u32,
+}
+
+impl Setup {
+    fn new() -> Self {
+        let n = N.fetch_add(1, Ordering::Relaxed);
+        let pid = std::process::id();
+        let prefix = format!("husky_hil{pid}_{n}_");
+        let dir = std::env::temp_dir().join(format!("husky_hil{pid}_{n}"));
+        let _ = std::fs::remove_dir_all(&dir);
+        std::fs::create_dir_all(&dir).expect("temp dir");
+        // 5 ports per test (4 CAN buses + MAVLink), at most 3 tests per binary, 500 binaries
+        // side by side: 10000..17500, clear of the CAN process tests' 20000.. and of the
+        // ephemeral range.
+        assert!(n < 3, "more tests than ports");
+        let base = 10000 + (pid % 500) * 15 + n * 5;
+        let toml = format!(
+            "[ipc]\nprefix = \"{prefix}\"\n\
+             [realtime]\nlock_memory = false\n\
+             [mavlink]\nurl = \"udpout:127.0.0.1:{}\"\n\
+             {}",
+            base + 4,
+            common::udp_can_buses(base)
+        );
+        let config_path = dir.join("husky.toml");
+        std::fs::write(&config_path, toml).expect("write config");
+        Self {
+            prefix,
+            dir,
+            config_path,
+            can_base: base,
+        }
+    }
+
+    fn config(&self) -> Config {
+        Config::load(Some(&self.config_path)).expect("test config is valid")
+    }
+
+    /// `husky run --hil` with `args`, stdout piped, stderr into a file.
+    fn run(&self, args: &[&str]) -> Run {
+        let log = self.dir.join("run.log");
+        let child = Command::new(BIN)
+            .args(["run", "--hil", "--no-record", "--json"])
+            .args(["--config", self.config_path.to_str().expect("utf-8")])
+            .args(["--prefix", &self.prefix])
+            .args(args)
+            .env_remove("NOTIFY_SOCKET")
+            .env_remove("WATCHDOG_USEC")
+            .env("RUST_LOG", "warn")
+            .stdin(Stdio::null())
+            .stdout(Stdio::piped())
+            .stderr(std::fs::File::create(&log).expect("log"))
+            .spawn()
+            .expect("spawn husky run --hil");
+        Run { child, log }
+    }
+}
+
+impl Drop for Setup {
+    fn drop(&mut self) {
+        let _ = husky_runtime::release_prefix(&self.config());
+        let _ = std::fs::remove_dir_all(&self.dir);
+    }
+}
+
+struct Run {
+    child: Child,
+    log: PathBuf,
+}
+
+impl Run {
+    fn log(&self) -> String {
+        std::fs::read_to_string(&self.log).unwrap_or_default()
+    }
+
+    /// Waits for the exit; (success, stdout as JSON).
+    fn finish(&mut self) -> (bool, serde_json::Value) {
+        let until = Instant::now() + PATIENCE;
+        let status = loop {
+            if let Some(s) = self.child.try_wait().expect("wait") {
+                break s;
+            }
+            assert!(
+                Instant::now() < until,
+                "husky run did not end:\n{}",
+                self.log()
+            );
+            std::thread::sleep(Duration::from_millis(20));
+        };
+        let mut out = String::new();
+        let _ = self
+            .child
+            .stdout
+            .take()
+            .expect("stdout")
+            .read_to_string(&mut out);
+        let v = serde_json::from_str(&out)
+            .unwrap_or_else(|e| panic!("no JSON ({e}): {out}\n{}", self.log()));
+        (status.success(), v)
+    }
+
+    /// The pid of the run's child running `husky <name>`.
+    fn child_pid(&self, name: &str) -> Option<i32> {
+        let me = self.child.id();
+        let kids = std::fs::read_to_string(format!("/proc/{me}/task/{me}/children")).ok()?;
+        kids.split_whitespace()
+            .filter_map(|p| p.parse::<i32>().ok())
+            .find(|p| {
+                std::fs::read(format!("/proc/{p}/cmdline"))
+                    .is_ok_and(|c| c.split(|b| *b == 0).any(|a| a == name.as_bytes()))
+            })
+    }
+}
+
+impl Drop for Run {
+    fn drop(&mut self) {
+        if let Ok(None) = self.child.try_wait() {
+            // SIGTERM: the run stops its children.
+            // SAFETY: kill(2) on our own, unreaped child.
+            unsafe { libc::kill(self.child.id() as i32, libc::SIGTERM) };
+            let _ = self.child.wait();
+        }
+    }
+}
+
+/// What the test sees on iceoryx2 while the run goes on.
+#[derive(Debug, Default)]
+struct Seen {
+    joint_states: u64,
+    joint_sources: Vec<u32>,
+    body_states: u64,
+    body_sources: Vec<u32>,
+    status: HashMap<&'static str, NodeStatus>,
+}
+
+fn watch(config: &Config, stop: Arc<AtomicBool>) -> std::thread::JoinHandle<Seen> {
+    let config = config.clone();
+    std::thread::spawn(move || {
+        let node = husky_runtime::create_node(&config, "hil-test").expect("node");
+        let js =
+            ipc_types::subscriber(&ipc_types::joint_state(&node).expect("ch"), 64).expect("sub");
+        let bs =
+            ipc_types::subscriber(&ipc_types::body_state(&node).expect("ch"), 64).expect("sub");
+        let names = ["can-driver", "mavlink-bridge", "robot-sim"];
+        let st: Vec<_> = names
+            .iter()
+            .map(|n| {
+                ipc_types::subscriber(&ipc_types::node_status(&node, n).expect("ch"), 4)
+                    .expect("sub")
+            })
+            .collect();
+        let mut seen = Seen::default();
+        while !stop.load(Ordering::Acquire) {
+            while let Ok(Some(s)) = js.receive() {
+                let s: JointState = *s.payload();
+                seen.joint_states += 1;
+                if !seen.joint_sources.contains(&s.header.source) {
+                    seen.joint_sources.push(s.header.source);
+                }
+            }
+            while let Ok(Some(s)) = bs.receive() {
+                let s: BodyState = *s.payload();
+                seen.body_states += 1;
+                if !seen.body_sources.contains(&s.header.source) {
+                    seen.body_sources.push(s.header.source);
+                }
+            }
+            for (n, sub) in names.iter().zip(&st) {
+                let mut newest = None;
+                ipc_types::drain_newest(sub, &mut newest);
+                // The last status before Stopping (the counters of the run).
+                if let Some(s) = newest
+                    && s.health() != Some(ipc_types::Health::Stopping)
+                {
+                    seen.status.insert(n, s);
+                }
+            }
+            std::thread::sleep(Duration::from_millis(2));
+        }
+        seen
+    })
+}
+
+fn counter(s: &NodeStatus, name: &str) -> Option<u64> {
+    s.counters
+        .iter()
+        .find(|c| c.name() == name)
+        .map(|c| c.value)
+}
+
+/// A CAN analyser on every bus: (time, frame) of every frame on the wire.
+type Wire = Arc<Mutex<Vec<(usize, u64, husky_can_driver::CanFrame)>>>;
+
+fn listen(config: &Config, stop: Arc<AtomicBool>) -> (Wire, Vec<std::thread::JoinHandle<()>>) {
+    let wire: Wire = Arc::new(Mutex::new(Vec::new()));
+    let buses = husky_can_driver::bus_configs(config).expect("buses");
+    let mut handles = Vec::new();
+    for b in buses {
+        let husky_can_driver::TransportSpec::UdpMulticast { group, port } = b.transport else {
+            panic!("the test buses are udp_multicast");
+        };
+        let mut t = UdpMulticastTransport::open(
+            &format!("spy{}", b.bus),
+            UdpMulticastConfig::loopback(group, port),
+        )
+        .expect("listener");
+        let (wire, stop) = (Arc::clone(&wire), Arc::clone(&stop));
+        handles.push(std::thread::spawn(move || {
+            while !stop.load(Ordering::Acquire) {
+                if let Ok(Some(f)) = t.recv_timeout(Duration::from_millis(20)) {
+                    let now = husky_runtime::monotonic_ns();
+                    wire.lock().expect("wire").push((b.bus, now, f));
+                }
+            }
+        }));
+    }
+    (wire, handles)
+}
+
+/// Walks the paper's scenario through the hardware path for a few seconds: it walks (distance,
+/// no hold once the walk started), JointState and BodyState came from the drivers (source
+/// Hardware), the drivers' and the robot's counters show no errors. And the drives, which
+/// power on at a standing leg's angles (not zero), are never commanded a target far from where
+/// they are at any cycle after enable.
+#[test]
+fn the_stack_walks_through_can_and_mavlink_and_no_target_jumps() {
+    let s = Setup::new();
+    let config = s.config();
+    let stop = Arc::new(AtomicBool::new(false));
+    let watcher = watch(&config, Arc::clone(&stop));
+    let (wire, spies) = listen(&config, Arc::clone(&stop));
+    let mut run = s.run(&["--duration", "4"]);
+    let (ok, v) = run.finish();
+    stop.store(true, Ordering::Release);
+    let seen = watcher.join().expect("watcher");
+    for h in spies {
+        h.join().expect("spy");
+    }
+    let log = run.log();
+    assert!(ok, "husky run --hil failed:\n{log}");
+
+    // It walked: the whole 4 s after the stand, no hold.
+    let sum = &v["summary"];
+    let distance = sum["distance_m"].as_f64().expect("distance");
+    let holds = v["holds"].as_array().expect("holds");
+    assert!(holds.is_empty(), "held: {holds:?}\n{log}");
+    assert!(distance > 0.4, "walked {distance} m\n{v}\n{log}");
+
+    // The controller's inputs came from the drivers, never from a simulated plant.
+    assert!(seen.joint_states > 1000, "{seen:?}");
+    assert!(seen.body_states > 500, "{seen:?}");
+    assert_eq!(seen.joint_sources, [Source::Hardware as u32], "{seen:?}");
+    assert_eq!(seen.body_sources, [Source::Hardware as u32], "{seen:?}");
+
+    // No errors in the drivers' and the robot's counters.
+    let can = seen.status.get("can-driver").expect("can-driver status");
+    for c in [
+        "boot_failures",
+        "heartbeat_losses",
+        "emcy",
+        "faults",
+        "rejected_commands",
+        "watchdog_quick_stops",
+        "frame_errors",
+    ] {
+        assert_eq!(counter(can, c), Some(0), "can-driver {c}: {can:?}");
+    }
+    let robot = seen.status.get("robot-sim").expect("robot-sim status");
+    for c in ["drives_faulted", "can_errors", "mavlink_errors"] {
+        assert_eq!(counter(robot, c), Some(0), "robot-sim {c}: {robot:?}");
+    }
+    assert_eq!(counter(robot, "drives_enabled"), Some(12), "{robot:?}");
+    let bridge = seen.status.get("mavlink-bridge").expect("bridge status");
+    assert_ne!(
+        bridge.health(),
+        Some(ipc_types::Health::Fault),
+        "{bridge:?}"
+    );
+
+    // The targets on the wire: from the first TPDO1 that reports Operation Enabled on, every
+    // RPDO1 target is within STEP of the drive's last reported actual position. The joints
+    // start at a standing leg's angles (knee 0.2+ rad): a master that enabled at 0 or at a
+    // stale target would show a step of tenths of a radian here.
+    const STEP_RAD: f64 = 0.05;
+    let buses = husky_can_driver::bus_configs(&config).expect("buses");
+    let scaling: HashMap<u8, husky_can_driver::units::JointScaling> = buses
+        .iter()
+        .flat_map(|b| b.drives.iter().map(|d| (d.node.get(), d.scaling)))
+        .collect();
+    let frames = wire.lock().expect("wire");
+    let mut actual: HashMap<u8, (bool, i32)> = HashMap::new();
+    let mut checked = 0u64;
+    let mut worst = 0.0f64;
+    let mut first_actual: HashMap<u8, i32> = HashMap::new();
+    for (_, _, f) in frames.iter() {
+        let id = f.id().raw();
+        let d = f.data();
+        match id {
+            0x181..=0x18C if d.len() >= 6 => {
+                let node = (id - 0x180) as u8;
+                let sw = u16::from_le_bytes([d[0], d[1]]);
+                let pos = i32::from_le_bytes([d[2], d[3], d[4], d[5]]);
+                first_actual.entry(node).or_insert(pos);
+                let enabled = sw & 0x6F == 0x27;
+                let e = actual.entry(node).or_insert((false, pos));
+                *e = (e.0 || enabled, pos);
+            }
+            0x201..=0x20C if d.len() >= 6 => {
+                let node = (id - 0x200) as u8;
+                let target = i32::from_le_bytes([d[2], d[3], d[4], d[5]]);
+                if let Some((true, pos)) = actual.get(&node) {
+                    let s = scaling[&node];
+                    let step = (s.counts_to_rad(target) - s.counts_to_rad(*pos)).abs();
+                    worst = worst.max(step);
+                    checked += 1;
+                }
+            }
+            _ => {}
+        }
+    }
+    assert!(checked > 12 * 1000, "{checked} targets checked");
+    assert!(
+        worst <= STEP_RAD,
+        "a target {worst} rad from the actual position"
+    );
+    // And the legs did start away from zero (the knees of a standing leg).
+    let knee = scaling[&3].counts_to_rad(first_actual[&3]);
+    assert!(knee.abs() > 0.2, "knee of FR started at {knee} rad");
+    eprintln!(
+        "hil: walked {distance:.3} m; {checked} targets after enable, the largest {worst:.4} rad \
+         from the actual position (bound {STEP_RAD}); FR knee started at {knee:.3} rad"
+    );
+    let _ = s.can_base;
+}
+
+/// A drive that faults while the robot walks (SIGUSR1 to `husky robot-sim`: EMCY and CiA 402
+/// Fault, as a real ELMO over-current): the CAN driver reports it in JointState, and the
+/// controller holds with DRIVE_FAULT.
+#[test]
+fn a_faulted_drive_on_the_simulated_robot_puts_the_controller_in_hold() {
+    let s = Setup::new();
+    let mut run = s.run(&["--duration", "4"]);
+    // Standing by the time the drives are booted and the stand-up is over.
+    let until = Instant::now() + PATIENCE;
+    while !run.log().contains("") || run.child_pid("robot-sim").is_none() {
+        assert!(Instant::now() < until, "no robot-sim:\n{}", run.log());
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    let robot = run.child_pid("robot-sim").expect("robot-sim");
+    let config = s.config();
+    let node = husky_runtime::create_node(&config, "hil-test").expect("node");
+    let tel = ipc_types::subscriber(&ipc_types::controller_telemetry(&node).expect("ch"), 256)
+        .expect("sub");
+    // Wait for Walking.
+    let mut walking = false;
+    while !walking {
+        assert!(Instant::now() < until, "never walked:\n{}", run.log());
+        while let Ok(Some(t)) = tel.receive() {
+            walking |= t.payload().mode() == Some(ipc_types::ControllerMode::Walking);
+        }
+        std::thread::sleep(Duration::from_millis(5));
+    }
+    std::thread::sleep(Duration::from_millis(500));
+    // SAFETY: kill(2) on a child of our own run.
+    assert_eq!(unsafe { libc::kill(robot, libc::SIGUSR1) }, 0);
+    let (_, v) = run.finish();
+    let holds = v["holds"].as_array().expect("holds");
+    assert!(!holds.is_empty(), "no hold:\n{v}\n{}", run.log());
+    let names = holds[0]["names"].as_str().expect("names");
+    assert!(names.contains("DRIVE_FAULT"), "{names}\n{}", run.log());
+    assert!(
+        run.log().contains("the controller holds (DRIVE_FAULT"),
+        "{}",
+        run.log()
+    );
+}
