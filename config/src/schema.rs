@@ -102,6 +102,9 @@ pub struct Sim {
     pub drive_damping_ratio: f64,
     /// Command watchdog, ms.
     pub command_timeout_ms: f64,
+    /// Simulated Pixhawk (`husky_mavlink_bridge::sim_pixhawk`): time constant of the first-order
+    /// lag from the thrust an EDF is commanded to the thrust it gives, ms (0: no lag).
+    pub fan_lag_ms: f64,
     /// Seed for everything random in the plant.
     pub seed: u64,
     /// The simulated IMU's errors on BodyState (SimTruth stays truth).

@@ -185,6 +185,7 @@ fn sim(c: &Config, v: &mut V) {
     v.positive("sim.drive_bandwidth_hz", s.drive_bandwidth_hz);
     v.positive("sim.drive_damping_ratio", s.drive_damping_ratio);
     v.positive("sim.command_timeout_ms", s.command_timeout_ms);
+    v.within("sim.fan_lag_ms", s.fan_lag_ms, 0.0, 1000.0);
     if s.rate_hz.is_finite()
         && c.controller.rate_hz.is_finite()
         && s.rate_hz != c.controller.rate_hz

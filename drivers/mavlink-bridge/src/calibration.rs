@@ -93,6 +93,36 @@ impl Calibration {
         y[lo] + f * (y[hi] - y[lo])
     }
 
+    /// The inverse: the thrust (N) an EDF gives for `command`, clamped to the table (what the
+    /// simulated Pixhawk, [`crate::sim_pixhawk`], does with a received command). Linear between
+    /// points; at a table point it returns that point's thrust exactly. Where the table is flat
+    /// (equal commands for several thrusts) the command cannot tell them apart and the largest
+    /// of them is returned, except at the first point (zero thrust). NaN maps to the first point.
+    ///
+    /// ```
+    /// use husky_mavlink_bridge::calibration::Calibration;
+    /// let c = Calibration::new(&[0.0, 10.0, 20.0], &[0.0, 0.5, 1.0]).unwrap();
+    /// assert_eq!(c.thrust(0.25), 5.0);
+    /// assert_eq!(c.thrust(1.5), 20.0);
+    /// assert_eq!(c.thrust(-1.0), 0.0);
+    /// ```
+    pub fn thrust(&self, command: f64) -> f64 {
+        let (x, y) = (&self.thrust_n[..self.len], &self.command[..self.len]);
+        if command.is_nan() || command <= y[0] {
+            return x[0];
+        }
+        let last = self.len - 1;
+        if command >= y[last] {
+            return x[last];
+        }
+        // First point strictly above the command; exists because command < y[last], and the one
+        // before it is at or below the command, so y[hi] > y[lo].
+        let hi = y.iter().position(|&yi| yi > command).unwrap_or(last);
+        let lo = hi - 1;
+        let f = (command - y[lo]) / (y[hi] - y[lo]);
+        x[lo] + f * (x[hi] - x[lo])
+    }
+
     /// The command at zero thrust (the first point: thrust below the table clamps to it).
     pub fn zero(&self) -> f64 {
         self.command[0]
@@ -153,6 +183,68 @@ mod tests {
             assert!(u >= prev, "not monotone at {} N", i as f64 * 0.01 - 1.0);
             prev = u;
         }
+    }
+
+    fn shipped_pwm() -> Calibration {
+        Calibration::new(
+            &[0.0, 2.0, 5.0, 10.0, 15.0, 19.61],
+            &[1000.0, 1200.0, 1350.0, 1550.0, 1770.0, 2000.0],
+        )
+        .unwrap()
+    }
+
+    #[test]
+    fn inverse_is_exact_at_the_table_points() {
+        for c in [shipped(), shipped_pwm()] {
+            for i in 0..c.len {
+                let (t, u) = (c.thrust_n[i], c.command[i]);
+                assert_eq!(c.thrust(u), t, "thrust({u})");
+                assert_eq!(c.thrust(c.command(t)), t, "round trip at {t} N");
+            }
+        }
+    }
+
+    #[test]
+    fn inverse_is_linear_between_points_and_clamps() {
+        let c = shipped();
+        // Hand-computed: 0.275 is halfway between 0.2 and 0.35 -> halfway between 2 and 5 N.
+        approx::assert_relative_eq!(c.thrust(0.275), 3.5, epsilon = 1e-12);
+        // 0.638 = 0.55 + 0.4 * 0.22 -> 10 + 0.4 * 5 N.
+        approx::assert_relative_eq!(c.thrust(0.638), 12.0, epsilon = 1e-12);
+        assert_eq!(c.thrust(-0.5), 0.0);
+        assert_eq!(c.thrust(1.5), 19.61);
+        assert_eq!(c.thrust(f64::NAN), 0.0);
+        let p = shipped_pwm();
+        approx::assert_relative_eq!(p.thrust(1100.0), 1.0, epsilon = 1e-12);
+        assert_eq!(p.thrust(900.0), 0.0);
+    }
+
+    #[test]
+    fn inverse_is_monotone_and_undoes_the_command_on_a_dense_sweep() {
+        let c = shipped();
+        let mut prev = c.thrust(-0.1);
+        for i in 0..=12_000 {
+            let u = i as f64 * 1e-4 - 0.1;
+            let t = c.thrust(u);
+            assert!(t >= prev, "not monotone at {u}");
+            prev = t;
+            if (0.0..=1.0).contains(&u) {
+                approx::assert_relative_eq!(c.command(t), u, epsilon = 1e-12);
+            }
+        }
+        for i in 0..=1961 {
+            let t = i as f64 * 0.01;
+            approx::assert_relative_eq!(c.thrust(c.command(t)), t, epsilon = 1e-9);
+        }
+    }
+
+    #[test]
+    fn inverse_of_a_flat_stretch_is_its_largest_thrust() {
+        let c = Calibration::new(&[0.0, 1.0, 2.0, 3.0], &[0.0, 0.5, 0.5, 1.0]).unwrap();
+        assert_eq!(c.thrust(0.5), 2.0);
+        approx::assert_relative_eq!(c.thrust(0.75), 2.5, epsilon = 1e-12);
+        let z = Calibration::new(&[0.0, 1.0, 2.0], &[0.0, 0.0, 1.0]).unwrap();
+        assert_eq!(z.thrust(0.0), 0.0);
     }
 
     #[test]

@@ -44,6 +44,25 @@ pub fn vec_frd_to_ours(v: [f64; 3]) -> [f64; 3] {
     [v[0], -v[1], -v[2]]
 }
 
+/// The inverse of [`quat_frd_ned_to_ours`]: our quaternion (body -> world, z up) as the autopilot
+/// reports it (body FRD -> world NED). The frame change is a half turn about x, its own inverse,
+/// so this is the same map; the simulated Pixhawk ([`crate::sim_pixhawk`]) uses it.
+///
+/// ```
+/// use husky_mavlink_bridge::frames::quat_ours_to_frd_ned;
+/// // Yaw +90 deg about our z up (nose left, west at zero yaw) is yaw -90 deg about down in NED.
+/// let h = std::f64::consts::FRAC_1_SQRT_2;
+/// assert_eq!(quat_ours_to_frd_ned([h, 0.0, 0.0, h]), [h, 0.0, 0.0, -h]);
+/// ```
+pub fn quat_ours_to_frd_ned(q: [f64; 4]) -> [f64; 4] {
+    [q[0], q[1], -q[2], -q[3]]
+}
+
+/// The inverse of [`vec_frd_to_ours`]: a body vector of ours (x forward, y left, z up) in FRD.
+pub fn vec_ours_to_frd(v: [f64; 3]) -> [f64; 3] {
+    [v[0], -v[1], -v[2]]
+}
+
 /// `q` scaled to unit norm, or `None` when it is not finite or too far from unit to trust
 /// (a float32 quaternion from the autopilot is unit to ~1e-7; `tolerance` bounds | |q| - 1 |).
 pub fn normalised(q: [f64; 4], tolerance: f64) -> Option<[f64; 4]> {
@@ -153,6 +172,26 @@ mod tests {
     fn level_accelerometer_reads_plus_g_in_our_body_z() {
         assert_eq!(vec_frd_to_ours([0.0, 0.0, -9.81]), [0.0, 0.0, 9.81]);
         assert_eq!(vec_frd_to_ours([0.1, 0.2, 0.3]), [0.1, -0.2, -0.3]);
+    }
+
+    #[test]
+    fn ours_to_autopilot_inverts_autopilot_to_ours() {
+        let m = |v: [f64; 3]| [v[0], -v[1], -v[2]];
+        for (r, p, y) in [(0.3, -0.2, 2.5), (-1.0, 0.7, -0.4), (2.9, 1.2, 0.1)] {
+            let q_px4 = q_ned_from_euler(r, p, y);
+            let q = quat_frd_ned_to_ours(q_px4);
+            assert_eq!(quat_ours_to_frd_ned(q), q_px4);
+            // The defining identity the other way: R_px4 v = M R_ours M v.
+            for v in [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.3, -0.5, 0.8]] {
+                assert_vec(rotate(quat_ours_to_frd_ned(q), v), m(rotate(q, m(v))));
+            }
+        }
+        // A level robot at rest: +g along our body z up reads -g along FRD z (down).
+        assert_eq!(vec_ours_to_frd([0.0, 0.0, 9.81]), [0.0, 0.0, -9.81]);
+        assert_eq!(
+            vec_frd_to_ours(vec_ours_to_frd([0.1, 0.2, 0.3])),
+            [0.1, 0.2, 0.3]
+        );
     }
 
     #[test]

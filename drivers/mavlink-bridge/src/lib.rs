@@ -15,6 +15,8 @@
 //!   COMMAND_ACK tracking, failsafes, BodyState, counters for NodeStatus.
 //! - [`link`]: the I/O edge, a non-blocking UDP or serial [`Link`] built from the configured url.
 //! - [`runner`]: [`run_link_loop`], the loop a process wraps around a link and a bridge.
+//! - [`sim_pixhawk`]: a simulated Pixhawk (PX4 or ArduPilot) behind the same protocol, sans-I/O,
+//!   and [`sim_pixhawk::SimPixhawkLink`] on UDP: the other end of the link for the robot simulation.
 //! - [`process`]: [`process::run`], the `husky mavlink-bridge` process (iceoryx2, systemd, signals).
 //!
 //! The codec is ours rather than `mavlink::connect`'s reader, on purpose: that reader drops frames
@@ -34,6 +36,7 @@ pub mod params;
 pub mod process;
 pub mod runner;
 pub mod signing;
+pub mod sim_pixhawk;
 
 pub use bridge::{Bridge, BridgeConfig, BridgeCounters, BridgeError, Outbox};
 pub use codec::{DecodeCounters, Decoder, Encoder};
