@@ -394,6 +394,13 @@ impl SimPixhawk {
         self.armed
     }
 
+    /// Power off (the robot process's way out): disarmed, every fan stopped at once.
+    pub fn power_off(&mut self, now_ns: u64) {
+        self.advance_fans(now_ns);
+        self.armed = false;
+        self.fans = [0.0; THRUSTERS];
+    }
+
     /// ArduPilot: whether the RC failsafe is on.
     pub fn rc_failsafe(&self) -> bool {
         self.rc_failsafe
@@ -910,6 +917,7 @@ pub struct SimPixhawkLink {
     rx_datagrams: u64,
     tx_errors: u64,
     tx_no_peer: u64,
+    silent: bool,
 }
 
 impl core::fmt::Debug for SimPixhawkLink {
@@ -984,6 +992,7 @@ impl SimPixhawkLink {
             rx_datagrams: 0,
             tx_errors: 0,
             tx_no_peer: 0,
+            silent: false,
         })
     }
 
@@ -1000,6 +1009,23 @@ impl SimPixhawkLink {
     /// The simulated Pixhawk, mutable (tests: parameters).
     pub fn sim_mut(&mut self) -> &mut SimPixhawk {
         &mut self.sim
+    }
+
+    /// A Pixhawk that stops talking (a cut TX line, a hung firmware): while `silent` nothing is
+    /// sent (what would go out is dropped); it still receives and its fans still run.
+    pub fn set_silent(&mut self, silent: bool) {
+        self.silent = silent;
+    }
+
+    /// Frames dropped because nobody had spoken to us yet (bridge `udpout`: nothing is sent
+    /// before the bridge's first frame), beside [`SimPixhawkLink::tx_errors`].
+    pub fn tx_before_peer(&self) -> u64 {
+        self.tx_no_peer
+    }
+
+    /// Send failures of the socket alone.
+    pub fn tx_socket_errors(&self) -> u64 {
+        self.tx_errors
     }
 
     /// Datagrams received.
@@ -1035,7 +1061,7 @@ impl SimPixhawkLink {
             }
         }
         let fans = self.sim.tick(now_ns, plant);
-        let (socket, peer) = (&self.socket, self.peer);
+        let (socket, peer) = (&self.socket, if self.silent { None } else { self.peer });
         let (mut errors, mut no_peer) = (0u64, 0u64);
         self.sim.drain(|frame| match peer {
             Some(p) => {
@@ -1046,7 +1072,9 @@ impl SimPixhawkLink {
             None => no_peer += 1,
         });
         self.tx_errors += errors;
-        self.tx_no_peer += no_peer;
+        if !self.silent {
+            self.tx_no_peer += no_peer;
+        }
         fans
     }
 }

@@ -66,7 +66,7 @@ enum Command {
     ///
     /// Run `husky can-driver` and `husky mavlink-bridge` against it (`husky run --hil` does it
     /// all). The drives power on at the plant's standing joint angles. SIGUSR1 faults the drive
-    /// of --fault-joint. SIGTERM/SIGINT: drives disabled, fans off, exit 0 (docs/hil.md).
+    /// of --fault-joint, SIGUSR2 silences (and un-silences) the simulated Pixhawk. SIGTERM/SIGINT: drives disabled, fans off, exit 0 (docs/hil.md).
     RobotSim(RobotSimArgs),
     /// Record every channel into DIR/recording.mcap (and CSV; --live: a Foxglove WebSocket view).
     ///
@@ -336,7 +336,12 @@ fn robot_sim(a: RobotSimArgs) -> ExitCode {
     let opts = husky::robot_sim::RobotOptions {
         fault_joint: a.fault_joint,
     };
-    match husky::robot_sim::run(&config, opts, None, || {}) {
+    match husky::robot_sim::run(
+        &config,
+        opts,
+        Some(&husky::robot_sim::SimPixhawkAutopilot::make),
+        || {},
+    ) {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
             errln!("husky robot-sim: {e}");

@@ -32,7 +32,8 @@
 //! it is), the autopilot disarms and its fans stop, and one last tick runs with the joints held
 //! and no thrust, so the last SimTruth shows the robot at rest. SIGUSR1 injects a drive fault
 //! (EMCY 0x2310, over-current; a fault reset clears it) into the drive of joint `--fault-joint`:
-//! the test of the controller's Hold on a faulted drive.
+//! the test of the controller's Hold on a faulted drive. SIGUSR2 silences the simulated Pixhawk
+//! (nothing sent; the next SIGUSR2 ends it): the test of the Hold on a Pixhawk that stops talking.
 
 use std::sync::atomic::{AtomicBool, Ordering};
 
@@ -41,6 +42,7 @@ use husky_can_driver::transport::{CanTransport, TransportError};
 use husky_can_driver::units::JointScaling;
 use husky_can_driver::{Outbox, bus_configs, runner};
 use husky_config::Config;
+use husky_mavlink_bridge::sim_pixhawk::{PlantImu, SimPixhawkLink};
 use husky_plant_sim::process::{FrontEnd, Options, ProcessError, plant_publisher, run_front_end};
 use husky_plant_sim::{CspTargets, Plant};
 use husky_runtime::{StatusUpdate, monotonic_ns};
@@ -66,6 +68,51 @@ pub trait Autopilot {
     fn stop(&mut self, now_ns: u64);
     /// Datagrams received and send errors so far (NodeStatus).
     fn counters(&self) -> (u64, u64);
+}
+
+/// The simulated Pixhawk on the counterpart of `mavlink.url`
+/// ([`husky_mavlink_bridge::sim_pixhawk`], docs/sim-pixhawk.md): the plant's BodyState goes out as
+/// ATTITUDE_QUATERNION and HIGHRES_IMU, the bridge's actuator commands come back as fan thrust.
+pub struct SimPixhawkAutopilot(SimPixhawkLink);
+
+impl std::fmt::Debug for SimPixhawkAutopilot {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        self.0.fmt(f)
+    }
+}
+
+impl SimPixhawkAutopilot {
+    /// Opens the simulated Pixhawk of `config` (its `mavlink` section and `sim.fan_lag_ms`).
+    pub fn open(config: &Config, now_ns: u64) -> Result<Self, String> {
+        SimPixhawkLink::open(config, now_ns)
+            .map(Self)
+            .map_err(|e| format!("simulated Pixhawk: {e}"))
+    }
+
+    /// The boxed [`Autopilot`] for [`run`].
+    pub fn make(
+        config: &Config,
+        _plant: &Plant,
+        now_ns: u64,
+    ) -> Result<Box<dyn Autopilot>, String> {
+        Ok(Box::new(Self::open(config, now_ns)?))
+    }
+}
+
+impl Autopilot for SimPixhawkAutopilot {
+    fn poll(&mut self, now_ns: u64, body: &BodyState) -> [f64; THRUSTERS] {
+        self.0.set_silent(AUTOPILOT_SILENT.load(Ordering::Acquire));
+        self.0.poll(now_ns, &PlantImu::from_body_state(body))
+    }
+
+    fn stop(&mut self, now_ns: u64) {
+        self.0.sim_mut().power_off(now_ns);
+    }
+
+    fn counters(&self) -> (u64, u64) {
+        // Frames queued before the bridge first spoke are not errors (nobody to send them to).
+        (self.0.rx_datagrams(), self.0.tx_socket_errors())
+    }
 }
 
 /// One bus of simulated drives.
@@ -121,17 +168,25 @@ pub struct RobotOptions {
 }
 
 static FAULT_REQUEST: AtomicBool = AtomicBool::new(false);
+/// SIGUSR2: the simulated Pixhawk stops talking (and starts again on the next SIGUSR2).
+static AUTOPILOT_SILENT: AtomicBool = AtomicBool::new(false);
 
 extern "C" fn on_sigusr1(_: libc::c_int) {
     FAULT_REQUEST.store(true, Ordering::Release);
 }
 
+extern "C" fn on_sigusr2(_: libc::c_int) {
+    AUTOPILOT_SILENT.fetch_xor(true, Ordering::AcqRel);
+}
+
 fn install_fault_signal() -> Result<(), ProcessError> {
     // SAFETY: the handler only stores to an atomic (async-signal-safe).
     let r = unsafe { libc::signal(libc::SIGUSR1, on_sigusr1 as *const () as libc::sighandler_t) };
-    if r == libc::SIG_ERR {
+    // SAFETY: as above.
+    let r2 = unsafe { libc::signal(libc::SIGUSR2, on_sigusr2 as *const () as libc::sighandler_t) };
+    if r == libc::SIG_ERR || r2 == libc::SIG_ERR {
         return Err(ProcessError::FrontEnd(format!(
-            "cannot install the SIGUSR1 handler: {}",
+            "cannot install the SIGUSR1/SIGUSR2 handlers: {}",
             std::io::Error::last_os_error()
         )));
     }

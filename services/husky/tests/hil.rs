@@ -52,6 +52,7 @@ impl Setup {
         let toml = format!(
             "[ipc]\nprefix = \"{prefix}\"\n\
              [realtime]\nlock_memory = false\n\
+             [controller.safety]\nstale_after_ms = 100.0\nbody_stale_after_ms = 200.0\n\
              [mavlink]\nurl = \"udpout:127.0.0.1:{}\"\n\
              {}",
             base + 4,
@@ -368,25 +369,17 @@ fn the_stack_walks_through_can_and_mavlink_and_no_target_jumps() {
     let _ = s.can_base;
 }
 
-/// A drive that faults while the robot walks (SIGUSR1 to `husky robot-sim`: EMCY and CiA 402
-/// Fault, as a real ELMO over-current): the CAN driver reports it in JointState, and the
-/// controller holds with DRIVE_FAULT.
-#[test]
-fn a_faulted_drive_on_the_simulated_robot_puts_the_controller_in_hold() {
-    let s = Setup::new();
-    let mut run = s.run(&["--duration", "4"]);
-    // Standing by the time the drives are booted and the stand-up is over.
+/// Waits until the run's controller walks; returns the pid of its `husky robot-sim`.
+fn walking(run: &Run, config: &Config) -> i32 {
     let until = Instant::now() + PATIENCE;
-    while !run.log().contains("") || run.child_pid("robot-sim").is_none() {
+    while run.child_pid("robot-sim").is_none() {
         assert!(Instant::now() < until, "no robot-sim:\n{}", run.log());
         std::thread::sleep(Duration::from_millis(20));
     }
     let robot = run.child_pid("robot-sim").expect("robot-sim");
-    let config = s.config();
-    let node = husky_runtime::create_node(&config, "hil-test").expect("node");
+    let node = husky_runtime::create_node(config, "hil-watch").expect("node");
     let tel = ipc_types::subscriber(&ipc_types::controller_telemetry(&node).expect("ch"), 256)
         .expect("sub");
-    // Wait for Walking.
     let mut walking = false;
     while !walking {
         assert!(Instant::now() < until, "never walked:\n{}", run.log());
@@ -395,6 +388,35 @@ fn a_faulted_drive_on_the_simulated_robot_puts_the_controller_in_hold() {
         }
         std::thread::sleep(Duration::from_millis(5));
     }
+    robot
+}
+
+/// A Pixhawk that stops talking while the robot walks (SIGUSR2 to `husky robot-sim`: the
+/// simulated Pixhawk sends nothing more): the bridge's BodyState stops or goes invalid, and the
+/// controller holds.
+#[test]
+fn a_pixhawk_that_stops_talking_puts_the_controller_in_hold() {
+    let s = Setup::new();
+    let mut run = s.run(&["--duration", "4"]);
+    let robot = walking(&run, &s.config());
+    std::thread::sleep(Duration::from_millis(500));
+    // SAFETY: kill(2) on a child of our own run.
+    assert_eq!(unsafe { libc::kill(robot, libc::SIGUSR2) }, 0);
+    let (_, v) = run.finish();
+    let holds = v["holds"].as_array().expect("holds");
+    assert!(!holds.is_empty(), "no hold:\n{v}\n{}", run.log());
+    let names = holds[0]["names"].as_str().expect("names");
+    assert!(names.contains("BODY"), "{names}\n{}", run.log());
+}
+
+/// A drive that faults while the robot walks (SIGUSR1 to `husky robot-sim`: EMCY and CiA 402
+/// Fault, as a real ELMO over-current): the CAN driver reports it in JointState, and the
+/// controller holds with DRIVE_FAULT.
+#[test]
+fn a_faulted_drive_on_the_simulated_robot_puts_the_controller_in_hold() {
+    let s = Setup::new();
+    let mut run = s.run(&["--duration", "4"]);
+    let robot = walking(&run, &s.config());
     std::thread::sleep(Duration::from_millis(500));
     // SAFETY: kill(2) on a child of our own run.
     assert_eq!(unsafe { libc::kill(robot, libc::SIGUSR1) }, 0);
