@@ -104,6 +104,9 @@ pub struct Sim {
     pub drive_damping_ratio: f64,
     /// Command watchdog, ms.
     pub command_timeout_ms: f64,
+    /// Simulated Pixhawk (`husky_mavlink_bridge::sim_pixhawk`): time constant of the first-order
+    /// lag from the thrust an EDF is commanded to the thrust it gives, ms (0: no lag).
+    pub fan_lag_ms: f64,
     /// Seed for everything random in the plant.
     pub seed: u64,
     /// The simulated IMU's errors on BodyState (SimTruth stays truth).
@@ -504,6 +507,9 @@ pub struct Can {
     pub command_hold_ms: f64,
     /// Command watchdog: quick stop after, ms.
     pub quick_stop_ms: f64,
+    /// Send the JointCommand's velocity as the CSP velocity offset 0x60B1 (RPDO2) when the bus
+    /// budget allows it (docs/can-driver.md, "Bus load"); false: position only.
+    pub velocity_offset: bool,
     /// Buses.
     pub bus: Vec<CanBus>,
     /// Drives.

@@ -26,6 +26,15 @@
 //!
 //! The operator channel takes several publishers: a `husky cmd` during the run reaches the
 //! controller too (a Stop stops the walk; the run does not send the Walk again).
+//!
+//! `--hil`: the robot's own path (docs/hil.md). Instead of `husky plant-sim` the run starts
+//! `husky robot-sim` (the same plant behind simulated CAN drives and a simulated autopilot),
+//! then `husky can-driver` and `husky mavlink-bridge` against it, unchanged: the controller
+//! sees JointState and BodyState of source Hardware and runs on its estimator. The drives must
+//! boot and the bridge must confirm the autopilot's failsafe parameters before the inputs are
+//! fresh, so the scenario's clock starts when the controller starts to stand (its first
+//! telemetry out of Idle), not at the plant's first sample; the summary has the same
+//! definitions, scored from SimTruth.
 
 use std::collections::VecDeque;
 use std::io::IsTerminal;
@@ -81,6 +90,11 @@ pub struct RunArgs {
     /// The run directory (default: runs/<UTC time>): recording.mcap, summary.json.
     #[arg(long, value_name = "DIR", conflicts_with = "no_record")]
     pub out: Option<std::path::PathBuf>,
+    /// The robot's own path: `husky robot-sim` + `husky can-driver` + `husky mavlink-bridge`
+    /// instead of `husky plant-sim` (the config's CAN buses on `udp_multicast`, its MAVLink
+    /// URL on UDP; docs/hil.md).
+    #[arg(long, conflicts_with = "lockstep")]
+    pub hil: bool,
 }
 
 /// FNV-1a over the deterministic fields of the telemetry (everything but epochs and
@@ -295,6 +309,25 @@ fn wait_for_status(
 /// `husky run`. Returns the exit code (0 when every child stopped cleanly).
 pub fn run(a: &RunArgs) -> anyhow::Result<std::process::ExitCode> {
     let config = a.common.load_for_start().map_err(anyhow::Error::msg)?;
+    if a.hil {
+        let sim_buses = config
+            .can
+            .bus
+            .iter()
+            .all(|b| b.transport == husky_config::CanTransportKind::UdpMulticast);
+        if !sim_buses || !config.mavlink.url.starts_with("udp") {
+            bail!(
+                "--hil needs the CAN buses on udp_multicast and mavlink.url on UDP (this config: \
+                 {}, url {}); try --config config/hil.toml (docs/hil.md)",
+                if sim_buses {
+                    "udp_multicast"
+                } else {
+                    "not all udp_multicast"
+                },
+                config.mavlink.url
+            );
+        }
+    }
     if !(a.duration.is_finite() && a.duration > 0.0 && a.stand.is_finite() && a.stand >= 0.0) {
         bail!("--duration must be positive and --stand non-negative");
     }
@@ -306,7 +339,12 @@ pub fn run(a: &RunArgs) -> anyhow::Result<std::process::ExitCode> {
     let grf_sub = ipc_types::subscriber(&ipc_types::grf_estimate(&node)?, big)?;
     let truth_sub = ipc_types::subscriber(&ipc_types::sim_truth(&node)?, big)?;
     let ctrl_status = ipc_types::subscriber(&ipc_types::node_status(&node, "controller")?, 4)?;
-    let plant_status = ipc_types::subscriber(&ipc_types::node_status(&node, "plant-sim")?, 4)?;
+    let plant_name = if a.hil {
+        crate::robot_sim::NODE_NAME
+    } else {
+        husky_plant_sim::process::NODE_NAME
+    };
+    let plant_status = ipc_types::subscriber(&ipc_types::node_status(&node, plant_name)?, 4)?;
     // Not starved by the children under load (a lost telemetry sample is a hole in the summary).
     let _ = husky_runtime::apply_realtime(
         false,
@@ -371,7 +409,17 @@ pub fn run(a: &RunArgs) -> anyhow::Result<std::process::ExitCode> {
             let now = husky_runtime::monotonic_ns();
             ipc_types::send(&op_pub, &operator(OperatorMode::Stand, 0.0, seq, now))?;
         }
-        procs.push(Proc::spawn("plant-sim", &a.common, &step_args)?);
+        if a.hil {
+            // The robot first (its drives must listen when the driver boots them), then the
+            // drivers against it.
+            procs.push(Proc::spawn("robot-sim", &a.common, &[])?);
+            let n = procs.len() - 1;
+            wait_for_status(&plant_status, &mut procs[n], &shutdown)?;
+            procs.push(Proc::spawn("can-driver", &a.common, &[])?);
+            procs.push(Proc::spawn("mavlink-bridge", &a.common, &[])?);
+        } else {
+            procs.push(Proc::spawn("plant-sim", &a.common, &step_args)?);
+        }
         Ok(())
     })();
     if let Err(e) = started {
@@ -437,10 +485,17 @@ pub fn run(a: &RunArgs) -> anyhow::Result<std::process::ExitCode> {
         }
         while let Ok(Some(s)) = truth_sub.receive() {
             let tr = *s.payload();
-            if t0_ns.is_none() {
+            if t0_ns.is_none() && !a.hil {
                 t0_ns = Some(if a.lockstep { 0 } else { tr.header.stamp_ns });
             }
             pairing.truth.push_back(tr);
+        }
+        if a.hil && t0_ns.is_none() {
+            // The scenario starts with the stand-up (module docs).
+            t0_ns = tel_buf
+                .iter()
+                .find(|t| t.mode().is_some_and(|m| m != ControllerMode::Idle))
+                .map(|t| t.header.stamp_ns);
         }
         for tel in &tel_buf {
             let Some(t0) = t0_ns else { continue };
@@ -574,6 +629,10 @@ pub fn run(a: &RunArgs) -> anyhow::Result<std::process::ExitCode> {
             hold_reason::describe(*reason)
         );
     }
+    let holds_json: Vec<_> = holds
+        .iter()
+        .map(|(t, r)| serde_json::json!({"t_s": t, "hold_reason": r, "names": hold_reason::describe(*r)}))
+        .collect();
     if let Some(dir) = &run_dir {
         let path = dir.join("summary.json");
         let v = serde_json::json!({
@@ -585,17 +644,11 @@ pub fn run(a: &RunArgs) -> anyhow::Result<std::process::ExitCode> {
                 "walk_s": a.duration,
                 "vx_m_s": a.vx,
                 "lockstep": a.lockstep,
+                "hil": a.hil,
             },
             "telemetry_hash": format!("{:016x}", hash.value()),
             "missed": pairing.missed,
-            "holds": holds
-                .iter()
-                .map(|(t, r)| serde_json::json!({
-                    "t_s": t,
-                    "hold_reason": r,
-                    "names": hold_reason::describe(*r),
-                }))
-                .collect::<Vec<_>>(),
+            "holds": holds_json,
             "recording": crate::record::MCAP_FILE,
         });
         std::fs::write(&path, serde_json::to_string_pretty(&v)? + "\n")
@@ -622,11 +675,17 @@ pub fn run(a: &RunArgs) -> anyhow::Result<std::process::ExitCode> {
             "summary": s,
             "telemetry_hash": format!("{:016x}", hash.value()),
             "missed": pairing.missed,
+            "holds": holds_json,
         });
         crate::outln!("{}", serde_json::to_string_pretty(&v)?);
     } else {
         crate::outln!(
-            "Scenario over IPC: stand {:.1} s, walk {:.1} s at r = {} m/s, ground mu = {}",
+            "Scenario over {}: stand {:.1} s, walk {:.1} s at r = {} m/s, ground mu = {}",
+            if a.hil {
+                "the hardware path (CAN + MAVLink, simulated robot)"
+            } else {
+                "IPC"
+            },
             a.stand,
             a.duration,
             a.vx,
