@@ -40,6 +40,7 @@ use crate::{errln, out, outln};
 pub const KNOWN_NODES: &[&str] = &[
     "controller",
     "plant-sim",
+    "robot-sim",
     "can-driver",
     "mavlink-bridge",
     "recorder",

@@ -26,7 +26,10 @@
 //! drives are polled (heartbeats, boot, faults) and their answers sent; the plant steps with
 //! the drives' references and the autopilot's thrust; the new joint state goes back into the
 //! drives, the new body state into the autopilot, and SimTruth out. Nothing allocates; sockets
-//! are non-blocking.
+//! are non-blocking. The physics keeps the wall clock, as the robot's world does: a wake after
+//! missed deadlines steps every tick it owes (up to 8, 4 ms at 2 kHz; `ticks_caught_up`), and
+//! only a longer stall lets simulated time slip (`ticks_slipped`). Without it a loop that
+//! overruns runs the world in slow motion under a controller and drives that keep real time.
 //!
 //! Way out (SIGTERM, SIGINT, an error): every drive disables (Switch On Disabled, holding where
 //! it is), the autopilot disarms and its fans stop, and one last tick runs with the joints held
@@ -56,6 +59,9 @@ pub const NODE_NAME: &str = "robot-sim";
 /// Frames taken from one bus in one tick at most (a flood must not stall the physics): a bus
 /// cycle is SYNC + 3 x 2 RPDOs, plus SDO and NMT during boot.
 const MAX_FRAMES_PER_TICK: usize = 64;
+/// Physics ticks one wake may step to catch up with the wall clock after the loop was late
+/// (4 ms at 2 kHz). A longer stall is not made up: simulated time slips by the rest, counted.
+const MAX_CATCH_UP_TICKS: u64 = 8;
 /// The EMCY code of the fault SIGUSR1 injects (CiA 301 Table 21: continuous over-current).
 pub const INJECTED_FAULT_EMCY: u16 = 0x2310;
 
@@ -205,7 +211,13 @@ struct Robot {
     fault_joint: usize,
     faults_injected: u64,
     send_failures: u64,
-    counters: [Counter; 10],
+    /// The previous wake, ns (None before the first tick).
+    last_wake_ns: Option<u64>,
+    /// Physics ticks stepped beyond one per wake, to keep up with the wall clock.
+    ticks_caught_up: u64,
+    /// Physics ticks of wall time never stepped (stalls longer than [`MAX_CATCH_UP_TICKS`]).
+    ticks_slipped: u64,
+    counters: [Counter; 12],
 }
 
 impl Robot {
@@ -267,17 +279,33 @@ impl FrontEnd for Robot {
         for b in &mut self.buses {
             b.pump(now_ns, &mut self.out);
         }
-        self.references(now_ns, plant);
-        let (js, bs, mut truth) = plant.step_csp(&self.targets, &self.thrust);
-        self.feed_back(&js);
-        if let Some(a) = self.autopilot.as_mut() {
-            let t = a.poll(now_ns, &bs);
+        // The physics keeps the wall clock: the robot's world does not pause when this loop is
+        // late. A wake after missed deadlines steps every tick it owes (at most
+        // MAX_CATCH_UP_TICKS), the earlier ones at the times they stand for; the drives'
+        // interpolation and the controller's gait run on the same clock.
+        let due = self.last_wake_ns.map_or(1, |last| {
+            (now_ns.saturating_sub(last) + self.period_ns / 2) / self.period_ns.max(1)
+        });
+        self.last_wake_ns = Some(now_ns);
+        let steps = due.clamp(1, MAX_CATCH_UP_TICKS);
+        self.ticks_caught_up += steps - 1;
+        self.ticks_slipped += due.saturating_sub(steps);
+        let mut body = None;
+        for k in (0..steps).rev() {
+            let t = now_ns.saturating_sub(k * self.period_ns);
+            self.references(t, plant);
+            let (js, bs, mut truth) = plant.step_csp(&self.targets, &self.thrust);
+            self.feed_back(&js);
+            truth.header.stamp_ns = if k == 0 { monotonic_ns() } else { t };
+            if ipc_types::send(&self.truth, &truth).is_err() {
+                self.send_failures += 1;
+            }
+            body = Some(bs);
+        }
+        if let (Some(a), Some(bs)) = (self.autopilot.as_mut(), body.as_ref()) {
+            let t = a.poll(now_ns, bs);
             self.thrust.thrust_n = t;
             self.thrust.armed = 1;
-        }
-        truth.header.stamp_ns = monotonic_ns();
-        if ipc_types::send(&self.truth, &truth).is_err() {
-            self.send_failures += 1;
         }
     }
 
@@ -302,6 +330,8 @@ impl FrontEnd for Robot {
             Counter::new("mavlink_errors", mav_err),
             Counter::new("faults_injected", self.faults_injected),
             Counter::new("sim_ticks", ticks),
+            Counter::new("ticks_caught_up", self.ticks_caught_up),
+            Counter::new("ticks_slipped", self.ticks_slipped),
             Counter::new("epoch", epoch),
         ];
         let (health, detail) = if faulted > 0 {
@@ -423,7 +453,10 @@ pub fn run(
                 fault_joint: opts.fault_joint,
                 faults_injected: 0,
                 send_failures: 0,
-                counters: [Counter::new("epoch", 0); 10],
+                last_wake_ns: None,
+                ticks_caught_up: 0,
+                ticks_slipped: 0,
+                counters: [Counter::new("epoch", 0); 12],
             })
         },
         on_ready,
