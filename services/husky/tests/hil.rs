@@ -167,6 +167,9 @@ struct Seen {
     body_states: u64,
     body_sources: Vec<u32>,
     status: HashMap<&'static str, NodeStatus>,
+    /// The most drives robot-sim reported enabled at once (the CAN driver disables them when
+    /// it stops, before robot-sim's own last status).
+    robot_drives_enabled_max: u64,
 }
 
 fn watch(config: &Config, stop: Arc<AtomicBool>) -> std::thread::JoinHandle<Seen> {
@@ -208,6 +211,10 @@ fn watch(config: &Config, stop: Arc<AtomicBool>) -> std::thread::JoinHandle<Seen
                 if let Some(s) = newest
                     && s.health() != Some(ipc_types::Health::Stopping)
                 {
+                    if *n == "robot-sim" {
+                        let e = counter(&s, "drives_enabled").unwrap_or(0);
+                        seen.robot_drives_enabled_max = seen.robot_drives_enabled_max.max(e);
+                    }
                     seen.status.insert(n, s);
                 }
             }
@@ -305,7 +312,7 @@ fn the_stack_walks_through_can_and_mavlink_and_no_target_jumps() {
     for c in ["drives_faulted", "can_errors", "mavlink_errors"] {
         assert_eq!(counter(robot, c), Some(0), "robot-sim {c}: {robot:?}");
     }
-    assert_eq!(counter(robot, "drives_enabled"), Some(12), "{robot:?}");
+    assert_eq!(seen.robot_drives_enabled_max, 12, "{robot:?}");
     let bridge = seen.status.get("mavlink-bridge").expect("bridge status");
     assert_ne!(
         bridge.health(),
