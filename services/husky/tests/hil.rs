@@ -44,11 +44,11 @@ impl Setup {
         let dir = std::env::temp_dir().join(format!("husky_hil{pid}_{n}"));
         let _ = std::fs::remove_dir_all(&dir);
         std::fs::create_dir_all(&dir).expect("temp dir");
-        // 5 ports per test (4 CAN buses + MAVLink), at most 3 tests per binary, 500 binaries
-        // side by side: 10000..17500, clear of the CAN process tests' 20000.. and of the
+        // 5 ports per test (4 CAN buses + MAVLink), at most 4 tests per binary, 500 binaries
+        // side by side: 10000..20000, clear of the CAN process tests' 20000.. and of the
         // ephemeral range.
-        assert!(n < 3, "more tests than ports");
-        let base = 10000 + (pid % 500) * 15 + n * 5;
+        assert!(n < 4, "more tests than ports");
+        let base = 10000 + (pid % 500) * 20 + n * 5;
         let toml = format!(
             "[ipc]\nprefix = \"{prefix}\"\n\
              [realtime]\nlock_memory = false\n\
@@ -89,6 +89,60 @@ impl Setup {
             .spawn()
             .expect("spawn husky run --hil");
         Run { child, log }
+    }
+}
+
+impl Setup {
+    /// `husky <args>` with this test's config and prefix, stderr into `<dir>/<args[0]>.log`.
+    fn spawn(&self, args: &[&str]) -> common::Proc {
+        let log = self.dir.join(format!("{}.log", args[0]));
+        let child = Command::new(BIN)
+            .args(args)
+            .args(["--config", self.config_path.to_str().expect("utf-8")])
+            .args(["--prefix", &self.prefix])
+            .env_remove("NOTIFY_SOCKET")
+            .env_remove("WATCHDOG_USEC")
+            .env("RUST_LOG", "warn")
+            .stdin(Stdio::null())
+            .stdout(Stdio::null())
+            .stderr(std::fs::File::create(&log).expect("log"))
+            .spawn()
+            .unwrap_or_else(|e| panic!("spawn husky {args:?}: {e}"));
+        common::Proc(child)
+    }
+
+    /// Every log of the test's processes, for assertion messages.
+    fn logs(&self) -> String {
+        let mut out = String::new();
+        for n in [
+            "controller",
+            "plant-sim",
+            "robot-sim",
+            "can-driver",
+            "mavlink-bridge",
+        ] {
+            if let Ok(t) = std::fs::read_to_string(self.dir.join(format!("{n}.log"))) {
+                out.push_str(&format!("--- {n}\n{t}"));
+            }
+        }
+        out
+    }
+
+    /// `husky cmd <args>`; panics unless it confirms.
+    fn cmd(&self, args: &[&str]) {
+        let o = Command::new(BIN)
+            .arg("cmd")
+            .args(args)
+            .args(["--config", self.config_path.to_str().expect("utf-8")])
+            .args(["--prefix", &self.prefix])
+            .output()
+            .expect("husky cmd");
+        assert!(
+            o.status.success(),
+            "husky cmd {args:?}: {}\n{}",
+            common::text(&o),
+            self.logs()
+        );
     }
 }
 
@@ -321,11 +375,41 @@ fn the_stack_walks_through_can_and_mavlink_and_no_target_jumps() {
     );
 
     // The targets on the wire: from the first TPDO1 that reports Operation Enabled on, every
-    // RPDO1 target is within STEP of the drive's last reported actual position. The joints
+    // RPDO1 target is within STEP_RAD of the drive's last reported actual position. The joints
     // start at a standing leg's angles (knee 0.2+ rad): a master that enabled at 0 or at a
     // stale target would show a step of tenths of a radian here.
-    const STEP_RAD: f64 = 0.05;
-    let buses = husky_can_driver::bus_configs(&config).expect("buses");
+    let (checked, worst, first_actual, scaling) = target_steps(&config, &wire);
+    assert!(checked > 12 * 1000, "{checked} targets checked");
+    assert!(
+        worst <= STEP_RAD,
+        "a target {worst} rad from the actual position"
+    );
+    // And the legs did start away from zero (the knees of a standing leg).
+    let knee = scaling[&3].counts_to_rad(first_actual[&3]);
+    assert!(knee.abs() > 0.2, "knee of FR started at {knee} rad");
+    eprintln!(
+        "hil: walked {distance:.3} m; {checked} targets after enable, the largest {worst:.4} rad \
+         from the actual position (bound {STEP_RAD}); FR knee started at {knee:.3} rad"
+    );
+    let _ = s.can_base;
+}
+
+/// No commanded target further than this from the drive's actual position after enable.
+const STEP_RAD: f64 = 0.05;
+
+/// Over the frames on the wire: (RPDO1 targets checked, the largest distance of one from its
+/// drive's last reported actual position once the drive reported Operation Enabled, rad; each
+/// node's first reported position, counts; each node's scaling).
+fn target_steps(
+    config: &Config,
+    wire: &Wire,
+) -> (
+    u64,
+    f64,
+    HashMap<u8, i32>,
+    HashMap<u8, husky_can_driver::units::JointScaling>,
+) {
+    let buses = husky_can_driver::bus_configs(config).expect("buses");
     let scaling: HashMap<u8, husky_can_driver::units::JointScaling> = buses
         .iter()
         .flat_map(|b| b.drives.iter().map(|d| (d.node.get(), d.scaling)))
@@ -361,19 +445,7 @@ fn the_stack_walks_through_can_and_mavlink_and_no_target_jumps() {
             _ => {}
         }
     }
-    assert!(checked > 12 * 1000, "{checked} targets checked");
-    assert!(
-        worst <= STEP_RAD,
-        "a target {worst} rad from the actual position"
-    );
-    // And the legs did start away from zero (the knees of a standing leg).
-    let knee = scaling[&3].counts_to_rad(first_actual[&3]);
-    assert!(knee.abs() > 0.2, "knee of FR started at {knee} rad");
-    eprintln!(
-        "hil: walked {distance:.3} m; {checked} targets after enable, the largest {worst:.4} rad \
-         from the actual position (bound {STEP_RAD}); FR knee started at {knee:.3} rad"
-    );
-    let _ = s.can_base;
+    (checked, worst, first_actual, scaling)
 }
 
 /// Waits until the run's controller walks; returns the pid of its `husky robot-sim`.
@@ -436,5 +508,166 @@ fn a_faulted_drive_on_the_simulated_robot_puts_the_controller_in_hold() {
         run.log().contains("the controller holds (DRIVE_FAULT"),
         "{}",
         run.log()
+    );
+}
+
+/// The controller's telemetry as the test reads it: (mode, plant source, plant epoch) of the
+/// newest tick, and every mode seen since the last call.
+struct Telemetry {
+    sub: ipc_types::Sub<ipc_types::ControllerTelemetry>,
+    _node: iceoryx2::node::Node<ipc_types::Ipc>,
+    newest: Option<(Option<ipc_types::ControllerMode>, u32, u64)>,
+}
+
+impl Telemetry {
+    fn open(config: &Config) -> Self {
+        let node = husky_runtime::create_node(config, "hil-swap").expect("node");
+        let sub = ipc_types::subscriber(&ipc_types::controller_telemetry(&node).expect("ch"), 1024)
+            .expect("sub");
+        Self {
+            sub,
+            _node: node,
+            newest: None,
+        }
+    }
+
+    /// Takes what arrived; returns the modes seen.
+    fn poll(&mut self) -> Vec<Option<ipc_types::ControllerMode>> {
+        let mut modes = Vec::new();
+        while let Ok(Some(t)) = self.sub.receive() {
+            let t = t.payload();
+            if modes.last() != Some(&t.mode()) {
+                modes.push(t.mode());
+            }
+            self.newest = Some((t.mode(), t.plant_source, t.plant_epoch));
+        }
+        modes
+    }
+
+    /// Waits until `what` holds for the newest tick; panics with `logs` after PATIENCE.
+    fn wait(
+        &mut self,
+        what: &str,
+        logs: impl Fn() -> String,
+        ok: impl Fn((Option<ipc_types::ControllerMode>, u32, u64)) -> bool,
+    ) {
+        let until = Instant::now() + PATIENCE;
+        loop {
+            self.poll();
+            if self.newest.is_some_and(&ok) {
+                return;
+            }
+            assert!(
+                Instant::now() < until,
+                "never {what} (newest {:?}):\n{}",
+                self.newest,
+                logs()
+            );
+            std::thread::sleep(Duration::from_millis(5));
+        }
+    }
+}
+
+/// The hot swap into the robot's own path while the controller runs: it walks on plant-sim,
+/// plant-sim goes, robot-sim and the real drivers come. The controller holds, takes the drivers'
+/// new epoch (source Hardware), does not stand before an operator's Stand, and then stands and
+/// walks on the hardware path. From the first enable on no target on the wire is more than
+/// STEP_RAD from its drive's actual position: the drives power on at a standing leg's angles,
+/// not where the controller last held the legs on plant-sim (mid-stride).
+#[test]
+fn a_hot_swap_from_plant_sim_into_the_drivers_holds_stands_only_when_told_and_never_jumps() {
+    use ipc_types::ControllerMode as M;
+    let s = Setup::new();
+    let config = s.config();
+    let stop = Arc::new(AtomicBool::new(false));
+    let (wire, spies) = listen(&config, Arc::clone(&stop));
+    let mut tel = Telemetry::open(&config);
+    let logs = || s.logs();
+
+    let mut controller = s.spawn(&["controller"]);
+    let mut plant = s.spawn(&["plant-sim"]);
+    tel.wait("fresh inputs from plant-sim", logs, |(_, src, _)| {
+        src == Source::Sim as u32
+    });
+    s.cmd(&["--mode", "stand"]);
+    tel.wait("standing on plant-sim", logs, |(m, _, _)| {
+        matches!(m, Some(M::Standing | M::Walking))
+    });
+    s.cmd(&["--mode", "walk", "--vx", "0.2"]);
+    tel.wait("walking on plant-sim", logs, |(m, _, _)| {
+        m == Some(M::Walking)
+    });
+    // Mid-stride: the legs are where no drive powers on.
+    std::thread::sleep(Duration::from_millis(1300));
+    let sim_epoch = tel.newest.expect("telemetry").2;
+
+    // plant-sim out.
+    assert!(plant.terminate().success(), "plant-sim:\n{}", logs());
+    tel.wait("holding without a plant", logs, |(m, _, _)| {
+        m == Some(M::Hold)
+    });
+
+    // The simulated robot and the real drivers in (robot-sim first: its drives must listen
+    // when the driver boots them).
+    let mut robot = s.spawn(&["robot-sim"]);
+    std::thread::sleep(Duration::from_millis(500));
+    let mut can = s.spawn(&["can-driver"]);
+    let mut bridge = s.spawn(&["mavlink-bridge"]);
+    tel.wait("on the drivers' epoch", logs, |(_, src, epoch)| {
+        src == Source::Hardware as u32 && epoch != sim_epoch
+    });
+    // Fresh inputs from the hardware path for 2 s, and no operator: it stays in Hold.
+    let until = Instant::now() + Duration::from_secs(2);
+    let mut seen = Vec::new();
+    while Instant::now() < until {
+        seen.extend(tel.poll());
+        std::thread::sleep(Duration::from_millis(5));
+    }
+    assert!(
+        seen.iter().all(|m| *m == Some(M::Hold)),
+        "moved without an operator: {seen:?}\n{}",
+        logs()
+    );
+
+    // Told: it stands and walks through CAN and MAVLink.
+    s.cmd(&["--mode", "stand"]);
+    tel.wait("standing on the drivers", logs, |(m, _, _)| {
+        matches!(m, Some(M::Standing | M::Walking))
+    });
+    std::thread::sleep(Duration::from_millis(1500));
+    tel.poll();
+    s.cmd(&["--mode", "walk", "--vx", "0.2"]);
+    tel.wait("walking on the drivers", logs, |(m, _, _)| {
+        m == Some(M::Walking)
+    });
+    let until = Instant::now() + Duration::from_secs(2);
+    let mut walked = Vec::new();
+    while Instant::now() < until {
+        walked.extend(tel.poll());
+        std::thread::sleep(Duration::from_millis(5));
+    }
+    assert!(
+        walked.iter().all(|m| *m == Some(M::Walking)),
+        "the walk on the drivers: {walked:?}\n{}",
+        logs()
+    );
+
+    for p in [&mut bridge, &mut can, &mut robot, &mut controller] {
+        p.terminate();
+    }
+    stop.store(true, Ordering::Release);
+    for h in spies {
+        h.join().expect("spy");
+    }
+    let (checked, worst, first_actual, scaling) = target_steps(&config, &wire);
+    assert!(checked > 12 * 500, "{checked} targets checked");
+    assert!(
+        worst <= STEP_RAD,
+        "a target {worst} rad from the actual position"
+    );
+    let knee = scaling[&3].counts_to_rad(first_actual[&3]);
+    assert!(knee.abs() > 0.2, "knee of FR started at {knee} rad");
+    eprintln!(
+        "hot swap: {checked} targets after enable, the largest {worst:.4} rad from the actual"
     );
 }
