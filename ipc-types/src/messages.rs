@@ -645,7 +645,7 @@ pub mod hold_reason {
 /// What the controller did this tick. Channel `husky/telemetry/controller`.
 #[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend, Serialize, Deserialize)]
 #[repr(C)]
-#[type_name("husky.ControllerTelemetry.v1")]
+#[type_name("husky.ControllerTelemetry.v2")]
 pub struct ControllerTelemetry {
     /// Header; source Software.
     pub header: Header,
@@ -689,6 +689,9 @@ pub struct ControllerTelemetry {
     pub est_covariance: [f64; 6],
     /// Inputs rejected by validation since start.
     pub rejected_inputs: u64,
+    /// Header stamp of the BodyState this tick stepped on (0: none): which sample the tick
+    /// used, for the latency of the attitude path (docs/hil.md).
+    pub body_stamp_ns: u64,
 }
 
 impl ControllerTelemetry {
@@ -1212,6 +1215,7 @@ impl Message for ControllerTelemetry {
             est_velocity: [0.0; 3],
             est_covariance: [0.0; 6],
             rejected_inputs: 0,
+            body_stamp_ns: 0,
         }
     }
 }
@@ -1367,7 +1371,7 @@ const _: () = assert!(core::mem::size_of::<JointCommand>() == 32 + 3 * 96 + 8);
 const _: () = assert!(core::mem::size_of::<ThrustCommand>() == 32 + 32 + 8);
 const _: () = assert!(core::mem::size_of::<OperatorCommand>() == 32 + 16 + 8);
 const _: () = assert!(core::mem::size_of::<GrfEstimate>() == 32 + 48 + 96 + 96 + 8);
-const _: () = assert!(core::mem::size_of::<ControllerTelemetry>() == 32 + 8 * 34);
+const _: () = assert!(core::mem::size_of::<ControllerTelemetry>() == 32 + 8 * 35);
 const _: () = assert!(core::mem::size_of::<SimTruth>() == 32 + 8 * 54 + 8);
 const _: () = assert!(core::mem::size_of::<SafetyCommand>() == 32 + 8 + 24);
 const _: () = assert!(core::mem::size_of::<RecordProgress>() == 32 + 16);

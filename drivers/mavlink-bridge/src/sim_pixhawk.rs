@@ -226,6 +226,8 @@ pub struct SimCounters {
     pub out_overflow: u64,
     /// Frames encoded.
     pub frames_out: u64,
+    /// ATTITUDE_QUATERNIONs queued (each carries the orientation of the tick's plant sample).
+    pub attitude_messages: u64,
 }
 
 /// One parameter of the firmware's table.
@@ -770,6 +772,7 @@ impl SimPixhawk {
         {
             let m = self.attitude_message(now_ns);
             self.send(&m, now_ns);
+            self.counters.attitude_messages += 1;
             self.attitude.next_ns = advance(self.attitude.next_ns, period, now_ns);
         }
         if let Some(period) = self.imu.interval_ns

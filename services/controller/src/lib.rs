@@ -1044,6 +1044,7 @@ impl Controller {
         t.wrench = [self.wrench_req.x, self.wrench_req.y, self.wrench_req.z];
         t.body_ref = [self.p_ref.x, self.p_ref.y, self.p_ref.z];
         t.rejected_inputs = self.rejected_total;
+        t.body_stamp_ns = inp.body_state.map_or(0, |b| b.header.stamp_ns);
         Outputs {
             joints,
             thrust,

@@ -4,6 +4,7 @@
 #![warn(missing_docs)]
 
 pub mod introspect;
+pub mod latency;
 pub mod ops;
 pub mod out;
 pub mod plot;

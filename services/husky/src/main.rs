@@ -161,6 +161,10 @@ struct RobotSimArgs {
     /// The joint (0..11) whose simulated drive faults on SIGUSR1.
     #[arg(long, default_value_t = 0)]
     fault_joint: usize,
+    /// Measure the latency of the command and attitude paths and write them here (JSON) at
+    /// exit (docs/hil.md, "Latency"; `husky run --hil` does).
+    #[arg(long, value_name = "FILE")]
+    latency_out: Option<std::path::PathBuf>,
     /// Refuse to start (exit 1) without SCHED_FIFO and locked memory (`realtime.required`).
     #[arg(long)]
     realtime_required: bool,
@@ -355,6 +359,7 @@ fn robot_sim(a: RobotSimArgs) -> ExitCode {
     }
     let opts = husky::robot_sim::RobotOptions {
         fault_joint: a.fault_joint,
+        latency_out: a.latency_out,
     };
     match husky::robot_sim::run(
         &config,

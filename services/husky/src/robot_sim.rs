@@ -47,9 +47,11 @@ use husky_plant_sim::process::{FrontEnd, Options, ProcessError, plant_publisher,
 use husky_plant_sim::{CspTargets, Plant};
 use husky_runtime::{StatusUpdate, monotonic_ns};
 use ipc_types::{
-    BodyState, Counter, Health, JOINTS, JointState, Message, Pub, SimTruth, Source, THRUSTERS,
-    ThrustCommand,
+    BodyState, ControllerTelemetry, Counter, Health, JOINTS, JointCommand, JointState, Message,
+    Pub, SUBSCRIBER_MAX_BUFFER, SimTruth, Source, Sub, THRUSTERS, ThrustCommand,
 };
+
+use crate::latency::Probe;
 
 /// The node name (and `husky/status/robot-sim`).
 pub const NODE_NAME: &str = "robot-sim";
@@ -68,6 +70,11 @@ pub trait Autopilot {
     fn stop(&mut self, now_ns: u64);
     /// Datagrams received and send errors so far (NodeStatus).
     fn counters(&self) -> (u64, u64);
+    /// For the latency probe ([`crate::latency`]): (ATTITUDE_QUATERNIONs sent, thrust messages
+    /// decoded) so far and the thrust commanded now (before the fan lag), N. `None`: not known.
+    fn probe_counters(&self) -> Option<(u64, u64, [f64; THRUSTERS])> {
+        None
+    }
 }
 
 /// The simulated Pixhawk on the counterpart of `mavlink.url`
@@ -113,6 +120,16 @@ impl Autopilot for SimPixhawkAutopilot {
         // Frames queued before the bridge first spoke are not errors (nobody to send them to).
         (self.0.rx_datagrams(), self.0.tx_socket_errors())
     }
+
+    fn probe_counters(&self) -> Option<(u64, u64, [f64; THRUSTERS])> {
+        let sim = self.0.sim();
+        let c = sim.counters();
+        Some((
+            c.attitude_messages,
+            c.thrust_messages,
+            sim.commanded_thrust(),
+        ))
+    }
 }
 
 /// One bus of simulated drives.
@@ -126,13 +143,28 @@ struct SimBus {
 }
 
 impl SimBus {
-    fn pump(&mut self, now_ns: u64, out: &mut Outbox) {
+    /// `probe`: the latency probe and this bus's index in it.
+    fn pump(&mut self, now_ns: u64, out: &mut Outbox, probe: Option<(&mut Probe, usize)>) {
+        let mut probe = probe;
         for _ in 0..MAX_FRAMES_PER_TICK {
             match self.transport.try_recv() {
                 Ok(Some(f)) => {
                     self.frames_rx += 1;
+                    let before: u64 = self.drives.iter().map(SimDrive::rpdos_applied).sum();
                     for d in &mut self.drives {
                         d.handle_frame(&f, now_ns, out);
+                    }
+                    if let Some((p, bus)) = probe.as_mut() {
+                        let after: u64 = self.drives.iter().map(SimDrive::rpdos_applied).sum();
+                        if after > before {
+                            // A SYNC actuated this bus's RPDOs: the drives follow these targets.
+                            let targets = self
+                                .drives
+                                .iter()
+                                .zip(&self.joints)
+                                .map(|(d, (j, _))| (*j, d.target_counts()));
+                            p.drive_targets(*bus, targets, monotonic_ns());
+                        }
                     }
                     self.flush(out);
                 }
@@ -161,10 +193,13 @@ impl SimBus {
 }
 
 /// Options of `husky robot-sim`.
-#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+#[derive(Debug, Clone, Default, PartialEq, Eq)]
 pub struct RobotOptions {
     /// The joint whose drive faults on SIGUSR1.
     pub fault_joint: usize,
+    /// Measure the latency of the command and attitude paths ([`crate::latency`]) and write
+    /// the report here (JSON) at exit.
+    pub latency_out: Option<std::path::PathBuf>,
 }
 
 static FAULT_REQUEST: AtomicBool = AtomicBool::new(false);
@@ -193,8 +228,63 @@ fn install_fault_signal() -> Result<(), ProcessError> {
     Ok(())
 }
 
+/// The passive subscribers and the bookkeeping of the latency probe.
+struct Latency {
+    probe: Probe,
+    jc: Sub<JointCommand>,
+    tc: Sub<ThrustCommand>,
+    bs: Sub<BodyState>,
+    tel: Sub<ControllerTelemetry>,
+    out: std::path::PathBuf,
+    /// The autopilot's (attitudes sent, thrust messages) at the last look.
+    seen: (u64, u64),
+}
+
+impl Latency {
+    /// The commands published since the last tick (before the buses' frames are taken).
+    fn commands(&mut self) {
+        while let Ok(Some(s)) = self.jc.receive() {
+            self.probe.joint_command(s.payload());
+        }
+        while let Ok(Some(s)) = self.tc.receive() {
+            self.probe.thrust_command(s.payload());
+        }
+    }
+
+    /// After the autopilot's poll with the plant's `body`: what it sent and decoded; then the
+    /// BodyStates the bridge published and the controller's ticks on them.
+    fn autopilot(&mut self, a: Option<&dyn Autopilot>, body: &BodyState) {
+        if let Some((att, thr, commanded)) = a.and_then(|a| a.probe_counters()) {
+            let now = monotonic_ns();
+            if att > self.seen.0 {
+                self.probe.attitude_sent(body.orientation, now);
+            }
+            if thr > self.seen.1 {
+                self.probe.thrust_decoded(commanded, now);
+            }
+            self.seen = (att, thr);
+        }
+        while let Ok(Some(s)) = self.bs.receive() {
+            self.probe.body_state(s.payload());
+        }
+        while let Ok(Some(s)) = self.tel.receive() {
+            self.probe.telemetry(s.payload());
+        }
+    }
+
+    /// At exit: the report into its file.
+    fn write(&self) {
+        let r = self.probe.report();
+        let text = serde_json::to_string_pretty(&r).unwrap_or_default() + "\n";
+        if let Err(e) = std::fs::write(&self.out, text) {
+            tracing::warn!("robot-sim: cannot write {}: {e}", self.out.display());
+        }
+    }
+}
+
 /// The simulated robot's front end (module docs).
 struct Robot {
+    latency: Option<Latency>,
     buses: Vec<SimBus>,
     autopilot: Option<Box<dyn Autopilot>>,
     truth: Pub<SimTruth>,
@@ -264,8 +354,12 @@ impl FrontEnd for Robot {
                 }
             }
         }
-        for b in &mut self.buses {
-            b.pump(now_ns, &mut self.out);
+        if let Some(l) = self.latency.as_mut() {
+            l.commands();
+        }
+        for (i, b) in self.buses.iter_mut().enumerate() {
+            let probe = self.latency.as_mut().map(|l| (&mut l.probe, i));
+            b.pump(now_ns, &mut self.out, probe);
         }
         self.references(now_ns, plant);
         let (js, bs, mut truth) = plant.step_csp(&self.targets, &self.thrust);
@@ -274,6 +368,9 @@ impl FrontEnd for Robot {
             let t = a.poll(now_ns, &bs);
             self.thrust.thrust_n = t;
             self.thrust.armed = 1;
+        }
+        if let Some(l) = self.latency.as_mut() {
+            l.autopilot(self.autopilot.as_deref(), &bs);
         }
         truth.header.stamp_ns = monotonic_ns();
         if ipc_types::send(&self.truth, &truth).is_err() {
@@ -338,6 +435,9 @@ impl FrontEnd for Robot {
         let (_, _, mut truth) = plant.step_csp(&self.targets, &self.thrust);
         truth.header.stamp_ns = monotonic_ns();
         let _ = ipc_types::send(&self.truth, &truth);
+        if let Some(l) = &self.latency {
+            l.write();
+        }
         tracing::info!(
             ticks = plant.tick(),
             faults_injected = self.faults_injected,
@@ -392,6 +492,27 @@ pub fn run(
                     frames_rx: 0,
                 });
             }
+            let latency = match &opts.latency_out {
+                Some(out) => {
+                    let mut scaling = [None; JOINTS];
+                    for b in &buses {
+                        for (j, s) in &b.joints {
+                            scaling[*j] = Some(*s);
+                        }
+                    }
+                    let big = SUBSCRIBER_MAX_BUFFER;
+                    Some(Latency {
+                        probe: Probe::new(scaling, buses.len()),
+                        jc: ipc_types::subscriber(&ipc_types::joint_command(node)?, big)?,
+                        tc: ipc_types::subscriber(&ipc_types::thrust_command(node)?, big)?,
+                        bs: ipc_types::subscriber(&ipc_types::body_state(node)?, big)?,
+                        tel: ipc_types::subscriber(&ipc_types::controller_telemetry(node)?, big)?,
+                        out: out.clone(),
+                        seen: (0, 0),
+                    })
+                }
+                None => None,
+            };
             let autopilot = match autopilot {
                 Some(make) => {
                     Some(make(config, plant, monotonic_ns()).map_err(ProcessError::FrontEnd)?)
@@ -409,6 +530,7 @@ pub fn run(
                 }
             );
             Ok(Robot {
+                latency,
                 buses,
                 autopilot,
                 truth,

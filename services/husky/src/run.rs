@@ -34,7 +34,10 @@
 //! boot and the bridge must confirm the autopilot's failsafe parameters before the inputs are
 //! fresh, so the scenario's clock starts when the controller starts to stand (its first
 //! telemetry out of Idle), not at the plant's first sample; the summary has the same
-//! definitions, scored from SimTruth.
+//! definitions, scored from SimTruth. robot-sim measures the latency of the command and
+//! attitude paths (`--latency-out`, [`crate::latency`]) and writes it at exit; the run prints it
+//! under the summary (`latency` in `--json`, `latency.json` and `summary.json` in the run
+//! directory).
 
 use std::collections::VecDeque;
 use std::io::IsTerminal;
@@ -51,6 +54,7 @@ use ipc_types::{
     hold_reason,
 };
 
+use crate::latency::LatencyReport;
 use crate::procs::Common;
 use crate::scenario::Row;
 use crate::summary::{Summary, SummaryBuilder};
@@ -238,6 +242,15 @@ impl Proc {
     }
 }
 
+/// The latency report of `--hil` in the run directory ([`crate::latency`]).
+pub const LATENCY_FILE: &str = "latency.json";
+
+fn read_latency(path: &std::path::Path) -> anyhow::Result<LatencyReport> {
+    let text =
+        std::fs::read_to_string(path).with_context(|| format!("cannot read {}", path.display()))?;
+    serde_json::from_str(&text).with_context(|| format!("cannot parse {}", path.display()))
+}
+
 /// Pairs telemetry with the truth and the estimate of the same tick.
 #[derive(Debug, Default)]
 struct Pairing {
@@ -388,6 +401,12 @@ pub fn run(a: &RunArgs) -> anyhow::Result<std::process::ExitCode> {
         }
         None => None,
     };
+    // `--hil`: robot-sim measures the paths' latency and writes it here at exit (docs/hil.md).
+    let latency_file = match &run_dir {
+        Some(dir) => dir.join(LATENCY_FILE),
+        None => std::env::temp_dir().join(format!("husky-run-{}-latency.json", std::process::id())),
+    };
+    let _ = std::fs::remove_file(&latency_file);
     let step_args: Vec<String> = if a.lockstep {
         vec!["--lockstep".into()]
     } else {
@@ -412,7 +431,11 @@ pub fn run(a: &RunArgs) -> anyhow::Result<std::process::ExitCode> {
         if a.hil {
             // The robot first (its drives must listen when the driver boots them), then the
             // drivers against it.
-            procs.push(Proc::spawn("robot-sim", &a.common, &[])?);
+            let out = vec![
+                "--latency-out".to_string(),
+                latency_file.display().to_string(),
+            ];
+            procs.push(Proc::spawn("robot-sim", &a.common, &out)?);
             let n = procs.len() - 1;
             wait_for_status(&plant_status, &mut procs[n], &shutdown)?;
             procs.push(Proc::spawn("can-driver", &a.common, &[])?);
@@ -607,6 +630,18 @@ pub fn run(a: &RunArgs) -> anyhow::Result<std::process::ExitCode> {
         node,
     ));
     let s: Summary = summary.summary();
+    let latency = if a.hil {
+        let l = read_latency(&latency_file);
+        if run_dir.is_none() {
+            let _ = std::fs::remove_file(&latency_file);
+        }
+        if let Err(e) = &l {
+            crate::errln!("husky run: no latency figures: {e:#}");
+        }
+        l.ok()
+    } else {
+        None
+    };
     crate::errln!(
         "ran {:.1} s of the scenario in {:.2} s of wall time{}",
         s.ticks as f64 * dt,
@@ -650,6 +685,7 @@ pub fn run(a: &RunArgs) -> anyhow::Result<std::process::ExitCode> {
             "missed": pairing.missed,
             "holds": holds_json,
             "recording": crate::record::MCAP_FILE,
+            "latency": latency,
         });
         std::fs::write(&path, serde_json::to_string_pretty(&v)? + "\n")
             .with_context(|| format!("cannot write {}", path.display()))?;
@@ -676,6 +712,7 @@ pub fn run(a: &RunArgs) -> anyhow::Result<std::process::ExitCode> {
             "telemetry_hash": format!("{:016x}", hash.value()),
             "missed": pairing.missed,
             "holds": holds_json,
+            "latency": latency,
         });
         crate::outln!("{}", serde_json::to_string_pretty(&v)?);
     } else {
@@ -692,6 +729,9 @@ pub fn run(a: &RunArgs) -> anyhow::Result<std::process::ExitCode> {
             config.ground.mu_coulomb
         );
         crate::out!("{}", s.table());
+        if let Some(l) = &latency {
+            crate::out!("{}", l.table());
+        }
         crate::outln!("telemetry hash {:016x}", hash.value());
     }
     Ok(if clean {

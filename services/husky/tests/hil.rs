@@ -257,7 +257,8 @@ fn listen(config: &Config, stop: Arc<AtomicBool>) -> (Wire, Vec<std::thread::Joi
 /// no hold once the walk started), JointState and BodyState came from the drivers (source
 /// Hardware), the drivers' and the robot's counters show no errors. And the drives, which
 /// power on at a standing leg's angles (not zero), are never commanded a target far from where
-/// they are at any cycle after enable.
+/// they are at any cycle after enable. And the run reports the latency of the three paths
+/// ([`check_latency`]).
 #[test]
 fn the_stack_walks_through_can_and_mavlink_and_no_target_jumps() {
     let s = Setup::new();
@@ -274,6 +275,8 @@ fn the_stack_walks_through_can_and_mavlink_and_no_target_jumps() {
     }
     let log = run.log();
     assert!(ok, "husky run --hil failed:\n{log}");
+    // Before the walk's checks: the figures do not depend on how well it walked.
+    check_latency(&v, &log);
 
     // It walked: the whole 4 s after the stand, no hold.
     let sum = &v["summary"];
@@ -367,6 +370,39 @@ fn the_stack_walks_through_can_and_mavlink_and_no_target_jumps() {
          from the actual position (bound {STEP_RAD}); FR knee started at {knee:.3} rad"
     );
     let _ = s.can_base;
+}
+
+/// The latency figures of `husky run --hil --json` (docs/hil.md, "Latency"): each of the three
+/// paths is there with hundreds of measured arrivals, positive figures and p50 <= p99 <= max.
+/// The upper bound is a sanity bound (a latency of seconds is a matching error), not a
+/// performance bound: the figures themselves are in docs/hil.md and the notes.
+fn check_latency(v: &serde_json::Value, log: &str) {
+    const SANITY_US: f64 = 5e6;
+    let l = &v["latency"];
+    assert_eq!(l["bin_us"].as_f64(), Some(10.0), "{l}\n{log}");
+    // Path 1 is measured per bus (4 per command) at 500 Hz, the attitude at 250 Hz, the
+    // thrust at the bridge's 100 Hz (the thrust changes with each BodyState, but a value the
+    // bridge resends or that two runs of commands share is left out), over the stand and the
+    // walk, also when the walk ends early in a hold (the figures do not depend on it).
+    for (path, min_count) in [
+        ("joint_command_to_drive", 1000),
+        ("attitude_to_tick", 300),
+        ("thrust_command_to_fan", 100),
+    ] {
+        let f = &l[path]["latency"];
+        let get = |k: &str| {
+            f[k].as_f64()
+                .unwrap_or_else(|| panic!("{path}.{k} missing: {l}\n{log}"))
+        };
+        let (count, p50, p99, max) = (get("count"), get("p50_us"), get("p99_us"), get("max_us"));
+        assert!(
+            count >= f64::from(min_count),
+            "{path}: {count} measured: {l}"
+        );
+        assert!(p50 > 0.0 && p50 <= p99 && p99 <= max, "{path}: {f}");
+        assert!(max < SANITY_US, "{path}: max {max} us (sanity bound): {l}");
+        eprintln!("hil latency {path}: n {count} p50 {p50} us p99 {p99} us max {max} us");
+    }
 }
 
 /// Waits until the run's controller walks; returns the pid of its `husky robot-sim`.
