@@ -224,6 +224,10 @@ struct Seen {
     /// The most drives robot-sim reported enabled at once (the CAN driver disables them when
     /// it stops, before robot-sim's own last status).
     robot_drives_enabled_max: u64,
+    /// robot-sim's first status with its drives enabled (the walk's clock has started).
+    robot_first: Option<NodeStatus>,
+    /// The stamp (CLOCK_MONOTONIC) of the controller's first Walking tick.
+    walk_from_ns: Option<u64>,
 }
 
 fn watch(config: &Config, stop: Arc<AtomicBool>) -> std::thread::JoinHandle<Seen> {
@@ -234,6 +238,8 @@ fn watch(config: &Config, stop: Arc<AtomicBool>) -> std::thread::JoinHandle<Seen
             ipc_types::subscriber(&ipc_types::joint_state(&node).expect("ch"), 64).expect("sub");
         let bs =
             ipc_types::subscriber(&ipc_types::body_state(&node).expect("ch"), 64).expect("sub");
+        let tel = ipc_types::subscriber(&ipc_types::controller_telemetry(&node).expect("ch"), 256)
+            .expect("sub");
         let names = ["can-driver", "mavlink-bridge", "robot-sim"];
         let st: Vec<_> = names
             .iter()
@@ -249,6 +255,14 @@ fn watch(config: &Config, stop: Arc<AtomicBool>) -> std::thread::JoinHandle<Seen
                 seen.joint_states += 1;
                 if !seen.joint_sources.contains(&s.header.source) {
                     seen.joint_sources.push(s.header.source);
+                }
+            }
+            while let Ok(Some(t)) = tel.receive() {
+                let t = t.payload();
+                if seen.walk_from_ns.is_none()
+                    && t.mode() == Some(ipc_types::ControllerMode::Walking)
+                {
+                    seen.walk_from_ns = Some(t.header.stamp_ns);
                 }
             }
             while let Ok(Some(s)) = bs.receive() {
@@ -268,6 +282,9 @@ fn watch(config: &Config, stop: Arc<AtomicBool>) -> std::thread::JoinHandle<Seen
                     if *n == "robot-sim" {
                         let e = counter(&s, "drives_enabled").unwrap_or(0);
                         seen.robot_drives_enabled_max = seen.robot_drives_enabled_max.max(e);
+                        if e == 12 && seen.robot_first.is_none() {
+                            seen.robot_first = Some(s);
+                        }
                     }
                     seen.status.insert(n, s);
                 }
@@ -370,6 +387,29 @@ fn the_stack_walks_through_can_and_mavlink_and_no_target_jumps() {
         assert_eq!(counter(robot, c), Some(0), "robot-sim {c}: {robot:?}");
     }
     assert_eq!(seen.robot_drives_enabled_max, 12, "{robot:?}");
+    // robot-sim's physics kept the wall clock: between its first status with the drives enabled
+    // and its last, the physics ticks stepped plus those it let slip (stalls over 4 ms) make
+    // the wall time that passed, whatever its loop's overruns (an overrun that paused the
+    // physics ran the world in slow motion: it tipped the robot over).
+    let first = seen
+        .robot_first
+        .as_ref()
+        .expect("robot-sim status with drives enabled");
+    let ticks = |s: &NodeStatus| {
+        counter(s, "sim_ticks").expect("sim_ticks") + counter(s, "ticks_slipped").expect("slipped")
+    };
+    let period_ns = 1e9 / config.sim.rate_hz;
+    let wall = (robot.header.stamp_ns - first.header.stamp_ns) as f64 / period_ns;
+    let stepped = (ticks(robot) - ticks(first)) as f64;
+    assert!(
+        wall > 4000.0 && (stepped - wall).abs() <= 0.01 * wall + 20.0,
+        "{stepped} physics ticks (with slips) in {wall:.0} periods of wall time: {robot:?}"
+    );
+    eprintln!(
+        "robot-sim: {stepped} physics ticks in {wall:.0} periods of wall time, {} caught up, {} slipped",
+        counter(robot, "ticks_caught_up").unwrap_or(0),
+        counter(robot, "ticks_slipped").unwrap_or(0)
+    );
     let bridge = seen.status.get("mavlink-bridge").expect("bridge status");
     assert_ne!(
         bridge.health(),
@@ -381,37 +421,58 @@ fn the_stack_walks_through_can_and_mavlink_and_no_target_jumps() {
     // RPDO1 target is within STEP_RAD of the drive's last reported actual position. The joints
     // start at a standing leg's angles (knee 0.2+ rad): a master that enabled at 0 or at a
     // stale target would show a step of tenths of a radian here.
-    let (checked, worst, first_actual, scaling) = target_steps(&config, &wire);
+    let walk_from = seen
+        .walk_from_ns
+        .expect("the controller's telemetry showed the walk");
+    let st = target_steps(&config, &wire, walk_from);
+    let (checked, worst, walking) = (st.checked, st.worst, st.worst_walking);
     assert!(checked > 12 * 1000, "{checked} targets checked");
     assert!(
         worst <= STEP_RAD,
-        "a target {worst} rad from the actual position"
+        "a target {worst} rad from the actual position before the walk"
+    );
+    assert!(
+        walking <= WALK_STEP_RAD,
+        "a target {walking} rad from the actual position while walking"
     );
     // And the legs did start away from zero (the knees of a standing leg).
-    let knee = scaling[&3].counts_to_rad(first_actual[&3]);
+    let knee = st.scaling[&3].counts_to_rad(st.first_actual[&3]);
     assert!(knee.abs() > 0.2, "knee of FR started at {knee} rad");
     eprintln!(
         "hil: walked {distance:.3} m; {checked} targets after enable, the largest {worst:.4} rad \
-         from the actual position (bound {STEP_RAD}); FR knee started at {knee:.3} rad"
+         from the actual position before the walk (bound {STEP_RAD}), {walking:.4} rad while \
+         walking (bound {WALK_STEP_RAD}); FR knee started at {knee:.3} rad"
     );
     let _ = s.can_base;
 }
 
-/// No commanded target further than this from the drive's actual position after enable.
+/// No commanded target further than this from the drive's actual position after enable, until
+/// the walk starts: where a jump shows (a master that enabled at 0 or at a stale target is
+/// tenths of a radian away).
 const STEP_RAD: f64 = 0.05;
+/// The same while walking: a knee moves at up to 5.5 rad/s, the target reaches the drive 3-4 ms
+/// after the command and this 2-core machine stalls the loops for up to ~40 ms now and then
+/// (the latency figures' maxima), so the last reported actual position lags a moving target by
+/// up to ~0.2 rad; still well below the jump of an enable at the wrong place (0.63 rad for a
+/// knee).
+const WALK_STEP_RAD: f64 = 0.3;
 
-/// Over the frames on the wire: (RPDO1 targets checked, the largest distance of one from its
-/// drive's last reported actual position once the drive reported Operation Enabled, rad; each
-/// node's first reported position, counts; each node's scaling).
-fn target_steps(
-    config: &Config,
-    wire: &Wire,
-) -> (
-    u64,
-    f64,
-    HashMap<u8, i32>,
-    HashMap<u8, husky_can_driver::units::JointScaling>,
-) {
+/// What the wire shows about the targets after enable.
+struct Steps {
+    /// RPDO1 targets checked.
+    checked: u64,
+    /// The largest distance of a target from its drive's last reported actual position once the
+    /// drive reported Operation Enabled, before `walk_from_ns` and from then on, rad.
+    worst: f64,
+    worst_walking: f64,
+    /// Each node's first reported position, counts.
+    first_actual: HashMap<u8, i32>,
+    /// Each node's scaling.
+    scaling: HashMap<u8, husky_can_driver::units::JointScaling>,
+}
+
+/// Over the frames on the wire (frames stamped `walk_from_ns` or later count as walking).
+fn target_steps(config: &Config, wire: &Wire, walk_from_ns: u64) -> Steps {
     let buses = husky_can_driver::bus_configs(config).expect("buses");
     let scaling: HashMap<u8, husky_can_driver::units::JointScaling> = buses
         .iter()
@@ -421,8 +482,9 @@ fn target_steps(
     let mut actual: HashMap<u8, (bool, i32)> = HashMap::new();
     let mut checked = 0u64;
     let mut worst = 0.0f64;
+    let mut worst_walking = 0.0f64;
     let mut first_actual: HashMap<u8, i32> = HashMap::new();
-    for (_, _, f) in frames.iter() {
+    for (_, at, f) in frames.iter() {
         let id = f.id().raw();
         let d = f.data();
         match id {
@@ -441,14 +503,24 @@ fn target_steps(
                 if let Some((true, pos)) = actual.get(&node) {
                     let s = scaling[&node];
                     let step = (s.counts_to_rad(target) - s.counts_to_rad(*pos)).abs();
-                    worst = worst.max(step);
+                    if *at >= walk_from_ns {
+                        worst_walking = worst_walking.max(step);
+                    } else {
+                        worst = worst.max(step);
+                    }
                     checked += 1;
                 }
             }
             _ => {}
         }
     }
-    (checked, worst, first_actual, scaling)
+    Steps {
+        checked,
+        worst,
+        worst_walking,
+        first_actual,
+        scaling,
+    }
 }
 
 /// The latency figures of `husky run --hil --json` (docs/hil.md, "Latency"): each of the three
@@ -672,6 +744,7 @@ fn a_hot_swap_from_plant_sim_into_the_drivers_holds_stands_only_when_told_and_ne
     });
     std::thread::sleep(Duration::from_millis(1500));
     tel.poll();
+    let walk_from = husky_runtime::monotonic_ns();
     s.cmd(&["--mode", "walk", "--vx", "0.2"]);
     tel.wait("walking on the drivers", logs, |(m, _, _)| {
         m == Some(M::Walking)
@@ -695,15 +768,21 @@ fn a_hot_swap_from_plant_sim_into_the_drivers_holds_stands_only_when_told_and_ne
     for h in spies {
         h.join().expect("spy");
     }
-    let (checked, worst, first_actual, scaling) = target_steps(&config, &wire);
+    let st = target_steps(&config, &wire, walk_from);
+    let (checked, worst, walking) = (st.checked, st.worst, st.worst_walking);
     assert!(checked > 12 * 500, "{checked} targets checked");
     assert!(
         worst <= STEP_RAD,
-        "a target {worst} rad from the actual position"
+        "a target {worst} rad from the actual position before the walk"
     );
-    let knee = scaling[&3].counts_to_rad(first_actual[&3]);
+    assert!(
+        walking <= WALK_STEP_RAD,
+        "a target {walking} rad from the actual position while walking"
+    );
+    let knee = st.scaling[&3].counts_to_rad(st.first_actual[&3]);
     assert!(knee.abs() > 0.2, "knee of FR started at {knee} rad");
     eprintln!(
-        "hot swap: {checked} targets after enable, the largest {worst:.4} rad from the actual"
+        "hot swap: {checked} targets after enable, the largest {worst:.4} rad from the actual \
+         before the walk, {walking:.4} rad while walking"
     );
 }
