@@ -808,6 +808,14 @@ done
 step() {
   echo "$(date +%s.%N) step $*" >> "$log"
   timeout 30 systemctl --user "$@" || echo "$(date +%s.%N) failed $*" >> "$log"
+  # systemctl returns when the target's own job is done; the rest of its transaction (a driver's
+  # start, a conflicting unit's stop) may still run. The next step waits for it, as an operator
+  # does who sees the swap through; a step into an unfinished swap has left no plant running.
+  for i in $(seq 100); do
+    [ -z "$(systemctl --user list-jobs --no-legend 2>/dev/null)" ] && break
+    sleep 0.1
+  done
+  sleep 0.2
 }
 state() { echo "$(date +%s.%N) state $(systemctl --user is-active husky-controller husky-plant-sim husky-can-driver husky-mavlink-bridge husky-record | tr '\n' ' ')" >> "$log"; }
 step start husky-sim.target
