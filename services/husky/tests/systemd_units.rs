@@ -975,9 +975,12 @@ cp "$work/sudoers" /etc/sudoers.d/husky
 systemd-tmpfiles --create "$work/husky.conf" || echo "RESULT tmpfiles failed"
 echo "RESULT tmpdir $(stat -c '%U:%G %a' /tmp/iceoryx2)"
 as() { local u=$1; shift; setpriv --reuid "$u" --regid "$(id -g "$u")" --init-groups "$@"; }
-as husky /usr/local/bin/husky controller --config "$cfg" > "$work/controller.log" 2>&1 &
+# In the background setpriv itself is the job (it execs husky), so $! is husky's pid: a function
+# sent to the background would be a subshell, and its TERM would leave husky running.
+bg() { local u=$1; shift; setpriv --reuid "$u" --regid "$(id -g "$u")" --init-groups "$@" & }
+bg husky /usr/local/bin/husky controller --config "$cfg" > "$work/controller.log" 2>&1
 c=$!
-as husky /usr/local/bin/husky plant-sim --config "$cfg" > "$work/plant.log" 2>&1 &
+bg husky /usr/local/bin/husky plant-sim --config "$cfg" > "$work/plant.log" 2>&1
 p=$!
 ok=0
 for i in $(seq 200); do
@@ -995,6 +998,8 @@ echo "RESULT outsider-sudo $?"
 as huskyop sudo -n -u husky /usr/local/bin/husky plant-sim --config "$cfg" > "$work/op-plant.txt" 2>&1
 echo "RESULT operator-other-subcommand $?"
 kill -TERM $c $p; wait $c $p
+left=$(pgrep -u husky -f 'husky (controller|plant-sim) --config '"$cfg" | wc -l)
+echo "RESULT left-running $left"
 echo "RESULT owner $(stat -c '%U' /tmp/iceoryx2/nodes)"
 "#;
 
@@ -1096,6 +1101,11 @@ fn a_member_of_the_husky_group_reads_the_status_through_sudo_and_others_cannot()
         "sudo allows only the operator commands"
     );
     assert_eq!(result("owner"), "husky");
+    assert_eq!(
+        result("left-running"),
+        "0",
+        "the service user's controller or plant-sim outlived the test"
+    );
     std::fs::remove_dir_all(&work).ok();
     std::fs::remove_dir_all(&p).ok();
 }
