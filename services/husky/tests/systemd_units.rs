@@ -775,6 +775,11 @@ const HARNESS: &str = r#"
 set -u
 units=$1; work=$2
 mount --make-rprivate /
+# The user manager below takes the cgroup it finds for its own: on a cgroup v1 host it moved every
+# process of the root cgroup (PID 1 and all) into a new init.scope whose cpu.rt_runtime_us is 0,
+# and SCHED_FIFO was refused to every process started afterwards (the process tests then failed).
+# In this mount namespace it sees a cgroup2 hierarchy instead (no controllers on such a host).
+mount -t cgroup2 none /sys/fs/cgroup || echo "cgroup2 not mounted: the manager sees the host's cgroups" >&2
 mkdir -p /run/systemd && mount -t tmpfs tmpfs /run/systemd && mkdir /run/systemd/system
 mkdir -p "$work/xdg" "$work/config/systemd/user" && chmod 700 "$work/xdg"
 export XDG_RUNTIME_DIR=$work/xdg XDG_CONFIG_HOME=$work/config
@@ -1123,6 +1128,11 @@ const REAL: &str = r#"
 set -u
 units=$1; work=$2; bin=$3
 mount --make-rprivate /
+# The user manager below takes the cgroup it finds for its own: on a cgroup v1 host it moved every
+# process of the root cgroup (PID 1 and all) into a new init.scope whose cpu.rt_runtime_us is 0,
+# and SCHED_FIFO was refused to every process started afterwards (the process tests then failed).
+# In this mount namespace it sees a cgroup2 hierarchy instead (no controllers on such a host).
+mount -t cgroup2 none /sys/fs/cgroup || echo "cgroup2 not mounted: the manager sees the host's cgroups" >&2
 for f in passwd group shadow; do cp /etc/$f "$work/$f"; mount --bind "$work/$f" /etc/$f; done
 grep -q '^husky:' "$work/passwd" || {
   echo 'husky:x:64991:64991::/nonexistent:/usr/sbin/nologin' >> "$work/passwd"
