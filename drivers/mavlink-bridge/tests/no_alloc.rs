@@ -2,41 +2,15 @@
 //! counting global allocator watches thrust in, poll, encode, decode, telemetry in and BodyState
 //! out, signed, after a warm-up. This file is its own test binary, so the allocator sees only it.
 
-use std::alloc::{GlobalAlloc, Layout, System};
-use std::cell::Cell;
-use std::sync::atomic::{AtomicU64, Ordering};
+mod counting;
+
+use counting::counted;
 
 use husky_config::Config;
 use husky_mavlink_bridge::codec::DecoderConfig;
 use husky_mavlink_bridge::{Bridge, BridgeConfig, Decoder, Encoder, MavMessage, SigningKey};
 use ipc_types::{Header, Message, Source, ThrustCommand};
 use mavlink::dialects::common::*;
-
-struct Counting;
-static ALLOCATIONS: AtomicU64 = AtomicU64::new(0);
-
-thread_local! {
-    // Only the test's own thread is counted: the test harness allocates on its other threads.
-    static COUNTING: Cell<bool> = const { Cell::new(false) };
-}
-
-// SAFETY: forwards to the system allocator unchanged; only counts.
-unsafe impl GlobalAlloc for Counting {
-    unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
-        if COUNTING.try_with(Cell::get).unwrap_or(false) {
-            ALLOCATIONS.fetch_add(1, Ordering::Relaxed);
-        }
-        // SAFETY: same contract as the caller's.
-        unsafe { System.alloc(layout) }
-    }
-    unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
-        // SAFETY: same contract as the caller's.
-        unsafe { System.dealloc(ptr, layout) }
-    }
-}
-
-#[global_allocator]
-static GLOBAL: Counting = Counting;
 
 #[test]
 fn bridge_and_codec_do_not_allocate_per_tick() {
@@ -97,16 +71,11 @@ fn bridge_and_codec_do_not_allocate_per_tick() {
     for i in 0..100 {
         tick(i);
     }
-    COUNTING.with(|c| c.set(true));
-    let before = ALLOCATIONS.load(Ordering::Relaxed);
-    for i in 100..2100 {
-        tick(i);
-    }
-    let during = ALLOCATIONS.load(Ordering::Relaxed) - before;
-    // The allocator does count (else this test could not fail).
-    let probe = std::hint::black_box(vec![0u8; 64]);
-    assert!(ALLOCATIONS.load(Ordering::Relaxed) > before + during && probe.len() == 64);
-    COUNTING.with(|c| c.set(false));
+    let during = counted(|| {
+        for i in 100..2100 {
+            tick(i);
+        }
+    });
     assert!(sink > 0);
     assert_eq!(during, 0, "{during} allocations in 2000 ticks");
 }

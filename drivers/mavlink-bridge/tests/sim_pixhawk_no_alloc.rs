@@ -3,41 +3,15 @@
 //! tick with its heartbeat, streams and fan lag, the frames out, and the UDP link's poll, after a
 //! warm-up. Its own test binary, so the allocator sees only it.
 
-use std::alloc::{GlobalAlloc, Layout, System};
-use std::cell::Cell;
-use std::sync::atomic::{AtomicU64, Ordering};
+mod counting;
+
+use counting::counted;
 
 use husky_config::{Config, MavBackend};
 use husky_mavlink_bridge::codec::DecoderConfig;
 use husky_mavlink_bridge::sim_pixhawk::{PlantImu, SimPixhawk, SimPixhawkConfig, SimPixhawkLink};
 use husky_mavlink_bridge::{Bridge, BridgeConfig, Decoder, Encoder, SigningKey};
 use ipc_types::{Header, Message, Source, ThrustCommand};
-
-struct Counting;
-static ALLOCATIONS: AtomicU64 = AtomicU64::new(0);
-
-thread_local! {
-    // Only the test's own thread is counted: the test harness allocates on its other threads.
-    static COUNTING: Cell<bool> = const { Cell::new(false) };
-}
-
-// SAFETY: forwards to the system allocator unchanged; only counts.
-unsafe impl GlobalAlloc for Counting {
-    unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
-        if COUNTING.try_with(Cell::get).unwrap_or(false) {
-            ALLOCATIONS.fetch_add(1, Ordering::Relaxed);
-        }
-        // SAFETY: same contract as the caller's.
-        unsafe { System.alloc(layout) }
-    }
-    unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
-        // SAFETY: same contract as the caller's.
-        unsafe { System.dealloc(ptr, layout) }
-    }
-}
-
-#[global_allocator]
-static GLOBAL: Counting = Counting;
 
 /// The bridge's side of the wire: the real bridge core and the codec (both allocation-free).
 struct BridgeSide {
@@ -84,18 +58,6 @@ fn config(backend: MavBackend) -> Config {
     let mut c = Config::defaults();
     c.mavlink.backend = backend;
     c
-}
-
-fn counted(f: impl FnOnce()) -> u64 {
-    COUNTING.with(|c| c.set(true));
-    let before = ALLOCATIONS.load(Ordering::Relaxed);
-    f();
-    let during = ALLOCATIONS.load(Ordering::Relaxed) - before;
-    // The allocator does count (else this test could not fail).
-    let probe = std::hint::black_box(vec![0u8; 64]);
-    assert!(ALLOCATIONS.load(Ordering::Relaxed) > before + during && probe.len() == 64);
-    COUNTING.with(|c| c.set(false));
-    during
 }
 
 #[test]

@@ -424,20 +424,7 @@ fn the_stack_walks_through_can_and_mavlink_and_no_target_jumps() {
     let walk_from = seen
         .walk_from_ns
         .expect("the controller's telemetry showed the walk");
-    let st = target_steps(&config, &wire, walk_from);
-    let (checked, worst, walking) = (st.checked, st.worst, st.worst_walking);
-    assert!(checked > 12 * 1000, "{checked} targets checked");
-    assert!(
-        worst <= STEP_RAD,
-        "a target {worst} rad from the actual position before the walk"
-    );
-    assert!(
-        walking <= WALK_STEP_RAD,
-        "a target {walking} rad from the actual position while walking"
-    );
-    // And the legs did start away from zero (the knees of a standing leg).
-    let knee = st.scaling[&3].counts_to_rad(st.first_actual[&3]);
-    assert!(knee.abs() > 0.2, "knee of FR started at {knee} rad");
+    let (checked, worst, walking, knee) = assert_no_target_jumps(&config, &wire, walk_from, 1000);
     eprintln!(
         "hil: walked {distance:.3} m; {checked} targets after enable, the largest {worst:.4} rad \
          from the actual position before the walk (bound {STEP_RAD}), {walking:.4} rad while \
@@ -554,6 +541,32 @@ fn check_latency(v: &serde_json::Value, log: &str) {
         assert!(max < SANITY_US, "{path}: max {max} us (sanity bound): {l}");
         eprintln!("hil latency {path}: n {count} p50 {p50} us p99 {p99} us max {max} us");
     }
+}
+
+/// The wire's targets within the bounds (STEP_RAD until `walk_from_ns`, WALK_STEP_RAD after),
+/// at least `per_drive` checked per drive, and the FR knee powered on away from zero (a standing
+/// leg's angle). Returns (targets checked, worst before the walk, worst while walking, the FR
+/// knee's first angle).
+fn assert_no_target_jumps(
+    config: &Config,
+    wire: &Wire,
+    walk_from_ns: u64,
+    per_drive: u64,
+) -> (u64, f64, f64, f64) {
+    let st = target_steps(config, wire, walk_from_ns);
+    let (checked, worst, walking) = (st.checked, st.worst, st.worst_walking);
+    assert!(checked > 12 * per_drive, "{checked} targets checked");
+    assert!(
+        worst <= STEP_RAD,
+        "a target {worst} rad from the actual position before the walk"
+    );
+    assert!(
+        walking <= WALK_STEP_RAD,
+        "a target {walking} rad from the actual position while walking"
+    );
+    let knee = st.scaling[&3].counts_to_rad(st.first_actual[&3]);
+    assert!(knee.abs() > 0.2, "knee of FR started at {knee} rad");
+    (checked, worst, walking, knee)
 }
 
 /// Waits until the run's controller walks; returns the pid of its `husky robot-sim`.
@@ -768,19 +781,7 @@ fn a_hot_swap_from_plant_sim_into_the_drivers_holds_stands_only_when_told_and_ne
     for h in spies {
         h.join().expect("spy");
     }
-    let st = target_steps(&config, &wire, walk_from);
-    let (checked, worst, walking) = (st.checked, st.worst, st.worst_walking);
-    assert!(checked > 12 * 500, "{checked} targets checked");
-    assert!(
-        worst <= STEP_RAD,
-        "a target {worst} rad from the actual position before the walk"
-    );
-    assert!(
-        walking <= WALK_STEP_RAD,
-        "a target {walking} rad from the actual position while walking"
-    );
-    let knee = st.scaling[&3].counts_to_rad(st.first_actual[&3]);
-    assert!(knee.abs() > 0.2, "knee of FR started at {knee} rad");
+    let (checked, worst, walking, _) = assert_no_target_jumps(&config, &wire, walk_from, 500);
     eprintln!(
         "hot swap: {checked} targets after enable, the largest {worst:.4} rad from the actual \
          before the walk, {walking:.4} rad while walking"
