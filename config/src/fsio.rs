@@ -53,7 +53,7 @@ impl std::error::Error for FileError {}
 
 impl From<std::io::Error> for FileError {
     fn from(e: std::io::Error) -> Self {
-        if e.raw_os_error() == Some(libc::ELOOP) {
+        if e.raw_os_error() == Some(husky_os::ELOOP) {
             Self::Symlink
         } else {
             Self::Io(e)
@@ -86,9 +86,10 @@ pub fn kind_of(meta: &Metadata) -> Option<&'static str> {
 /// Opens `path` for reading without blocking and checks on the descriptor that it is a regular
 /// file. Returns the file and its metadata.
 pub fn open_regular(path: &Path, follow_symlinks: bool) -> Result<(File, Metadata), FileError> {
-    let mut flags = libc::O_NONBLOCK | libc::O_NOCTTY | libc::O_CLOEXEC;
+    use husky_os::fs::{CLOEXEC, NOCTTY, NOFOLLOW, NONBLOCK};
+    let mut flags = NONBLOCK | NOCTTY | CLOEXEC;
     if !follow_symlinks {
-        flags |= libc::O_NOFOLLOW;
+        flags |= NOFOLLOW;
     }
     let file = std::fs::OpenOptions::new()
         .read(true)
@@ -139,9 +140,7 @@ mod tests {
     #[test]
     fn a_fifo_is_refused_without_blocking() {
         let p = tmp("fifo");
-        let c = std::ffi::CString::new(p.as_os_str().as_encoded_bytes()).unwrap();
-        // SAFETY: a valid C string and mode.
-        assert_eq!(unsafe { libc::mkfifo(c.as_ptr(), 0o600) }, 0);
+        husky_os::fs::make_fifo(&p, 0o600).unwrap();
         let e = read_regular(&p, 1024, true).unwrap_err();
         assert!(matches!(e, FileError::NotRegular("a FIFO")), "{e}");
         std::fs::remove_file(&p).unwrap();

@@ -1,5 +1,5 @@
 //! A panic anywhere in the driver process still stops the drives: the panic hook of
-//! `husky can-driver` (`process::install_panic_exit`) asks every registered bus to stop and waits
+//! `husky can-driver` (`exit::install_panic_exit`) asks every registered bus to stop and waits
 //! for its exit sequence (quick stop, disable, NMT pre-operational). Real threads, a real clock,
 //! an in-process bus; its own test binary, since the hook is process-wide.
 
@@ -10,7 +10,7 @@ use std::time::{Duration, Instant};
 
 use husky_can_driver::cia301::NmtState;
 use husky_can_driver::cia402::DriveState;
-use husky_can_driver::process::{install_panic_exit, register_panic_exit};
+use husky_can_driver::exit::{install_panic_exit, register_panic_exit};
 use husky_can_driver::runner::{BusShared, BusWorker, MonotonicClock, run_can_sim, sim_drives};
 use husky_can_driver::transport::inproc::InProcBus;
 use husky_can_driver::{BusConfig, bus_configs};

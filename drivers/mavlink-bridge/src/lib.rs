@@ -17,7 +17,10 @@
 //! - [`runner`]: [`run_link_loop`], the loop a process wraps around a link and a bridge.
 //! - [`sim_pixhawk`]: a simulated Pixhawk (PX4 or ArduPilot) behind the same protocol, sans-I/O,
 //!   and [`sim_pixhawk::SimPixhawkLink`] on UDP: the other end of the link for the robot simulation.
-//! - [`process`]: [`process::run`], the `husky mavlink-bridge` process (iceoryx2, systemd, signals).
+//!
+//! The `husky mavlink-bridge` process (iceoryx2, systemd, signals) is in the `husky` binary
+//! (`src/node/mavlink_bridge.rs`): this crate has no iceoryx2, tracing or runtime in its
+//! dependencies.
 //!
 //! The codec is ours rather than `mavlink::connect`'s reader, on purpose: that reader drops frames
 //! with a bad CRC, MAVLink 1 frames and badly signed frames silently, so they could not be
@@ -33,7 +36,6 @@ pub mod codec;
 pub mod frames;
 pub mod link;
 pub mod params;
-pub mod process;
 pub mod runner;
 pub mod signing;
 pub mod sim_pixhawk;

@@ -382,35 +382,15 @@ impl Link {
             Transport::Udp { socket, .. } => socket.as_raw_fd(),
             Transport::Serial(port) => port.as_raw_fd(),
         };
-        let mut pfd = libc::pollfd {
-            fd,
-            events: libc::POLLIN,
-            revents: 0,
-        };
-        let ts = libc::timespec {
-            tv_sec: timeout.as_secs().min(i32::MAX as u64) as libc::time_t,
-            tv_nsec: libc::c_long::from(timeout.subsec_nanos() as i32),
-        };
-        // SAFETY: `pfd` and `ts` are valid for the duration of the call, nfds = 1 matches `pfd`,
-        // and a null signal mask leaves the mask unchanged. ppoll, not poll: ns, not ms, resolution.
-        let r = unsafe { libc::ppoll(&mut pfd, 1, &ts, core::ptr::null()) };
-        r > 0 && pfd.revents & libc::POLLIN != 0
+        matches!(
+            husky_os::poll::wait_readable(fd, timeout),
+            Ok(husky_os::poll::Wake::Readable)
+        )
     }
 }
 
 /// CLOCK_MONOTONIC now, ns: the clock of every message header in the stack.
-pub fn monotonic_ns() -> u64 {
-    let mut ts = libc::timespec {
-        tv_sec: 0,
-        tv_nsec: 0,
-    };
-    // SAFETY: `ts` is a valid, writable timespec; CLOCK_MONOTONIC always exists on Linux.
-    let r = unsafe { libc::clock_gettime(libc::CLOCK_MONOTONIC, &mut ts) };
-    if r != 0 {
-        return 0;
-    }
-    (ts.tv_sec as u64).saturating_mul(1_000_000_000) + ts.tv_nsec as u64
-}
+pub use husky_os::time::monotonic_ns;
 
 #[cfg(test)]
 mod tests {

@@ -78,7 +78,7 @@ pub fn run_link_loop_with_status(
 
 /// [`run_link_loop_with_status`], plus `safety(bridge, now)` once per iteration before the
 /// ThrustCommands: the process drains the safety channel there and calls [`Bridge::estop`] /
-/// [`Bridge::clear_estop`] ([`crate::process::SafetyInput`]).
+/// [`Bridge::clear_estop`] (the `husky mavlink-bridge` process's `SafetyInput`).
 #[allow(clippy::too_many_arguments)]
 pub fn run_link_loop_with_safety(
     link: &mut Link,

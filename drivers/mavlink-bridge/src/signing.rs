@@ -332,9 +332,7 @@ mod tests {
     fn a_fifo_or_a_device_as_key_file_is_refused_at_once() {
         let d = tmp_dir("fifo");
         let fifo = d.join("fifo");
-        let c = std::ffi::CString::new(fifo.as_os_str().as_encoded_bytes()).unwrap();
-        // SAFETY: a valid C string and mode.
-        assert_eq!(unsafe { libc::mkfifo(c.as_ptr(), 0o600) }, 0);
+        husky_os::fs::make_fifo(&fifo, 0o600).unwrap();
         // Opening a FIFO without a writer blocked here before (open(2) without O_NONBLOCK).
         let e = SigningKey::from_file(&fifo).unwrap_err().to_string();
         assert!(e.contains("a FIFO, not a regular file"), "{e}");

@@ -49,7 +49,6 @@ pub mod estimator;
 pub mod gait;
 pub mod modes;
 pub mod observer;
-pub mod process;
 pub mod split;
 
 use husky_config::{Config, StateSource};

@@ -5,6 +5,7 @@
 
 pub mod introspect;
 pub mod latency;
+pub mod node;
 pub mod ops;
 pub mod out;
 pub mod plot;

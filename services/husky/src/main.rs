@@ -296,11 +296,11 @@ fn main() -> ExitCode {
             ) {
                 return code;
             }
-            let opts = husky_mavlink_bridge::process::RunOptions {
+            let opts = husky::node::mavlink_bridge::RunOptions {
                 prefix: a.prefix,
                 url: a.url,
             };
-            match husky_mavlink_bridge::process::run(config, &opts) {
+            match husky::node::mavlink_bridge::run(config, &opts) {
                 Ok(()) => ExitCode::SUCCESS,
                 Err(e) => {
                     errln!("husky mavlink-bridge: {e:#}");
@@ -329,8 +329,8 @@ fn can_driver(a: CanDriverArgs) -> ExitCode {
     if let Err(e) = husky_runtime::init_tracing(&config.logging) {
         errln!("husky can-driver: {e}");
     }
-    let opts = husky_can_driver::process::DriverOptions::default();
-    match husky_can_driver::process::run_driver(&config, &opts) {
+    let opts = husky::node::can_driver::DriverOptions::default();
+    match husky::node::can_driver::run_driver(&config, &opts) {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
             errln!("husky can-driver: {e}");
@@ -383,11 +383,11 @@ fn can_sim(a: CanSimArgs) -> ExitCode {
     if let Err(e) = husky_runtime::init_tracing(&config.logging) {
         errln!("husky can-sim: {e}");
     }
-    let mut opts = husky_can_driver::process::SimOptions::default();
+    let mut opts = husky::node::can_driver::SimOptions::default();
     for (j, rad) in a.initial_position {
         opts.initial_position_rad[j] = rad;
     }
-    match husky_can_driver::process::run_sim(&config, &opts) {
+    match husky::node::can_driver::run_sim(&config, &opts) {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
             errln!("husky can-sim: {e}");
@@ -411,9 +411,84 @@ fn sim(a: SimArgs) -> anyhow::Result<ExitCode> {
         }
         return Ok(ExitCode::SUCCESS);
     }
-    let mut config = match load_config("sim", a.config.as_deref()) {
+    let config = match sim_config(&a)? {
         Ok(c) => c,
         Err(code) => return Ok(code),
+    };
+    let sc = Scenario {
+        stand_s: a.stand,
+        walk_s: a.duration,
+        velocity: [a.vx, a.vy],
+        profile: match a.square {
+            Some(p) if p > 0.0 => Profile::Square { period_s: p },
+            Some(p) => anyhow::bail!("--square must be positive, got {p}"),
+            None => Profile::Step,
+        },
+    };
+    let csv_path = if a.no_csv {
+        None
+    } else {
+        Some(a.csv.clone().unwrap_or_else(|| {
+            let secs = std::time::SystemTime::now()
+                .duration_since(std::time::UNIX_EPOCH)
+                .map(|d| d.as_secs())
+                .unwrap_or(0);
+            PathBuf::from(format!("runs/sim-{secs}.csv"))
+        }))
+    };
+    let mut csv = match &csv_path {
+        Some(p) => Some(open_csv(p)?),
+        None => None,
+    };
+    let tty = std::io::stderr().is_terminal();
+    let total = sc.duration_s();
+    let mut next_report = 0.0;
+    let mut io_err: Option<std::io::Error> = None;
+    let started = std::time::Instant::now();
+    let summary = scenario::run(&config, &sc, |row| {
+        if let Some(w) = csv.as_mut()
+            && io_err.is_none()
+            && let Err(e) = scenario::write_csv_row(w, row)
+        {
+            io_err = Some(e);
+        }
+        if row.t >= next_report {
+            next_report += 1.0;
+            sim_progress(row, total, tty);
+        }
+    })?;
+    if tty {
+        errln!();
+    }
+    if let Some(e) = io_err {
+        return Err(e).context("writing the CSV");
+    }
+    if let Some(mut w) = csv {
+        w.flush().context("writing the CSV")?;
+    }
+    errln!(
+        "simulated {:.1} s in {:.2} s of wall time",
+        total,
+        started.elapsed().as_secs_f64()
+    );
+    if a.json {
+        outln!("{}", serde_json::to_string_pretty(&summary)?);
+    } else {
+        outln!("{}", sim_heading(&a, &sc, &config));
+        husky::out!("{}", summary.table());
+    }
+    if let Some(p) = csv_path {
+        errln!("CSV: {} (columns: husky sim --columns)", p.display());
+    }
+    Ok(ExitCode::SUCCESS)
+}
+
+/// The configuration of `husky sim`: the file, then the flags over it, validated. `Ok(Err)` is
+/// the exit code of a configuration refused (the reasons are printed).
+fn sim_config(a: &SimArgs) -> anyhow::Result<Result<husky_config::Config, ExitCode>> {
+    let mut config = match load_config("sim", a.config.as_deref()) {
+        Ok(c) => c,
+        Err(code) => return Ok(Err(code)),
     };
     if let Some(mu) = a.mu {
         if !(mu.is_finite() && mu > 0.0) {
@@ -452,7 +527,7 @@ fn sim(a: SimArgs) -> anyhow::Result<ExitCode> {
         for i in issues {
             errln!("husky sim: {i}");
         }
-        return Ok(ExitCode::from(EXIT_BAD_CONFIG));
+        return Ok(Err(ExitCode::from(EXIT_BAD_CONFIG)));
     }
     if !(a.duration.is_finite() && a.duration > 0.0 && a.stand.is_finite() && a.stand >= 0.0) {
         anyhow::bail!("--duration must be positive and --stand non-negative");
@@ -467,117 +542,61 @@ fn sim(a: SimArgs) -> anyhow::Result<ExitCode> {
             );
         }
     }
-    let sc = Scenario {
-        stand_s: a.stand,
-        walk_s: a.duration,
-        velocity: [a.vx, a.vy],
-        profile: match a.square {
-            Some(p) if p > 0.0 => Profile::Square { period_s: p },
-            Some(p) => anyhow::bail!("--square must be positive, got {p}"),
-            None => Profile::Step,
-        },
-    };
-    let csv_path = if a.no_csv {
-        None
-    } else {
-        Some(match a.csv {
-            Some(p) => p,
-            None => {
-                let secs = std::time::SystemTime::now()
-                    .duration_since(std::time::UNIX_EPOCH)
-                    .map(|d| d.as_secs())
-                    .unwrap_or(0);
-                PathBuf::from(format!("runs/sim-{secs}.csv"))
-            }
-        })
-    };
-    let mut csv = match &csv_path {
-        Some(p) => {
-            if let Some(dir) = p.parent().filter(|d| !d.as_os_str().is_empty()) {
-                std::fs::create_dir_all(dir)
-                    .with_context(|| format!("cannot create {}", dir.display()))?;
-            }
-            let f = std::fs::File::create(p)
-                .with_context(|| format!("cannot create {}", p.display()))?;
-            let mut w = std::io::BufWriter::new(f);
-            scenario::write_csv_header(&mut w)?;
-            Some(w)
-        }
-        None => None,
-    };
-    let tty = std::io::stderr().is_terminal();
-    let total = sc.duration_s();
-    let mut next_report = 0.0;
-    let mut io_err: Option<std::io::Error> = None;
-    let started = std::time::Instant::now();
-    let summary = scenario::run(&config, &sc, |row| {
-        if let Some(w) = csv.as_mut()
-            && io_err.is_none()
-            && let Err(e) = scenario::write_csv_row(w, row)
-        {
-            io_err = Some(e);
-        }
-        if row.t >= next_report {
-            next_report += 1.0;
-            let t = &row.out.telemetry;
-            let msg = format!(
-                "sim {:5.1}/{:.1} s  {:<8} x {:6.3} m  v_w {:5.3} m/s",
-                row.t,
-                total,
-                t.mode().map(|m| m.name()).unwrap_or("?"),
-                row.truth.position[0],
-                t.v_w[0]
-            );
-            if tty {
-                err!("\r{msg}");
-            } else {
-                errln!("{msg}");
-            }
-        }
-    })?;
-    if tty {
-        errln!();
+    Ok(Ok(config))
+}
+
+/// The CSV of `husky sim`, its folder made and its header written.
+fn open_csv(p: &std::path::Path) -> anyhow::Result<std::io::BufWriter<std::fs::File>> {
+    use anyhow::Context;
+    if let Some(dir) = p.parent().filter(|d| !d.as_os_str().is_empty()) {
+        std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
     }
-    if let Some(e) = io_err {
-        return Err(e).context("writing the CSV");
-    }
-    if let Some(mut w) = csv {
-        w.flush().context("writing the CSV")?;
-    }
-    errln!(
-        "simulated {:.1} s in {:.2} s of wall time",
+    let f = std::fs::File::create(p).with_context(|| format!("cannot create {}", p.display()))?;
+    let mut w = std::io::BufWriter::new(f);
+    scenario::write_csv_header(&mut w)?;
+    Ok(w)
+}
+
+/// The progress line of `husky sim`, once a simulated second: in place on a terminal.
+fn sim_progress(row: &scenario::Row, total: f64, tty: bool) {
+    let t = &row.out.telemetry;
+    let msg = format!(
+        "sim {:5.1}/{:.1} s  {:<8} x {:6.3} m  v_w {:5.3} m/s",
+        row.t,
         total,
-        started.elapsed().as_secs_f64()
+        t.mode().map(|m| m.name()).unwrap_or("?"),
+        row.truth.position[0],
+        t.v_w[0]
     );
-    if a.json {
-        outln!("{}", serde_json::to_string_pretty(&summary)?);
+    if tty {
+        err!("\r{msg}");
     } else {
-        outln!(
-            "Scenario: stand {:.1} s, walk {:.1} s at r = ({}, {}) m/s{}, ground mu = {} (static {}), controller mu = {}, ERG {}, K_O = {}",
-            sc.stand_s,
-            sc.walk_s,
-            a.vx,
-            a.vy,
-            match sc.profile {
-                Profile::Square { period_s } => format!(" (square, {period_s} s)"),
-                Profile::Step => String::new(),
-            },
-            config.ground.mu_coulomb,
-            config.ground.mu_static,
-            config.controller.mu,
-            if config.controller.erg.enabled {
-                "on"
-            } else {
-                "off"
-            },
-            config.controller.observer.gain
-        );
-        husky::out!("{}", summary.table());
+        errln!("{msg}");
     }
-    if let Some(p) = csv_path {
-        errln!("CSV: {} (columns: husky sim --columns)", p.display());
-    }
-    Ok(ExitCode::SUCCESS)
+}
+
+/// The line above the summary table of `husky sim`.
+fn sim_heading(a: &SimArgs, sc: &Scenario, config: &husky_config::Config) -> String {
+    format!(
+        "Scenario: stand {:.1} s, walk {:.1} s at r = ({}, {}) m/s{}, ground mu = {} (static {}), controller mu = {}, ERG {}, K_O = {}",
+        sc.stand_s,
+        sc.walk_s,
+        a.vx,
+        a.vy,
+        match sc.profile {
+            Profile::Square { period_s } => format!(" (square, {period_s} s)"),
+            Profile::Step => String::new(),
+        },
+        config.ground.mu_coulomb,
+        config.ground.mu_static,
+        config.controller.mu,
+        if config.controller.erg.enabled {
+            "on"
+        } else {
+            "off"
+        },
+        config.controller.observer.gain
+    )
 }
 
 fn check_config(file: Option<PathBuf>, print: bool) -> ExitCode {

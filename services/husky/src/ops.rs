@@ -526,8 +526,7 @@ fn last_log_line(path: &std::path::Path) -> Option<String> {
 }
 
 fn alive(pid: i32) -> bool {
-    // SAFETY: signal 0 only checks that the process exists.
-    let exists = unsafe { libc::kill(pid, 0) == 0 };
+    let exists = husky_os::proc::exists(pid);
     // An exited child its parent (`husky run`, a test, a supervisor) has not reaped yet is a
     // zombie: it still exists for kill(2) but has stopped.
     exists && !zombie(pid)
@@ -552,12 +551,11 @@ fn open_log(path: &std::path::Path) -> anyhow::Result<std::fs::File> {
         .create(true)
         .truncate(false)
         .mode(0o600)
-        .custom_flags(libc::O_NOFOLLOW | libc::O_NONBLOCK | libc::O_CLOEXEC)
+        .custom_flags(husky_os::fs::NOFOLLOW | husky_os::fs::NONBLOCK | husky_os::fs::CLOEXEC)
         .open(path)
         .with_context(|| format!("cannot open the plant's log {}", path.display()))?;
     let meta = f.metadata().context("plant log")?;
-    // SAFETY: geteuid(2) cannot fail.
-    let me = unsafe { libc::geteuid() };
+    let me = husky_os::proc::euid();
     if !meta.is_file() || meta.uid() != me {
         bail!(
             "refusing the plant's log {}: not a regular file of yours",
@@ -579,8 +577,8 @@ pub fn swap(a: &SwapArgs) -> anyhow::Result<()> {
             path.display()
         ),
         ("none", Some(pid)) => {
-            // SAFETY: a plain kill(2) on the pid the plant wrote (checked to be husky plant-sim).
-            unsafe { libc::kill(pid, libc::SIGTERM) };
+            // The pid the plant wrote (checked to be husky plant-sim); gone already is fine.
+            let _ = husky_os::proc::send_signal(pid, husky_os::proc::Signal::Term);
             let until = Instant::now() + Duration::from_secs(5);
             while alive(pid) && Instant::now() < until {
                 std::thread::sleep(Duration::from_millis(10));
@@ -593,7 +591,6 @@ pub fn swap(a: &SwapArgs) -> anyhow::Result<()> {
         }
         ("sim", Some(pid)) => bail!("a simulated plant is already running (pid {pid})"),
         ("sim", None) => {
-            use std::os::unix::process::CommandExt;
             // A pid file the plant would refuse (a symlink, another user's): say so now, before
             // a plant is started that nobody could find or stop through it.
             if let Err(why) = read_pid_file(&path) {
@@ -611,15 +608,7 @@ pub fn swap(a: &SwapArgs) -> anyhow::Result<()> {
                 .stdin(std::process::Stdio::null())
                 .stdout(std::process::Stdio::null())
                 .stderr(log);
-            // SAFETY: setsid(2) is async-signal-safe and touches no memory of the parent's.
-            unsafe {
-                cmd.pre_exec(|| {
-                    if libc::setsid() < 0 {
-                        return Err(std::io::Error::last_os_error());
-                    }
-                    Ok(())
-                });
-            }
+            husky_os::proc::new_session_before_exec(&mut cmd);
             let mut child = cmd.spawn().context("cannot start husky plant-sim")?;
             let until = Instant::now() + Duration::from_secs(10);
             while Instant::now() < until {
@@ -640,8 +629,8 @@ pub fn swap(a: &SwapArgs) -> anyhow::Result<()> {
                 std::thread::sleep(Duration::from_millis(20));
             }
             // Not left running where nothing can find it.
-            // SAFETY: a plain kill(2) on our own, unreaped child.
-            unsafe { libc::kill(child.id() as libc::pid_t, libc::SIGTERM) };
+            // Our own, unreaped child.
+            let _ = husky_os::proc::send_signal(child.id() as i32, husky_os::proc::Signal::Term);
             let _ = child.wait();
             bail!("husky plant-sim did not start within 10 s (stopped it again)")
         }

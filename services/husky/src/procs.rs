@@ -144,8 +144,7 @@ pub fn plant_log_file(prefix: &str) -> PathBuf {
 }
 
 fn my_uid() -> u32 {
-    // SAFETY: geteuid(2) cannot fail.
-    unsafe { libc::geteuid() }
+    husky_os::proc::euid()
 }
 
 /// The pid in a pid file: a regular file of at most 32 bytes, not a symlink, owned by this user
@@ -181,7 +180,7 @@ pub fn create_private_file(path: &Path) -> std::io::Result<std::fs::File> {
         .write(true)
         .create_new(true)
         .mode(0o600)
-        .custom_flags(libc::O_NOFOLLOW | libc::O_CLOEXEC)
+        .custom_flags(husky_os::fs::NOFOLLOW | husky_os::fs::CLOEXEC)
         .open(path)
 }
 
@@ -262,10 +261,10 @@ pub fn controller(args: &ProcessArgs) -> std::process::ExitCode {
         Ok(c) => c,
         Err(code) => return code,
     };
-    let opts = husky_controller::process::Options {
+    let opts = crate::node::controller::Options {
         lockstep: args.lockstep,
     };
-    match husky_controller::process::run(&config, opts) {
+    match crate::node::controller::run(&config, opts) {
         Ok(()) => std::process::ExitCode::SUCCESS,
         Err(e) => {
             crate::errln!("husky controller: {e}");
@@ -280,12 +279,12 @@ pub fn plant_sim(args: &ProcessArgs) -> std::process::ExitCode {
         Ok(c) => c,
         Err(code) => return code,
     };
-    let opts = husky_plant_sim::process::Options {
+    let opts = crate::node::plant_sim::Options {
         lockstep: args.lockstep,
     };
     let pid_path = plant_pid_file(&config.ipc.prefix);
     let mut pid_file = None;
-    let r = husky_plant_sim::process::run_with(&config, opts, || {
+    let r = crate::node::plant_sim::run_with(&config, opts, || {
         // Only once the channels are ours: a refused second plant must not overwrite it.
         match PidFile::create(&pid_path) {
             Ok(p) => pid_file = Some(p),

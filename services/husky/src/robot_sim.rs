@@ -1,7 +1,7 @@
 //! `husky robot-sim`: the simulated robot behind the robot's own protocols (docs/hil.md).
 //!
 //! The HROM plant of `husky plant-sim`, in the same process shell
-//! ([`husky_plant_sim::process::run_front_end`]: node, plant, real-time cycle, loop statistics,
+//! ([`crate::node::plant_sim::run_front_end`]: node, plant, real-time cycle, loop statistics,
 //! NodeStatus, sd_notify, watchdog, shutdown), with another front end:
 //!
 //! - **Joints**: one simulated ELMO drive per configured drive ([`husky_can_driver::sim`], the
@@ -40,13 +40,13 @@
 
 use std::sync::atomic::{AtomicBool, Ordering};
 
+use crate::node::plant_sim::{FrontEnd, Options, ProcessError, plant_publisher, run_front_end};
 use husky_can_driver::sim::{Motion, SimDrive};
 use husky_can_driver::transport::{CanTransport, TransportError};
 use husky_can_driver::units::JointScaling;
 use husky_can_driver::{Outbox, bus_configs, runner};
 use husky_config::Config;
 use husky_mavlink_bridge::sim_pixhawk::{PlantImu, SimPixhawkLink};
-use husky_plant_sim::process::{FrontEnd, Options, ProcessError, plant_publisher, run_front_end};
 use husky_plant_sim::{CspTargets, Plant};
 use husky_runtime::{StatusUpdate, monotonic_ns};
 use ipc_types::{
@@ -212,26 +212,22 @@ static FAULT_REQUEST: AtomicBool = AtomicBool::new(false);
 /// SIGUSR2: the simulated Pixhawk stops talking (and starts again on the next SIGUSR2).
 static AUTOPILOT_SILENT: AtomicBool = AtomicBool::new(false);
 
-extern "C" fn on_sigusr1(_: libc::c_int) {
+extern "C" fn on_sigusr1(_: i32) {
     FAULT_REQUEST.store(true, Ordering::Release);
 }
 
-extern "C" fn on_sigusr2(_: libc::c_int) {
+extern "C" fn on_sigusr2(_: i32) {
     AUTOPILOT_SILENT.fetch_xor(true, Ordering::AcqRel);
 }
 
 fn install_fault_signal() -> Result<(), ProcessError> {
-    // SAFETY: the handler only stores to an atomic (async-signal-safe).
-    let r = unsafe { libc::signal(libc::SIGUSR1, on_sigusr1 as *const () as libc::sighandler_t) };
-    // SAFETY: as above.
-    let r2 = unsafe { libc::signal(libc::SIGUSR2, on_sigusr2 as *const () as libc::sighandler_t) };
-    if r == libc::SIG_ERR || r2 == libc::SIG_ERR {
-        return Err(ProcessError::FrontEnd(format!(
-            "cannot install the SIGUSR1/SIGUSR2 handlers: {}",
-            std::io::Error::last_os_error()
-        )));
-    }
-    Ok(())
+    use husky_os::proc::{Signal, on_signal};
+    // Both handlers only store to an atomic (async-signal-safe).
+    on_signal(Signal::Usr1, on_sigusr1)
+        .and_then(|()| on_signal(Signal::Usr2, on_sigusr2))
+        .map_err(|e| {
+            ProcessError::FrontEnd(format!("cannot install the SIGUSR1/SIGUSR2 handlers: {e}"))
+        })
 }
 
 /// The passive subscribers and the bookkeeping of the latency probe.

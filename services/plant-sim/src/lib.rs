@@ -79,7 +79,6 @@
 
 mod drive;
 mod imu;
-pub mod process;
 mod trig;
 
 use husky_config::{Config, Integrator};

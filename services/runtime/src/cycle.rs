@@ -15,13 +15,7 @@ const NS_PER_S: u64 = 1_000_000_000;
 
 /// `CLOCK_MONOTONIC` now, ns: the clock of every `stamp_ns` in the stack.
 pub fn monotonic_ns() -> u64 {
-    let mut ts = libc::timespec {
-        tv_sec: 0,
-        tv_nsec: 0,
-    };
-    // SAFETY: `ts` is a valid, writable timespec; CLOCK_MONOTONIC always exists on Linux.
-    unsafe { libc::clock_gettime(libc::CLOCK_MONOTONIC, &mut ts) };
-    (ts.tv_sec as u64) * NS_PER_S + ts.tv_nsec as u64
+    husky_os::time::monotonic_ns()
 }
 
 /// What one wake-up of the cycle was.
@@ -149,28 +143,7 @@ impl Cycle {
 
 /// `clock_nanosleep(CLOCK_MONOTONIC, TIMER_ABSTIME)` to `deadline_ns`, resumed after signals.
 fn sleep_until(deadline_ns: u64) {
-    let ts = libc::timespec {
-        tv_sec: (deadline_ns / NS_PER_S) as libc::time_t,
-        tv_nsec: (deadline_ns % NS_PER_S) as libc::c_long,
-    };
-    loop {
-        // SAFETY: `ts` is a valid timespec; the remaining-time pointer may be null with
-        // TIMER_ABSTIME. Returns an error number (not errno).
-        let r = unsafe {
-            libc::clock_nanosleep(
-                libc::CLOCK_MONOTONIC,
-                libc::TIMER_ABSTIME,
-                &ts,
-                core::ptr::null_mut(),
-            )
-        };
-        // EINTR: a signal (ctrlc's handler) interrupted the sleep; the deadline is absolute, so
-        // sleeping again to the same deadline is exact. Anything else (EINVAL) cannot happen for
-        // a normalised timespec; returning early is then the safe choice.
-        if r != libc::EINTR {
-            return;
-        }
-    }
+    husky_os::time::sleep_until_monotonic(deadline_ns);
 }
 
 #[cfg(test)]

@@ -40,6 +40,9 @@ pub enum RuntimeError {
     /// A channel or port could not be opened.
     #[error(transparent)]
     Channel(#[from] ChannelError),
+    /// A lockstep event port or the lockstep wait.
+    #[error("lockstep: {0}")]
+    Lockstep(String),
     /// A cycle period that cannot be scheduled.
     #[error("cycle period {period_ns} ns: must be between 1 ns and 1 h")]
     Period {

@@ -3,7 +3,9 @@
 //! the absolute-deadline cycle, real-time set-up, tracing, sd_notify, SIGINT/SIGTERM, loop
 //! statistics and the NodeStatus publisher.
 //!
-//! A process is wired like this (start-up allocates freely; the loop does not):
+//! Every process goes through one lifecycle, [`NodeShell`] (the module `lifecycle`'s docs give
+//! its five steps): it declares itself, opens its ports on the shell's node, and hands the shell
+//! its tick. Start-up allocates freely; the loop does not:
 //!
 //! ```no_run
 //! # fn main() -> Result<(), husky_runtime::RuntimeError> {
@@ -11,45 +13,44 @@
 //! use ipc_types::{Health, Source};
 //! use std::time::Duration;
 //!
+//! struct Node;
+//! impl CycleTask for Node {
+//!     type Error = RuntimeError;
+//!     fn tick(&mut self, _tick: &Tick) -> Result<(), RuntimeError> {
+//!         // ... receive, step, publish: no allocation, no log, no blocking ...
+//!         Ok(())
+//!     }
+//!     fn status(&mut self) -> StatusUpdate<'_> {
+//!         StatusUpdate { health: Health::Ok, mode: 0, detail: "", counters: &[] }
+//!     }
+//! }
+//!
 //! let config = husky_config::Config::defaults();
 //! init_tracing(&config.logging)?;
-//! let shutdown = install_shutdown_handler()?;
-//! let node = create_node(&config, "controller")?;
-//! // ... open channels and ports (ipc-types) ...
-//! let period = Duration::from_micros(500);
-//! let stats = start_loop_stats("controller", period)?;
-//! let mut recorder = stats.recorder;
-//! let mut status = StatusPublisher::new(
-//!     &node, &config, "controller", Source::Software, new_epoch(), Some(stats.reader.clone()),
-//! )?;
-//! let rt = apply_realtime(config.realtime.lock_memory, &config.realtime.controller);
-//! tracing::info!("{rt}");
-//! let notify = SdNotify::from_env();
-//! notify.ready()?;
-//! let _watchdog = match watchdog_interval() {
-//!     Some(every) => { let r = stats.reader.clone(); Some(spawn_watchdog(notify.clone(), every, move || r.ticks())?) }
-//!     None => None,
-//! };
-//! let mut cycle = Cycle::new(period)?;
-//! while !shutdown.requested() {
-//!     let tick = cycle.wait();
-//!     // ... receive, step, publish ...
-//!     recorder.record(&tick, monotonic_ns().saturating_sub(tick.wake_ns));
-//!     let update = StatusUpdate { health: Health::Ok, mode: 0, detail: "", counters: &[] };
-//!     status.publish_if_due(tick.wake_ns, &update);
-//! }
-//! notify.stopping()?;
-//! # Ok(()) }
+//! let mut shell = NodeShell::start(&config, NodeSpec {
+//!     name: "controller",
+//!     source: Source::Software,
+//!     period: Some(Duration::from_micros(500)),
+//!     realtime: Some(&config.realtime.controller),
+//! })?;
+//! // ... open channels and ports on shell.node() (ipc-types) ...
+//! let result = shell.run_cycle(&mut Node);
+//! // ... leave what the node drives stopped ...
+//! shell.stopping(0, &[]);
+//! result
+//! # }
 //! ```
 //!
 //! Inside the loop only [`Cycle::wait`], [`TickRecorder::record`], [`StatsReader`] reads and
 //! [`StatusPublisher::publish_if_due`] are used: none of them allocates, logs or blocks (other
-//! than the cycle's sleep); `tests/no_alloc.rs` proves it with a counting allocator.
+//! than the cycle's sleep); `tests/no_alloc.rs` proves it with a counting allocator. Every
+//! system call is in `husky-os`.
 
 #![warn(missing_docs)]
 
 mod cycle;
 mod error;
+pub mod lifecycle;
 mod logging;
 mod node;
 mod notify;
@@ -62,6 +63,7 @@ mod status;
 
 pub use cycle::{Cycle, Tick, monotonic_ns, next_deadline};
 pub use error::RuntimeError;
+pub use lifecycle::{CycleTask, Lockstep, NodeShell, NodeSpec};
 pub use logging::{LogOutput, choose_log_output, init_tracing, no_color};
 pub use node::{
     CleanupReport, cleanup_dead_nodes, create_node, create_node_reporting, create_waitset,

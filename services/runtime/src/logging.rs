@@ -57,12 +57,7 @@ fn stderr_matches_journal_stream(journal_stream: &str) -> bool {
     let (Ok(dev), Ok(ino)) = (dev.parse::<u64>(), ino.parse::<u64>()) else {
         return false;
     };
-    // SAFETY: `st` is a valid, writable stat buffer; fd 2 may be closed, then fstat fails.
-    let mut st: libc::stat = unsafe { core::mem::zeroed() };
-    if unsafe { libc::fstat(2, &mut st) } != 0 {
-        return false;
-    }
-    st.st_dev == dev && st.st_ino == ino
+    husky_os::fs::stderr_identity() == Some((dev, ino))
 }
 
 /// Sets the global tracing subscriber from `[logging]` and the environment, and forwards
@@ -223,12 +218,10 @@ mod tests {
 
     #[test]
     fn journal_stream_must_name_stderr() {
-        // SAFETY: valid stat buffer for fd 2.
-        let mut st: libc::stat = unsafe { core::mem::zeroed() };
-        if unsafe { libc::fstat(2, &mut st) } == 0 {
-            let me = format!("{}:{}", st.st_dev, st.st_ino);
+        if let Some((dev, ino)) = husky_os::fs::stderr_identity() {
+            let me = format!("{dev}:{ino}");
             assert!(stderr_matches_journal_stream(&me));
-            let other = format!("{}:{}", st.st_dev, st.st_ino + 1);
+            let other = format!("{dev}:{}", ino + 1);
             assert!(!stderr_matches_journal_stream(&other));
         }
         assert!(!stderr_matches_journal_stream(""));

@@ -16,6 +16,7 @@
 use std::fmt;
 
 use husky_config::RtProcess;
+use husky_os::sched as os;
 
 /// What happened to one real-time setting.
 #[derive(Debug, Clone, PartialEq, Eq)]
@@ -57,6 +58,17 @@ pub struct RtReport {
     pub scheduling: RtOutcome,
     /// CPU affinity.
     pub affinity: RtOutcome,
+}
+
+impl RtReport {
+    /// Nothing asked for: normal scheduling (lockstep, the recorder).
+    pub fn normal() -> Self {
+        Self {
+            memory_lock: RtOutcome::NotRequested,
+            scheduling: RtOutcome::NotRequested,
+            affinity: RtOutcome::NotRequested,
+        }
+    }
 }
 
 impl fmt::Display for RtReport {
@@ -137,54 +149,24 @@ pub fn check_realtime_permitted(lock_memory: bool, settings: &RtProcess) -> Resu
 
 /// Why `mlockall` would not be attempted or would fail, if it would.
 fn memory_lock_refusal() -> Option<String> {
-    let mut lim = libc::rlimit {
-        rlim_cur: 0,
-        rlim_max: 0,
-    };
-    // SAFETY: `lim` is a valid, writable rlimit.
-    let have_limit = unsafe { libc::getrlimit(libc::RLIMIT_MEMLOCK, &mut lim) } == 0;
-    if have_limit && lim.rlim_cur != libc::RLIM_INFINITY && !has_cap_ipc_lock() {
-        return Some(format!(
+    match os::memlock_limit() {
+        Some(limit) if !has_cap_ipc_lock() => Some(format!(
             "RLIMIT_MEMLOCK is {} KiB and the process lacks CAP_IPC_LOCK",
-            lim.rlim_cur / 1024
-        ));
+            limit / 1024
+        )),
+        _ => None,
     }
-    None
 }
 
 /// SCHED_FIFO at `priority` on the calling thread, without logging.
 fn set_fifo_quiet(priority: u32) -> Result<(), String> {
     let prio = i32::try_from(priority).map_err(|_| format!("priority {priority} out of range"))?;
-    let param = libc::sched_param {
-        sched_priority: prio,
-    };
-    // SAFETY: valid thread handle and parameter. Returns an error number.
-    let r = unsafe { libc::pthread_setschedparam(libc::pthread_self(), libc::SCHED_FIFO, &param) };
-    if r == 0 { Ok(()) } else { Err(errno_text(r)) }
+    os::set_fifo(prio)
 }
 
 /// Puts the calling thread back on normal (SCHED_OTHER) scheduling. Lowering is always permitted.
 pub fn use_normal_scheduling() {
-    let param = libc::sched_param { sched_priority: 0 };
-    // SAFETY: valid thread handle and parameter; the result only says whether it changed.
-    unsafe { libc::pthread_setschedparam(libc::pthread_self(), libc::SCHED_OTHER, &param) };
-}
-
-fn errno_text(code: i32) -> String {
-    let name = match code {
-        libc::EPERM => "EPERM",
-        libc::EINVAL => "EINVAL",
-        libc::ENOMEM => "ENOMEM",
-        libc::EAGAIN => "EAGAIN",
-        libc::ESRCH => "ESRCH",
-        libc::EFAULT => "EFAULT",
-        _ => "errno",
-    };
-    format!("{name}: {}", std::io::Error::from_raw_os_error(code))
-}
-
-fn last_errno() -> i32 {
-    std::io::Error::last_os_error().raw_os_error().unwrap_or(0)
+    os::use_normal_scheduling();
 }
 
 fn failed(what: &str, reason: String, fix: &str) -> RtOutcome {
@@ -207,30 +189,21 @@ fn has_cap_ipc_lock() -> bool {
 
 fn lock_all_memory() -> RtOutcome {
     let fix = "run with LimitMEMLOCK=infinity (systemd) or CAP_IPC_LOCK";
-    let mut lim = libc::rlimit {
-        rlim_cur: 0,
-        rlim_max: 0,
-    };
-    // SAFETY: `lim` is a valid, writable rlimit.
-    let have_limit = unsafe { libc::getrlimit(libc::RLIMIT_MEMLOCK, &mut lim) } == 0;
-    if have_limit && lim.rlim_cur != libc::RLIM_INFINITY && !has_cap_ipc_lock() {
+    if let Some(limit) = os::memlock_limit()
+        && !has_cap_ipc_lock()
+    {
         return failed(
             "mlockall(MCL_CURRENT|MCL_FUTURE)",
             format!(
                 "RLIMIT_MEMLOCK is {} KiB and the process lacks CAP_IPC_LOCK, so every later \
                  mapping (iceoryx2 segments, thread stacks) would fail once over it",
-                lim.rlim_cur / 1024
+                limit / 1024
             ),
             fix,
         );
     }
-    // SAFETY: plain system call with constant flags.
-    if unsafe { libc::mlockall(libc::MCL_CURRENT | libc::MCL_FUTURE) } != 0 {
-        return failed(
-            "mlockall(MCL_CURRENT|MCL_FUTURE)",
-            errno_text(last_errno()),
-            fix,
-        );
+    if let Err(reason) = os::lock_all_memory() {
+        return failed("mlockall(MCL_CURRENT|MCL_FUTURE)", reason, fix);
     }
     prefault_stack();
     RtOutcome::Applied
@@ -251,13 +224,7 @@ fn prefault_stack() {
 
 fn set_fifo(priority: u32) -> RtOutcome {
     let fix = "run with LimitRTPRIO=99 (systemd), CAP_SYS_NICE, or an rtprio limit in limits.conf";
-    // SAFETY: plain queries.
-    let (min, max) = unsafe {
-        (
-            libc::sched_get_priority_min(libc::SCHED_FIFO),
-            libc::sched_get_priority_max(libc::SCHED_FIFO),
-        )
-    };
+    let (min, max) = os::fifo_priority_range();
     let Ok(prio) = i32::try_from(priority) else {
         return failed(
             "SCHED_FIFO",
@@ -272,46 +239,25 @@ fn set_fifo(priority: u32) -> RtOutcome {
             "use a priority in that range",
         );
     }
-    let param = libc::sched_param {
-        sched_priority: prio,
-    };
-    // SAFETY: valid thread handle and parameter. Returns an error number.
-    let r = unsafe { libc::pthread_setschedparam(libc::pthread_self(), libc::SCHED_FIFO, &param) };
-    if r != 0 {
-        return failed(
-            &format!("SCHED_FIFO priority {priority}"),
-            errno_text(r),
-            fix,
-        );
+    if let Err(reason) = os::set_fifo(prio) {
+        return failed(&format!("SCHED_FIFO priority {priority}"), reason, fix);
     }
     RtOutcome::Applied
 }
 
 fn set_affinity(cpus: &[usize]) -> RtOutcome {
-    let max = libc::CPU_SETSIZE as usize;
-    if let Some(bad) = cpus.iter().find(|&&c| c >= max) {
+    if let Some(bad) = cpus.iter().find(|&&c| c >= os::CPU_SETSIZE) {
         return failed(
             &format!("CPU affinity {cpus:?}"),
-            format!("CPU {bad} is beyond CPU_SETSIZE {max}"),
+            format!("CPU {bad} is beyond CPU_SETSIZE {}", os::CPU_SETSIZE),
             "list CPUs of this machine",
         );
     }
-    // SAFETY: cpu_set_t is plain data; zeroed is the empty set.
-    let mut set: libc::cpu_set_t = unsafe { core::mem::zeroed() };
-    for &c in cpus {
-        // SAFETY: c < CPU_SETSIZE, checked above.
-        unsafe { libc::CPU_SET(c, &mut set) };
-    }
-    // SAFETY: pid 0 = the calling thread; `set` is a valid cpu_set_t of the given size.
-    let r = unsafe { libc::sched_setaffinity(0, core::mem::size_of::<libc::cpu_set_t>(), &set) };
-    if r != 0 {
+    if let Err(reason) = os::set_affinity(cpus) {
         let online = std::thread::available_parallelism().map_or(0, |n| n.get());
         return failed(
             &format!("CPU affinity {cpus:?}"),
-            format!(
-                "{} ({online} CPUs available to this process)",
-                errno_text(last_errno())
-            ),
+            format!("{reason} ({online} CPUs available to this process)"),
             "list CPUs that exist and are allowed (cgroup cpuset, taskset)",
         );
     }
@@ -322,21 +268,12 @@ fn set_affinity(cpus: &[usize]) -> RtOutcome {
 mod tests {
     use super::*;
 
-    fn current_policy() -> (i32, i32) {
-        let mut policy = 0;
-        let mut param = libc::sched_param { sched_priority: 0 };
-        // SAFETY: valid handle and out-pointers.
-        unsafe { libc::pthread_getschedparam(libc::pthread_self(), &mut policy, &mut param) };
-        (policy, param.sched_priority)
+    fn current_policy() -> (os::Policy, i32) {
+        os::current_policy()
     }
 
     fn current_cpus() -> Vec<usize> {
-        // SAFETY: zeroed cpu_set_t is valid; pid 0 = calling thread.
-        let mut set: libc::cpu_set_t = unsafe { core::mem::zeroed() };
-        unsafe { libc::sched_getaffinity(0, core::mem::size_of::<libc::cpu_set_t>(), &mut set) };
-        (0..libc::CPU_SETSIZE as usize)
-            .filter(|&c| unsafe { libc::CPU_ISSET(c, &set) })
-            .collect()
+        os::current_affinity()
     }
 
     #[test]
@@ -379,16 +316,16 @@ mod tests {
         let ((applied_policy, applied_prio), after_reset) = policy;
         match report.scheduling {
             RtOutcome::Applied => {
-                assert_eq!(applied_policy, libc::SCHED_FIFO);
+                assert_eq!(applied_policy, os::Policy::Fifo);
                 assert_eq!(applied_prio, 10);
             }
             RtOutcome::Failed { ref reason } => {
-                assert_ne!(applied_policy, libc::SCHED_FIFO);
+                assert_ne!(applied_policy, os::Policy::Fifo);
                 assert!(reason.contains("EPERM"), "{reason}");
             }
             RtOutcome::NotRequested => panic!("priority 10 was requested"),
         }
-        assert_eq!(after_reset.0, libc::SCHED_OTHER);
+        assert_eq!(after_reset.0, os::Policy::Other);
     }
 
     #[test]
@@ -422,7 +359,7 @@ mod tests {
         }
         assert_eq!(
             current_policy().0,
-            libc::SCHED_OTHER,
+            os::Policy::Other,
             "the check changed this thread"
         );
         assert_eq!(

@@ -96,13 +96,12 @@ pub fn remove_management_segment(prefix: &str) -> std::io::Result<usize> {
 /// they are not already; returns how many it changed. See the module docs.
 pub fn restrict_management_segment(prefix: &str) -> std::io::Result<usize> {
     use std::os::unix::fs::{MetadataExt, OpenOptionsExt, PermissionsExt};
-    // SAFETY: geteuid(2) cannot fail.
-    let me = unsafe { libc::geteuid() };
+    let me = husky_os::proc::euid();
     let mut changed = 0;
     for p in leftovers(prefix, Path::new(SHM_DIR)).management_segment {
         let file = std::fs::OpenOptions::new()
             .read(true)
-            .custom_flags(libc::O_NOFOLLOW | libc::O_NONBLOCK | libc::O_CLOEXEC)
+            .custom_flags(husky_os::fs::NOFOLLOW | husky_os::fs::NONBLOCK | husky_os::fs::CLOEXEC)
             .open(&p)?;
         let meta = file.metadata()?;
         if !meta.is_file() || meta.uid() != me || meta.mode() & 0o077 == 0 {

@@ -112,6 +112,28 @@ impl StatusPublisher {
         }
     }
 
+    /// Publishes a NodeStatus the node filled itself (its own counters and detail): the header's
+    /// source, epoch and sequence number and the node name are this publisher's; returns true
+    /// when sent.
+    pub fn publish_message(&mut self, msg: &NodeStatus) -> bool {
+        let mut m = *msg;
+        let stamp = m.header.stamp_ns;
+        m.header = self.template.header;
+        m.header.stamp_ns = stamp;
+        m.node = self.template.node;
+        match self.publisher.send_copy(m) {
+            Ok(_) => {
+                self.template.header.seq += 1;
+                true
+            }
+            Err(e) => {
+                self.send_failures += 1;
+                self.last_error = Some(e);
+                false
+            }
+        }
+    }
+
     /// The message [`StatusPublisher::publish_now`] would send at `now_ns`.
     pub fn fill(&mut self, now_ns: u64, update: &StatusUpdate<'_>) -> NodeStatus {
         if let Some(s) = self.stats.as_ref().and_then(StatsReader::try_latest) {

@@ -40,7 +40,7 @@ mod writer;
 
 use std::path::PathBuf;
 use std::sync::Arc;
-use std::sync::atomic::Ordering;
+use std::sync::atomic::{AtomicU64, Ordering};
 use std::time::{Duration, Instant};
 
 use anyhow::{Context, bail};
@@ -252,93 +252,46 @@ pub fn record(a: &RecordArgs) -> anyhow::Result<RecordReport> {
         Some(d) => bail!("--duration must be a positive number of seconds, got {d}"),
         None => None,
     };
-    let shutdown = husky_runtime::install_shutdown_handler()?;
-    let notify = husky_runtime::SdNotify::from_env();
-    let out = a
-        .out
-        .clone()
-        .unwrap_or_else(|| default_run_dir(&config.record.runs_dir));
-    // A disk that is already full records nothing (not even an empty run folder).
-    if let Some(why) = disk::refuse_start(&out, &config.record) {
-        bail!("not recording into {}: {why}", out.display());
-    }
-    std::fs::create_dir_all(&out).with_context(|| format!("cannot create {}", out.display()))?;
+    let out = make_run_dir(a, &config.record)?;
     let mut guard = disk::DiskGuard::new(&out, &config.record, Instant::now());
     let specs = channels();
     let mcap_path = out.join(MCAP_FILE);
     let time = TimeBase::now(a.lockstep);
-    let (mcap, ids) = open_mcap(&mcap_path, &specs, a.encoding, &time)?;
-    let csv = if a.csv {
-        let dir = out.join(CSV_DIR);
-        std::fs::create_dir_all(&dir)
-            .with_context(|| format!("cannot create {}", dir.display()))?;
-        Some(CsvSet::new(dir, &specs))
-    } else {
-        None
-    };
-    let live = match &a.live {
-        Some(addr) => {
-            let l = start_live(addr, &specs, a.encoding, &config.record)?;
-            let host = addr.rsplit_once(':').map_or("127.0.0.1", |(h, _)| h);
-            crate::errln!("{LIVE_LINE}{host}:{}", l.port());
-            Some(l)
-        }
-        None => None,
-    };
+    let sinks = Sinks::open(a, &config.record, &out, &specs, &time)?;
 
-    let node = husky_runtime::create_node(&config, NODE_NAME)?;
-    let epoch = husky_runtime::new_epoch();
-    let mut status = husky_runtime::StatusPublisher::new(
-        &node,
+    // The node lifecycle without a periodic loop: no statistics, normal scheduling; the
+    // watchdog watches the poll loop's iterations.
+    let mut shell = husky_runtime::NodeShell::start(
         &config,
-        NODE_NAME,
-        Source::Software,
-        epoch,
-        None,
+        husky_runtime::NodeSpec {
+            name: NODE_NAME,
+            source: Source::Software,
+            period: None,
+            realtime: None,
+        },
     )?;
+    let iterations = Arc::new(AtomicU64::new(0));
+    let i = Arc::clone(&iterations);
+    shell.watch_progress(move || i.load(Ordering::Relaxed));
+    let epoch = shell.epoch();
     let now = Instant::now();
     let mut taps: Vec<Tapped> = specs.iter().map(|_| Tapped::new(now)).collect();
-    open_due(&node, &specs, &mut taps, now);
-    let mut poller = Poller::new(&node, time, epoch);
+    open_due(shell.node(), &specs, &mut taps, now);
+    let mut poller = Poller::new(shell.node(), time, epoch);
 
     let progress = Arc::new(WriterProgress::default());
     let (tx, rx) = std::sync::mpsc::sync_channel::<Item>(QUEUE_DEPTH);
-    let writer = {
-        let progress = Arc::clone(&progress);
-        let path = mcap_path.clone();
-        let encoding = a.encoding;
-        std::thread::Builder::new()
-            .name("record-writer".into())
-            .spawn(move || writer_thread(rx, mcap, ids, encoding, csv, live, progress, path))
-            .context("cannot start the writer thread")?
-    };
+    let writer = sinks.spawn_writer(rx, Arc::clone(&progress), mcap_path.clone(), a.encoding)?;
 
-    let open = taps.iter().filter(|t| t.tap.is_some()).count();
-    tracing::info!(
-        "recording {open} of {} channels into {} ({}{}{})",
-        specs.len(),
-        mcap_path.display(),
-        a.encoding.message_encoding(),
-        if a.lockstep { ", lockstep" } else { "" },
-        if a.csv { ", and CSV" } else { "" }
-    );
-    crate::errln!("{READY_LINE}: {} -> {}", specs.len(), mcap_path.display());
-    let _ = notify.ready();
-    let watchdog = husky_runtime::watchdog_interval();
+    announce(a, &taps, &mcap_path, &guard, &config.record);
+    shell.ready("recording")?;
     let started = Instant::now();
-    let mut next_watchdog = started;
     let mut next_progress = started + PROGRESS_INTERVAL;
     let mut last_written = 0u64;
     let mut sent_ok = true;
     let mut disk_stop: Option<String> = None;
-    if !guard.has_quota() {
-        tracing::info!(
-            "no quota covers {} (record.quota_gb covers the runs in record.runs_dir = {:?})",
-            out.display(),
-            config.record.runs_dir
-        );
-    }
-    while sent_ok && !shutdown.requested() && duration.is_none_or(|d| started.elapsed() < d) {
+    while sent_ok && !shell.stop_requested() && duration.is_none_or(|d| started.elapsed() < d) {
+        iterations.fetch_add(1, Ordering::Relaxed);
         let (n, ok) = poller.poll_all(&mut taps, &specs, &tx, SUBSCRIBER_MAX_BUFFER);
         sent_ok = ok;
         let now = Instant::now();
@@ -347,48 +300,15 @@ pub fn record(a: &RecordArgs) -> anyhow::Result<RecordReport> {
             disk_stop = Some(why);
             break;
         }
-        open_due(&node, &specs, &mut taps, now);
-        let counters = counters(&taps, &progress, guard.removed);
-        let lost: u64 = taps.iter().map(|t| t.lost).sum();
-        let health = if progress.errors.load(Ordering::Relaxed) > 0 {
-            Health::Fault
-        } else if lost > 0 {
-            Health::Warning
-        } else {
-            Health::Ok
-        };
-        status.publish_if_due(
-            husky_runtime::monotonic_ns(),
-            &husky_runtime::StatusUpdate {
-                health,
-                mode: 0,
-                detail: "",
-                counters: &counters,
-            },
-        );
-        if let Some(w) = watchdog
-            && now >= next_watchdog
-        {
-            let _ = notify.watchdog();
-            next_watchdog = now + w;
-        }
+        open_due(shell.node(), &specs, &mut taps, now);
+        let lost = publish_status(&mut shell, &taps, &progress, guard.removed);
         if now >= next_progress {
             next_progress += PROGRESS_INTERVAL;
-            let written = progress.written.load(Ordering::Relaxed);
-            tracing::info!(
-                "recording: {} msg/s, {} messages, {:.1} MB before compression, lost {lost}",
-                written - last_written,
-                written,
-                progress.data_bytes.load(Ordering::Relaxed) as f64 / 1e6
-            );
-            last_written = written;
+            last_written = log_progress(&progress, last_written, lost);
         }
         if n == 0 {
             std::thread::sleep(POLL_INTERVAL);
         }
-    }
-    if disk_stop.is_none() {
-        let _ = notify.stopping();
     }
     // What was pending at the stop: at most one full buffer per channel (a publisher that goes on
     // publishing must not keep the recorder from stopping).
@@ -407,36 +327,11 @@ pub fn record(a: &RecordArgs) -> anyhow::Result<RecordReport> {
         for t in &mut taps {
             t.tap = None;
         }
-        while !shutdown.requested() && duration.is_none_or(|d| started.elapsed() < d) {
-            status.publish_if_due(
-                husky_runtime::monotonic_ns(),
-                &husky_runtime::StatusUpdate {
-                    health: Health::Fault,
-                    mode: 0,
-                    detail: why,
-                    counters: &counters,
-                },
-            );
-            if let Some(w) = watchdog
-                && Instant::now() >= next_watchdog
-            {
-                let _ = notify.watchdog();
-                next_watchdog = Instant::now() + w;
-            }
-            std::thread::sleep(Duration::from_millis(50));
-        }
-        let _ = notify.stopping();
+        let until = duration.map(|d| started + d);
+        stay_after_disk_stop(&mut shell, why, &counters, until, &iterations);
     }
-    status.publish_now(
-        husky_runtime::monotonic_ns(),
-        &husky_runtime::StatusUpdate {
-            health: Health::Stopping,
-            mode: 0,
-            detail: "stopping",
-            counters: &counters,
-        },
-    );
-    let report = RecordReport {
+    shell.stopping(0, &counters);
+    Ok(RecordReport {
         channels: specs
             .iter()
             .zip(&taps)
@@ -451,8 +346,176 @@ pub fn record(a: &RecordArgs) -> anyhow::Result<RecordReport> {
         mcap_bytes,
         runs_removed: guard.removed,
         disk_stop,
+    })
+}
+
+/// NodeStatus when due: the counters, Fault on a write error, Warning on a loss. Returns the
+/// samples lost so far.
+fn publish_status(
+    shell: &mut husky_runtime::NodeShell,
+    taps: &[Tapped],
+    progress: &WriterProgress,
+    runs_removed: u64,
+) -> u64 {
+    let counters = counters(taps, progress, runs_removed);
+    let lost: u64 = taps.iter().map(|t| t.lost).sum();
+    let health = if progress.errors.load(Ordering::Relaxed) > 0 {
+        Health::Fault
+    } else if lost > 0 {
+        Health::Warning
+    } else {
+        Health::Ok
     };
-    Ok(report)
+    shell.status().publish_if_due(
+        husky_runtime::monotonic_ns(),
+        &husky_runtime::StatusUpdate {
+            health,
+            mode: 0,
+            detail: "",
+            counters: &counters,
+        },
+    );
+    lost
+}
+
+/// What is recorded where (the log, and the ready line `husky run` and the tests wait for).
+fn announce(
+    a: &RecordArgs,
+    taps: &[Tapped],
+    mcap_path: &std::path::Path,
+    guard: &disk::DiskGuard,
+    limits: &husky_config::Record,
+) {
+    let open = taps.iter().filter(|t| t.tap.is_some()).count();
+    tracing::info!(
+        "recording {open} of {} channels into {} ({}{}{})",
+        taps.len(),
+        mcap_path.display(),
+        a.encoding.message_encoding(),
+        if a.lockstep { ", lockstep" } else { "" },
+        if a.csv { ", and CSV" } else { "" }
+    );
+    crate::errln!("{READY_LINE}: {} -> {}", taps.len(), mcap_path.display());
+    if !guard.has_quota() {
+        let dir = mcap_path.parent().unwrap_or(mcap_path);
+        tracing::info!(
+            "no quota covers {} (record.quota_gb covers the runs in record.runs_dir = {:?})",
+            dir.display(),
+            limits.runs_dir
+        );
+    }
+}
+
+/// The run folder, made; refused (not even made) on a disk that is already full.
+fn make_run_dir(a: &RecordArgs, limits: &husky_config::Record) -> anyhow::Result<PathBuf> {
+    let out = a
+        .out
+        .clone()
+        .unwrap_or_else(|| default_run_dir(&limits.runs_dir));
+    if let Some(why) = disk::refuse_start(&out, limits) {
+        bail!("not recording into {}: {why}", out.display());
+    }
+    std::fs::create_dir_all(&out).with_context(|| format!("cannot create {}", out.display()))?;
+    Ok(out)
+}
+
+/// Where the writer thread writes: the MCAP file, the CSV set, the live view.
+struct Sinks {
+    mcap: mcap::Writer<std::io::BufWriter<std::fs::File>>,
+    ids: Vec<u16>,
+    csv: Option<CsvSet>,
+    live: Option<Live>,
+}
+
+impl Sinks {
+    fn open(
+        a: &RecordArgs,
+        limits: &husky_config::Record,
+        out: &std::path::Path,
+        specs: &[ChannelSpec],
+        time: &TimeBase,
+    ) -> anyhow::Result<Self> {
+        let (mcap, ids) = open_mcap(&out.join(MCAP_FILE), specs, a.encoding, time)?;
+        let csv = if a.csv {
+            let dir = out.join(CSV_DIR);
+            std::fs::create_dir_all(&dir)
+                .with_context(|| format!("cannot create {}", dir.display()))?;
+            Some(CsvSet::new(dir, specs))
+        } else {
+            None
+        };
+        let live = match &a.live {
+            Some(addr) => {
+                let l = start_live(addr, specs, a.encoding, limits)?;
+                let host = addr.rsplit_once(':').map_or("127.0.0.1", |(h, _)| h);
+                crate::errln!("{LIVE_LINE}{host}:{}", l.port());
+                Some(l)
+            }
+            None => None,
+        };
+        Ok(Self {
+            mcap,
+            ids,
+            csv,
+            live,
+        })
+    }
+
+    /// The writer thread over these sinks, fed by `rx`; it returns the MCAP file's size.
+    fn spawn_writer(
+        self,
+        rx: std::sync::mpsc::Receiver<Item>,
+        progress: Arc<WriterProgress>,
+        path: PathBuf,
+        encoding: Encoding,
+    ) -> anyhow::Result<std::thread::JoinHandle<anyhow::Result<u64>>> {
+        let Self {
+            mcap,
+            ids,
+            csv,
+            live,
+        } = self;
+        std::thread::Builder::new()
+            .name("record-writer".into())
+            .spawn(move || writer_thread(rx, mcap, ids, encoding, csv, live, progress, path))
+            .context("cannot start the writer thread")
+    }
+}
+
+/// The once-a-PROGRESS_INTERVAL log line; returns the messages written so far.
+fn log_progress(progress: &WriterProgress, last_written: u64, lost: u64) -> u64 {
+    let written = progress.written.load(Ordering::Relaxed);
+    tracing::info!(
+        "recording: {} msg/s, {} messages, {:.1} MB before compression, lost {lost}",
+        written - last_written,
+        written,
+        progress.data_bytes.load(Ordering::Relaxed) as f64 / 1e6
+    );
+    written
+}
+
+/// After the disk guard stopped the recording: NodeStatus Fault with the reason until a stop
+/// request or `until`.
+fn stay_after_disk_stop(
+    shell: &mut husky_runtime::NodeShell,
+    why: &str,
+    counters: &[Counter],
+    until: Option<Instant>,
+    iterations: &AtomicU64,
+) {
+    while !shell.stop_requested() && until.is_none_or(|u| Instant::now() < u) {
+        iterations.fetch_add(1, Ordering::Relaxed);
+        shell.status().publish_if_due(
+            husky_runtime::monotonic_ns(),
+            &husky_runtime::StatusUpdate {
+                health: Health::Fault,
+                mode: 0,
+                detail: why,
+                counters,
+            },
+        );
+        std::thread::sleep(Duration::from_millis(50));
+    }
 }
 
 fn counters(taps: &[Tapped], progress: &WriterProgress, runs_removed: u64) -> [Counter; 6] {

@@ -21,7 +21,7 @@
 //! heartbeat consumers to fault them.
 //!
 //! Start-up refuses, with one line naming the cause and before anything is sent on a bus:
-//! a bus over its load limit (the numbers, from [`crate::busload`]), a JointState channel that
+//! a bus over its load limit (the numbers, from [`husky_can_driver::busload`]), a JointState channel that
 //! already has a publisher (a simulated plant is running: two plants are impossible by
 //! construction), and a CAN interface that cannot be opened (named).
 
@@ -33,27 +33,25 @@ use std::time::Duration;
 use core::fmt::Write as _;
 
 use husky_config::Config;
-use husky_runtime::{
-    Cycle, RuntimeError, SdNotify, StatusPublisher, StatusUpdate, apply_realtime, create_node,
-    install_shutdown_handler, monotonic_ns, new_epoch, spawn_watchdog, start_loop_stats,
-    watchdog_interval,
-};
+use husky_runtime::{CycleTask, NodeShell, NodeSpec, RuntimeError, StatusUpdate, Tick};
 use ipc_types::{
     ChannelError, Counter, EStopLatch, Header, Health, JOINTS, JointCommand, JointMode, JointState,
     Message, NodeStatus, REALTIME_BUFFER, SafetyCommand, Source,
 };
 
-use crate::bus_config::{BusConfig, BusConfigError, bus_configs};
-use crate::master::{BusMaster, MasterError};
-use crate::runner::{
+use husky_can_driver::exit::{clear_panic_exit, install_panic_exit, register_panic_exit};
+use husky_can_driver::runner::{
     BusShared, BusSnapshot, BusWorker, MonotonicClock, merge_joint_states, open_transport,
     run_can_sim, sim_drives_at, write_node_status, write_safety_status,
 };
-use crate::transport::{CanTransport, TransportError};
+use husky_can_driver::{
+    BusConfig, BusConfigError, BusMaster, CanTransport, MasterError, TransportError, bus_configs,
+};
 
 /// The iceoryx2 node and status name of the driver.
 pub const DRIVER_NODE: &str = "can-driver";
-/// The iceoryx2 node name of the simulated drives (they publish nothing on iceoryx2).
+/// The iceoryx2 node and status name of the simulated drives (they publish nothing else on
+/// iceoryx2).
 pub const SIM_NODE: &str = "can-sim";
 /// Default rate of the driver's main loop, Hz: twice the default 500 Hz SYNC, so a command
 /// waits at most half a bus cycle before a bus sees it.
@@ -241,223 +239,81 @@ impl Drop for BusThread {
     }
 }
 
-/// The buses the panic hook stops: each bus's shared slots and configuration.
-static PANIC_EXIT: std::sync::Mutex<Vec<(Arc<BusShared>, BusConfig)>> =
-    std::sync::Mutex::new(Vec::new());
-
-/// Registers a running bus with the panic hook (see [`install_panic_exit`]).
-pub fn register_panic_exit(shared: &Arc<BusShared>, cfg: &BusConfig) {
-    let mut v = PANIC_EXIT.lock().unwrap_or_else(|p| p.into_inner());
-    v.push((Arc::clone(shared), cfg.clone()));
-}
-
-/// Removes every registered bus (the process is done with them).
-pub fn clear_panic_exit() {
-    PANIC_EXIT.lock().unwrap_or_else(|p| p.into_inner()).clear();
-}
-
-/// Installs (once) a panic hook that, before the previous hook runs (and before an abort in
-/// the release profile): asks every registered bus to stop, sends the quick stop, disable and
-/// NMT pre-operational frames itself for a bus whose own thread panicked
-/// ([`emergency_stop`]), and waits for the other buses' exit sequences, at most their
-/// `exit_timeout_ms` and 200 ms.
-pub fn install_panic_exit() {
-    static ONCE: std::sync::Once = std::sync::Once::new();
-    ONCE.call_once(|| {
-        let previous = std::panic::take_hook();
-        std::panic::set_hook(Box::new(move |info| {
-            stop_registered_buses();
-            previous(info);
-        }));
-    });
-}
-
-fn stop_registered_buses() {
-    let buses: Vec<(Arc<BusShared>, BusConfig)> = match PANIC_EXIT.try_lock() {
-        Ok(v) => v.clone(),
-        Err(std::sync::TryLockError::Poisoned(p)) => p.into_inner().clone(),
-        Err(std::sync::TryLockError::WouldBlock) => return,
-    };
-    let me = std::thread::current().id();
-    for (shared, _) in &buses {
-        shared.request_stop();
-    }
-    for (shared, cfg) in &buses {
-        if shared.thread() == Some(me) && !shared.exit_done() {
-            emergency_stop(cfg, shared);
-        }
-    }
-    let wait = buses
-        .iter()
-        .map(|(_, c)| Duration::from_millis(u64::from(c.exit_timeout_ms) + 200))
-        .max()
-        .unwrap_or_default();
-    let t0 = std::time::Instant::now();
-    while t0.elapsed() < wait
-        && buses
-            .iter()
-            .any(|(s, _)| s.thread() != Some(me) && s.thread().is_some() && !s.exit_done())
-    {
-        std::thread::sleep(Duration::from_millis(1));
-    }
-}
-
-/// The exit frames of a bus whose master cannot run any more (its thread panicked), sent on a
-/// transport of its own without waiting for answers: per drive RPDO1 quick stop (target = the
-/// last actual position the bus published), SYNC, one cycle, RPDO1 disable voltage, SYNC, one
-/// cycle, NMT enter pre-operational. If this fails too, the drives' heartbeat consumers fault
-/// them `can.heartbeat_consumer_ms` after the master's last heartbeat.
-pub fn emergency_stop(cfg: &BusConfig, shared: &BusShared) {
-    let Ok(mut t) = open_transport(cfg) else {
-        return;
-    };
-    let period = Duration::from_micros(u64::from(cfg.period_us()));
-    // Without the last positions (their lock is held) no RPDO: NMT and the consumers remain.
-    let snap = shared.try_snapshot().filter(|s| s.stamp_ns != 0);
-    let controlwords: &[u16] = if snap.is_some() {
-        &[
-            crate::cia402::controlword::QUICK_STOP,
-            crate::cia402::controlword::DISABLE_VOLTAGE,
-        ]
-    } else {
-        &[]
-    };
-    for &cw in controlwords {
-        for d in &cfg.drives {
-            let rad = snap.map_or(0.0, |s: BusSnapshot| s.joint_state.position[d.joint.get()]);
-            let target = d.scaling.rad_to_counts(rad).unwrap_or(0).to_le_bytes();
-            let w = cw.to_le_bytes();
-            let _ = t.send(&crate::frame::CanFrame::from_array(
-                crate::frame::CobId::for_node(crate::cia301::RPDO_FUNCTION[0], d.node),
-                [w[0], w[1], target[0], target[1], target[2], target[3]],
-            ));
-        }
-        let _ = t.send(&crate::cia301::sync_frame());
-        std::thread::sleep(period);
-    }
-    for d in &cfg.drives {
-        let _ = t.send(&crate::cia301::nmt_frame(
-            crate::cia301::NmtCommand::EnterPreOperational,
-            Some(d.node),
-        ));
-    }
-}
-
 /// `husky can-driver`: runs every configured bus until SIGINT/SIGTERM, then stops the buses
 /// (each runs its exit sequence) and returns `Ok`. Errors at start name their cause (see the
 /// module docs).
 pub fn run_driver(config: &Config, opts: &DriverOptions) -> Result<(), ProcessError> {
-    let shutdown = install_shutdown_handler()?;
     let buses = bus_configs(config)?;
     // Open every CAN interface before iceoryx2: a missing one is named, and nothing is sent
     // (the bus threads start below, once the channels are ours).
     let opened = open_buses(&buses)?;
+    let fastest_hz = buses.iter().map(|b| b.cycle_hz).fold(0.0f64, f64::max);
+    let loop_hz = opts.loop_hz.max(fastest_hz).max(1.0);
+    let mut shell = NodeShell::start(
+        config,
+        NodeSpec {
+            name: DRIVER_NODE,
+            source: Source::Hardware,
+            period: Some(Duration::from_secs_f64(1.0 / loop_hz)),
+            realtime: Some(&config.realtime.can),
+        },
+    )?;
     let prefix = &config.ipc.prefix;
-    let node = create_node(config, DRIVER_NODE)?;
-    let state_channel = ipc_types::joint_state(&node).map_err(|e| channel_error(e, prefix))?;
+    let node = shell.node();
+    let state_channel = ipc_types::joint_state(node).map_err(|e| channel_error(e, prefix))?;
     let state_pub = ipc_types::publisher(&state_channel).map_err(|e| channel_error(e, prefix))?;
-    let cmd_channel = ipc_types::joint_command(&node).map_err(|e| channel_error(e, prefix))?;
+    let cmd_channel = ipc_types::joint_command(node).map_err(|e| channel_error(e, prefix))?;
     let cmd_sub = ipc_types::subscriber(&cmd_channel, REALTIME_BUFFER)
         .map_err(|e| channel_error(e, prefix))?;
-    let safety_channel = ipc_types::safety_command(&node).map_err(|e| channel_error(e, prefix))?;
+    let safety_channel = ipc_types::safety_command(node).map_err(|e| channel_error(e, prefix))?;
     let safety_sub = ipc_types::subscriber(&safety_channel, SAFETY_BUFFER)
         .map_err(|e| channel_error(e, prefix))?;
 
     let summary = load_summary(&opened, config.can.load_limit_pct);
     tracing::info!("{summary}");
 
-    let fastest_hz = buses.iter().map(|b| b.cycle_hz).fold(0.0f64, f64::max);
-    let loop_hz = opts.loop_hz.max(fastest_hz).max(1.0);
-    let period = Duration::from_secs_f64(1.0 / loop_hz);
-    let stats = start_loop_stats(DRIVER_NODE, period)?;
-    let mut recorder = stats.recorder;
-    let epoch = new_epoch();
-    let mut status = StatusPublisher::new(
-        &node,
-        config,
-        DRIVER_NODE,
-        Source::Hardware,
-        epoch,
-        Some(stats.reader.clone()),
-    )?;
-
     // Before the bus threads are spawned, so they inherit the scheduling.
-    let rt = apply_realtime(config.realtime.lock_memory, &config.realtime.can);
-    tracing::info!("{rt}");
-
-    install_panic_exit();
-    let mut threads = Vec::with_capacity(buses.len());
-    for (cfg, (_, transport)) in buses.iter().zip(opened) {
-        let shared = BusShared::new();
-        let mut worker = BusWorker::new(cfg, transport)?;
-        let s = Arc::clone(&shared);
-        let handle = std::thread::Builder::new()
-            .name(format!("can-bus{}", cfg.bus))
-            .spawn(move || worker.run(&MonotonicClock, &s))
-            .map_err(|e| ProcessError::Thread {
-                bus: cfg.bus,
-                reason: e.to_string(),
-            });
-        // Dropping `threads` on this error stops the buses started so far.
-        let handle = handle?;
-        register_panic_exit(&shared, cfg);
-        threads.push(BusThread {
-            bus: cfg.bus,
-            interface: cfg.interface.clone(),
-            shared,
-            handle: Some(handle),
-        });
-    }
-
+    shell.enter_realtime()?;
+    let mut threads = spawn_buses(&buses, opened)?;
     let monitor_stop = Arc::new(AtomicBool::new(false));
     let monitor = spawn_monitor(&threads, Arc::clone(&monitor_stop))?;
-
-    let notify = SdNotify::from_env();
-    if let Err(e) = notify.ready() {
-        tracing::warn!("{e}");
-    }
-    let _watchdog = match watchdog_interval() {
-        Some(every) => {
-            let r = stats.reader.clone();
-            Some(spawn_watchdog(notify.clone(), every, move || r.ticks())?)
-        }
-        None => None,
+    let mut state = JointState::zeroed();
+    state.header = Header::new(Source::Hardware, shell.epoch(), 0, 0);
+    let mut task = DriveLoop {
+        snaps: threads.iter().map(|t| t.shared.snapshot()).collect(),
+        threads: &mut threads,
+        cmd_sub: &cmd_sub,
+        safety_sub: &safety_sub,
+        state_pub: &state_pub,
+        summary: &summary,
+        state,
+        node_status: NodeStatus::zeroed(),
+        last_stamp: 0,
+        ipc_received: 0,
+        ipc_rejected: 0,
+        publish_failures: 0,
+        latch: EStopLatch::new(),
+        latched: false,
+        commanded_estop: false,
     };
     tracing::info!(
         prefix = %prefix,
-        epoch,
+        epoch = shell.epoch(),
         "can-driver running: {} buses, main loop {loop_hz} Hz",
-        threads.len()
+        task.threads.len()
     );
-
-    let result = drive_loop(
-        &shutdown,
-        &mut cycle_or(period)?,
-        &mut threads,
-        &cmd_sub,
-        &safety_sub,
-        &state_pub,
-        &mut status,
-        &mut recorder,
-        epoch,
-        &summary,
-    );
+    let result = shell.run_cycle(&mut task);
+    match &result {
+        Ok(()) => task.log_stop(),
+        Err(e) => tracing::error!("{e}"),
+    }
 
     // Every bus runs its exit sequence at once (joined below).
     let t0 = std::time::Instant::now();
     for t in &threads {
         t.shared.request_stop();
     }
-    if let Err(e) = notify.stopping() {
-        tracing::warn!("{e}");
-    }
-    let stopping = StatusUpdate {
-        health: Health::Stopping,
-        mode: 0,
-        detail: "stopping",
-        counters: &[],
-    };
-    status.publish_now(monotonic_ns(), &stopping);
+    shell.stopping(0, &[]);
     monitor_stop.store(true, Ordering::Release);
     let _ = monitor.join();
     let mut first_err = result.err();
@@ -481,6 +337,36 @@ pub fn run_driver(config: &Config, opts: &DriverOptions) -> Result<(), ProcessEr
             Ok(())
         }
     }
+}
+
+/// One thread per bus, each running a [`BusWorker`] on its opened transport and registered with
+/// the panic hook. On an error the buses started so far are stopped (dropping their handles).
+fn spawn_buses(
+    buses: &[BusConfig],
+    opened: Vec<OpenedBus>,
+) -> Result<Vec<BusThread>, ProcessError> {
+    install_panic_exit();
+    let mut threads = Vec::with_capacity(buses.len());
+    for (cfg, (_, transport)) in buses.iter().zip(opened) {
+        let shared = BusShared::new();
+        let mut worker = BusWorker::new(cfg, transport)?;
+        let s = Arc::clone(&shared);
+        let handle = std::thread::Builder::new()
+            .name(format!("can-bus{}", cfg.bus))
+            .spawn(move || worker.run(&MonotonicClock, &s))
+            .map_err(|e| ProcessError::Thread {
+                bus: cfg.bus,
+                reason: e.to_string(),
+            })?;
+        register_panic_exit(&shared, cfg);
+        threads.push(BusThread {
+            bus: cfg.bus,
+            interface: cfg.interface.clone(),
+            shared,
+            handle: Some(handle),
+        });
+    }
+    Ok(threads)
 }
 
 /// Safety samples the subscriber keeps (every one is read in order, at each loop tick).
@@ -542,144 +428,159 @@ fn spawn_monitor(
         })
 }
 
-fn cycle_or(period: Duration) -> Result<Cycle, ProcessError> {
-    Ok(Cycle::new(period)?)
+/// The driver's main loop on the shell's cycle; a tick fails when a bus thread has ended.
+struct DriveLoop<'a> {
+    threads: &'a mut [BusThread],
+    cmd_sub: &'a ipc_types::Sub<JointCommand>,
+    safety_sub: &'a ipc_types::Sub<SafetyCommand>,
+    state_pub: &'a ipc_types::Pub<JointState>,
+    summary: &'a str,
+    snaps: Vec<BusSnapshot>,
+    state: JointState,
+    node_status: NodeStatus,
+    last_stamp: u64,
+    ipc_received: u64,
+    ipc_rejected: u64,
+    publish_failures: u64,
+    latch: EStopLatch,
+    latched: bool,
+    /// The newest command says EStop: the controller's e-stop is latched (it reaches a driver
+    /// that started after the e-stop was sent, e.g. in a hot swap).
+    commanded_estop: bool,
 }
 
-/// The driver's main loop; returns when a stop is requested or a bus thread ended.
-#[allow(clippy::too_many_arguments)]
-fn drive_loop(
-    shutdown: &husky_runtime::Shutdown,
-    cycle: &mut Cycle,
-    threads: &mut [BusThread],
-    cmd_sub: &ipc_types::Sub<JointCommand>,
-    safety_sub: &ipc_types::Sub<SafetyCommand>,
-    state_pub: &ipc_types::Pub<JointState>,
-    status: &mut StatusPublisher,
-    recorder: &mut husky_runtime::TickRecorder,
-    epoch: u64,
-    summary: &str,
-) -> Result<(), ProcessError> {
-    let mut snaps: Vec<BusSnapshot> = threads.iter().map(|t| t.shared.snapshot()).collect();
-    let mut state = JointState::zeroed();
-    state.header = Header::new(Source::Hardware, epoch, 0, 0);
-    let mut node_status = NodeStatus::zeroed();
-    let mut last_stamp = 0u64;
-    let mut ipc_received = 0u64;
-    let mut ipc_rejected = 0u64;
-    let mut publish_failures = 0u64;
-    let mut latch = EStopLatch::new();
-    let mut latched = false;
-    // The newest command says EStop: the controller's e-stop is latched (it reaches a driver
-    // that started after the e-stop was sent, e.g. in a hot swap).
-    let mut commanded_estop = false;
-    while !shutdown.requested() {
-        let tick = cycle.wait();
-        // Safety first: every sample, in order, before any command.
-        ipc_types::drain_safety(safety_sub, &mut latch);
+impl DriveLoop<'_> {
+    /// Safety first: every sample, in order, before any command; then the newest command to
+    /// every bus (forwarded while latched too: it feeds the watchdog; the buses ignore its
+    /// targets).
+    fn commands(&mut self) {
+        ipc_types::drain_safety(self.safety_sub, &mut self.latch);
         let mut newest = None;
-        let (drained, _) = ipc_types::drain_newest(cmd_sub, &mut newest);
-        ipc_received += u64::from(drained.received);
-        ipc_rejected += u64::from(drained.rejected);
+        let (drained, _) = ipc_types::drain_newest(self.cmd_sub, &mut newest);
+        self.ipc_received += u64::from(drained.received);
+        self.ipc_rejected += u64::from(drained.rejected);
         if let Some(cmd) = &newest {
-            commanded_estop = cmd.mode() == Some(JointMode::EStop);
+            self.commanded_estop = cmd.mode() == Some(JointMode::EStop);
         }
-        let estop = latch.latched() || commanded_estop;
-        if estop != latched {
-            latched = estop;
-            for t in threads.iter() {
-                t.shared.set_estop(latched);
+        let estop = self.latch.latched() || self.commanded_estop;
+        if estop != self.latched {
+            self.latched = estop;
+            for t in self.threads.iter() {
+                t.shared.set_estop(estop);
             }
         }
-        let _ = latch.take_cleared();
-        if latch.take_reset_request() {
-            for t in threads.iter() {
+        let _ = self.latch.take_cleared();
+        if self.latch.take_reset_request() {
+            for t in self.threads.iter() {
                 t.shared.request_fault_reset();
             }
         }
-        // Forwarded while latched too (it feeds the watchdog); the buses ignore its targets.
         if let Some(cmd) = newest {
-            for t in threads.iter() {
+            for t in self.threads.iter() {
                 t.shared.put_command(&cmd);
             }
         }
+    }
+
+    /// One JointState per bus cycle (the buses' newest data), not one per loop tick; the
+    /// buses' counters into the NodeStatus.
+    fn states(&mut self) {
         let mut newest_stamp = 0;
-        for (s, t) in snaps.iter_mut().zip(threads.iter()) {
+        for (s, t) in self.snaps.iter_mut().zip(self.threads.iter()) {
             *s = t.shared.snapshot();
             newest_stamp = newest_stamp.max(s.stamp_ns);
         }
-        // One JointState per bus cycle (the buses' newest data), not one per loop tick.
-        if newest_stamp > last_stamp {
-            last_stamp = newest_stamp;
-            merge_joint_states(&snaps, &mut state);
-            state.header.stamp_ns = newest_stamp;
-            if ipc_types::send(state_pub, &state).is_ok() {
-                state.header.seq += 1;
+        if newest_stamp > self.last_stamp {
+            self.last_stamp = newest_stamp;
+            merge_joint_states(&self.snaps, &mut self.state);
+            self.state.header.stamp_ns = newest_stamp;
+            if ipc_types::send(self.state_pub, &self.state).is_ok() {
+                self.state.header.seq += 1;
             } else {
-                publish_failures += 1;
+                self.publish_failures += 1;
             }
         }
-        write_node_status(&snaps, &mut node_status);
-        write_safety_status(&latch, latched, &mut node_status);
-        for c in node_status.counters.iter_mut() {
+        write_node_status(&self.snaps, &mut self.node_status);
+        write_safety_status(&self.latch, self.latched, &mut self.node_status);
+        for c in self.node_status.counters.iter_mut() {
             if c.name() == "rejected_commands" {
                 // Commands refused by validate() here never reach a bus: count them too.
-                *c = Counter::new("rejected_commands", c.value + ipc_rejected);
+                *c = Counter::new("rejected_commands", c.value + self.ipc_rejected);
             } else if c.name() == "frame_errors" {
-                let dropped: u64 = snaps.iter().map(|s| s.transport_dropped).sum();
+                let dropped: u64 = self.snaps.iter().map(|s| s.transport_dropped).sum();
                 *c = Counter::new("frame_errors", c.value + dropped);
             }
         }
-        let detail = if node_status.detail().is_empty() {
-            summary
+    }
+
+    fn log_stop(&self) {
+        tracing::info!(
+            commands_received = self.ipc_received,
+            commands_rejected = self.ipc_rejected,
+            joint_state_send_failures = self.publish_failures,
+            estops = self.latch.estops(),
+            resets_refused = self.latch.refused_resets(),
+            "can-driver: stop requested"
+        );
+    }
+}
+
+impl CycleTask for DriveLoop<'_> {
+    type Error = ProcessError;
+
+    fn tick(&mut self, _tick: &Tick) -> Result<(), ProcessError> {
+        self.commands();
+        self.states();
+        for t in self.threads.iter_mut() {
+            if let Some(e) = t.ended() {
+                return Err(e);
+            }
+        }
+        Ok(())
+    }
+
+    fn status(&mut self) -> StatusUpdate<'_> {
+        let detail = if self.node_status.detail().is_empty() {
+            self.summary
         } else {
-            node_status.detail()
+            self.node_status.detail()
         };
-        let health = node_status.health().unwrap_or(Health::Fault);
-        let update = StatusUpdate {
-            health: if publish_failures > 0 && health == Health::Ok {
+        let health = self.node_status.health().unwrap_or(Health::Fault);
+        StatusUpdate {
+            health: if self.publish_failures > 0 && health == Health::Ok {
                 Health::Warning
             } else {
                 health
             },
             mode: 0,
             detail,
-            counters: &node_status.counters,
-        };
-        status.publish_if_due(tick.wake_ns, &update);
-        recorder.record(&tick, monotonic_ns().saturating_sub(tick.wake_ns));
-        for t in threads.iter_mut() {
-            if let Some(e) = t.ended() {
-                tracing::error!("{e}");
-                return Err(e);
-            }
+            counters: &self.node_status.counters,
         }
     }
-    tracing::info!(
-        commands_received = ipc_received,
-        commands_rejected = ipc_rejected,
-        joint_state_send_failures = publish_failures,
-        estops = latch.estops(),
-        resets_refused = latch.refused_resets(),
-        "can-driver: stop requested"
-    );
-    Ok(())
 }
 
 /// `husky can-sim`: simulated ELMO drives for every configured drive, on every configured bus's
 /// transport, until SIGINT/SIGTERM. A transport that cannot be opened is an error at start.
 pub fn run_sim(config: &Config, opts: &SimOptions) -> Result<(), ProcessError> {
-    let shutdown = install_shutdown_handler()?;
     let buses = bus_configs(config)?;
     let mut transports = Vec::with_capacity(buses.len());
     for b in &buses {
         transports.push(open_transport(b)?);
     }
+    let mut shell = NodeShell::start(
+        config,
+        NodeSpec {
+            name: SIM_NODE,
+            source: Source::Sim,
+            period: None,
+            realtime: None,
+        },
+    )?;
     let mut handles: Vec<(usize, String, BusJoin)> = Vec::with_capacity(buses.len());
-    let mut spawn_error = None;
+    let mut first_err = None;
     for (cfg, mut transport) in buses.iter().zip(transports) {
         let mut drives = sim_drives_at(cfg, &opts.initial_position_rad);
-        let stop = shutdown.flag();
+        let stop = shell.shutdown().flag();
         let spawned = std::thread::Builder::new()
             .name(format!("can-sim{}", cfg.bus))
             .spawn(move || {
@@ -694,37 +595,43 @@ pub fn run_sim(config: &Config, opts: &SimOptions) -> Result<(), ProcessError> {
         match spawned {
             Ok(h) => handles.push((cfg.bus, cfg.interface.clone(), h)),
             Err(e) => {
-                spawn_error = Some(ProcessError::Thread {
+                first_err = Some(ProcessError::Thread {
                     bus: cfg.bus,
                     reason: e.to_string(),
                 });
-                shutdown.request();
+                shell.shutdown().request();
                 break;
             }
         }
     }
     let drives: usize = buses.iter().map(|b| b.drives.len()).sum();
-    let notify = SdNotify::from_env();
-    if spawn_error.is_none() {
-        if let Err(e) = notify.ready() {
-            tracing::warn!("{e}");
-        }
-        tracing::info!(
-            "can-sim running: {drives} simulated drives on {} buses",
-            buses.len()
-        );
+    let counters = [
+        Counter::new("drives", drives as u64),
+        Counter::new("buses", buses.len() as u64),
+    ];
+    let mut detail = String::new();
+    let _ = write!(detail, "{drives} simulated drives on {} buses", buses.len());
+    if first_err.is_none() {
+        shell.ready(&detail)?;
+        tracing::info!("can-sim running: {detail}");
     }
-    let mut first_err = spawn_error;
-    while !shutdown.requested() {
+    let update = StatusUpdate {
+        health: Health::Ok,
+        mode: 0,
+        detail: &detail,
+        counters: &counters,
+    };
+    while !shell.stop_requested() {
         std::thread::sleep(SIM_SUPERVISE_PERIOD);
+        shell
+            .status()
+            .publish_if_due(husky_runtime::monotonic_ns(), &update);
         if handles.iter().any(|(_, _, h)| h.is_finished()) {
             // A bus of simulated drives is gone: the rest would be a half robot.
-            shutdown.request();
+            shell.shutdown().request();
         }
     }
-    if let Err(e) = notify.stopping() {
-        tracing::warn!("{e}");
-    }
+    shell.stopping(0, &counters);
     for (bus, interface, h) in handles {
         let reason = match h.join() {
             Ok(Ok(())) => continue,

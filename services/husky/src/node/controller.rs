@@ -1,7 +1,7 @@
-//! `husky controller`: [`Controller::step`] at `controller.rate_hz` on the iceoryx2 channels
+//! `husky controller`: [`Controller::step`](husky_controller::Controller::step) at `controller.rate_hz` on the iceoryx2 channels
 //! (docs/architecture.md, "Channels" and "Time").
 //!
-//! Real-time mode (default): an absolute-deadline [`Cycle`]; every tick takes the newest valid
+//! Real-time mode (default): an absolute-deadline [`Cycle`](husky_runtime::Cycle); every tick takes the newest valid
 //! sample of each plant input ([`ipc_types::drain_newest`], rejected samples counted and passed
 //! to the controller, which holds on them), steps with `now = CLOCK_MONOTONIC` (the tick's wake
 //! time: after a stall the controller sees its clock jump and holds, `hold_reason` STALLED),
@@ -10,7 +10,7 @@
 //!
 //! The safety channel (`husky/cmd/safety`) is drained every tick, every sample in order, into
 //! an [`EStopLatch`] ([`ipc_types::drain_safety`]) before the step; the controller gets the
-//! latch's state ([`Inputs::estop`]).
+//! latch's state ([`Inputs::estop`](husky_controller::Inputs::estop)).
 //!
 //! Operator commands (`husky/cmd/operator`, several publishers) are read every one, in order of
 //! arrival, into a queue of [`OPERATOR_QUEUE`] commands. A malformed one (unknown mode, NaN or
@@ -42,19 +42,15 @@
 use std::time::Duration;
 
 use husky_config::{Config, StateSource};
+use husky_controller::{Controller, ControllerError, Inputs, Outputs};
 use husky_runtime::{
-    Cycle, RuntimeError, SdNotify, StatusPublisher, StatusUpdate, apply_realtime, create_node,
-    create_waitset, install_shutdown_handler, monotonic_ns, new_epoch, spawn_watchdog,
-    start_loop_stats, watchdog_interval,
+    CycleTask, NodeShell, NodeSpec, RuntimeError, StatusUpdate, Tick, monotonic_ns,
 };
-use iceoryx2::prelude::CallbackProgression;
 use ipc_types::{
     BodyState, ChannelError, ControllerMode, Counter, EStopLatch, Health, JointState,
     LOCKSTEP_COMMAND_EVENT, LOCKSTEP_STATE_EVENT, Message, OperatorCommand, REALTIME_BUFFER,
     SafetyCommand, Source, Sub, hold_reason,
 };
-
-use crate::{Controller, ControllerError, Inputs, Outputs};
 
 /// The node name (and `husky/status/controller`).
 pub const NODE_NAME: &str = "controller";
@@ -130,9 +126,6 @@ pub enum ProcessError {
     /// The controller refused the configuration.
     #[error(transparent)]
     Controller(#[from] ControllerError),
-    /// An event port or the lockstep wait.
-    #[error("lockstep: {0}")]
-    Lockstep(String),
 }
 
 struct Ports {
@@ -337,34 +330,125 @@ fn health(out: Option<&Outputs>) -> (Health, &'static str, u32) {
     (h, d, out.telemetry.mode)
 }
 
+/// The real-time loop of [`run`]: one [`Loop`] step per tick of the shell's cycle.
+struct RealTime<'a> {
+    lp: &'a mut Loop,
+    ports: &'a Ports,
+    last: &'a mut Option<Outputs>,
+    counters: [Counter; 9],
+}
+
+impl CycleTask for RealTime<'_> {
+    type Error = ProcessError;
+
+    fn tick(&mut self, tick: &Tick) -> Result<(), ProcessError> {
+        let rejected = self.lp.drain(self.ports);
+        let out = self
+            .lp
+            .step(self.ports, tick.wake_ns, rejected, tick.wake_ns);
+        *self.last = Some(out);
+        Ok(())
+    }
+
+    fn after_tick(&mut self, tick: &Tick) {
+        if let Some(out) = self.last.as_ref() {
+            self.lp.log_state_source(out);
+        }
+        self.lp.log_rejection(tick.wake_ns);
+    }
+
+    fn status(&mut self) -> StatusUpdate<'_> {
+        status_update(self.lp, self.last.as_ref(), &mut self.counters)
+    }
+}
+
+fn status_update<'c>(
+    lp: &Loop,
+    last: Option<&Outputs>,
+    counters: &'c mut [Counter; 9],
+) -> StatusUpdate<'c> {
+    let (health, detail, mode) = health(last);
+    *counters = lp.counters(last);
+    StatusUpdate {
+        health,
+        mode,
+        detail,
+        counters,
+    }
+}
+
+/// The lockstep loop of [`run`]: a step for every new plant state (module docs).
+fn lockstep(
+    shell: &mut NodeShell,
+    lp: &mut Loop,
+    ports: &Ports,
+    last: &mut Option<Outputs>,
+) -> Result<(), ProcessError> {
+    let mut stepped: Option<(u64, u64)> = None;
+    let mut stepped_estop = false;
+    let mut counters = lp.counters(None);
+    shell.run_lockstep(
+        LOCKSTEP_STATE_EVENT,
+        LOCKSTEP_COMMAND_EVENT,
+        |ls| -> Result<(), ProcessError> {
+            ls.wait(LOCKSTEP_POLL)?;
+            let rejected = lp.drain(ports);
+            let now_mono = monotonic_ns();
+            let state = match (&lp.js, &lp.bs) {
+                (Some(js), Some(bs))
+                    if js.header.seq == bs.header.seq && js.header.epoch == bs.header.epoch =>
+                {
+                    Some((js.header.epoch, js.header.seq, js.header.stamp_ns))
+                }
+                _ => None,
+            };
+            if let Some((e, s, stamp)) = state
+                && stepped != Some((e, s))
+            {
+                stepped = Some((e, s));
+                let out = lp.step(ports, stamp, rejected, now_mono);
+                lp.log_state_source(&out);
+                *last = Some(out);
+                ls.notify();
+                ls.record_step(now_mono);
+            } else if rejected > 0 || lp.latch.latched() != stepped_estop {
+                // An invalid sample or an e-stop (or its clear) with no new state: the
+                // controller acts on it now.
+                *last = Some(lp.step(ports, monotonic_ns(), rejected, now_mono));
+            }
+            stepped_estop = lp.latch.latched();
+            lp.log_rejection(now_mono);
+            ls.publish_status(now_mono, &status_update(lp, last.as_ref(), &mut counters));
+            Ok(())
+        },
+    )
+}
+
 /// Runs the controller process until SIGINT/SIGTERM. Call with tracing already initialised.
 pub fn run(config: &Config, opts: Options) -> Result<(), ProcessError> {
-    let shutdown = install_shutdown_handler()?;
-    let node = create_node(config, NODE_NAME)?;
-    let mut ctrl = Controller::new(config)?;
-    let epoch = new_epoch();
-    ctrl.set_epoch(epoch);
-    let ports = Ports {
-        js: ipc_types::subscriber(&ipc_types::joint_state(&node)?, REALTIME_BUFFER)?,
-        bs: ipc_types::subscriber(&ipc_types::body_state(&node)?, REALTIME_BUFFER)?,
-        op: ipc_types::subscriber(&ipc_types::operator_command(&node)?, COMMAND_BUFFER)?,
-        safety: ipc_types::subscriber(&ipc_types::safety_command(&node)?, COMMAND_BUFFER)?,
-        jc: ipc_types::publisher(&ipc_types::joint_command(&node)?)?,
-        tc: ipc_types::publisher(&ipc_types::thrust_command(&node)?)?,
-        grf: ipc_types::publisher(&ipc_types::grf_estimate(&node)?)?,
-        tel: ipc_types::publisher(&ipc_types::controller_telemetry(&node)?)?,
-    };
     let period = Duration::from_secs_f64(config.controller_period_s());
-    let stats = start_loop_stats(NODE_NAME, period)?;
-    let mut recorder = stats.recorder;
-    let mut status = StatusPublisher::new(
-        &node,
+    let mut shell = NodeShell::start(
         config,
-        NODE_NAME,
-        Source::Software,
-        epoch,
-        Some(stats.reader.clone()),
+        NodeSpec {
+            name: NODE_NAME,
+            source: Source::Software,
+            period: Some(period),
+            realtime: (!opts.lockstep).then_some(&config.realtime.controller),
+        },
     )?;
+    let node = shell.node();
+    let mut ctrl = Controller::new(config)?;
+    ctrl.set_epoch(shell.epoch());
+    let ports = Ports {
+        js: ipc_types::subscriber(&ipc_types::joint_state(node)?, REALTIME_BUFFER)?,
+        bs: ipc_types::subscriber(&ipc_types::body_state(node)?, REALTIME_BUFFER)?,
+        op: ipc_types::subscriber(&ipc_types::operator_command(node)?, COMMAND_BUFFER)?,
+        safety: ipc_types::subscriber(&ipc_types::safety_command(node)?, COMMAND_BUFFER)?,
+        jc: ipc_types::publisher(&ipc_types::joint_command(node)?)?,
+        tc: ipc_types::publisher(&ipc_types::thrust_command(node)?)?,
+        grf: ipc_types::publisher(&ipc_types::grf_estimate(node)?)?,
+        tel: ipc_types::publisher(&ipc_types::controller_telemetry(node)?)?,
+    };
     let mut lp = Loop {
         ctrl,
         js: None,
@@ -384,127 +468,25 @@ pub fn run(config: &Config, opts: Options) -> Result<(), ProcessError> {
         last_rejection: None,
         rejection_logged: None,
     };
-    let notify = SdNotify::from_env();
-    let _watchdog = match watchdog_interval() {
-        Some(every) => {
-            let r = stats.reader.clone();
-            Some(spawn_watchdog(notify.clone(), every, move || r.ticks())?)
-        }
-        None => None,
-    };
     let mut last: Option<Outputs> = None;
-    if opts.lockstep {
-        husky_runtime::use_normal_scheduling();
-        let ipc_types::LockstepPorts { listener, notifier } =
-            ipc_types::lockstep_ports(&node, LOCKSTEP_STATE_EVENT, LOCKSTEP_COMMAND_EVENT)?;
-        let waitset = create_waitset()?;
-        let _guard = waitset
-            .attach_notification(&listener)
-            .map_err(|e| ProcessError::Lockstep(format!("attach: {e:?}")))?;
-        tracing::info!(epoch, "controller ready (lockstep)");
-        notify.ready()?;
-        let mut stepped: Option<(u64, u64)> = None;
-        let mut last_step_ns = 0u64;
-        let mut stepped_estop = false;
-        while !shutdown.requested() {
-            waitset
-                .wait_and_process_once_with_timeout(
-                    |_| {
-                        // Consume the wake-ups; the samples say what is new.
-                        let _ = listener.try_wait(|_| {});
-                        CallbackProgression::Continue
-                    },
-                    LOCKSTEP_POLL,
-                )
-                .map_err(|e| ProcessError::Lockstep(format!("wait: {e:?}")))?;
-            let rejected = lp.drain(&ports);
-            let now_mono = monotonic_ns();
-            let state = match (&lp.js, &lp.bs) {
-                (Some(js), Some(bs))
-                    if js.header.seq == bs.header.seq && js.header.epoch == bs.header.epoch =>
-                {
-                    Some((js.header.epoch, js.header.seq, js.header.stamp_ns))
-                }
-                _ => None,
-            };
-            if let Some((e, s, stamp)) = state
-                && stepped != Some((e, s))
-            {
-                stepped = Some((e, s));
-                let out = lp.step(&ports, stamp, rejected, now_mono);
-                lp.log_state_source(&out);
-                last = Some(out);
-                // Sample from ipc_types: a failed notify means the plant is gone; it re-reads.
-                let _ = notifier.notify();
-                let period_ns = if last_step_ns == 0 {
-                    0
-                } else {
-                    now_mono - last_step_ns
-                };
-                last_step_ns = now_mono;
-                recorder.record_sample(period_ns, monotonic_ns().saturating_sub(now_mono), 0);
-            } else if rejected > 0 || lp.latch.latched() != stepped_estop {
-                // An invalid sample or an e-stop (or its clear) with no new state: the
-                // controller acts on it now.
-                last = Some(lp.step(&ports, monotonic_ns(), rejected, now_mono));
-            }
-            stepped_estop = lp.latch.latched();
-            lp.log_rejection(now_mono);
-            let (h, detail, mode) = health(last.as_ref());
-            let counters = lp.counters(last.as_ref());
-            status.publish_if_due(
-                now_mono,
-                &StatusUpdate {
-                    health: h,
-                    mode,
-                    detail,
-                    counters: &counters,
-                },
-            );
-        }
+    let result = if opts.lockstep {
+        lockstep(&mut shell, &mut lp, &ports, &mut last)
     } else {
-        let rt = apply_realtime(config.realtime.lock_memory, &config.realtime.controller);
-        tracing::info!(epoch, "controller ready (real-time, {period:?}); {rt}");
-        notify.ready()?;
-        let mut cycle = Cycle::new(period)?;
-        while !shutdown.requested() {
-            let tick = cycle.wait();
-            let rejected = lp.drain(&ports);
-            let out = lp.step(&ports, tick.wake_ns, rejected, tick.wake_ns);
-            recorder.record(&tick, monotonic_ns().saturating_sub(tick.wake_ns));
-            lp.log_state_source(&out);
-            lp.log_rejection(tick.wake_ns);
-            last = Some(out);
-            let (h, detail, mode) = health(last.as_ref());
-            let counters = lp.counters(last.as_ref());
-            status.publish_if_due(
-                tick.wake_ns,
-                &StatusUpdate {
-                    health: h,
-                    mode,
-                    detail,
-                    counters: &counters,
-                },
-            );
-        }
-    }
-    let counters = lp.counters(last.as_ref());
+        let counters = lp.counters(None);
+        shell.run_cycle(&mut RealTime {
+            lp: &mut lp,
+            ports: &ports,
+            last: &mut last,
+            counters,
+        })
+    };
     let (_, _, mode) = health(last.as_ref());
-    status.publish_now(
-        monotonic_ns(),
-        &StatusUpdate {
-            health: Health::Stopping,
-            mode,
-            detail: "stopping",
-            counters: &counters,
-        },
-    );
-    notify.stopping()?;
+    shell.stopping(mode, &lp.counters(last.as_ref()));
     tracing::info!(
         received = lp.received,
         rejected = lp.rejected,
         send_failures = lp.send_failures,
         "controller stopped"
     );
-    Ok(())
+    result
 }

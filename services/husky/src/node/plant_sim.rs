@@ -30,19 +30,15 @@
 use std::time::Duration;
 
 use husky_config::Config;
+use husky_plant_sim::{Plant, PlantError};
 use husky_runtime::{
-    Cycle, RuntimeError, SdNotify, StatusPublisher, StatusUpdate, apply_realtime, create_node,
-    create_waitset, install_shutdown_handler, monotonic_ns, new_epoch, spawn_watchdog,
-    start_loop_stats, watchdog_interval,
+    CycleTask, NodeShell, NodeSpec, RuntimeError, StatusUpdate, Tick, monotonic_ns,
 };
-use iceoryx2::prelude::CallbackProgression;
 use ipc_types::{
     BodyState, ChannelError, Counter, EStopLatch, Health, JointCommand, JointMode, JointState,
     LOCKSTEP_COMMAND_EVENT, LOCKSTEP_STATE_EVENT, Message, Pub, REALTIME_BUFFER, RECORD_LAG_TICKS,
     RecordProgress, SafetyCommand, SimTruth, Source, Sub, ThrustCommand,
 };
-
-use crate::{Plant, PlantError};
 
 /// The node name (and `husky/status/plant-sim`).
 pub const NODE_NAME: &str = "plant-sim";
@@ -75,9 +71,9 @@ pub enum ProcessError {
     /// The plant refused the configuration.
     #[error(transparent)]
     Plant(#[from] PlantError),
-    /// An event port or the lockstep wait.
-    #[error("lockstep: {0}")]
-    Lockstep(String),
+    /// Lockstep asked of a front end that runs in real time only.
+    #[error("lockstep: this front end runs in real time only")]
+    NoLockstep,
     /// The front end could not start (its transports, its configuration).
     #[error("{0}")]
     FrontEnd(String),
@@ -276,11 +272,12 @@ fn update<'a>(c: &Commands, counters: &'a [Counter]) -> StatusUpdate<'a> {
     }
 }
 
-/// What the plant is connected to: the process shell ([`run_front_end`]) owns the node, the
-/// plant, the real-time cycle, the loop statistics, NodeStatus, sd_notify, the watchdog and
-/// shutdown; a front end owns the plant's inputs and outputs. `husky plant-sim` is the
-/// iceoryx2 front end of this module (JointCommand and ThrustCommand in; JointState, BodyState
-/// and SimTruth out); `husky robot-sim` puts the simulated robot's drives and autopilot there.
+/// What the plant is connected to: the process shell ([`run_front_end`], on the runtime's
+/// [`NodeShell`]) owns the node, the plant, the real-time cycle, the loop statistics,
+/// NodeStatus, sd_notify, the watchdog and shutdown; a front end owns the plant's inputs and
+/// outputs. `husky plant-sim` is the iceoryx2 front end of this module (JointCommand and
+/// ThrustCommand in; JointState, BodyState and SimTruth out); `husky robot-sim` puts the
+/// simulated robot's drives and autopilot there.
 pub trait FrontEnd {
     /// Before the first tick (real time), at `now_ns`.
     fn start(&mut self, plant: &Plant, now_ns: u64);
@@ -291,31 +288,11 @@ pub trait FrontEnd {
     fn status(&mut self, ticks: u64, epoch: u64) -> StatusUpdate<'_>;
     /// Every way out of the loop (a stop request, an error): leave nothing moving.
     fn stop(&mut self, plant: &mut Plant, now_ns: u64);
-    /// Lockstep with the controller; only the iceoryx2 front end has it.
-    fn lockstep(&mut self, _ctx: LockstepContext<'_>) -> Result<(), ProcessError> {
-        Err(ProcessError::Lockstep(
-            "this front end runs in real time only".into(),
-        ))
+    /// Lockstep with the controller on the shell's lockstep wait; only the iceoryx2 front end
+    /// has it.
+    fn lockstep(&mut self, _shell: &mut NodeShell, _plant: &mut Plant) -> Result<(), ProcessError> {
+        Err(ProcessError::NoLockstep)
     }
-}
-
-/// What the shell lends a front end for lockstep.
-#[allow(missing_debug_implementations)]
-pub struct LockstepContext<'a> {
-    /// The process's node.
-    pub node: &'a iceoryx2::node::Node<ipc_types::Ipc>,
-    /// The plant.
-    pub plant: &'a mut Plant,
-    /// This start's epoch.
-    pub epoch: u64,
-    /// Shutdown.
-    pub shutdown: &'a husky_runtime::Shutdown,
-    /// sd_notify.
-    pub notify: &'a SdNotify,
-    /// The loop statistics.
-    pub recorder: &'a mut husky_runtime::TickRecorder,
-    /// NodeStatus.
-    pub status: &'a mut StatusPublisher,
 }
 
 /// The iceoryx2 front end of `husky plant-sim` (module docs).
@@ -388,77 +365,51 @@ impl FrontEnd for IpcFrontEnd {
         );
     }
 
-    fn lockstep(&mut self, ctx: LockstepContext<'_>) -> Result<(), ProcessError> {
-        let LockstepContext {
-            node,
-            plant,
-            epoch,
-            shutdown,
-            notify,
-            recorder,
-            status,
-        } = ctx;
+    fn lockstep(&mut self, shell: &mut NodeShell, plant: &mut Plant) -> Result<(), ProcessError> {
+        let epoch = shell.epoch();
         let (out, cmd) = (&mut self.out, &mut self.cmd);
-        let ipc_types::LockstepPorts { listener, notifier } =
-            ipc_types::lockstep_ports(node, LOCKSTEP_COMMAND_EVENT, LOCKSTEP_STATE_EVENT)?;
-        let waitset = create_waitset()?;
-        let _guard = waitset
-            .attach_notification(&listener)
-            .map_err(|e| ProcessError::Lockstep(format!("attach: {e:?}")))?;
-        tracing::info!(epoch, "plant-sim ready (lockstep)");
-        notify.ready()?;
-        let mut gate = RecorderGate::new(node)?;
+        let mut gate = RecorderGate::new(shell.node())?;
         let mut sample = plant.sample();
-        let mut last_step_ns = 0u64;
-        'run: while !shutdown.requested() {
-            gate.wait(epoch, sample.0.header.seq, &|| shutdown.requested());
-            out.publish(&sample, None);
-            let _ = notifier.notify();
-            let waited_from = monotonic_ns();
-            let (mut got_j, mut got_t) = (false, false);
-            // Lockstep time is the plant's: the watchdog judges commands by simulated time.
-            let sim_now = sample.0.header.stamp_ns;
-            while !(got_j && got_t) {
-                if shutdown.requested() {
-                    break 'run;
+        shell.run_lockstep(
+            LOCKSTEP_COMMAND_EVENT,
+            LOCKSTEP_STATE_EVENT,
+            |ls| -> Result<(), ProcessError> {
+                gate.wait(epoch, sample.0.header.seq, &|| ls.stop_requested());
+                out.publish(&sample, None);
+                ls.notify();
+                let waited_from = monotonic_ns();
+                let (mut got_j, mut got_t) = (false, false);
+                // Lockstep time is the plant's: the watchdog judges commands by simulated time.
+                let sim_now = sample.0.header.stamp_ns;
+                while !(got_j && got_t) {
+                    if ls.stop_requested() {
+                        return Ok(());
+                    }
+                    let now = monotonic_ns();
+                    if now.saturating_sub(waited_from) >= LOCKSTEP_COMMAND_TIMEOUT.as_nanos() as u64
+                    {
+                        break;
+                    }
+                    ls.wait(LOCKSTEP_POLL)?;
+                    let (j, t) = cmd.drain(sim_now);
+                    got_j |= j;
+                    got_t |= t;
                 }
-                let now = monotonic_ns();
-                if now.saturating_sub(waited_from) >= LOCKSTEP_COMMAND_TIMEOUT.as_nanos() as u64 {
-                    break;
+                let t0 = monotonic_ns();
+                if !(got_j && got_t) {
+                    // The controller did not answer: its commands count as stale from now on.
+                    cmd.jc_at_ns = None;
+                    cmd.tc_at_ns = None;
                 }
-                waitset
-                    .wait_and_process_once_with_timeout(
-                        |_| {
-                            let _ = listener.try_wait(|_| {});
-                            CallbackProgression::Continue
-                        },
-                        LOCKSTEP_POLL,
-                    )
-                    .map_err(|e| ProcessError::Lockstep(format!("wait: {e:?}")))?;
-                let (j, t) = cmd.drain(sim_now);
-                got_j |= j;
-                got_t |= t;
-            }
-            let t0 = monotonic_ns();
-            if !(got_j && got_t) {
-                // The controller did not answer: its commands count as stale from now on.
-                cmd.jc_at_ns = None;
-                cmd.tc_at_ns = None;
-            }
-            let (j, t) = cmd.current(sim_now);
-            let (j, t) = (*j, *t);
-            sample = plant.step(&j, &t);
-            let now = monotonic_ns();
-            let period_ns = if last_step_ns == 0 {
-                0
-            } else {
-                now - last_step_ns
-            };
-            last_step_ns = now;
-            recorder.record_sample(period_ns, now.saturating_sub(t0), 0);
-            let counters = cmd.counters(plant.tick(), epoch);
-            status.publish_if_due(now, &update(cmd, &counters));
-        }
+                let (j, t) = cmd.current(sim_now);
+                let (j, t) = (*j, *t);
+                sample = plant.step(&j, &t);
+                ls.record_step(t0);
+                let counters = cmd.counters(plant.tick(), epoch);
+                ls.publish_status(monotonic_ns(), &update(cmd, &counters));
+                Ok(())
+            },
+        )?;
         if gate.waits > 0 {
             tracing::info!(ticks = gate.waits, "lockstep: waited for the recorder");
         }
@@ -499,70 +450,56 @@ pub fn run_front_end<F: FrontEnd>(
     make: impl FnOnce(&iceoryx2::node::Node<ipc_types::Ipc>, &mut Plant, u64) -> Result<F, ProcessError>,
     on_ready: impl FnOnce(),
 ) -> Result<(), ProcessError> {
-    let shutdown = install_shutdown_handler()?;
-    let node = create_node(config, node_name)?;
-    let mut plant = Plant::new(config)?;
-    let epoch = new_epoch();
-    plant.set_epoch(epoch);
-    let mut front = make(&node, &mut plant, epoch)?;
-    on_ready();
-    let period = Duration::from_secs_f64(1.0 / config.sim.rate_hz);
-    let stats = start_loop_stats(node_name, period)?;
-    let mut recorder = stats.recorder;
-    let mut status = StatusPublisher::new(
-        &node,
+    let mut shell = NodeShell::start(
         config,
-        node_name,
-        source,
-        epoch,
-        Some(stats.reader.clone()),
+        NodeSpec {
+            name: node_name,
+            source,
+            period: Some(Duration::from_secs_f64(1.0 / config.sim.rate_hz)),
+            realtime: (!opts.lockstep).then_some(&config.realtime.plant),
+        },
     )?;
-    let notify = SdNotify::from_env();
-    let _watchdog = match watchdog_interval() {
-        Some(every) => {
-            let r = stats.reader.clone();
-            Some(spawn_watchdog(notify.clone(), every, move || r.ticks())?)
-        }
-        None => None,
-    };
+    let epoch = shell.epoch();
+    let mut plant = Plant::new(config)?;
+    plant.set_epoch(epoch);
+    let mut front = make(shell.node(), &mut plant, epoch)?;
+    on_ready();
     let result = if opts.lockstep {
-        front.lockstep(LockstepContext {
-            node: &node,
+        front.lockstep(&mut shell, &mut plant)
+    } else {
+        shell.run_cycle(&mut RealTime {
+            front: &mut front,
             plant: &mut plant,
             epoch,
-            shutdown: &shutdown,
-            notify: &notify,
-            recorder: &mut recorder,
-            status: &mut status,
         })
-    } else {
-        (|| -> Result<(), ProcessError> {
-            let rt = apply_realtime(config.realtime.lock_memory, &config.realtime.plant);
-            tracing::info!(epoch, "{node_name} ready (real-time, {period:?}); {rt}");
-            notify.ready()?;
-            let mut cycle = Cycle::new(period)?;
-            front.start(&plant, monotonic_ns());
-            while !shutdown.requested() {
-                let tick = cycle.wait();
-                front.tick(&mut plant, tick.wake_ns);
-                recorder.record(&tick, monotonic_ns().saturating_sub(tick.wake_ns));
-                status.publish_if_due(tick.wake_ns, &front.status(plant.tick(), epoch));
-            }
-            Ok(())
-        })()
     };
     front.stop(&mut plant, monotonic_ns());
     let ticks = plant.tick();
-    let stopping = front.status(ticks, epoch);
-    status.publish_now(
-        monotonic_ns(),
-        &StatusUpdate {
-            health: Health::Stopping,
-            mode: 0,
-            detail: "stopping",
-            counters: stopping.counters,
-        },
-    );
-    notify.stopping()?;
+    shell.stopping(0, front.status(ticks, epoch).counters);
     result
+}
+
+/// The real-time loop of [`run_front_end`]: one plant step per tick of the shell's cycle.
+struct RealTime<'a, F> {
+    front: &'a mut F,
+    plant: &'a mut Plant,
+    epoch: u64,
+}
+
+impl<F: FrontEnd> CycleTask for RealTime<'_, F> {
+    type Error = ProcessError;
+
+    fn start(&mut self, now_ns: u64) -> Result<(), ProcessError> {
+        self.front.start(self.plant, now_ns);
+        Ok(())
+    }
+
+    fn tick(&mut self, tick: &Tick) -> Result<(), ProcessError> {
+        self.front.tick(self.plant, tick.wake_ns);
+        Ok(())
+    }
+
+    fn status(&mut self) -> StatusUpdate<'_> {
+        self.front.status(self.plant.tick(), self.epoch)
+    }
 }

@@ -1,5 +1,6 @@
 //! The `husky mavlink-bridge` process: the [`Bridge`] core and a [`Link`] wired to iceoryx2,
-//! systemd and the signals, around [`run_link_loop_with_status`].
+//! systemd and the signals, around
+//! [`run_link_loop_with_safety`](husky_mavlink_bridge::runner::run_link_loop_with_safety).
 //!
 //! Channels (docs/architecture.md, "Channels"): subscribes `husky/cmd/safety` (every sample, in order,
 //! through [`ipc_types::drain_safety`]: an e-stop, or anything malformed, latches
@@ -9,11 +10,11 @@
 //! `husky/plant/body_state` (source Hardware, an epoch new for every start) and NodeStatus on
 //! `husky/status/mavlink-bridge` at `ipc.status_rate_hz` with the bridge's counters.
 //!
-//! Start-up order (husky-runtime's docs): tracing, the signal handler, the bridge config and the
-//! link (bad url, unreadable or over-readable key file: refused before any shared memory is
-//! touched), the iceoryx2 node and channels (the BodyState publisher first: when it is taken, a
-//! simulated plant is running and the bridge refuses to start), real-time set-up, `READY=1`, the
-//! watchdog, the loop. On SIGINT/SIGTERM: a zero-thrust setpoint at once, then a disarm (if the
+//! Start-up order (the runtime's node lifecycle, [`NodeShell`]): tracing, the bridge config and
+//! the link (bad url, unreadable or over-readable key file: refused before any shared memory is
+//! touched), the signal handler and the iceoryx2 node, the channels (the BodyState publisher
+//! first: when it is taken, a simulated plant is running and the bridge refuses to start), the
+//! watchdog (fed by the loop's status ticks), real-time set-up, `READY=1`, the loop. On SIGINT/SIGTERM: a zero-thrust setpoint at once, then a disarm (if the
 //! bridge or the autopilot says armed), retransmitted until its COMMAND_ACK or for at most
 //! [`STOP_WAIT_MAX_NS`]; a last NodeStatus says Stopping, `STOPPING=1`, exit 0. A link that failed
 //! (serial port gone) cannot carry either: the process exits 1 and the autopilot's own failsafe
@@ -24,20 +25,17 @@ use std::sync::atomic::{AtomicU64, Ordering};
 
 use anyhow::{Context, bail};
 use husky_config::Config;
-use husky_runtime::{
-    SdNotify, apply_realtime, create_node, init_tracing, install_shutdown_handler, new_epoch,
-    spawn_watchdog, watchdog_interval,
-};
+use husky_runtime::{NodeShell, NodeSpec, init_tracing};
 use std::time::Duration;
 
 use ipc_types::{
-    ChannelError, EStopLatch, Header, Health, Message, NodeStatus, REALTIME_BUFFER,
-    SUBSCRIBER_MAX_BUFFER, SafetyCommand, Source, Sub,
+    ChannelError, EStopLatch, Message, NodeStatus, REALTIME_BUFFER, SUBSCRIBER_MAX_BUFFER,
+    SafetyCommand, Source, Sub,
 };
 
-use crate::bridge::{Bridge, BridgeConfig};
-use crate::link::{Link, monotonic_ns};
-use crate::runner::{LoopExit, NODE_NAME, run_link_loop_with_safety};
+use husky_mavlink_bridge::bridge::{Bridge, BridgeConfig};
+use husky_mavlink_bridge::link::{Link, monotonic_ns};
+use husky_mavlink_bridge::runner::{LoopExit, NODE_NAME, run_link_loop_with_safety};
 
 /// The longest the process waits on its way out for the disarm's COMMAND_ACK.
 pub const STOP_WAIT_MAX_NS: u64 = 3_000_000_000;
@@ -114,13 +112,21 @@ pub fn effective_config(mut config: Config, opts: &RunOptions) -> anyhow::Result
 pub fn run(config: Config, opts: &RunOptions) -> anyhow::Result<()> {
     let config = effective_config(config, opts)?;
     init_tracing(&config.logging)?;
-    let shutdown = install_shutdown_handler()?;
     let m = &config.mavlink;
     let bridge_cfg = BridgeConfig::from_config(m)?;
     let mut link = Link::open(m)?;
 
-    let node = create_node(&config, NODE_NAME)?;
-    let body_channel = ipc_types::body_state(&node)?;
+    let mut shell = NodeShell::start(
+        &config,
+        NodeSpec {
+            name: NODE_NAME,
+            source: Source::Hardware,
+            period: None,
+            realtime: Some(&config.realtime.mavlink),
+        },
+    )?;
+    let node = shell.node();
+    let body_channel = ipc_types::body_state(node)?;
     let body_pub = ipc_types::publisher(&body_channel).map_err(|e| match e {
         ChannelError::PublisherTaken { service } => anyhow::anyhow!(
             "{service} already has a publisher: a simulated plant (husky plant-sim) or another \
@@ -130,20 +136,19 @@ pub fn run(config: Config, opts: &RunOptions) -> anyhow::Result<()> {
         other => anyhow::Error::new(other),
     })?;
     // Every sample matters on the safety channel: the largest buffer.
-    let safety_channel = ipc_types::safety_command(&node)?;
+    let safety_channel = ipc_types::safety_command(node)?;
     let mut safety = SafetyInput::new(ipc_types::subscriber(
         &safety_channel,
         SUBSCRIBER_MAX_BUFFER,
     )?);
-    let thrust_channel = ipc_types::thrust_command(&node)?;
+    let thrust_channel = ipc_types::thrust_command(node)?;
     let thrust_sub = ipc_types::subscriber(&thrust_channel, REALTIME_BUFFER)?;
-    let status_channel = ipc_types::node_status(&node, NODE_NAME)?;
-    let status_pub = ipc_types::publisher(&status_channel)?;
 
-    let epoch = new_epoch();
+    let epoch = shell.epoch();
     let mut bridge = Bridge::new(bridge_cfg, epoch, monotonic_ns());
-    let rt = apply_realtime(config.realtime.lock_memory, &config.realtime.mavlink);
-    tracing::info!("{rt}");
+    let ticks = Arc::new(AtomicU64::new(0));
+    let t = Arc::clone(&ticks);
+    shell.watch_progress(move || t.load(Ordering::Relaxed));
     tracing::info!(
         url = link.url(),
         backend = ?m.backend,
@@ -151,25 +156,12 @@ pub fn run(config: Config, opts: &RunOptions) -> anyhow::Result<()> {
         epoch,
         "mavlink-bridge running"
     );
-
-    let notify = SdNotify::from_env();
-    notify.ready()?;
-    let ticks = Arc::new(AtomicU64::new(0));
-    let _watchdog = match watchdog_interval() {
-        Some(every) => {
-            let t = Arc::clone(&ticks);
-            Some(spawn_watchdog(notify.clone(), every, move || {
-                t.load(Ordering::Relaxed)
-            })?)
-        }
-        None => None,
-    };
+    shell.ready("event loop")?;
 
     let status_period_ns = (1e9 / config.ipc.status_rate_hz.clamp(0.1, 1000.0)) as u64;
     let mut body_send_failures = 0u64;
-    let mut status_send_failures = 0u64;
-    let mut status_sent = 0u64;
-    let flag = shutdown.flag();
+    let flag = shell.shutdown().flag();
+    let status = shell.status();
     let exit = run_link_loop_with_safety(
         &mut link,
         &mut bridge,
@@ -189,10 +181,7 @@ pub fn run(config: Config, opts: &RunOptions) -> anyhow::Result<()> {
         },
         |s| {
             ticks.store(s.ticks, Ordering::Relaxed);
-            status_sent += 1;
-            if ipc_types::send(&status_pub, s).is_err() {
-                status_send_failures += 1;
-            }
+            status.publish_message(s);
         },
         status_period_ns,
         &flag,
@@ -202,18 +191,16 @@ pub fn run(config: Config, opts: &RunOptions) -> anyhow::Result<()> {
     }
 
     tracing::info!("stopping: zero thrust and disarm to the autopilot");
-    let _ = notify.stopping();
     if let Err(e) = safe_stop(&mut link, &mut bridge) {
         tracing::warn!("{e}");
     }
     let now = monotonic_ns();
     let mut status = NodeStatus::zeroed();
-    status.set_node(NODE_NAME);
     bridge.fill_status(now, link.decode_counters(), link.tx_errors(), &mut status);
-    status.health = Health::Stopping as u32;
     status.ticks = ticks.load(Ordering::Relaxed);
-    *status.header_mut() = Header::new(Source::Hardware, epoch, status_sent, now);
-    let _ = ipc_types::send(&status_pub, &status);
+    status.header.stamp_ns = now;
+    let status_send_failures = shell.status().send_failures();
+    shell.stopping_with(&status);
     let c = bridge.counters();
     tracing::info!(
         thrust_commands = c.thrust_commands,
@@ -229,7 +216,10 @@ pub fn run(config: Config, opts: &RunOptions) -> anyhow::Result<()> {
 /// Zero thrust at once and, if the bridge or the autopilot says armed, a disarm, retransmitted
 /// until its COMMAND_ACK (or given up after the retries, at most [`STOP_WAIT_MAX_NS`]): a bridge
 /// that is stopped on purpose does not leave the fans to the autopilot's own failsafe.
-fn safe_stop(link: &mut Link, bridge: &mut Bridge) -> Result<(), crate::link::LinkError> {
+fn safe_stop(
+    link: &mut Link,
+    bridge: &mut Bridge,
+) -> Result<(), husky_mavlink_bridge::link::LinkError> {
     let start = monotonic_ns();
     bridge.stop(start);
     let c = bridge.config();

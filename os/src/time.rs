@@ -1,0 +1,65 @@
+//! `CLOCK_MONOTONIC`: the clock of every `stamp_ns` in the stack, and the absolute sleep on it.
+
+const NS_PER_S: u64 = 1_000_000_000;
+
+/// `CLOCK_MONOTONIC` now, ns (0 if the clock could not be read, which Linux never does).
+pub fn monotonic_ns() -> u64 {
+    let mut ts = libc::timespec {
+        tv_sec: 0,
+        tv_nsec: 0,
+    };
+    // SAFETY: `ts` is a valid, writable timespec; CLOCK_MONOTONIC always exists on Linux.
+    if unsafe { libc::clock_gettime(libc::CLOCK_MONOTONIC, &mut ts) } != 0 {
+        return 0;
+    }
+    (ts.tv_sec as u64) * NS_PER_S + ts.tv_nsec as u64
+}
+
+/// `clock_nanosleep(CLOCK_MONOTONIC, TIMER_ABSTIME)` to `deadline_ns`, resumed after signals.
+pub fn sleep_until_monotonic(deadline_ns: u64) {
+    let ts = libc::timespec {
+        tv_sec: (deadline_ns / NS_PER_S) as libc::time_t,
+        tv_nsec: (deadline_ns % NS_PER_S) as libc::c_long,
+    };
+    loop {
+        // SAFETY: `ts` is a valid timespec; the remaining-time pointer may be null with
+        // TIMER_ABSTIME. Returns an error number (not errno).
+        let r = unsafe {
+            libc::clock_nanosleep(
+                libc::CLOCK_MONOTONIC,
+                libc::TIMER_ABSTIME,
+                &ts,
+                core::ptr::null_mut(),
+            )
+        };
+        // EINTR: a signal (ctrlc's handler) interrupted the sleep; the deadline is absolute, so
+        // sleeping again to the same deadline is exact. Anything else (EINVAL) cannot happen for
+        // a normalised timespec; returning early is then the safe choice.
+        if r != libc::EINTR {
+            return;
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_monotonic_clock_agrees_with_std_instant_and_the_sleep_reaches_its_deadline() {
+        let t0 = monotonic_ns();
+        let i0 = std::time::Instant::now();
+        std::thread::sleep(std::time::Duration::from_millis(20));
+        let dt = monotonic_ns() - t0;
+        let di = i0.elapsed().as_nanos() as u64;
+        // Both are CLOCK_MONOTONIC: they differ only by the time between the two reads.
+        assert!(dt.abs_diff(di) < 5_000_000, "{dt} vs {di}");
+        let deadline = monotonic_ns() + 10_000_000;
+        sleep_until_monotonic(deadline);
+        assert!(monotonic_ns() >= deadline);
+        // A deadline in the past returns at once.
+        let before = monotonic_ns();
+        sleep_until_monotonic(before - 1_000_000);
+        assert!(monotonic_ns() - before < 5_000_000);
+    }
+}
