@@ -33,7 +33,10 @@ use std::time::Duration;
 use core::fmt::Write as _;
 
 use husky_config::Config;
-use husky_runtime::{CycleTask, NodeShell, NodeSpec, RuntimeError, StatusUpdate, Tick};
+use husky_runtime::{
+    CycleTask, NodeShell, NodeSpec, RuntimeError, SdNotify, StatusUpdate, Tick,
+    install_shutdown_handler,
+};
 use ipc_types::{
     ChannelError, Counter, EStopLatch, Header, Health, JOINTS, JointCommand, JointMode, JointState,
     Message, NodeStatus, REALTIME_BUFFER, SafetyCommand, Source,
@@ -50,8 +53,7 @@ use husky_can_driver::{
 
 /// The iceoryx2 node and status name of the driver.
 pub const DRIVER_NODE: &str = "can-driver";
-/// The iceoryx2 node and status name of the simulated drives (they publish nothing else on
-/// iceoryx2).
+/// The name of the simulated drives' process (not an iceoryx2 node: they publish nothing there).
 pub const SIM_NODE: &str = "can-sim";
 /// Default rate of the driver's main loop, Hz: twice the default 500 Hz SYNC, so a command
 /// waits at most half a bus cycle before a bus sees it.
@@ -561,26 +563,22 @@ impl CycleTask for DriveLoop<'_> {
 
 /// `husky can-sim`: simulated ELMO drives for every configured drive, on every configured bus's
 /// transport, until SIGINT/SIGTERM. A transport that cannot be opened is an error at start.
+///
+/// Deliberately not a [`NodeShell`]: the simulated drives stand in for the hardware on the other
+/// side of the CAN bus, which is not a node of the stack (no iceoryx2, no NodeStatus, nothing
+/// under `ipc.prefix`); only the stop request and sd_notify are the runtime's.
 pub fn run_sim(config: &Config, opts: &SimOptions) -> Result<(), ProcessError> {
+    let shutdown = install_shutdown_handler()?;
     let buses = bus_configs(config)?;
     let mut transports = Vec::with_capacity(buses.len());
     for b in &buses {
         transports.push(open_transport(b)?);
     }
-    let mut shell = NodeShell::start(
-        config,
-        NodeSpec {
-            name: SIM_NODE,
-            source: Source::Sim,
-            period: None,
-            realtime: None,
-        },
-    )?;
     let mut handles: Vec<(usize, String, BusJoin)> = Vec::with_capacity(buses.len());
-    let mut first_err = None;
+    let mut spawn_error = None;
     for (cfg, mut transport) in buses.iter().zip(transports) {
         let mut drives = sim_drives_at(cfg, &opts.initial_position_rad);
-        let stop = shell.shutdown().flag();
+        let stop = shutdown.flag();
         let spawned = std::thread::Builder::new()
             .name(format!("can-sim{}", cfg.bus))
             .spawn(move || {
@@ -595,43 +593,37 @@ pub fn run_sim(config: &Config, opts: &SimOptions) -> Result<(), ProcessError> {
         match spawned {
             Ok(h) => handles.push((cfg.bus, cfg.interface.clone(), h)),
             Err(e) => {
-                first_err = Some(ProcessError::Thread {
+                spawn_error = Some(ProcessError::Thread {
                     bus: cfg.bus,
                     reason: e.to_string(),
                 });
-                shell.shutdown().request();
+                shutdown.request();
                 break;
             }
         }
     }
     let drives: usize = buses.iter().map(|b| b.drives.len()).sum();
-    let counters = [
-        Counter::new("drives", drives as u64),
-        Counter::new("buses", buses.len() as u64),
-    ];
-    let mut detail = String::new();
-    let _ = write!(detail, "{drives} simulated drives on {} buses", buses.len());
-    if first_err.is_none() {
-        shell.ready(&detail)?;
-        tracing::info!("can-sim running: {detail}");
+    let notify = SdNotify::from_env();
+    if spawn_error.is_none() {
+        if let Err(e) = notify.ready() {
+            tracing::warn!("{e}");
+        }
+        tracing::info!(
+            "can-sim running: {drives} simulated drives on {} buses",
+            buses.len()
+        );
     }
-    let update = StatusUpdate {
-        health: Health::Ok,
-        mode: 0,
-        detail: &detail,
-        counters: &counters,
-    };
-    while !shell.stop_requested() {
+    let mut first_err = spawn_error;
+    while !shutdown.requested() {
         std::thread::sleep(SIM_SUPERVISE_PERIOD);
-        shell
-            .status()
-            .publish_if_due(husky_runtime::monotonic_ns(), &update);
         if handles.iter().any(|(_, _, h)| h.is_finished()) {
             // A bus of simulated drives is gone: the rest would be a half robot.
-            shell.shutdown().request();
+            shutdown.request();
         }
     }
-    shell.stopping(0, &counters);
+    if let Err(e) = notify.stopping() {
+        tracing::warn!("{e}");
+    }
     for (bus, interface, h) in handles {
         let reason = match h.join() {
             Ok(Ok(())) => continue,

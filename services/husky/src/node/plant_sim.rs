@@ -458,7 +458,14 @@ pub fn run_front_end<F: FrontEnd>(
             period: Some(Duration::from_secs_f64(1.0 / config.sim.rate_hz)),
             realtime: (!opts.lockstep).then_some(&config.realtime.plant),
         },
-    )?;
+    )
+    .map_err(|e| match e {
+        // Its status channel has a publisher: a plant of this name runs already.
+        RuntimeError::Channel(c @ ChannelError::PublisherTaken { .. }) => {
+            ProcessError::AnotherPlant(c)
+        }
+        e => ProcessError::Runtime(e),
+    })?;
     let epoch = shell.epoch();
     let mut plant = Plant::new(config)?;
     plant.set_epoch(epoch);
