@@ -110,6 +110,31 @@ pub struct ErgParams {
     pub ts: f64,
 }
 
+impl ErgParams {
+    /// From `controller.erg`, the controller's `mu` and rate, and the robot's mass and gravity.
+    pub fn from_config(config: &husky_config::Config) -> Self {
+        let c = &config.controller;
+        let e = &c.erg;
+        Self {
+            kappa: e.kappa,
+            eta: e.eta,
+            zeta: e.zeta,
+            delta_box: e.delta_box,
+            delta_n: e.delta_n,
+            horizon_s: e.horizon_s,
+            step_s: e.prediction_step_s,
+            v_max: e.v_max_m_s,
+            mu: c.mu,
+            uz_min: e.min_normal_force_n,
+            omega: 2.0 * core::f64::consts::PI * e.tracking_bandwidth_hz,
+            zeta_t: e.tracking_damping,
+            mass: config.robot.mass_kg,
+            gravity: Vector3::new(0.0, 0.0, -config.robot.gravity_m_s2),
+            ts: 1.0 / c.rate_hz,
+        }
+    }
+}
+
 /// One foot in the prediction: where it stands and when it bears load (relative to now).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct PredFoot {
