@@ -74,32 +74,34 @@
 //!   [`Plant::set_epoch`] (default 1).
 //!
 //! Deterministic: the same configuration and the same commands give the same bits.
+//!
+//! # Layout
+//! This file: the plant, its construction and settling, the commands' references and the
+//! accessors. `tick.rs`: one tick (sub-steps, RK4 or stick-slip, the rate function and the
+//! kick); `kin.rs`: the leg kinematics as the rate function reads them; `sample.rs`: the
+//! published samples and the energy; `drive.rs`, `trig.rs`, `imu.rs` as above.
 
 #![warn(missing_docs)]
 
 mod drive;
 mod imu;
+mod kin;
 pub mod process;
+mod sample;
+mod tick;
 mod trig;
 
 use husky_config::{Config, Integrator};
-use husky_model::contact::{self, ContactSolver, FootContact, VERLET_STABILITY_LIMIT};
-use husky_model::dynamics::{BodyRate, quaternion_rate, thrust_body};
-use husky_model::ground::{
-    GroundKernel, RK4_REAL_STABILITY_LIMIT, SubstepBound, contact_eigenvalue_bound, foot_mobility,
-    stance_substep_bound,
-};
-use husky_model::integrate::{RK4_NODES, RK4_WEIGHTS, rk4_step};
-use husky_model::kinematics::{LegTrig, leg_offset_jacobian};
+use husky_model::contact::{self, ContactSolver, VERLET_STABILITY_LIMIT};
+use husky_model::ground::{GroundKernel, SubstepBound, foot_mobility, stance_substep_bound};
 use husky_model::{JOINTS, LEGS, Params};
-use ipc_types::{
-    BodyState, Header, JointCommand, JointMode, JointState, Message, SimTruth, Source,
-    ThrustCommand, body_valid, drive_status,
-};
+use ipc_types::{BodyState, JointCommand, JointMode, JointState, SimTruth, ThrustCommand};
 use nalgebra::Vector3;
 
 use drive::{Drives, JointSample, Reference};
 use imu::ImuNoise;
+use kin::LegSample;
+use tick::avx2_available;
 
 pub use husky_model::BodyState as RigidBodyState;
 
@@ -182,77 +184,6 @@ pub enum PlantError {
         /// The fewest sub-steps per tick that satisfy the bound.
         min_substeps: u32,
     },
-}
-
-/// Leg kinematics sampled at one time, structure of arrays (`[axis][leg]`): feet in the body
-/// frame and their velocities relative to the body.
-#[derive(Debug, Clone, Copy, Default)]
-struct Kin {
-    r: [[f64; LEGS]; 3],
-    rd: [[f64; LEGS]; 3],
-}
-
-impl Kin {
-    #[inline(always)]
-    fn fill(&mut self, params: &Params, trig: &[LegTrig; LEGS], qd: &[f64; JOINTS]) {
-        for i in 0..LEGS {
-            let (d, j) = leg_offset_jacobian(params.l1, params.l2, &trig[i]);
-            let rd = j * Vector3::new(qd[3 * i], qd[3 * i + 1], qd[3 * i + 2]);
-            for a in 0..3 {
-                self.r[a][i] = params.hip[i][a] + d[a];
-                self.rd[a][i] = rd[a];
-            }
-        }
-    }
-
-    fn new(params: &Params, trig: &[LegTrig; LEGS], qd: &[f64; JOINTS]) -> Kin {
-        let mut k = Kin::default();
-        k.fill(params, trig, qd);
-        k
-    }
-
-    fn foot(&self, i: usize) -> Vector3<f64> {
-        Vector3::new(self.r[0][i], self.r[1][i], self.r[2][i])
-    }
-
-    fn foot_rate(&self, i: usize) -> Vector3<f64> {
-        Vector3::new(self.rd[0][i], self.rd[1][i], self.rd[2][i])
-    }
-}
-
-/// One value per leg.
-type Lanes = [f64; LEGS];
-
-/// The joints at one time, with what the body's rate function needs of them.
-#[derive(Debug, Clone, Copy)]
-struct LegSample {
-    joints: JointSample,
-    trig: [LegTrig; LEGS],
-    kin: Kin,
-}
-
-impl LegSample {
-    fn exact(params: &Params, joints: JointSample) -> LegSample {
-        let trig = trig::exact(&joints.q);
-        let kin = Kin::new(params, &trig, &joints.qd);
-        LegSample { joints, trig, kin }
-    }
-}
-
-/// What one tick accumulates for the truth channel: impulses (`[axis][leg]`) and slip.
-#[derive(Debug, Clone, Copy, Default)]
-struct TickSums {
-    impulse: [[f64; LEGS]; 3],
-    slip: [f64; LEGS],
-}
-
-/// Per-tick constants of the rate function.
-#[derive(Debug, Clone, Copy)]
-struct TickInputs {
-    /// Total thrust along body z, N.
-    thrust: f64,
-    /// Thrust moment, body frame, N m.
-    thrust_m: Vector3<f64>,
 }
 
 /// The simulated plant. See the crate docs.
@@ -515,295 +446,6 @@ impl Plant {
         self.sample()
     }
 
-    fn advance_reference(&mut self, reference: &Reference, thrust: &ThrustCommand) {
-        if let Some(imu) = &mut self.imu {
-            imu.draw();
-        }
-        #[cfg(target_arch = "x86_64")]
-        if self.avx2 {
-            // SAFETY: `avx2` was detected on this CPU when the plant was built.
-            unsafe { self.advance_avx2(reference, thrust) };
-            return;
-        }
-        self.advance_portable(reference, thrust);
-    }
-
-    /// The same code compiled for AVX2 (four lanes, three-operand instructions). No FMA: every
-    /// operation rounds exactly as in the portable build, so the results are the same bits.
-    #[cfg(target_arch = "x86_64")]
-    #[target_feature(enable = "avx2")]
-    fn advance_avx2(&mut self, reference: &Reference, thrust: &ThrustCommand) {
-        self.advance_portable(reference, thrust);
-    }
-
-    #[inline(always)]
-    fn advance_portable(&mut self, reference: &Reference, thrust: &ThrustCommand) {
-        let reference = *reference;
-        let mut t_n = [0.0; LEGS];
-        if thrust.armed == 1 {
-            for (t, &c) in t_n.iter_mut().zip(&thrust.thrust_n) {
-                *t = if c.is_finite() {
-                    c.clamp(0.0, self.params.max_thrust)
-                } else {
-                    0.0
-                };
-            }
-        }
-        let (thrust_f, thrust_m) = thrust_body(&self.params, &t_n);
-        let inputs = TickInputs {
-            thrust: thrust_f.z,
-            thrust_m,
-        };
-
-        let v_start = self.body.v;
-        let mut sums = TickSums::default();
-        let h = self.h;
-        // Double buffer: `bufs[cur]` is the legs at the sub-step's start, `bufs[1 - cur]` its end.
-        let mut bufs = [self.legs, self.legs];
-        let mut mid = self.legs;
-        let mut cur = 0;
-        let mut body = self.body;
-        let mut solver = self.solver;
-        let mut stats = (0u32, 0u64);
-        for k in 0..self.substeps {
-            let t = f64::from(k) * h;
-            let (a, b) = bufs.split_at_mut(1);
-            let (now, end) = if cur == 0 {
-                (&a[0], &mut b[0])
-            } else {
-                (&b[0], &mut a[0])
-            };
-            self.drives.advance(
-                &now.joints,
-                &reference,
-                t,
-                h,
-                &mut mid.joints,
-                &mut end.joints,
-            );
-            trig::advance_all(&now.trig, &now.joints.q, &mid.joints.q, &mut mid.trig);
-            trig::advance_all(&now.trig, &now.joints.q, &end.joints.q, &mut end.trig);
-            mid.kin.fill(&self.params, &mid.trig, &mid.joints.qd);
-            end.kin.fill(&self.params, &end.trig, &end.joints.qd);
-            match self.integrator {
-                Integrator::Rk4 => {
-                    let stages = [&now.kin, &mid.kin, &mid.kin, &end.kin];
-                    body = rk4_step(
-                        &body,
-                        h,
-                        #[inline(always)]
-                        |stage, s| {
-                            self.rate(s, stages[stage], &inputs, RK4_WEIGHTS[stage] * h, &mut sums)
-                        },
-                    );
-                }
-                Integrator::StickSlip => {
-                    let start = body;
-                    body = contact::step(
-                        &start,
-                        h,
-                        #[inline(always)]
-                        |s| self.smooth_rate(s, &inputs),
-                        #[inline(always)]
-                        |m, a| {
-                            let legs = [&now.kin, &mid.kin, &end.kin];
-                            self.kick(&mut solver, &start, legs, m, a, &mut sums, &mut stats)
-                        },
-                    );
-                }
-            }
-            cur = 1 - cur;
-        }
-        debug_assert_eq!(RK4_NODES, [0.0, 0.5, 0.5, 1.0]);
-        self.body = body;
-        self.solver = solver;
-        self.sweeps = stats.0;
-        self.unconverged += stats.1;
-        // Exact trig again at the tick boundary: the increments' rounding never outlives a tick.
-        self.legs = LegSample::exact(&self.params, bufs[cur].joints);
-        self.tick += 1;
-        for i in 0..LEGS {
-            let imp = Vector3::new(sums.impulse[0][i], sums.impulse[1][i], sums.impulse[2][i]);
-            self.foot_force[i] = imp / self.ts;
-            self.slip[i] = sums.slip[i] / self.ts;
-        }
-        let accel = (self.body.v - v_start) / self.ts;
-        self.specific_force = self
-            .body
-            .q
-            .inverse_transform_vector(&(accel - self.gravity));
-        if self.integrator == Integrator::Rk4 {
-            let f_z = self.foot_force.map(|f| f.z);
-            let lambda = contact_eigenvalue_bound(&self.params, &self.mobility, &f_z);
-            self.stiffness_ratio = self.h * lambda / RK4_REAL_STABILITY_LIMIT;
-            if self.stiffness_ratio > 1.0 {
-                self.stiff_ticks += 1;
-            }
-        }
-    }
-
-    /// The body's derivative without contact forces: gravity, thrust, the external force and the
-    /// gyroscopic term (the drift of the stick-slip step).
-    #[inline(always)]
-    fn smooth_rate(&self, s: &husky_model::BodyState, inputs: &TickInputs) -> BodyRate {
-        let p = &self.params;
-        let q = s.q.quaternion();
-        let (qx, qy, qz, qw) = (q.i, q.j, q.k, q.w);
-        // R e_z, the thrust direction.
-        let ez = Vector3::new(
-            2.0 * (qx * qz + qw * qy),
-            2.0 * (qy * qz - qw * qx),
-            1.0 - 2.0 * (qx * qx + qy * qy),
-        );
-        let force = self.ext_force + ez * inputs.thrust;
-        let tau = inputs.thrust_m - s.w.cross(&(p.inertia * s.w));
-        BodyRate {
-            p: s.v,
-            v: self.gravity + force * self.inv_mass,
-            q: quaternion_rate(&s.q, &s.w),
-            w: p.inertia_inv * tau,
-        }
-    }
-
-    /// The stick-slip kick at the midpoint state `m` (smooth rate `a` there) of the sub-step that
-    /// started at `start`, with the legs `[start, mid, end]` of that sub-step: sets up each foot
-    /// ([`FootContact`]), solves, accumulates impulses and slip, and returns `(dv world, dw body)`.
-    #[allow(clippy::too_many_arguments)]
-    #[inline(always)]
-    fn kick(
-        &self,
-        solver: &mut ContactSolver,
-        start: &husky_model::BodyState,
-        legs: [&Kin; 3],
-        m: &husky_model::BodyState,
-        a: &BodyRate,
-        sums: &mut TickSums,
-        stats: &mut (u32, u64),
-    ) -> (Vector3<f64>, Vector3<f64>) {
-        if !self.options.contact {
-            return (Vector3::zeros(), Vector3::zeros());
-        }
-        let h = self.h;
-        let [now, mid, end] = legs;
-        let mut feet = [FootContact::default(); LEGS];
-        let rs = start.q.to_rotation_matrix().into_inner();
-        let rm = m.q.to_rotation_matrix().into_inner();
-        let v_end = m.v + a.v * (0.5 * h);
-        let w_end = rm * (m.w + a.w * (0.5 * h));
-        for i in 0..LEGS {
-            let rho = rm * end.foot(i);
-            let u = v_end + w_end.cross(&rho) + rm * end.foot_rate(i);
-            let u0 = start.v + rs * (start.w.cross(&now.foot(i)) + now.foot_rate(i));
-            feet[i] = FootContact {
-                rho: rho.into(),
-                z: m.p.z + (rm * mid.foot(i)).z,
-                u_free: u.into(),
-                u_prev: [u0.x, u0.y],
-            };
-        }
-        let iw = rm * self.params.inertia_inv * rm.transpose();
-        let k = solver.solve(h, &iw, &feet);
-        stats.0 += k.sweeps;
-        stats.1 += u64::from(!k.converged);
-        for i in 0..LEGS {
-            let l = k.impulse[i];
-            for ax in 0..3 {
-                sums.impulse[ax][i] += l[ax];
-            }
-            if l[2] > 0.0 {
-                let (u0, u1) = (feet[i].u_prev, k.u_end[i]);
-                let slip = 0.5 * (u0[0].hypot(u0[1]) + u1[0].hypot(u1[1]));
-                sums.slip[i] += h * slip;
-            }
-        }
-        (Vector3::from(k.dv), rm.transpose() * Vector3::from(k.dw))
-    }
-
-    /// The body's derivative at stage state `s` with the legs at `kin`; accumulates `weight *`
-    /// the foot forces (impulse) and slip speeds into `sums`. Plain scalars and arrays of four,
-    /// so that the per-foot work vectorises.
-    #[inline(always)]
-    fn rate(
-        &self,
-        s: &husky_model::BodyState,
-        kin: &Kin,
-        inputs: &TickInputs,
-        weight: f64,
-        sums: &mut TickSums,
-    ) -> BodyRate {
-        let p = &self.params;
-        let q = s.q.quaternion();
-        let (qx, qy, qz, qw) = (q.i, q.j, q.k, q.w);
-        let (xx, yy, zz) = (qx * qx, qy * qy, qz * qz);
-        let (xy, xz, yz) = (qx * qy, qx * qz, qy * qz);
-        let (wx, wy, wz) = (qw * qx, qw * qy, qw * qz);
-        let rm = [
-            [1.0 - 2.0 * (yy + zz), 2.0 * (xy - wz), 2.0 * (xz + wy)],
-            [2.0 * (xy + wz), 1.0 - 2.0 * (xx + zz), 2.0 * (yz - wx)],
-            [2.0 * (xz - wy), 2.0 * (yz + wx), 1.0 - 2.0 * (xx + yy)],
-        ];
-        let w = [s.w.x, s.w.y, s.w.z];
-        let v = [s.v.x, s.v.y, s.v.z];
-        // Thrust along body z is R's third column times the total.
-        let mut force = [
-            self.ext_force.x + rm[0][2] * inputs.thrust,
-            self.ext_force.y + rm[1][2] * inputs.thrust,
-            self.ext_force.z + rm[2][2] * inputs.thrust,
-        ];
-        let mut moment_w = [0.0; 3];
-        if self.options.contact {
-            // Whole arrays of four feet at a time: four isomorphic lanes for the vectoriser.
-            let [rx, ry, rz] = &kin.r;
-            let [dx, dy, dz] = &kin.rd;
-            let rot = |a: usize, x: &Lanes, y: &Lanes, z: &Lanes| -> Lanes {
-                core::array::from_fn(|i| rm[a][0] * x[i] + rm[a][1] * y[i] + rm[a][2] * z[i])
-            };
-            // u = w x r + r_dot (body frame); foot velocity v + R u (world); foot offset R r.
-            let ux: Lanes = core::array::from_fn(|i| w[1] * rz[i] - w[2] * ry[i] + dx[i]);
-            let uy: Lanes = core::array::from_fn(|i| w[2] * rx[i] - w[0] * rz[i] + dy[i]);
-            let uz: Lanes = core::array::from_fn(|i| w[0] * ry[i] - w[1] * rx[i] + dz[i]);
-            let (rwx, rwy, rwz) = (rot(0, rx, ry, rz), rot(1, rx, ry, rz), rot(2, rx, ry, rz));
-            let (wux, wuy, wuz) = (
-                rot(0, &ux, &uy, &uz),
-                rot(1, &ux, &uy, &uz),
-                rot(2, &ux, &uy, &uz),
-            );
-            let vfx: Lanes = core::array::from_fn(|i| v[0] + wux[i]);
-            let vfy: Lanes = core::array::from_fn(|i| v[1] + wuy[i]);
-            let vfz: Lanes = core::array::from_fn(|i| v[2] + wuz[i]);
-            let z: Lanes = core::array::from_fn(|i| s.p.z + rwz[i]);
-            let [fx, fy, fz] = self.kernel.force4(&z, &vfx, &vfy, &vfz);
-            let sum = |l: &Lanes| (l[0] + l[1]) + (l[2] + l[3]);
-            force[0] += sum(&fx);
-            force[1] += sum(&fy);
-            force[2] += sum(&fz);
-            let mx: Lanes = core::array::from_fn(|i| rwy[i] * fz[i] - rwz[i] * fy[i]);
-            let my: Lanes = core::array::from_fn(|i| rwz[i] * fx[i] - rwx[i] * fz[i]);
-            let mz: Lanes = core::array::from_fn(|i| rwx[i] * fy[i] - rwy[i] * fx[i]);
-            moment_w = [sum(&mx), sum(&my), sum(&mz)];
-            for (acc, f) in sums.impulse.iter_mut().zip([&fx, &fy, &fz]) {
-                *acc = core::array::from_fn(|i| acc[i] + weight * f[i]);
-            }
-            sums.slip = core::array::from_fn(|i| {
-                let slip = (vfx[i] * vfx[i] + vfy[i] * vfy[i]).sqrt();
-                sums.slip[i] + if fz[i] > 0.0 { weight * slip } else { 0.0 }
-            });
-        }
-        // tau = R^T m_w + m_thrust - w x I w (body frame)
-        let iw = p.inertia * s.w;
-        let mut tau = [0.0; 3];
-        for (b, t) in tau.iter_mut().enumerate() {
-            *t = rm[0][b] * moment_w[0] + rm[1][b] * moment_w[1] + rm[2][b] * moment_w[2];
-        }
-        let tau = Vector3::new(tau[0], tau[1], tau[2]) + inputs.thrust_m - s.w.cross(&iw);
-        BodyRate {
-            p: s.v,
-            v: self.gravity + Vector3::new(force[0], force[1], force[2]) * self.inv_mass,
-            q: quaternion_rate(&s.q, &s.w),
-            w: p.inertia_inv * tau,
-        }
-    }
-
     fn reference(&mut self, cmd: &JointCommand) -> Reference {
         let finite = cmd
             .position
@@ -831,89 +473,6 @@ impl Plant {
                 }
             }
         }
-    }
-
-    /// The current sample (the state after the last step, or the initial state), without stepping.
-    pub fn sample(&self) -> (JointState, BodyState, SimTruth) {
-        let header = Header::new(
-            Source::Sim,
-            self.epoch,
-            self.tick,
-            self.tick * self.period_ns,
-        );
-        let b = &self.body;
-        let legs = &self.legs;
-
-        let mut js = JointState::zeroed();
-        js.header = header;
-        js.position = legs.joints.q;
-        js.velocity = legs.joints.qd;
-        for i in 0..LEGS {
-            let (_, j) = leg_offset_jacobian(self.params.l1, self.params.l2, &legs.trig[i]);
-            let tau = j.transpose() * b.q.inverse_transform_vector(&self.foot_force[i]);
-            js.torque[3 * i..3 * i + 3].copy_from_slice(tau.as_slice());
-        }
-        for (jn, st) in js.status.iter_mut().enumerate() {
-            *st = drive_status::ENABLED;
-            if self.drives.at_limit(jn, legs.joints.q[jn]) {
-                *st |= drive_status::AT_LIMIT;
-            }
-        }
-
-        let qc = b.q.quaternion();
-        let orientation = [qc.w, qc.i, qc.j, qc.k];
-        let mut bs = BodyState::zeroed();
-        bs.header = header;
-        bs.orientation = orientation;
-        bs.angular_velocity = b.w.into();
-        bs.specific_force = self.specific_force.into();
-        if let Some(imu) = &self.imu {
-            let qm = imu.orientation(&b.q);
-            let qm = qm.quaternion();
-            bs.orientation = [qm.w, qm.i, qm.j, qm.k];
-            bs.angular_velocity = (b.w + imu.gyro).into();
-            bs.specific_force = (self.specific_force + imu.accel).into();
-        }
-        bs.position = b.p.into();
-        bs.velocity = b.v.into();
-        bs.valid = body_valid::ALL;
-
-        let mut st = SimTruth::zeroed();
-        st.header = header;
-        st.position = b.p.into();
-        st.orientation = orientation;
-        st.velocity = b.v.into();
-        st.angular_velocity = b.w.into();
-        let mut mask = 0;
-        for i in 0..LEGS {
-            let (r, rd) = (legs.kin.foot(i), legs.kin.foot_rate(i));
-            st.foot_position[i] = b.point_to_world(&r).into();
-            st.foot_velocity[i] = b.point_velocity(&r, &rd).into();
-            st.foot_force[i] = self.foot_force[i].into();
-            st.slip_speed[i] = self.slip[i];
-            if self.foot_force[i].z > 0.0 {
-                mask |= 1 << i;
-            }
-        }
-        st.contact_mask = mask;
-        st.energy = self.energy();
-        (js, bs, st)
-    }
-
-    /// Mechanical energy now: kinetic + gravitational (zero at z = 0) + ground springs, J.
-    /// The drives and the thrusters do work on it; the ground damper and friction take it away.
-    pub fn energy(&self) -> f64 {
-        let b = &self.body;
-        let mut e = self.params.kinetic_energy(b) - self.params.mass * self.gravity.dot(&b.p);
-        if self.options.contact {
-            for i in 0..LEGS {
-                let z = b.point_to_world(&self.legs.kin.foot(i)).z;
-                if z < 0.0 {
-                    e += 0.5 * self.params.ground.k * z * z;
-                }
-            }
-        }
-        e
     }
 
     /// The rigid-body state.
@@ -1053,41 +612,5 @@ impl Plant {
     /// Foot positions in the body frame now (`r_i = p_h,i + d_i`).
     pub fn feet_in_body(&self) -> [Vector3<f64>; LEGS] {
         core::array::from_fn(|i| self.legs.kin.foot(i))
-    }
-}
-
-fn avx2_available() -> bool {
-    #[cfg(target_arch = "x86_64")]
-    {
-        std::arch::is_x86_feature_detected!("avx2")
-    }
-    #[cfg(not(target_arch = "x86_64"))]
-    {
-        false
-    }
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn lane_kinematics_are_the_model_kinematics() {
-        let params = Params::from_config(&Config::defaults());
-        let mut q = [0.0; JOINTS];
-        let mut qd = [0.0; JOINTS];
-        for j in 0..JOINTS {
-            q[j] = [0.3, -0.6, 1.2][j % 3] + 0.05 * j as f64;
-            qd[j] = 1.5 - 0.3 * j as f64;
-        }
-        let kin = Kin::new(&params, &trig::exact(&q), &qd);
-        for i in 0..LEGS {
-            let ql = [q[3 * i], q[3 * i + 1], q[3 * i + 2]];
-            let qdl = [qd[3 * i], qd[3 * i + 1], qd[3 * i + 2]];
-            let r = params.foot_in_body(i, ql);
-            let rd = params.foot_velocity_in_body(i, ql, qdl);
-            assert!((kin.foot(i) - r).norm() < 1e-15, "{i}");
-            assert!((kin.foot_rate(i) - rd).norm() < 1e-14, "{i}");
-        }
     }
 }
