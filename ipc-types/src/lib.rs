@@ -8,7 +8,8 @@
 //! Shared memory is written by another process, so nothing in a payload is trusted: enumerations
 //! are stored as raw integers and decoded with a checked accessor, and [`Message::validate`]
 //! rejects non-finite numbers, non-unit quaternions, unknown enumeration values and values outside
-//! their physical range. `validate` never allocates: it is called inside the 2 kHz tick.
+//! their physical range. `validate` never allocates: it is called inside the 2 kHz tick. The
+//! enumerations are declared with [`raw_enum!`], which the CAN driver uses for its own too.
 //!
 //! Conventions (docs/model.md section 1): SI units, world frame x forward, y left,
 //! z up; legs in the order FR, FL, BR, BL; joints per leg hip-frontal, hip-sagittal, knee;
@@ -18,6 +19,7 @@
 
 mod channels;
 mod messages;
+mod raw_enum;
 mod validate;
 
 pub use channels::*;
