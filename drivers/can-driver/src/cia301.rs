@@ -15,6 +15,8 @@
 
 use core::fmt;
 
+use ipc_types::raw_enum;
+
 use crate::frame::{CanFrame, CobId, NodeId, ObjectIndex, cob};
 
 /// NMT node-control COB-ID.
@@ -66,33 +68,20 @@ pub const PDO_COB_INVALID: u32 = 1 << 31;
 /// Transmission type: synchronous, every SYNC (CiA 301 Table 71).
 pub const PDO_TRANSMISSION_SYNC_EVERY: u8 = 1;
 
-/// NMT command specifiers (CiA 301 section 7.2.8.3.1).
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-#[repr(u8)]
-pub enum NmtCommand {
-    /// Start remote node: to Operational.
-    Start = 0x01,
-    /// Stop remote node: to Stopped.
-    Stop = 0x02,
-    /// Enter Pre-operational.
-    EnterPreOperational = 0x80,
-    /// Reset node (application and communication).
-    ResetNode = 0x81,
-    /// Reset communication.
-    ResetCommunication = 0x82,
-}
-
-impl NmtCommand {
-    /// Decodes a command specifier.
-    pub fn from_raw(v: u8) -> Option<Self> {
-        Some(match v {
-            0x01 => Self::Start,
-            0x02 => Self::Stop,
-            0x80 => Self::EnterPreOperational,
-            0x81 => Self::ResetNode,
-            0x82 => Self::ResetCommunication,
-            _ => return None,
-        })
+raw_enum! {
+    /// NMT command specifiers (CiA 301 section 7.2.8.3.1).
+    #[derive(Debug, Clone, Copy, PartialEq, Eq)]
+    pub enum NmtCommand: u8 {
+        /// Start remote node: to Operational.
+        Start = 0x01,
+        /// Stop remote node: to Stopped.
+        Stop = 0x02,
+        /// Enter Pre-operational.
+        EnterPreOperational = 0x80,
+        /// Reset node (application and communication).
+        ResetNode = 0x81,
+        /// Reset communication.
+        ResetCommunication = 0x82,
     }
 }
 
@@ -106,38 +95,26 @@ pub const fn sync_frame() -> CanFrame {
     CanFrame::from_array(SYNC_COB, [])
 }
 
-/// NMT states as carried by the heartbeat (CiA 301 Table 54).
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum NmtState {
-    /// Boot-up (the one-shot boot-up message).
-    BootUp,
-    /// Stopped.
-    Stopped,
-    /// Operational.
-    Operational,
-    /// Pre-operational.
-    PreOperational,
+raw_enum! {
+    /// NMT states as carried by the heartbeat (CiA 301 Table 54).
+    #[derive(Debug, Clone, Copy, PartialEq, Eq)]
+    pub enum NmtState: u8 {
+        /// Boot-up (the one-shot boot-up message).
+        BootUp = 0x00,
+        /// Stopped.
+        Stopped = 0x04,
+        /// Operational.
+        Operational = 0x05,
+        /// Pre-operational.
+        PreOperational = 0x7F,
+    }
 }
 
 impl NmtState {
-    /// The heartbeat byte.
-    pub const fn raw(self) -> u8 {
-        match self {
-            Self::BootUp => 0x00,
-            Self::Stopped => 0x04,
-            Self::Operational => 0x05,
-            Self::PreOperational => 0x7F,
-        }
-    }
-    /// Decodes a heartbeat byte (bit 7 is the toggle bit of node guarding, ignored).
-    pub fn from_raw(v: u8) -> Option<Self> {
-        Some(match v & 0x7F {
-            0x00 => Self::BootUp,
-            0x04 => Self::Stopped,
-            0x05 => Self::Operational,
-            0x7F => Self::PreOperational,
-            _ => return None,
-        })
+    /// Decodes a heartbeat byte: bit 7 is the toggle bit of node guarding, ignored
+    /// ([`NmtState::from_raw`] takes the state alone).
+    pub const fn from_heartbeat(v: u8) -> Option<Self> {
+        Self::from_raw(v & 0x7F)
     }
 }
 
@@ -532,7 +509,8 @@ mod tests {
 
     #[test]
     fn heartbeat_ignores_toggle_bit() {
-        assert_eq!(NmtState::from_raw(0x85), Some(NmtState::Operational));
-        assert_eq!(NmtState::from_raw(0x03), None);
+        assert_eq!(NmtState::from_heartbeat(0x85), Some(NmtState::Operational));
+        assert_eq!(NmtState::from_raw(0x85), None);
+        assert_eq!(NmtState::from_heartbeat(0x03), None);
     }
 }
