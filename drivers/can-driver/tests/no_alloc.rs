@@ -4,56 +4,16 @@
 
 mod common;
 
-use std::alloc::{GlobalAlloc, Layout, System};
-use std::cell::Cell;
-use std::sync::atomic::{AtomicU64, Ordering};
-
 use common::{Rig, track};
 use husky_can_driver::transport::CanTransport;
 use husky_can_driver::transport::inproc::InProcBus;
 use husky_can_driver::transport::udp_multicast::{pack, unpack};
 use husky_can_driver::{Outbox, Watchdog};
+use husky_test_support::{CountingAlloc, allocations_in};
 use ipc_types::{JOINTS, JointState, Message};
 
-struct Counting;
-
-static ALLOCATIONS: AtomicU64 = AtomicU64::new(0);
-thread_local! {
-    static COUNTING: Cell<bool> = const { Cell::new(false) };
-}
-
-// SAFETY: forwards to the system allocator; only counts.
-unsafe impl GlobalAlloc for Counting {
-    unsafe fn alloc(&self, l: Layout) -> *mut u8 {
-        if COUNTING.with(Cell::get) {
-            ALLOCATIONS.fetch_add(1, Ordering::Relaxed);
-        }
-        // SAFETY: same contract as the caller's.
-        unsafe { System.alloc(l) }
-    }
-    unsafe fn dealloc(&self, p: *mut u8, l: Layout) {
-        // SAFETY: same contract as the caller's.
-        unsafe { System.dealloc(p, l) }
-    }
-    unsafe fn realloc(&self, p: *mut u8, l: Layout, n: usize) -> *mut u8 {
-        if COUNTING.with(Cell::get) {
-            ALLOCATIONS.fetch_add(1, Ordering::Relaxed);
-        }
-        // SAFETY: same contract as the caller's.
-        unsafe { System.realloc(p, l, n) }
-    }
-}
-
 #[global_allocator]
-static GLOBAL: Counting = Counting;
-
-fn counted<R>(f: impl FnOnce() -> R) -> (R, u64) {
-    let before = ALLOCATIONS.load(Ordering::Relaxed);
-    COUNTING.with(|c| c.set(true));
-    let r = f();
-    COUNTING.with(|c| c.set(false));
-    (r, ALLOCATIONS.load(Ordering::Relaxed) - before)
-}
+static GLOBAL: CountingAlloc = CountingAlloc;
 
 #[test]
 fn a_steady_state_cycle_of_twelve_drives_allocates_nothing() {
@@ -72,7 +32,7 @@ fn a_steady_state_cycle_of_twelve_drives_allocates_nothing() {
     let mut b = bus.endpoint();
     let mut buf = [0u8; 256];
 
-    let (_, n) = counted(|| {
+    let (_, n) = allocations_in(|| {
         for k in 0..1000 {
             now += 2_000_000;
             cmd.position[k % JOINTS] = 1e-3 * (k % 7) as f64;
@@ -104,7 +64,7 @@ fn a_steady_state_cycle_of_twelve_drives_allocates_nothing() {
 
 #[test]
 fn the_counter_counts() {
-    let (v, n) = counted(|| vec![1u8; 64]);
+    let (v, n) = allocations_in(|| vec![1u8; 64]);
     assert_eq!(v.len(), 64);
     assert!(n >= 1);
 }

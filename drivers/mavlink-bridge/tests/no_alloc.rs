@@ -2,15 +2,15 @@
 //! counting global allocator watches thrust in, poll, encode, decode, telemetry in and BodyState
 //! out, signed, after a warm-up. This file is its own test binary, so the allocator sees only it.
 
-mod counting;
-
-use counting::counted;
-
 use husky_config::Config;
 use husky_mavlink_bridge::codec::DecoderConfig;
 use husky_mavlink_bridge::{Bridge, BridgeConfig, Decoder, Encoder, MavMessage, SigningKey};
+use husky_test_support::{CountingAlloc, allocations_in};
 use ipc_types::{Header, Message, Source, ThrustCommand};
 use mavlink::dialects::common::*;
+
+#[global_allocator]
+static GLOBAL: CountingAlloc = CountingAlloc;
 
 #[test]
 fn bridge_and_codec_do_not_allocate_per_tick() {
@@ -71,7 +71,7 @@ fn bridge_and_codec_do_not_allocate_per_tick() {
     for i in 0..100 {
         tick(i);
     }
-    let during = counted(|| {
+    let (_, during) = allocations_in(|| {
         for i in 100..2100 {
             tick(i);
         }

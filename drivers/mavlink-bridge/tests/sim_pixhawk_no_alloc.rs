@@ -3,15 +3,15 @@
 //! tick with its heartbeat, streams and fan lag, the frames out, and the UDP link's poll, after a
 //! warm-up. Its own test binary, so the allocator sees only it.
 
-mod counting;
-
-use counting::counted;
-
 use husky_config::{Config, MavBackend};
 use husky_mavlink_bridge::codec::DecoderConfig;
 use husky_mavlink_bridge::sim_pixhawk::{PlantImu, SimPixhawk, SimPixhawkConfig, SimPixhawkLink};
 use husky_mavlink_bridge::{Bridge, BridgeConfig, Decoder, Encoder, SigningKey};
+use husky_test_support::{CountingAlloc, allocations_in};
 use ipc_types::{Header, Message, Source, ThrustCommand};
+
+#[global_allocator]
+static GLOBAL: CountingAlloc = CountingAlloc;
 
 /// The bridge's side of the wire: the real bridge core and the codec (both allocation-free).
 struct BridgeSide {
@@ -84,7 +84,7 @@ fn sim_pixhawk_does_not_allocate_per_tick() {
         for i in 0..200 {
             tick(i, &mut sim, &mut side);
         }
-        let during = counted(|| {
+        let (_, during) = allocations_in(|| {
             for i in 200..3000 {
                 tick(i, &mut sim, &mut side);
             }
@@ -121,7 +121,7 @@ fn sim_pixhawk_link_poll_does_not_allocate() {
     for i in 0..200 {
         tick(i, &mut link, &mut side);
     }
-    let during = counted(|| {
+    let (_, during) = allocations_in(|| {
         for i in 200..3000 {
             tick(i, &mut link, &mut side);
         }

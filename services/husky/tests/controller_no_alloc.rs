@@ -1,41 +1,13 @@
 //! `Controller::step` allocates nothing: a counting global allocator around a walking run.
 
-use std::alloc::{GlobalAlloc, Layout, System};
-use std::cell::Cell;
-use std::sync::atomic::{AtomicU64, Ordering};
-
 use husky_config::Config;
 use husky_controller::{Controller, Inputs};
 use husky_plant_sim::Plant;
+use husky_test_support::{CountingAlloc, allocations_in};
 use ipc_types::{ControllerMode, Header, Message, OperatorCommand, OperatorMode, Source};
 
-struct Counting;
-thread_local! {
-    // Only the test's own thread is counted: the test harness allocates on its other threads.
-    static ARMED: Cell<bool> = const { Cell::new(false) };
-}
-static ALLOCS: AtomicU64 = AtomicU64::new(0);
-
-unsafe impl GlobalAlloc for Counting {
-    unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
-        if ARMED.try_with(Cell::get).unwrap_or(false) {
-            ALLOCS.fetch_add(1, Ordering::Relaxed);
-        }
-        unsafe { System.alloc(layout) }
-    }
-    unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
-        unsafe { System.dealloc(ptr, layout) }
-    }
-    unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
-        if ARMED.try_with(Cell::get).unwrap_or(false) {
-            ALLOCS.fetch_add(1, Ordering::Relaxed);
-        }
-        unsafe { System.realloc(ptr, layout, new_size) }
-    }
-}
-
 #[global_allocator]
-static GLOBAL: Counting = Counting;
+static GLOBAL: CountingAlloc = CountingAlloc;
 
 #[test]
 fn controller_step_allocates_nothing_while_standing_walking_and_holding() {
@@ -57,6 +29,7 @@ fn walk_and_count(config: &Config) {
     let (mut js, mut bs, _) = plant.sample();
     let mut op = OperatorCommand::zeroed();
     let mut counted_ticks = 0u64;
+    let mut allocations = 0u64;
     let mut seen_walking = false;
     for k in 0..8000u64 {
         let now_ns = k * 500_000;
@@ -80,9 +53,9 @@ fn walk_and_count(config: &Config) {
             rejected: 0,
             estop: false,
         };
-        ARMED.with(|a| a.set(true));
-        let out = ctrl.step(&inputs);
-        ARMED.with(|a| a.set(false));
+        // Only the test's own thread is counted: the test harness allocates on its other threads.
+        let (out, n) = allocations_in(|| ctrl.step(&inputs));
+        allocations += n;
         counted_ticks += 1;
         seen_walking |= ctrl.mode() == ControllerMode::Walking;
         (js, bs, _) = plant.step(&out.joints, &out.thrust);
@@ -90,8 +63,7 @@ fn walk_and_count(config: &Config) {
     assert!(seen_walking, "the run must reach Walking");
     assert_eq!(ctrl.mode(), ControllerMode::Hold);
     assert_eq!(
-        ALLOCS.load(Ordering::SeqCst),
-        0,
+        allocations, 0,
         "allocations in {counted_ticks} ticks (this test binary's)"
     );
 }
