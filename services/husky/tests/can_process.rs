@@ -18,6 +18,8 @@ use ipc_types::{
     drive_status,
 };
 
+use common::counter;
+
 const BIN: &str = env!("CARGO_BIN_EXE_husky");
 /// Generous: the processes share two cores with other builds and tests.
 const WAIT: Duration = Duration::from_secs(60);
@@ -320,13 +322,6 @@ fn stop_both(driver: &mut Proc, sim: &mut Proc) {
     assert!(d.success(), "can-driver: {d}\n{}", driver.log());
     let s = sim.terminate();
     assert!(s.success(), "can-sim: {s}\n{}", sim.log());
-}
-
-fn counter(s: &NodeStatus, name: &str) -> Option<u64> {
-    s.counters
-        .iter()
-        .find(|c| c.name() == name)
-        .map(|c| c.value)
 }
 
 #[test]

@@ -25,6 +25,8 @@ use ipc_types::{
     SafetyCommand, Source, drive_status,
 };
 
+use common::counter;
+
 const BIN: &str = env!("CARGO_BIN_EXE_husky");
 /// Generous: the processes share two cores with other builds and tests.
 const WAIT: Duration = Duration::from_secs(60);
@@ -373,13 +375,6 @@ fn cw(f: &CanFrame) -> u16 {
 fn counts(f: &CanFrame) -> i32 {
     let d = f.data();
     i32::from_le_bytes([d[2], d[3], d[4], d[5]])
-}
-
-fn counter(s: &NodeStatus, name: &str) -> Option<u64> {
-    s.counters
-        .iter()
-        .find(|c| c.name() == name)
-        .map(|c| c.value)
 }
 
 fn targets() -> [f64; JOINTS] {

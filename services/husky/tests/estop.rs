@@ -19,25 +19,16 @@ use ipc_types::{
     ControllerMode, ControllerTelemetry, JointMode, NodeStatus, Sub, ThrustCommand, hold_reason,
 };
 
-use common::{Proc, text};
+use common::{
+    Proc, assert_released, expect_counter, prefix_config, receive_until, text, unique_prefix,
+};
 
 const EXE: &str = env!("CARGO_BIN_EXE_husky");
 /// Generous: only to stop a hung test, never a performance bound.
 const PATIENCE: Duration = Duration::from_secs(60);
 
 fn prefix() -> String {
-    static N: AtomicU32 = AtomicU32::new(0);
-    format!(
-        "husky_te{}_{}_",
-        std::process::id(),
-        N.fetch_add(1, Ordering::Relaxed)
-    )
-}
-
-fn config(prefix: &str) -> husky_config::Config {
-    let mut c = husky_config::Config::defaults();
-    c.ipc.prefix = prefix.into();
-    c
+    unique_prefix("husky_te")
 }
 
 /// The configuration of every process here: the defaults with staleness limits that a loaded
@@ -75,29 +66,9 @@ fn run(prefix: &str, args: &[&str]) -> Output {
     husky(prefix, args).output().expect("run husky")
 }
 
-fn assert_clean(prefix: &str) {
-    if let Err(left) = husky_runtime::release_prefix(&config(prefix)) {
-        panic!("left behind under {prefix}: {left:#?}");
-    }
-}
-
 /// A `husky` process of this test (its stderr shown with the test's).
 fn start(prefix: &str, args: &[&str]) -> Proc {
-    Proc(
-        husky(prefix, args)
-            .stdout(Stdio::null())
-            .stderr(Stdio::inherit())
-            .spawn()
-            .expect("spawn husky"),
-    )
-}
-
-fn counter(s: &NodeStatus, name: &str) -> u64 {
-    s.counters
-        .iter()
-        .find(|c| c.name() == name)
-        .map(|c| c.value)
-        .unwrap_or_else(|| panic!("no counter {name}"))
+    Proc::spawn(husky(prefix, args))
 }
 
 struct Probe {
@@ -110,7 +81,7 @@ struct Probe {
 
 impl Probe {
     fn new(prefix: &str) -> Self {
-        let node = husky_runtime::create_node(&config(prefix), "probe").expect("node");
+        let node = husky_runtime::create_node(&prefix_config(prefix), "probe").expect("node");
         let big = ipc_types::SUBSCRIBER_MAX_BUFFER;
         Self {
             tel: ipc_types::subscriber(&ipc_types::controller_telemetry(&node).unwrap(), big)
@@ -129,33 +100,15 @@ impl Probe {
     fn telemetry_until(
         &self,
         what: &str,
-        mut pred: impl FnMut(&ControllerTelemetry) -> bool,
+        pred: impl FnMut(&ControllerTelemetry) -> bool,
     ) -> ControllerTelemetry {
-        let until = Instant::now() + PATIENCE;
-        let mut newest = None;
-        while Instant::now() < until {
-            while let Ok(Some(s)) = self.tel.receive() {
-                newest = Some(*s.payload());
-                if pred(s.payload()) {
-                    return *s.payload();
-                }
-            }
-            std::thread::sleep(Duration::from_millis(1));
-        }
-        panic!("no {what}; newest telemetry {newest:?}");
+        receive_until(&self.tel, PATIENCE, Duration::from_millis(1), pred)
+            .unwrap_or_else(|newest| panic!("no {what}; newest telemetry {newest:?}"))
     }
 
-    fn plant_until(&self, mut pred: impl FnMut(&NodeStatus) -> bool) -> NodeStatus {
-        let until = Instant::now() + PATIENCE;
-        while Instant::now() < until {
-            while let Ok(Some(s)) = self.plant_status.receive() {
-                if pred(s.payload()) {
-                    return *s.payload();
-                }
-            }
-            std::thread::sleep(Duration::from_millis(5));
-        }
-        panic!("plant status never satisfied the condition");
+    fn plant_until(&self, pred: impl FnMut(&NodeStatus) -> bool) -> NodeStatus {
+        receive_until(&self.plant_status, PATIENCE, Duration::from_millis(5), pred)
+            .unwrap_or_else(|_| panic!("plant status never satisfied the condition"))
     }
 
     /// Every joint and thrust command stamped at or after `from_ns`, for the next 50 ticks,
@@ -216,7 +169,7 @@ fn estop_and_clear(p: &str, probe: &Probe, state: &str) -> f64 {
     let first = probe.telemetry_until("EStop", |t| t.mode() == Some(ControllerMode::EStop));
     assert_ne!(first.hold_reason & hold_reason::ESTOP, 0);
     probe.assert_commands_passive(first.header.stamp_ns, JointMode::EStop, state);
-    let st = probe.plant_until(|s| counter(s, "estop") == 1);
+    let st = probe.plant_until(|s| expect_counter(s, "estop") == 1);
     assert!(st.detail().contains("e-stop"), "{}", st.detail());
     // Latched: a Stand does nothing.
     let o = run(p, &["cmd", "--mode", "stand"]);
@@ -232,7 +185,7 @@ fn estop_and_clear(p: &str, probe: &Probe, state: &str) -> f64 {
         t.mode() == Some(ControllerMode::Hold)
     });
     assert!(held.tick > t.tick);
-    probe.plant_until(|s| counter(s, "estop") == 0);
+    probe.plant_until(|s| expect_counter(s, "estop") == 0);
     // Passive after the clear: no stand-up without a Stand given after it.
     probe.telemetry_until("passive after the clear", |t| {
         assert_eq!(
@@ -300,7 +253,7 @@ fn the_estop_from_every_state_reaches_the_controller_and_the_plant() {
     drop(probe);
     assert!(plant.terminate().success());
     assert!(ctrl.terminate().success());
-    assert_clean(&p);
+    assert_released(&p);
 }
 
 #[test]
@@ -332,7 +285,7 @@ fn operator_commands_with_nobody_listening_exit_1_and_bad_values_exit_2() {
     // A negative number is a value too (exit 1 here only because nobody listens).
     let o = run(&p, &["cmd", "--vx", "-0.1"]);
     assert_eq!(o.status.code(), Some(1), "{}", text(&o));
-    assert_clean(&p);
+    assert_released(&p);
 }
 
 #[test]
@@ -379,5 +332,5 @@ fn two_cmds_20_ms_apart_both_work_and_a_mode_only_command_keeps_the_velocity() {
     drop(probe);
     assert!(plant.terminate().success());
     assert!(ctrl.terminate().success());
-    assert_clean(&p);
+    assert_released(&p);
 }

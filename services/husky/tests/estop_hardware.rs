@@ -24,7 +24,7 @@ use std::process::{Command, Output, Stdio};
 use std::sync::atomic::{AtomicU32, Ordering};
 use std::time::{Duration, Instant};
 
-use common::{Proc, text};
+use common::{Proc, counter, text};
 use ipc_types::{
     ControllerMode, ControllerTelemetry, JointState, NodeStatus, Source, Sub, drive_status,
 };
@@ -115,13 +115,6 @@ impl Drop for Setup {
     fn drop(&mut self) {
         let _ = std::fs::remove_dir_all(&self.dir);
     }
-}
-
-fn counter(s: &NodeStatus, name: &str) -> Option<u64> {
-    s.counters
-        .iter()
-        .find(|c| c.name() == name)
-        .map(|c| c.value)
 }
 
 fn all_drives(s: &JointState, flag: u32) -> bool {

@@ -23,6 +23,8 @@ use husky_can_driver::transport::udp_multicast::{UdpMulticastConfig, UdpMulticas
 use husky_config::Config;
 use ipc_types::{BodyState, JointState, NodeStatus, Source};
 
+use common::counter;
+
 const BIN: &str = env!("CARGO_BIN_EXE_husky");
 /// Only to stop a hung test, never a performance bound.
 const PATIENCE: Duration = Duration::from_secs(120);
@@ -293,13 +295,6 @@ fn watch(config: &Config, stop: Arc<AtomicBool>) -> std::thread::JoinHandle<Seen
         }
         seen
     })
-}
-
-fn counter(s: &NodeStatus, name: &str) -> Option<u64> {
-    s.counters
-        .iter()
-        .find(|c| c.name() == name)
-        .map(|c| c.value)
 }
 
 /// A CAN analyser on every bus: (time, frame) of every frame on the wire.

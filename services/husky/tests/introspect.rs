@@ -3,52 +3,16 @@
 
 mod common;
 
-use std::process::{Command, Output, Stdio};
-use std::sync::atomic::{AtomicU32, Ordering};
+use std::process::Output;
 
-use common::{Proc, text};
-
-const EXE: &str = env!("CARGO_BIN_EXE_husky");
+use common::{Proc, assert_released, husky, start, text, unique_prefix};
 
 fn prefix() -> String {
-    static N: AtomicU32 = AtomicU32::new(0);
-    format!(
-        "husky_ti{}_{}_",
-        std::process::id(),
-        N.fetch_add(1, Ordering::Relaxed)
-    )
-}
-
-fn husky(prefix: &str, args: &[&str]) -> Command {
-    let mut c = Command::new(EXE);
-    c.args(args)
-        .args(["--prefix", prefix])
-        .env_remove("NOTIFY_SOCKET")
-        .env("RUST_LOG", "warn")
-        .stdin(Stdio::null());
-    c
+    unique_prefix("husky_ti")
 }
 
 fn run(prefix: &str, args: &[&str]) -> Output {
     husky(prefix, args).output().expect("run husky")
-}
-
-fn start(prefix: &str, args: &[&str]) -> Proc {
-    Proc(
-        husky(prefix, args)
-            .stdout(Stdio::null())
-            .stderr(Stdio::inherit())
-            .spawn()
-            .expect("spawn husky"),
-    )
-}
-
-fn release(prefix: &str) {
-    let mut c = husky_config::Config::defaults();
-    c.ipc.prefix = prefix.into();
-    if let Err(left) = husky_runtime::release_prefix(&c) {
-        panic!("left behind under {prefix}: {left:#?}");
-    }
 }
 
 #[test]
@@ -149,7 +113,7 @@ fn echo_hz_and_status_json_read_a_running_stack() {
 
     assert!(plant.terminate().success());
     assert!(ctrl.terminate().success());
-    release(&p);
+    assert_released(&p);
 }
 
 #[test]
@@ -194,5 +158,5 @@ fn with_nothing_running_they_say_so_and_exit_1() {
         "{}",
         text(&o)
     );
-    release(&p);
+    assert_released(&p);
 }

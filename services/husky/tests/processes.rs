@@ -5,9 +5,15 @@
 //! Lockstep where the check allows it (deterministic under load); the hot-swap and watchdog
 //! checks need the real-time loops and judge by the processes' own stamps, never by wall time.
 
-use std::process::{Child, Command, Stdio};
-use std::sync::atomic::{AtomicU32, Ordering};
+mod common;
+
+use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
+
+use common::{
+    Proc, assert_released, expect_counter, husky, prefix_config, receive_until, start,
+    unique_prefix,
+};
 
 use husky::scenario::{self, Scenario};
 use ipc_types::{
@@ -20,79 +26,7 @@ const EXE: &str = env!("CARGO_BIN_EXE_husky");
 const PATIENCE: Duration = Duration::from_secs(60);
 
 fn prefix() -> String {
-    static N: AtomicU32 = AtomicU32::new(0);
-    format!(
-        "husky_t{}_{}_",
-        std::process::id(),
-        N.fetch_add(1, Ordering::Relaxed)
-    )
-}
-
-fn config(prefix: &str) -> husky_config::Config {
-    let mut c = husky_config::Config::defaults();
-    c.ipc.prefix = prefix.into();
-    c
-}
-
-fn husky(prefix: &str, args: &[&str]) -> Command {
-    let mut c = Command::new(EXE);
-    c.args(args)
-        .args(["--prefix", prefix])
-        .env_remove("NOTIFY_SOCKET")
-        .env("RUST_LOG", "warn")
-        .stdin(Stdio::null());
-    c
-}
-
-/// A child that is SIGKILLed if the test panics.
-struct Proc(Child);
-
-impl Proc {
-    fn start(prefix: &str, args: &[&str]) -> Self {
-        let child = husky(prefix, args)
-            .stdout(Stdio::null())
-            .stderr(Stdio::inherit())
-            .spawn()
-            .expect("spawn husky");
-        Self(child)
-    }
-    fn signal(&self, sig: i32) {
-        // SAFETY: kill(2) on our own, unreaped child.
-        assert_eq!(unsafe { libc::kill(self.0.id() as i32, sig) }, 0);
-    }
-    fn running(&mut self) -> bool {
-        self.0.try_wait().expect("try_wait").is_none()
-    }
-    /// SIGTERM and the exit status (waits at most PATIENCE).
-    fn terminate(&mut self) -> std::process::ExitStatus {
-        self.signal(libc::SIGTERM);
-        self.wait()
-    }
-    fn wait(&mut self) -> std::process::ExitStatus {
-        let until = Instant::now() + PATIENCE;
-        while Instant::now() < until {
-            if let Some(s) = self.0.try_wait().expect("try_wait") {
-                return s;
-            }
-            std::thread::sleep(Duration::from_millis(5));
-        }
-        panic!("child {} did not exit", self.0.id());
-    }
-}
-
-impl Drop for Proc {
-    fn drop(&mut self) {
-        if self.0.try_wait().ok().flatten().is_none() {
-            let _ = self.0.kill();
-            let _ = self.0.wait();
-        }
-    }
-}
-
-fn assert_clean(prefix: &str) {
-    if let Err(left) = husky_runtime::release_prefix(&config(prefix)) {
-        panic!("left behind under {prefix}: {left:#?}");
-    }
+    unique_prefix("husky_t")
 }
 
 /// The test's own view of the channels.
@@ -109,7 +43,7 @@ struct Probe {
 
 impl Probe {
     fn new(prefix: &str) -> Self {
-        let c = config(prefix);
+        let c = prefix_config(prefix);
         let node = husky_runtime::create_node(&c, "probe").expect("node");
         let big = ipc_types::SUBSCRIBER_MAX_BUFFER;
         Self {
@@ -150,43 +84,16 @@ impl Probe {
     /// Telemetry until `pred` holds; returns that sample.
     fn telemetry_until(
         &self,
-        mut pred: impl FnMut(&ControllerTelemetry) -> bool,
+        pred: impl FnMut(&ControllerTelemetry) -> bool,
     ) -> ControllerTelemetry {
-        let until = Instant::now() + PATIENCE;
-        while Instant::now() < until {
-            while let Ok(Some(s)) = self.tel.receive() {
-                if pred(s.payload()) {
-                    return *s.payload();
-                }
-            }
-            std::thread::sleep(Duration::from_millis(1));
-        }
-        panic!("telemetry never satisfied the condition");
+        receive_until(&self.tel, PATIENCE, Duration::from_millis(1), pred)
+            .unwrap_or_else(|_| panic!("telemetry never satisfied the condition"))
     }
 
-    fn status_until(
-        sub: &Sub<NodeStatus>,
-        mut pred: impl FnMut(&NodeStatus) -> bool,
-    ) -> NodeStatus {
-        let until = Instant::now() + PATIENCE;
-        while Instant::now() < until {
-            while let Ok(Some(s)) = sub.receive() {
-                if pred(s.payload()) {
-                    return *s.payload();
-                }
-            }
-            std::thread::sleep(Duration::from_millis(5));
-        }
-        panic!("status never satisfied the condition");
+    fn status_until(sub: &Sub<NodeStatus>, pred: impl FnMut(&NodeStatus) -> bool) -> NodeStatus {
+        receive_until(sub, PATIENCE, Duration::from_millis(5), pred)
+            .unwrap_or_else(|_| panic!("status never satisfied the condition"))
     }
-}
-
-fn counter(s: &NodeStatus, name: &str) -> u64 {
-    s.counters
-        .iter()
-        .find(|c| c.name() == name)
-        .map(|c| c.value)
-        .unwrap_or_else(|| panic!("no counter {name}"))
 }
 
 fn operator(mode: OperatorMode, vx: f64, seq: u64) -> OperatorCommand {
@@ -221,7 +128,7 @@ fn lockstep_walk_over_ipc_matches_in_process_sim_and_repeats_bit_for_bit() {
     let p = prefix();
     let a = run_lockstep_json(&p, "2");
     let b = run_lockstep_json(&p, "2");
-    assert_clean(&p);
+    assert_released(&p);
     assert_eq!(a["missed"], 0, "telemetry samples lost");
     assert_eq!(
         a["telemetry_hash"], b["telemetry_hash"],
@@ -270,15 +177,15 @@ fn run_lockstep_for_5_s_exits_0_and_prints_the_summary() {
     let text = String::from_utf8_lossy(&out.stdout);
     assert!(text.contains("distance walked (x)"), "{text}");
     assert!(text.contains("observer RMSE"), "{text}");
-    assert_clean(&p);
+    assert_released(&p);
 }
 
 #[test]
 fn a_second_plant_is_refused_and_the_first_runs_on_and_sigterm_leaves_nothing() {
     let p = prefix();
     let probe = Probe::new(&p);
-    let mut ctrl = Proc::start(&p, &["controller"]);
-    let mut plant = Proc::start(&p, &["plant-sim"]);
+    let mut ctrl = start(&p, &["controller"]);
+    let mut plant = start(&p, &["plant-sim"]);
     let first = Probe::status_until(&probe.plant_status, |s| s.ticks > 0);
     let out = husky(&p, &["plant-sim"]).output().expect("second plant");
     assert!(!out.status.success(), "a second plant started");
@@ -286,7 +193,10 @@ fn a_second_plant_is_refused_and_the_first_runs_on_and_sigterm_leaves_nothing() 
     assert!(err.contains("another plant is running"), "{err}");
     assert!(plant.running(), "the first plant stopped");
     let later = Probe::status_until(&probe.plant_status, |s| s.ticks > first.ticks + 100);
-    assert_eq!(counter(&later, "epoch"), counter(&first, "epoch"));
+    assert_eq!(
+        expect_counter(&later, "epoch"),
+        expect_counter(&first, "epoch")
+    );
     drop(probe);
     assert!(
         plant.terminate().success(),
@@ -296,15 +206,15 @@ fn a_second_plant_is_refused_and_the_first_runs_on_and_sigterm_leaves_nothing() 
         ctrl.terminate().success(),
         "controller did not exit 0 on SIGTERM"
     );
-    assert_clean(&p);
+    assert_released(&p);
 }
 
 #[test]
 fn pulled_plant_holds_within_10_ms_and_a_new_plant_stands_without_walking() {
     let p = prefix();
     let probe = Probe::new(&p);
-    let mut ctrl = Proc::start(&p, &["controller"]);
-    let mut plant = Proc::start(&p, &["plant-sim"]);
+    let mut ctrl = start(&p, &["controller"]);
+    let mut plant = start(&p, &["plant-sim"]);
     let standing = probe.stand();
     // Past the stand-up ramp, then walk.
     probe.telemetry_until(|t| t.header.stamp_ns > standing.header.stamp_ns + 1_500_000_000);
@@ -358,7 +268,7 @@ fn pulled_plant_holds_within_10_ms_and_a_new_plant_stands_without_walking() {
     }
     assert!(checked >= 20);
 
-    let mut plant2 = Proc::start(&p, &["plant-sim"]);
+    let mut plant2 = start(&p, &["plant-sim"]);
     // The new plant: passive (Hold) until an operator's Stand, however long it waits.
     let fresh = probe.telemetry_until(|t| {
         t.plant_epoch != old_epoch && t.hold_reason == hold_reason::AWAITING_STAND
@@ -379,15 +289,15 @@ fn pulled_plant_holds_within_10_ms_and_a_new_plant_stands_without_walking() {
     drop(probe);
     assert!(plant2.terminate().success());
     assert!(ctrl.terminate().success());
-    assert_clean(&p);
+    assert_released(&p);
 }
 
 #[test]
 fn a_joint_state_with_nan_is_rejected_counted_and_the_controller_holds() {
     let p = prefix();
     let probe = Probe::new(&p);
-    let mut ctrl = Proc::start(&p, &["controller"]);
-    let mut plant = Proc::start(&p, &["plant-sim"]);
+    let mut ctrl = start(&p, &["controller"]);
+    let mut plant = start(&p, &["plant-sim"]);
     probe.stand();
     let mut good = None;
     while good.is_none() {
@@ -404,36 +314,36 @@ fn a_joint_state_with_nan_is_rejected_counted_and_the_controller_holds() {
     assert_eq!(after.rejected_inputs, before.rejected_inputs + 1);
     assert_eq!(after.mode(), Some(ControllerMode::Hold));
     assert_ne!(after.hold_reason & ipc_types::hold_reason::INVALID_INPUT, 0);
-    let st = Probe::status_until(&probe.ctrl_status, |s| counter(s, "rejected") >= 1);
+    let st = Probe::status_until(&probe.ctrl_status, |s| expect_counter(s, "rejected") >= 1);
     assert_eq!(st.mode, ControllerMode::Hold as u32);
     drop((js_pub, probe));
     assert!(ctrl.terminate().success());
-    assert_clean(&p);
+    assert_released(&p);
 }
 
 #[test]
 fn killed_controller_the_plant_holds_and_a_new_controller_takes_over() {
     let p = prefix();
     let probe = Probe::new(&p);
-    let mut ctrl = Proc::start(&p, &["controller"]);
-    let mut plant = Proc::start(&p, &["plant-sim"]);
+    let mut ctrl = start(&p, &["controller"]);
+    let mut plant = start(&p, &["plant-sim"]);
     probe.stand();
-    Probe::status_until(&probe.plant_status, |s| counter(s, "holding") == 0);
+    Probe::status_until(&probe.plant_status, |s| expect_counter(s, "holding") == 0);
     ctrl.signal(libc::SIGKILL);
     ctrl.wait();
-    let held = Probe::status_until(&probe.plant_status, |s| counter(s, "holding") == 1);
-    assert!(counter(&held, "watchdog_trips") >= 1);
+    let held = Probe::status_until(&probe.plant_status, |s| expect_counter(s, "holding") == 1);
+    assert!(expect_counter(&held, "watchdog_trips") >= 1);
     assert!(held.detail().contains("thrust zero"), "{}", held.detail());
     // No clean-up by hand: the new controller removes the dead one's resources and publishes.
-    let mut ctrl2 = Proc::start(&p, &["controller"]);
-    Probe::status_until(&probe.plant_status, |s| counter(s, "holding") == 0);
+    let mut ctrl2 = start(&p, &["controller"]);
+    Probe::status_until(&probe.plant_status, |s| expect_counter(s, "holding") == 0);
     // A new controller starts passive: it stands only when told.
     probe.telemetry_until(|t| t.mode() == Some(ControllerMode::Idle) && t.plant_epoch != 0);
     probe.stand();
     drop(probe);
     assert!(ctrl2.terminate().success());
     assert!(plant.terminate().success());
-    assert_clean(&p);
+    assert_released(&p);
 }
 
 /// The processes whose command line names `prefix`, with the subcommand, from /proc; zombies
@@ -474,7 +384,7 @@ fn a_killed_run_takes_its_children_with_it() {
     let out = std::env::temp_dir().join(format!("husky-killed-run-{p}"));
     let _ = std::fs::remove_dir_all(&out);
     let out_s = out.to_str().expect("utf-8").to_owned();
-    let mut run = Proc::start(&p, &["run", "--duration", "60", "--out", &out_s]);
+    let mut run = start(&p, &["run", "--duration", "60", "--out", &out_s]);
     let until = Instant::now() + PATIENCE;
     let mut children = processes_of(&p);
     // `husky run` itself, its recorder, controller and plant.
@@ -518,7 +428,7 @@ fn a_killed_run_takes_its_children_with_it() {
         mcap.len()
     );
     let _ = std::fs::remove_dir_all(&out);
-    assert_clean(&p);
+    assert_released(&p);
 }
 
 /// A stall of the plant while `husky run` runs in real time (SIGSTOP for 100 ms, the way a
@@ -592,7 +502,7 @@ fn a_hold_during_husky_run_is_reported_with_its_reason() {
     assert!(names.contains("JOINT_STATE_STALE"), "{names}");
     assert!(holds[0]["t_s"].as_f64().expect("t_s") > 0.0);
     let _ = std::fs::remove_dir_all(&out);
-    assert_clean(&p);
+    assert_released(&p);
 }
 
 /// Standing past the ramp, then walking (real time).
@@ -610,8 +520,8 @@ fn walk(probe: &Probe) -> ControllerTelemetry {
 fn a_stalled_controller_sees_its_missed_deadlines_and_holds_until_a_stand() {
     let p = prefix();
     let probe = Probe::new(&p);
-    let mut ctrl = Proc::start(&p, &["controller"]);
-    let mut plant = Proc::start(&p, &["plant-sim"]);
+    let mut ctrl = start(&p, &["controller"]);
+    let mut plant = start(&p, &["plant-sim"]);
     let walking = walk(&probe);
     probe.telemetry_until(|t| t.header.stamp_ns > walking.header.stamp_ns + 300_000_000);
     ctrl.signal(libc::SIGSTOP);
@@ -648,7 +558,7 @@ fn a_stalled_controller_sees_its_missed_deadlines_and_holds_until_a_stand() {
     drop(probe);
     assert!(plant.terminate().success());
     assert!(ctrl.terminate().success());
-    assert_clean(&p);
+    assert_released(&p);
 }
 
 /// Issue 15 item 9: malformed operator commands (mode 99, a NaN velocity) from a same-user
@@ -657,8 +567,8 @@ fn a_stalled_controller_sees_its_missed_deadlines_and_holds_until_a_stand() {
 fn malformed_operator_commands_are_counted_and_the_walk_goes_on() {
     let p = prefix();
     let probe = Probe::new(&p);
-    let mut ctrl = Proc::start(&p, &["controller"]);
-    let mut plant = Proc::start(&p, &["plant-sim"]);
+    let mut ctrl = start(&p, &["controller"]);
+    let mut plant = start(&p, &["plant-sim"]);
     let walking = walk(&probe);
     let mut bad = operator(OperatorMode::Walk, 0.2, husky_runtime::monotonic_ns());
     bad.mode = 99;
@@ -666,9 +576,15 @@ fn malformed_operator_commands_are_counted_and_the_walk_goes_on() {
     let mut bad = operator(OperatorMode::Stop, f64::NAN, husky_runtime::monotonic_ns());
     bad.velocity[1] = 0.1;
     ipc_types::send(&probe.op, &bad).unwrap();
-    let st = Probe::status_until(&probe.ctrl_status, |s| counter(s, "operator_rejected") >= 2);
-    assert_eq!(counter(&st, "operator_rejected"), 2);
-    assert_eq!(counter(&st, "rejected"), 0, "counted as a plant input");
+    let st = Probe::status_until(&probe.ctrl_status, |s| {
+        expect_counter(s, "operator_rejected") >= 2
+    });
+    assert_eq!(expect_counter(&st, "operator_rejected"), 2);
+    assert_eq!(
+        expect_counter(&st, "rejected"),
+        0,
+        "counted as a plant input"
+    );
     // Still walking, at the last valid command's velocity, half a second later.
     let later = probe.telemetry_until(|t| t.header.stamp_ns > st.header.stamp_ns + 500_000_000);
     assert_eq!(later.mode(), Some(ControllerMode::Walking), "{later:?}");
@@ -677,5 +593,5 @@ fn malformed_operator_commands_are_counted_and_the_walk_goes_on() {
     drop(probe);
     assert!(plant.terminate().success());
     assert!(ctrl.terminate().success());
-    assert_clean(&p);
+    assert_released(&p);
 }

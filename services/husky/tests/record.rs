@@ -24,7 +24,8 @@ use serde_json::Value;
 
 mod common;
 
-const EXE: &str = env!("CARGO_BIN_EXE_husky");
+use common::{assert_released, husky, prefix_config};
+
 /// Generous: only to stop a hung test, never a performance bound.
 const PATIENCE: Duration = Duration::from_secs(120);
 
@@ -57,28 +58,6 @@ impl Drop for TempDir {
     fn drop(&mut self) {
         let _ = std::fs::remove_dir_all(&self.0);
     }
-}
-
-fn config(prefix: &str) -> husky_config::Config {
-    let mut c = husky_config::Config::defaults();
-    c.ipc.prefix = prefix.into();
-    c
-}
-
-fn assert_clean(prefix: &str) {
-    if let Err(left) = husky_runtime::release_prefix(&config(prefix)) {
-        panic!("left behind under {prefix}: {left:#?}");
-    }
-}
-
-fn husky(prefix: &str, args: &[&str]) -> Command {
-    let mut c = Command::new(EXE);
-    c.args(args)
-        .args(["--prefix", prefix])
-        .env_remove("NOTIFY_SOCKET")
-        .env("RUST_LOG", "warn")
-        .stdin(Stdio::null());
-    c
 }
 
 /// A child that is SIGKILLed if the test panics; its stderr lines are echoed and kept.
@@ -369,7 +348,7 @@ fn lockstep_run_recording_has_every_channel_with_schemas_and_every_tick() {
     let printed: Value = serde_json::from_slice(&out.stdout).expect("JSON summary");
     let ticks = printed["summary"]["ticks"].as_u64().expect("ticks");
     assert!(ticks >= 4000, "{ticks} ticks for 2.5 s at 2 kHz");
-    assert_clean(&p);
+    assert_released(&p);
 
     let read = read_with_python(&run_dir.join(record::MCAP_FILE));
     assert_every_channel_typed(&read, record::Encoding::Protobuf, true);
@@ -540,7 +519,7 @@ fn csv_and_mcap_agree_and_a_new_publisher_epoch_is_recorded_too() {
         &["record", "--csv", "--out", out.to_str().expect("utf-8")],
     );
     rec.line_starting(record::READY_LINE);
-    let node = husky_runtime::create_node(&config(&p), "test-publisher").expect("node");
+    let node = husky_runtime::create_node(&prefix_config(&p), "test-publisher").expect("node");
     let channel = ipc_types::body_state(&node).expect("channel");
     let mut sent = Vec::new();
     // Two publishers one after the other, as after a plant swap: new epoch, seq from 0 again.
@@ -560,7 +539,7 @@ fn csv_and_mcap_agree_and_a_new_publisher_epoch_is_recorded_too() {
     }
     drop((channel, node));
     assert!(rec.stop(libc::SIGINT).success(), "record did not exit 0");
-    assert_clean(&p);
+    assert_released(&p);
 
     let mcap_path = out.join(record::MCAP_FILE);
     let got: Vec<BodyState> = mcap_messages(&mcap_path, BodyState::SERVICE);
@@ -607,7 +586,7 @@ fn sigterm_mid_recording_leaves_a_readable_mcap_with_its_summary() {
     rec.line_starting(record::READY_LINE);
     let mut plant = Proc::start(&p, &["plant-sim"]);
     {
-        let node = husky_runtime::create_node(&config(&p), "probe").expect("node");
+        let node = husky_runtime::create_node(&prefix_config(&p), "probe").expect("node");
         let sub =
             ipc_types::subscriber(&ipc_types::node_status(&node, "plant-sim").unwrap(), 4).unwrap();
         let until = Instant::now() + PATIENCE;
@@ -623,7 +602,7 @@ fn sigterm_mid_recording_leaves_a_readable_mcap_with_its_summary() {
     // The plant goes on publishing at 2 kHz while the recorder stops.
     assert!(rec.stop(libc::SIGTERM).success(), "record did not exit 0");
     assert!(plant.stop(libc::SIGTERM).success());
-    assert_clean(&p);
+    assert_released(&p);
     let read = read_with_python(&out.join(record::MCAP_FILE));
     assert_every_channel_typed(&read, record::Encoding::Protobuf, false);
     let n = read["channels"][BodyState::SERVICE]["count"]
@@ -705,7 +684,7 @@ fn live_view_accepts_a_websocket_client_and_advertises_every_channel() {
     }
     assert!(specs.iter().any(|s| s.kind == Kind::NodeStatus));
     assert!(rec.stop(libc::SIGTERM).success(), "record did not exit 0");
-    assert_clean(&p);
+    assert_released(&p);
 }
 
 /// A message of `T` whose every field is set and distinct (non-integer doubles of both signs,
@@ -811,7 +790,7 @@ fn every_field_round_trips(encoding: record::Encoding) {
         ],
     );
     rec.line_starting(record::READY_LINE);
-    let node = husky_runtime::create_node(&config(&p), "test-publisher").expect("node");
+    let node = husky_runtime::create_node(&prefix_config(&p), "test-publisher").expect("node");
     let mut want = BTreeMap::new();
     let mut keep = Vec::new();
     for (k, spec) in record::channels().iter().enumerate() {
@@ -853,7 +832,7 @@ fn every_field_round_trips(encoding: record::Encoding) {
     assert!(rec.stop(libc::SIGTERM).success(), "record did not exit 0");
     drop(keep);
     drop(node);
-    assert_clean(&p);
+    assert_released(&p);
     let read = read_with_python_args(&out.join(record::MCAP_FILE), &["all"]);
     assert_every_channel_typed(&read, encoding, false);
     for (topic, v) in &want {
@@ -904,7 +883,7 @@ fn lockstep_recording_has_every_tick_with_the_recorder_starved() {
         .collect();
     let mut ctrl = Proc::start(&p, &["controller", "--lockstep"]);
     let mut plant = Proc::start(&p, &["plant-sim", "--lockstep"]);
-    let node = husky_runtime::create_node(&config(&p), "probe").expect("node");
+    let node = husky_runtime::create_node(&prefix_config(&p), "probe").expect("node");
     let js = ipc_types::subscriber(&ipc_types::joint_state(&node).unwrap(), 4).unwrap();
     let wait_seq = |at_least: u64| {
         let until = Instant::now() + PATIENCE;
@@ -946,7 +925,7 @@ fn lockstep_recording_has_every_tick_with_the_recorder_starved() {
     stop.store(true, Ordering::Relaxed);
     spinners.into_iter().for_each(|t| t.join().unwrap());
     assert!(rec.stop(libc::SIGTERM).success(), "record did not exit 0");
-    assert_clean(&p);
+    assert_released(&p);
     let read = read_with_python(&out.join(record::MCAP_FILE));
     assert_every_channel_typed(&read, record::Encoding::Protobuf, true);
     assert_one_lockstep_time_base(&read);
@@ -1085,5 +1064,5 @@ fn live_view_sends_each_channel_at_most_at_its_limit() {
         .expect("stats")
         .channel_message_counts[&js.id];
     assert!(n > 4000, "{n} JointStates in the file");
-    assert_clean(&p);
+    assert_released(&p);
 }

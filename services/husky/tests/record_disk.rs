@@ -10,18 +10,13 @@ use std::process::{Command, Stdio};
 use std::sync::atomic::{AtomicU32, Ordering};
 use std::time::{Duration, Instant, SystemTime};
 
-use common::{Proc, text};
+use common::{Proc, assert_released, text, unique_prefix};
 use ipc_types::{Health, NodeStatus};
 
 const EXE: &str = env!("CARGO_BIN_EXE_husky");
 
 fn prefix() -> String {
-    static N: AtomicU32 = AtomicU32::new(0);
-    format!(
-        "husky_tq{}_{}_",
-        std::process::id(),
-        N.fetch_add(1, Ordering::Relaxed)
-    )
+    unique_prefix("husky_tq")
 }
 
 /// A scratch directory: the runs folder and the config; removed on drop.
@@ -80,14 +75,6 @@ fn finished_mcap(path: &Path) -> mcap::Summary {
     mcap::Summary::read(&bytes)
         .unwrap_or_else(|e| panic!("{}: {e}", path.display()))
         .unwrap_or_else(|| panic!("{}: no summary section (not finished)", path.display()))
-}
-
-fn release(prefix: &str) {
-    let mut c = husky_config::Config::defaults();
-    c.ipc.prefix = prefix.into();
-    if let Err(left) = husky_runtime::release_prefix(&c) {
-        panic!("left behind under {prefix}: {left:#?}");
-    }
 }
 
 #[test]
@@ -216,7 +203,7 @@ fn the_quota_removes_the_oldest_runs_only_and_a_run_alone_over_it_stops_readable
     assert!(n > 1000, "{n} JointStates in the finished file");
     drop(st);
     drop(node);
-    release(&p);
+    assert_released(&p);
 }
 
 #[test]
@@ -237,5 +224,5 @@ fn a_disk_below_min_free_records_nothing_and_says_why() {
         .flatten()
         .collect();
     assert!(made.is_empty(), "{made:?}");
-    release(&p);
+    assert_released(&p);
 }

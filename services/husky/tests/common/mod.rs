@@ -1,6 +1,11 @@
 //! What several process tests of the `husky` binary share.
 // Each test binary uses a subset of these.
-#![allow(dead_code)]
+#![allow(dead_code, unused_imports)]
+
+pub use husky_test_support::process::{
+    CHILD_PATIENCE, Proc, assert_released, counter, expect_counter, prefix_config, receive_until,
+    text, unique_prefix,
+};
 
 /// The figures `husky plot` (and so `husky run`) draws into `RUN_DIR/plots`: the paper's Fig. 5-10.
 pub const FIGURES: [&str; 6] = [
@@ -26,51 +31,23 @@ pub fn udp_can_buses(base: u32) -> String {
         .collect()
 }
 
-/// Generous: only to stop a hung child, never a performance bound.
-pub const CHILD_PATIENCE: std::time::Duration = std::time::Duration::from_secs(60);
+/// The built `husky` binary.
+pub const EXE: &str = env!("CARGO_BIN_EXE_husky");
 
-/// A `husky` child process that is SIGKILLed (and reaped) if the test panics.
-#[derive(Debug)]
-pub struct Proc(pub std::process::Child);
-
-impl Proc {
-    /// Sends `sig` to the child.
-    pub fn signal(&self, sig: i32) {
-        // SAFETY: kill(2) on our own, unreaped child.
-        assert_eq!(unsafe { libc::kill(self.0.id() as i32, sig) }, 0);
-    }
-
-    /// SIGTERM, then the exit status (waits at most [`CHILD_PATIENCE`]).
-    pub fn terminate(&mut self) -> std::process::ExitStatus {
-        self.signal(libc::SIGTERM);
-        let until = std::time::Instant::now() + CHILD_PATIENCE;
-        while std::time::Instant::now() < until {
-            if let Some(s) = self.0.try_wait().expect("try_wait") {
-                return s;
-            }
-            std::thread::sleep(std::time::Duration::from_millis(5));
-        }
-        panic!("child {} did not exit", self.0.id());
-    }
+/// `husky <args> --prefix <prefix>`: no systemd notify socket, warnings only, no stdin.
+pub fn husky(prefix: &str, args: &[&str]) -> std::process::Command {
+    let mut c = std::process::Command::new(EXE);
+    c.args(args)
+        .args(["--prefix", prefix])
+        .env_remove("NOTIFY_SOCKET")
+        .env("RUST_LOG", "warn")
+        .stdin(std::process::Stdio::null());
+    c
 }
 
-impl Drop for Proc {
-    fn drop(&mut self) {
-        if self.0.try_wait().ok().flatten().is_none() {
-            let _ = self.0.kill();
-            let _ = self.0.wait();
-        }
-    }
-}
-
-/// A finished command's status, stdout and stderr, for assertion messages.
-pub fn text(o: &std::process::Output) -> String {
-    format!(
-        "status {:?}\nstdout: {}\nstderr: {}",
-        o.status,
-        String::from_utf8_lossy(&o.stdout),
-        String::from_utf8_lossy(&o.stderr)
-    )
+/// A `husky <args> --prefix <prefix>` process of this test (its stderr shown with the test's).
+pub fn start(prefix: &str, args: &[&str]) -> Proc {
+    Proc::spawn(husky(prefix, args))
 }
 
 /// The files of `dir` with their sizes (for assertion messages).
