@@ -5,7 +5,7 @@ mod common;
 
 use std::process::Output;
 
-use common::{Proc, assert_released, husky, start, text, unique_prefix};
+use common::{assert_released, husky, start, text, unique_prefix};
 
 fn prefix() -> String {
     unique_prefix("husky_ti")

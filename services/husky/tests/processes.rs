@@ -7,7 +7,7 @@
 
 mod common;
 
-use std::process::{Command, Stdio};
+use std::process::Stdio;
 use std::time::{Duration, Instant};
 
 use common::{
@@ -21,7 +21,6 @@ use ipc_types::{
     NodeStatus, OperatorCommand, OperatorMode, Pub, Source, Sub, ThrustCommand, hold_reason,
 };
 
-const EXE: &str = env!("CARGO_BIN_EXE_husky");
 /// Generous: only to stop a hung test, never a performance bound.
 const PATIENCE: Duration = Duration::from_secs(60);
 
