@@ -72,22 +72,24 @@
 //! in [`SimPixhawk::new`]); frames that do not fit the fixed output buffer are dropped and counted.
 //! Time is `now_ns`, nanoseconds of any monotonic clock (CLOCK_MONOTONIC in the robot process).
 
-use std::io;
-use std::net::{SocketAddr, UdpSocket};
-
-use husky_config::{Config, MavBackend};
+use husky_config::MavBackend;
 use ipc_types::{BodyState, THRUSTERS};
 use mavlink::MavHeader;
 use mavlink::dialects::common::*;
-use mavlink::types::CharArray;
-use thiserror::Error;
 
-use crate::bridge::{BridgeConfig, BridgeError};
-use crate::calibration::Calibration;
 use crate::codec::{Decoder, DecoderConfig, Encoder, MAX_FRAME, MAX_PUSH};
 use crate::frames::{quat_ours_to_frd_ned, vec_ours_to_frd};
-use crate::link::{LinkAddress, LinkError, LinkSettings};
-use crate::signing::{SigningKey, signing_timestamp_now};
+
+mod config;
+mod link;
+mod params;
+
+pub use config::{SimPixhawkConfig, SimPixhawkError};
+pub use link::{MAX_DATAGRAMS_PER_POLL, SimPixhawkLink};
+use params::{
+    AP_FS_THR_ENABLE, AP_RC_OVERRIDE_TIME, AP_SERVO_RC_FS_MSK, AP_SYSID_MYGCS, PX4_COM_DL_LOSS_T,
+    PX4_COM_FAIL_ACT_T, PX4_COM_PREARM_MODE, PX4_NAV_DLL_ACT, SimParam, default_params,
+};
 
 /// Bytes of the output buffer (frames waiting for [`SimPixhawk::drain`]).
 pub const OUT_BYTES: usize = 8192;
@@ -140,73 +142,6 @@ impl PlantImu {
     }
 }
 
-/// Why a simulated Pixhawk could not be built or opened.
-#[derive(Debug, Error)]
-pub enum SimPixhawkError {
-    /// The `mavlink` section (calibration, outputs) as the bridge would refuse it.
-    #[error(transparent)]
-    Config(#[from] BridgeError),
-    /// `sim.fan_lag_ms`.
-    #[error("sim.fan_lag_ms = {0}: must be within [0, 1000]")]
-    FanLag(f64),
-    /// The url, the signing key file or the socket.
-    #[error(transparent)]
-    Link(#[from] LinkError),
-    /// A url the simulated Pixhawk cannot stand behind.
-    #[error(
-        "mavlink.url = {0}: the simulated Pixhawk speaks UDP only (use udpout:127.0.0.1:14540 for the bridge)"
-    )]
-    NotUdp(String),
-}
-
-/// Everything the simulated Pixhawk needs.
-#[derive(Debug, Clone)]
-pub struct SimPixhawkConfig {
-    /// The firmware modelled.
-    pub backend: MavBackend,
-    /// Our (the autopilot's) system id: `mavlink.target_system`.
-    pub system_id: u8,
-    /// Our component id: `mavlink.target_component`.
-    pub component_id: u8,
-    /// The bridge's system id (`mavlink.system_id`): only its frames are decoded.
-    pub gcs_system: u8,
-    /// px4: DO_SET_ACTUATOR param (1..6) per EDF.
-    pub actuator_index: [u8; THRUSTERS],
-    /// ArduPilot: RC channel (1..18) per EDF.
-    pub rc_channel: [u8; THRUSTERS],
-    /// Thrust -> normalised command (px4) or PWM (ArduPilot): the bridge's table, inverted.
-    pub calibration: Calibration,
-    /// First-order fan lag time constant, s (0: none).
-    pub fan_lag_s: f64,
-    /// Signing key and link id of our frames; `None` = signing off.
-    pub signing: Option<(SigningKey, u8)>,
-}
-
-impl SimPixhawkConfig {
-    /// From the configuration: the `mavlink` section the bridge reads (validated the same way)
-    /// and `sim.fan_lag_ms`. Reads the signing key file when `mavlink.signing_key_file` is set.
-    pub fn from_config(c: &Config) -> Result<Self, SimPixhawkError> {
-        let m = &c.mavlink;
-        let b = BridgeConfig::from_config(m)?;
-        let lag = c.sim.fan_lag_ms;
-        if !(lag.is_finite() && (0.0..=1000.0).contains(&lag)) {
-            return Err(SimPixhawkError::FanLag(lag));
-        }
-        let signing = LinkSettings::from_config(m)?.signing;
-        Ok(Self {
-            backend: b.backend,
-            system_id: b.target_system,
-            component_id: b.target_component,
-            gcs_system: b.system_id,
-            actuator_index: b.actuator_index,
-            rc_channel: b.rc_channel,
-            calibration: b.calibration,
-            fan_lag_s: lag * 1e-3,
-            signing,
-        })
-    }
-}
-
 /// What the simulated Pixhawk counted since start.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
 pub struct SimCounters {
@@ -228,68 +163,6 @@ pub struct SimCounters {
     pub frames_out: u64,
     /// ATTITUDE_QUATERNIONs queued (each carries the orientation of the tick's plant sample).
     pub attitude_messages: u64,
-}
-
-/// One parameter of the firmware's table.
-#[derive(Debug, Clone, Copy)]
-struct SimParam {
-    id: [u8; 16],
-    ty: MavParamType,
-    /// The value as a number (6 for the integer 6).
-    value: f32,
-}
-
-fn id16(name: &str) -> [u8; 16] {
-    let mut id = [0u8; 16];
-    let n = name.len().min(16);
-    id[..n].copy_from_slice(&name.as_bytes()[..n]);
-    id
-}
-
-/// Ids compare up to the first NUL (a 16-character id has none).
-fn same_id(a: &[u8; 16], b: &[u8; 16]) -> bool {
-    let len = |x: &[u8; 16]| x.iter().position(|c| *c == 0).unwrap_or(16);
-    a[..len(a)] == b[..len(b)]
-}
-
-// Indices into the tables below.
-const PX4_NAV_DLL_ACT: usize = 0;
-const PX4_COM_DL_LOSS_T: usize = 1;
-const PX4_COM_FAIL_ACT_T: usize = 3;
-const PX4_COM_PREARM_MODE: usize = 4;
-const AP_SYSID_MYGCS: usize = 0;
-const AP_RC_OVERRIDE_TIME: usize = 1;
-const AP_FS_THR_ENABLE: usize = 2;
-const AP_SERVO_RC_FS_MSK: usize = 3;
-
-/// The firmware defaults (PX4 v1.14 parameter reference; ArduPilot Copter 4.5), as the fake
-/// autopilot of the tests has them.
-fn default_params(backend: MavBackend) -> ([SimParam; MAX_SIM_PARAMS], usize) {
-    use MavParamType::*;
-    let p = |name: &str, ty, value| SimParam {
-        id: id16(name),
-        ty,
-        value,
-    };
-    let none = p("", MAV_PARAM_TYPE_INT32, 0.0);
-    let mut t = [none; MAX_SIM_PARAMS];
-    let list: &[SimParam] = match backend {
-        MavBackend::Px4 => &[
-            p("NAV_DLL_ACT", MAV_PARAM_TYPE_INT32, 0.0),
-            p("COM_DL_LOSS_T", MAV_PARAM_TYPE_INT32, 10.0),
-            p("COM_DLL_EXCEPT", MAV_PARAM_TYPE_INT32, 0.0),
-            p("COM_FAIL_ACT_T", MAV_PARAM_TYPE_REAL32, 5.0),
-            p("COM_PREARM_MODE", MAV_PARAM_TYPE_INT32, 1.0),
-        ],
-        MavBackend::Ardupilot => &[
-            p("SYSID_MYGCS", MAV_PARAM_TYPE_INT16, 255.0),
-            p("RC_OVERRIDE_TIME", MAV_PARAM_TYPE_REAL32, 3.0),
-            p("FS_THR_ENABLE", MAV_PARAM_TYPE_INT8, 1.0),
-            p("SERVO_RC_FS_MSK", MAV_PARAM_TYPE_INT32, 0.0),
-        ],
-    };
-    t[..list.len()].copy_from_slice(list);
-    (t, list.len())
 }
 
 /// A telemetry stream: off, or its interval and next due time.
@@ -430,33 +303,6 @@ impl SimPixhawk {
             HIGHRES_IMU_ID => self.imu.interval_ns.map(|n| n / 1000),
             _ => None,
         }
-    }
-
-    /// A parameter's value (as a number), `None` when the firmware table has no such name.
-    pub fn param(&self, name: &str) -> Option<f32> {
-        self.find_param(&id16(name)).map(|i| self.params[i].value)
-    }
-
-    /// Sets a parameter as if it had been stored before boot (tests: another firmware default).
-    /// Returns false for an unknown name.
-    pub fn set_param(&mut self, name: &str, value: f32) -> bool {
-        match self.find_param(&id16(name)) {
-            Some(i) => {
-                self.params[i].value = value;
-                true
-            }
-            None => false,
-        }
-    }
-
-    fn find_param(&self, id: &[u8; 16]) -> Option<usize> {
-        self.params[..self.n_params]
-            .iter()
-            .position(|p| same_id(&p.id, id))
-    }
-
-    fn p(&self, i: usize) -> f32 {
-        self.params[i].value
     }
 
     /// The thrust each fan is commanded to now, N (before the lag): zero where the outputs are
@@ -686,36 +532,6 @@ impl SimPixhawk {
         }
     }
 
-    /// The number a PARAM_SET value stands for, in the firmware's encoding of the parameter's type.
-    fn decode_param(&self, i: usize, raw: f32) -> f32 {
-        let ty = self.params[i].ty;
-        if ty == MavParamType::MAV_PARAM_TYPE_REAL32 {
-            return raw;
-        }
-        match self.cfg.backend {
-            MavBackend::Px4 => crate::params::decode(MavBackend::Px4, raw, ty),
-            MavBackend::Ardupilot => raw.round(),
-        }
-    }
-
-    fn send_param(&mut self, i: usize, now_ns: u64) {
-        let p = self.params[i];
-        let raw = match (self.cfg.backend, p.ty) {
-            (_, MavParamType::MAV_PARAM_TYPE_REAL32) => p.value,
-            // PX4 is bytewise: the integer's bytes in the float field.
-            (MavBackend::Px4, _) => f32::from_bits((p.value as i32) as u32),
-            (MavBackend::Ardupilot, _) => p.value,
-        };
-        let msg = MavMessage::PARAM_VALUE(PARAM_VALUE_DATA {
-            param_value: raw,
-            param_count: self.n_params as u16,
-            param_index: i as u16,
-            param_id: CharArray::new(p.id),
-            param_type: p.ty,
-        });
-        self.send(&msg, now_ns);
-    }
-
     /// Encodes `msg` into the output buffer (dropped and counted when full).
     fn send(&mut self, msg: &MavMessage, now_ns: u64) {
         let clock = self.signing_clock(now_ns);
@@ -895,189 +711,4 @@ impl SimPixhawk {
 fn advance(next: u64, period: u64, now: u64) -> u64 {
     let n = next + period;
     if n <= now { now + period } else { n }
-}
-
-/// Datagrams taken from the socket per [`SimPixhawkLink::poll`] at most (a flood cannot stall the
-/// robot's tick).
-pub const MAX_DATAGRAMS_PER_POLL: usize = 64;
-
-/// A [`SimPixhawk`] on a non-blocking UDP socket: the counterpart of the bridge's `mavlink.url`.
-///
-/// - bridge `udpout:HOST:PORT`: the simulated Pixhawk binds `HOST:PORT` and answers whoever sent
-///   the last datagram holding a valid frame (nothing is sent before the bridge spoke);
-/// - bridge `udpin:HOST:PORT`: it binds an ephemeral port and sends to `HOST:PORT` (to
-///   127.0.0.1 for a wildcard host), so the bridge learns its address from the heartbeat.
-///
-/// Buffers are allocated once in [`SimPixhawkLink::open`]; [`SimPixhawkLink::poll`] never
-/// allocates, blocks or logs: call it every tick of the robot's loop.
-pub struct SimPixhawkLink {
-    sim: SimPixhawk,
-    socket: UdpSocket,
-    /// Where frames go: fixed (bridge udpin) or learned (bridge udpout).
-    peer: Option<SocketAddr>,
-    learn_peer: bool,
-    rx: Box<[u8; MAX_PUSH]>,
-    rx_datagrams: u64,
-    tx_errors: u64,
-    tx_no_peer: u64,
-    silent: bool,
-}
-
-impl core::fmt::Debug for SimPixhawkLink {
-    fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
-        f.debug_struct("SimPixhawkLink")
-            .field("sim", &self.sim)
-            .field("local", &self.socket.local_addr().ok())
-            .field("peer", &self.peer)
-            .field("rx_datagrams", &self.rx_datagrams)
-            .field("tx_errors", &self.tx_errors)
-            .field("tx_no_peer", &self.tx_no_peer)
-            .finish()
-    }
-}
-
-impl SimPixhawkLink {
-    /// Builds the simulated Pixhawk of `config` and opens the counterpart of `mavlink.url`.
-    pub fn open(config: &Config, now_ns: u64) -> Result<Self, SimPixhawkError> {
-        let cfg = SimPixhawkConfig::from_config(config)?;
-        let address = LinkAddress::parse(&config.mavlink.url)?;
-        Self::open_with(cfg, &address, now_ns)
-    }
-
-    /// As [`SimPixhawkLink::open`], with an explicit configuration and the bridge's address.
-    pub fn open_with(
-        cfg: SimPixhawkConfig,
-        bridge_address: &LinkAddress,
-        now_ns: u64,
-    ) -> Result<Self, SimPixhawkError> {
-        let (bind, peer, learn_peer, url): (SocketAddr, Option<SocketAddr>, bool, String) =
-            match bridge_address {
-                LinkAddress::UdpOut(a) => (*a, None, true, format!("udpout:{a}")),
-                LinkAddress::UdpIn(a) => {
-                    let mut to = *a;
-                    if to.ip().is_unspecified() {
-                        to.set_ip(if a.is_ipv4() {
-                            std::net::Ipv4Addr::LOCALHOST.into()
-                        } else {
-                            std::net::Ipv6Addr::LOCALHOST.into()
-                        });
-                    }
-                    let any: SocketAddr = if a.is_ipv4() {
-                        (std::net::Ipv4Addr::UNSPECIFIED, 0).into()
-                    } else {
-                        (std::net::Ipv6Addr::UNSPECIFIED, 0).into()
-                    };
-                    (any, Some(to), false, format!("udpin:{a}"))
-                }
-                LinkAddress::Serial { path, baud } => {
-                    return Err(SimPixhawkError::NotUdp(format!("serial:{path}:{baud}")));
-                }
-            };
-        let open = |source: io::Error| {
-            SimPixhawkError::Link(LinkError::Open {
-                url: url.clone(),
-                source,
-            })
-        };
-        let socket = UdpSocket::bind(bind).map_err(open)?;
-        socket.set_nonblocking(true).map_err(open)?;
-        let clock = if cfg.signing.is_some() {
-            signing_timestamp_now()
-        } else {
-            0
-        };
-        Ok(Self {
-            sim: SimPixhawk::new(cfg, now_ns, clock),
-            socket,
-            peer,
-            learn_peer,
-            rx: Box::new([0u8; MAX_PUSH]),
-            rx_datagrams: 0,
-            tx_errors: 0,
-            tx_no_peer: 0,
-            silent: false,
-        })
-    }
-
-    /// The local address (tests bind port 0 and ask).
-    pub fn local_addr(&self) -> Option<SocketAddr> {
-        self.socket.local_addr().ok()
-    }
-
-    /// The simulated Pixhawk.
-    pub fn sim(&self) -> &SimPixhawk {
-        &self.sim
-    }
-
-    /// The simulated Pixhawk, mutable (tests: parameters).
-    pub fn sim_mut(&mut self) -> &mut SimPixhawk {
-        &mut self.sim
-    }
-
-    /// A Pixhawk that stops talking (a cut TX line, a hung firmware): while `silent` nothing is
-    /// sent (what would go out is dropped); it still receives and its fans still run.
-    pub fn set_silent(&mut self, silent: bool) {
-        self.silent = silent;
-    }
-
-    /// Frames dropped because nobody had spoken to us yet (bridge `udpout`: nothing is sent
-    /// before the bridge's first frame), beside [`SimPixhawkLink::tx_errors`].
-    pub fn tx_before_peer(&self) -> u64 {
-        self.tx_no_peer
-    }
-
-    /// Send failures of the socket alone.
-    pub fn tx_socket_errors(&self) -> u64 {
-        self.tx_errors
-    }
-
-    /// Datagrams received.
-    pub fn rx_datagrams(&self) -> u64 {
-        self.rx_datagrams
-    }
-
-    /// Send failures, including frames dropped before the bridge's address was known.
-    pub fn tx_errors(&self) -> u64 {
-        self.tx_errors + self.tx_no_peer
-    }
-
-    /// One tick: takes what arrived (at most [`MAX_DATAGRAMS_PER_POLL`] datagrams), runs
-    /// [`SimPixhawk::tick`] with `plant`, sends what is due, and returns the fans' thrust, N.
-    pub fn poll(&mut self, now_ns: u64, plant: &PlantImu) -> [f64; THRUSTERS] {
-        for _ in 0..MAX_DATAGRAMS_PER_POLL {
-            match self.socket.recv_from(&mut self.rx[..]) {
-                Ok((n, from)) => {
-                    self.rx_datagrams += 1;
-                    let before = self.sim.decode_counters().frames;
-                    self.sim.receive(&self.rx[..n], now_ns);
-                    if self.learn_peer && self.sim.decode_counters().frames > before {
-                        self.peer = Some(from);
-                    }
-                }
-                Err(e) if e.kind() == io::ErrorKind::WouldBlock => break,
-                Err(e) if e.kind() == io::ErrorKind::Interrupted => continue,
-                // ECONNREFUSED from an earlier send to a closed port, and the like: counted.
-                Err(_) => {
-                    self.tx_errors += 1;
-                    break;
-                }
-            }
-        }
-        let fans = self.sim.tick(now_ns, plant);
-        let (socket, peer) = (&self.socket, if self.silent { None } else { self.peer });
-        let (mut errors, mut no_peer) = (0u64, 0u64);
-        self.sim.drain(|frame| match peer {
-            Some(p) => {
-                if socket.send_to(frame, p).is_err() {
-                    errors += 1;
-                }
-            }
-            None => no_peer += 1,
-        });
-        self.tx_errors += errors;
-        if !self.silent {
-            self.tx_no_peer += no_peer;
-        }
-        fans
-    }
 }

@@ -41,18 +41,23 @@
 
 use core::fmt::Write as _;
 
-use husky_config::{MavBackend, Mavlink};
 use ipc_types::{
-    BodyState, Counter, Header, Health, MAX_BODY_RATE, MAX_SPECIFIC_FORCE, Message, Source,
-    THRUSTERS, ThrustCommand, ValidationError, body_valid,
+    BodyState, Header, MAX_BODY_RATE, MAX_SPECIFIC_FORCE, Message, Source, ThrustCommand,
+    ValidationError, body_valid,
 };
 use mavlink::MavHeader;
 use mavlink::dialects::common::*;
-use thiserror::Error;
 
-use crate::calibration::{Calibration, CalibrationError};
 use crate::frames::{normalised, quat_frd_ned_to_ours, vec_frd_to_ours};
-use crate::params::{ParamCheck, ParamState};
+use crate::params::ParamCheck;
+
+mod config;
+mod messages;
+mod status;
+
+pub use config::{BridgeConfig, BridgeError};
+pub use messages::Outbox;
+pub use status::status_counters;
 
 /// How far a received quaternion's norm may be from 1 before it is refused as garbage
 /// (float32 from the autopilot is unit to ~1e-7; it is renormalised in f64 either way).
@@ -61,170 +66,6 @@ pub const QUAT_NORM_TOLERANCE: f64 = 1e-3;
 pub const FAILURE_WARNING_NS: u64 = 10_000_000_000;
 /// Most messages one [`Bridge::poll`] emits: heartbeat, interval request, arm, thrust, spare.
 pub const OUTBOX_CAPACITY: usize = 8;
-/// MAVLink protocol version in our HEARTBEAT (common.xml: "set to 3").
-const MAVLINK_VERSION: u8 = 3;
-
-/// Why a bridge could not be configured.
-#[derive(Debug, Clone, PartialEq, Error)]
-pub enum BridgeError {
-    /// A configuration value the bridge cannot use.
-    #[error("mavlink.{key} = {value}: {reason}")]
-    Config {
-        /// Key below `mavlink`.
-        key: &'static str,
-        /// The value.
-        value: f64,
-        /// What is wrong.
-        reason: &'static str,
-    },
-    /// The calibration table.
-    #[error(transparent)]
-    Calibration(#[from] CalibrationError),
-    /// The autopilot failsafe parameters (`mavlink.px4_params` / `mavlink.ardupilot_params`).
-    #[error("{0}")]
-    Params(String),
-}
-
-/// Everything the bridge needs, in its units (ns, us), from the `mavlink` config section.
-#[derive(Debug, Clone, PartialEq)]
-pub struct BridgeConfig {
-    /// Autopilot back-end.
-    pub backend: MavBackend,
-    /// Our system id.
-    pub system_id: u8,
-    /// Our component id.
-    pub component_id: u8,
-    /// The autopilot's system id.
-    pub target_system: u8,
-    /// The autopilot's component id.
-    pub target_component: u8,
-    /// Thrust setpoint period, ns.
-    pub thrust_period_ns: u64,
-    /// Our heartbeat period, ns.
-    pub heartbeat_period_ns: u64,
-    /// ATTITUDE_QUATERNION interval requested, us.
-    pub attitude_interval_us: f32,
-    /// HIGHRES_IMU interval requested, us.
-    pub imu_interval_us: f32,
-    /// No ThrustCommand for this long: zero thrust, ns.
-    pub thrust_timeout_ns: u64,
-    /// No ThrustCommand for this long: disarm, ns.
-    pub disarm_timeout_ns: u64,
-    /// No autopilot heartbeat for this long: fault, ns.
-    pub heartbeat_timeout_ns: u64,
-    /// Telemetry older than this is invalid, ns.
-    pub sample_timeout_ns: u64,
-    /// COMMAND_ACK wait before a retransmission, ns.
-    pub ack_timeout_ns: u64,
-    /// Retransmissions before a command fails.
-    pub command_retries: u8,
-    /// PX4: DO_SET_ACTUATOR param (1..6) per EDF.
-    pub actuator_index: [u8; THRUSTERS],
-    /// ArduPilot: RC channel (1..18) per EDF.
-    pub rc_channel: [u8; THRUSTERS],
-    /// Thrust -> normalised command (px4) or PWM in us (ardupilot).
-    pub calibration: Calibration,
-    /// MAV_TYPE of our HEARTBEAT.
-    pub heartbeat_type: MavType,
-    /// The autopilot failsafe parameters to confirm before arming.
-    pub params: ParamCheck,
-}
-
-fn ns(key: &'static str, ms: f64) -> Result<u64, BridgeError> {
-    if ms.is_finite() && ms > 0.0 && ms < 1e9 {
-        Ok((ms * 1e6) as u64)
-    } else {
-        Err(BridgeError::Config {
-            key,
-            value: ms,
-            reason: "must be a positive duration",
-        })
-    }
-}
-
-fn period_ns(key: &'static str, hz: f64) -> Result<u64, BridgeError> {
-    if (0.01..=1e5).contains(&hz) {
-        Ok((1e9 / hz) as u64)
-    } else {
-        Err(BridgeError::Config {
-            key,
-            value: hz,
-            reason: "must be a rate within [0.01, 1e5] Hz",
-        })
-    }
-}
-
-fn output_index(
-    key: &'static str,
-    v: [u8; THRUSTERS],
-    max: u8,
-) -> Result<[u8; THRUSTERS], BridgeError> {
-    for (i, x) in v.iter().enumerate() {
-        if *x == 0 || *x > max || v[..i].contains(x) {
-            return Err(BridgeError::Config {
-                key,
-                value: f64::from(*x),
-                reason: "outputs must be distinct and within range",
-            });
-        }
-    }
-    Ok(v)
-}
-
-impl BridgeConfig {
-    /// Converts the (validated) config section; refuses what would make the bridge misbehave.
-    pub fn from_config(m: &Mavlink) -> Result<Self, BridgeError> {
-        let calibration = match m.backend {
-            MavBackend::Px4 => Calibration::new(&m.calibration_thrust_n, &m.calibration_command)?,
-            MavBackend::Ardupilot => {
-                Calibration::new(&m.calibration_thrust_n, &m.calibration_pwm_us)?
-            }
-        };
-        let thrust_timeout_ns = ns("thrust_timeout_ms", m.thrust_timeout_ms)?;
-        let disarm_timeout_ns = ns("disarm_timeout_ms", m.disarm_timeout_ms)?;
-        if disarm_timeout_ns <= thrust_timeout_ns {
-            return Err(BridgeError::Config {
-                key: "disarm_timeout_ms",
-                value: m.disarm_timeout_ms,
-                reason: "must exceed thrust_timeout_ms",
-            });
-        }
-        Ok(Self {
-            backend: m.backend,
-            system_id: m.system_id,
-            component_id: m.component_id,
-            target_system: m.target_system,
-            target_component: m.target_component,
-            thrust_period_ns: period_ns("thrust_rate_hz", m.thrust_rate_hz)?,
-            heartbeat_period_ns: period_ns("heartbeat_rate_hz", m.heartbeat_rate_hz)?,
-            attitude_interval_us: (period_ns("attitude_rate_hz", m.attitude_rate_hz)? / 1000)
-                as f32,
-            imu_interval_us: (period_ns("imu_rate_hz", m.imu_rate_hz)? / 1000) as f32,
-            thrust_timeout_ns,
-            disarm_timeout_ns,
-            heartbeat_timeout_ns: ns("heartbeat_timeout_ms", m.heartbeat_timeout_ms)?,
-            sample_timeout_ns: ns("sample_timeout_ms", m.sample_timeout_ms)?,
-            ack_timeout_ns: ns("ack_timeout_ms", m.ack_timeout_ms)?,
-            command_retries: m.command_retries,
-            actuator_index: output_index("actuator_index", m.actuator_index, 6)?,
-            rc_channel: output_index("rc_channel", m.rc_channel, 18)?,
-            calibration,
-            heartbeat_type: match m.heartbeat_mav_type {
-                6 => MavType::MAV_TYPE_GCS,
-                18 => MavType::MAV_TYPE_ONBOARD_CONTROLLER,
-                other => {
-                    return Err(BridgeError::Config {
-                        key: "heartbeat_mav_type",
-                        value: f64::from(other),
-                        reason: "must be 6 (GCS) or 18 (onboard controller)",
-                    });
-                }
-            },
-            params: ParamCheck::from_config(m).map_err(BridgeError::Params)?,
-        })
-    }
-}
-
 /// What the bridge counted since start (the decoder counts the link's drops separately).
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
 pub struct BridgeCounters {
@@ -259,44 +100,6 @@ pub struct BridgeCounters {
     /// ThrustCommands that asked to arm while the autopilot's failsafe parameters were not
     /// (yet) confirmed: not armed.
     pub arm_refused: u64,
-}
-
-/// The messages one [`Bridge::poll`] produced, in sending order. Fixed capacity, no allocation.
-#[derive(Debug, Clone)]
-pub struct Outbox {
-    items: [Option<MavMessage>; OUTBOX_CAPACITY],
-    len: usize,
-}
-
-impl Default for Outbox {
-    fn default() -> Self {
-        Self {
-            items: [const { None }; OUTBOX_CAPACITY],
-            len: 0,
-        }
-    }
-}
-
-impl Outbox {
-    fn push(&mut self, m: MavMessage) {
-        // Capacity covers every message kind once; poll never emits a kind twice.
-        if self.len < OUTBOX_CAPACITY {
-            self.items[self.len] = Some(m);
-            self.len += 1;
-        }
-    }
-    /// The messages.
-    pub fn iter(&self) -> impl Iterator<Item = &MavMessage> {
-        self.items[..self.len].iter().flatten()
-    }
-    /// How many.
-    pub fn len(&self) -> usize {
-        self.len
-    }
-    /// None at all.
-    pub fn is_empty(&self) -> bool {
-        self.len == 0
-    }
 }
 
 /// A command waiting for its COMMAND_ACK.
@@ -912,79 +715,6 @@ impl Bridge {
         Some(self.command_long(command, params, confirmation))
     }
 
-    fn command_long(&self, command: MavCmd, p: [f32; 7], confirmation: u8) -> MavMessage {
-        MavMessage::COMMAND_LONG(COMMAND_LONG_DATA {
-            param1: p[0],
-            param2: p[1],
-            param3: p[2],
-            param4: p[3],
-            param5: p[4],
-            param6: p[5],
-            param7: p[6],
-            command,
-            target_system: self.cfg.target_system,
-            target_component: self.cfg.target_component,
-            confirmation,
-        })
-    }
-
-    fn heartbeat(&self) -> MavMessage {
-        MavMessage::HEARTBEAT(HEARTBEAT_DATA {
-            custom_mode: 0,
-            mavtype: self.cfg.heartbeat_type,
-            autopilot: MavAutopilot::MAV_AUTOPILOT_INVALID,
-            // Explicitly empty: mavlink 0.21's MavModeFlag::default() is SAFETY_ARMED.
-            base_mode: MavModeFlag::empty(),
-            system_status: MavState::MAV_STATE_ACTIVE,
-            mavlink_version: MAVLINK_VERSION,
-        })
-    }
-
-    /// The thrust per EDF to send now: the newest command's, or zero (failsafe, not armed, none yet).
-    pub fn thrust_to_send(&self) -> [f64; THRUSTERS] {
-        match self.newest {
-            Some(c) if self.failsafe == Failsafe::None && self.want_armed => c.thrust_n,
-            _ => [0.0; THRUSTERS],
-        }
-    }
-
-    fn thrust_message(&self) -> MavMessage {
-        let thrust = self.thrust_to_send();
-        let cal = &self.cfg.calibration;
-        match self.cfg.backend {
-            MavBackend::Px4 => {
-                // NaN = leave that output unchanged; param7 = actuator set 0 (outputs 1..6).
-                let mut p = [
-                    f32::NAN,
-                    f32::NAN,
-                    f32::NAN,
-                    f32::NAN,
-                    f32::NAN,
-                    f32::NAN,
-                    0.0,
-                ];
-                for (i, t) in thrust.iter().enumerate() {
-                    let c = cal.command(*t).clamp(0.0, 1.0);
-                    p[usize::from(self.cfg.actuator_index[i]) - 1] = (2.0 * c - 1.0) as f32;
-                }
-                self.command_long(MavCmd::MAV_CMD_DO_SET_ACTUATOR, p, 0)
-            }
-            MavBackend::Ardupilot => {
-                let mut ch = [u16::MAX; 18];
-                for (i, t) in thrust.iter().enumerate() {
-                    // UINT16_MAX means "ignore": a PWM never reaches it.
-                    let pwm = cal.command(*t).round().clamp(0.0, f64::from(u16::MAX - 2));
-                    ch[usize::from(self.cfg.rc_channel[i]) - 1] = pwm as u16;
-                }
-                MavMessage::RC_CHANNELS_OVERRIDE(rc_override(
-                    ch,
-                    self.cfg.target_system,
-                    self.cfg.target_component,
-                ))
-            }
-        }
-    }
-
     /// The newest BodyState, when new telemetry arrived since the last call, the autopilot link is
     /// alive and the attitude is fresh; else `None`. Orientation and rates come from
     /// ATTITUDE_QUATERNION, specific force from HIGHRES_IMU (valid only while fresh); position and
@@ -1015,137 +745,6 @@ impl Bridge {
         self.body_seq += 1;
         Some(s)
     }
-
-    /// Health now: Starting until the first autopilot heartbeat (Fault if none within
-    /// `heartbeat_timeout_ms`), Fault when it is lost, Warning after a command failure (for
-    /// [`FAILURE_WARNING_NS`]), during a thrust failsafe, or while the autopilot's armed flag
-    /// disagrees with ours for longer than the command retries take.
-    pub fn health(&self, now_ns: u64) -> Health {
-        self.assess(now_ns).0
-    }
-
-    /// Health and the one-line detail (also written into NodeStatus by [`Bridge::fill_status`]).
-    pub fn status(&mut self, now_ns: u64) -> (Health, &str) {
-        let (h, reason) = self.assess(now_ns);
-        match reason {
-            Reason::None => self.detail.set(format_args!("")),
-            Reason::NoHeartbeat => self.detail.set(format_args!(
-                "no autopilot heartbeat from {}/{} for {} ms",
-                self.cfg.target_system,
-                self.cfg.target_component,
-                self.cfg.heartbeat_timeout_ns / 1_000_000
-            )),
-            Reason::Failure => {
-                let f = self.failure;
-                self.detail.set(format_args!("{}", f.as_str()));
-            }
-            Reason::Failsafe(Failsafe::Disarmed) => self.detail.set(format_args!(
-                "no ThrustCommand for {} ms: disarmed",
-                self.cfg.disarm_timeout_ns / 1_000_000
-            )),
-            Reason::Failsafe(_) => self.detail.set(format_args!(
-                "no ThrustCommand for {} ms: zero thrust",
-                self.cfg.thrust_timeout_ns / 1_000_000
-            )),
-            Reason::EStop => self.detail.set(format_args!(
-                "e-stop latched: zero thrust, disarmed; clear, then arm again"
-            )),
-            Reason::ParamsFailed(f) => self.detail.set(format_args!("arm refused: {f}")),
-            Reason::ParamsChecking(n) => self.detail.set(format_args!(
-                "arm waits: {n} of {} autopilot failsafe parameters confirmed",
-                self.params.len()
-            )),
-            Reason::ArmMismatch(want) => self.detail.set(format_args!(
-                "autopilot {} but the controller asks {}",
-                if want { "disarmed" } else { "armed" },
-                if want { "armed" } else { "disarmed" }
-            )),
-        }
-        (h, self.detail.as_str())
-    }
-
-    fn assess(&self, now_ns: u64) -> (Health, Reason) {
-        if !self.link_alive(now_ns) {
-            let grace = self.last_heartbeat_ns.is_none()
-                && now_ns.saturating_sub(self.started_ns) < self.cfg.heartbeat_timeout_ns;
-            return if grace {
-                (Health::Starting, Reason::None)
-            } else {
-                (Health::Fault, Reason::NoHeartbeat)
-            };
-        }
-        if self.estop {
-            return (Health::Warning, Reason::EStop);
-        }
-        let requested = self.newest.is_some_and(|c| c.armed == 1);
-        match self.params.state() {
-            ParamState::Failed(f) => return (Health::Fault, Reason::ParamsFailed(f)),
-            ParamState::Checking { confirmed } if requested => {
-                return (Health::Warning, Reason::ParamsChecking(confirmed));
-            }
-            _ => {}
-        }
-        if self
-            .failure_ns
-            .is_some_and(|t| now_ns.saturating_sub(t) < FAILURE_WARNING_NS)
-        {
-            return (Health::Warning, Reason::Failure);
-        }
-        if self.failsafe != Failsafe::None && self.newest.is_some() {
-            return (Health::Warning, Reason::Failsafe(self.failsafe));
-        }
-        let settle = self.cfg.ack_timeout_ns * (u64::from(self.cfg.command_retries) + 2);
-        let settled = now_ns.saturating_sub(self.last_command_ns.max(self.started_ns)) > settle
-            && self.arm.is_none();
-        if settled
-            && self.autopilot_armed.is_some_and(|a| a != self.want_armed)
-            && self.newest.is_some()
-        {
-            return (Health::Warning, Reason::ArmMismatch(self.want_armed));
-        }
-        (Health::Ok, Reason::None)
-    }
-}
-
-#[derive(Debug, Clone, Copy)]
-enum Reason {
-    None,
-    NoHeartbeat,
-    Failure,
-    Failsafe(Failsafe),
-    ArmMismatch(bool),
-    EStop,
-    ParamsFailed(crate::params::ParamFailure),
-    ParamsChecking(usize),
-}
-
-fn rc_override(
-    ch: [u16; 18],
-    target_system: u8,
-    target_component: u8,
-) -> RC_CHANNELS_OVERRIDE_DATA {
-    RC_CHANNELS_OVERRIDE_DATA {
-        chan1_raw: ch[0],
-        chan2_raw: ch[1],
-        chan3_raw: ch[2],
-        chan4_raw: ch[3],
-        chan5_raw: ch[4],
-        chan6_raw: ch[5],
-        chan7_raw: ch[6],
-        chan8_raw: ch[7],
-        target_system,
-        target_component,
-        chan9_raw: ch[8],
-        chan10_raw: ch[9],
-        chan11_raw: ch[10],
-        chan12_raw: ch[11],
-        chan13_raw: ch[12],
-        chan14_raw: ch[13],
-        chan15_raw: ch[14],
-        chan16_raw: ch[15],
-        chan17_raw: ch[16],
-        chan18_raw: ch[17],
-    }
 }
 
 /// The next deadline of a periodic timer: one period on, or one period from now after an overrun
@@ -1153,54 +752,4 @@ fn rc_override(
 fn advance(next: u64, period: u64, now: u64) -> u64 {
     let n = next + period;
     if n <= now { now + period } else { n }
-}
-
-/// The NodeStatus counters of the bridge process: link drops, bridge events, send errors, and
-/// `estop` (1 while the e-stop is latched: `husky estop` reads it as the bridge's
-/// confirmation). Twelve slots (`ipc_types::STATUS_COUNTERS`); the full sets stay available
-/// from [`crate::Decoder::counters`] and [`Bridge::counters`].
-pub fn status_counters(
-    rx: &crate::DecodeCounters,
-    b: &BridgeCounters,
-    tx_errors: u64,
-    estop: bool,
-) -> [Counter; ipc_types::STATUS_COUNTERS] {
-    [
-        Counter::new("rx_frames", rx.frames),
-        Counter::new("rx_bad_crc", rx.bad_crc + rx.truncated),
-        Counter::new("rx_garbage_bytes", rx.garbage_bytes + rx.overflow_bytes),
-        // Frames dropped as not ours: MAVLink 1, or from another system.
-        Counter::new("rx_ignored", rx.mavlink1 + rx.wrong_system),
-        Counter::new("estop", u64::from(estop)),
-        Counter::new("rx_unsigned", rx.unsigned),
-        Counter::new("rx_bad_signature", rx.bad_signature),
-        Counter::new("rx_bad_data", rx.bad_payload + b.telemetry_invalid),
-        Counter::new("thrust_invalid", b.thrust_invalid),
-        Counter::new(
-            "cmd_failed",
-            b.cmd_refused + b.cmd_timeout + b.thrust_refused,
-        ),
-        Counter::new(
-            "failsafes",
-            b.failsafe_zero + b.failsafe_disarm + b.link_lost,
-        ),
-        Counter::new("tx_errors", tx_errors),
-    ]
-}
-
-impl Bridge {
-    /// Writes health, detail and the counters into `status` (the process adds its loop statistics).
-    pub fn fill_status(
-        &mut self,
-        now_ns: u64,
-        rx: &crate::DecodeCounters,
-        tx_errors: u64,
-        status: &mut ipc_types::NodeStatus,
-    ) {
-        let counters = status_counters(rx, &self.counters, tx_errors, self.estop);
-        let (health, detail) = self.status(now_ns);
-        status.health = health as u32;
-        status.set_detail(detail);
-        status.counters = counters;
-    }
 }
