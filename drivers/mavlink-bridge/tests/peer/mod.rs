@@ -1,6 +1,6 @@
 //! The fake Pixhawk (`fake_pixhawk.py`, pymavlink) driven from Rust, shared by the bridge's tests
 //! (`tests/pymavlink_peer.rs`, in-process loop) and the process tests of the `husky` binary
-//! (`services/husky/tests/mavlink_bridge_process.rs`, which include this file by path).
+//! (`husky/tests/mavlink_bridge_process.rs`, which include this file by path).
 //!
 //! Python comes from `HUSKY_PYTHON`, else `.venv/bin/python` at the workspace root
 //! (`scripts/setup-python-peers` creates it); without either the tests fail and say so.
@@ -24,9 +24,14 @@ pub const ARM_DISARM: u64 = 400;
 /// MAV_CMD_SET_MESSAGE_INTERVAL.
 pub const SET_MESSAGE_INTERVAL: u64 = 511;
 
-/// The workspace root (both including crates sit two levels below it).
+/// The workspace root: the nearest folder above the including crate with the workspace's
+/// Cargo.lock (the crates including this file sit at different depths).
 pub fn workspace_root() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("../..")
+    let here = Path::new(env!("CARGO_MANIFEST_DIR"));
+    here.ancestors()
+        .find(|d| d.join("Cargo.lock").is_file())
+        .unwrap_or(here)
+        .to_path_buf()
 }
 
 /// The Python with pymavlink.

@@ -14,7 +14,7 @@
 //!
 //! One iceoryx2 prefix (`husky_th<pid>_<n>_`) and four UDP ports per test; nothing left behind.
 
-#[path = "../../../drivers/mavlink-bridge/tests/peer/mod.rs"]
+#[path = "../../drivers/mavlink-bridge/tests/peer/mod.rs"]
 mod peer;
 
 mod common;

@@ -20,7 +20,7 @@ use std::time::{Duration, Instant};
 use ipc_types::{ControllerTelemetry, Sub};
 
 fn exe() -> std::path::PathBuf {
-    let p = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../target/release/husky");
+    let p = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../target/release/husky");
     if !p.exists() {
         eprintln!("build the release binary first: cargo build --release -p husky");
         std::process::exit(1);

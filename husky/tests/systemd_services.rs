@@ -13,7 +13,7 @@
 //! load cannot move much), never on how long a test takes.
 
 mod common;
-#[path = "../../../drivers/mavlink-bridge/tests/peer/mod.rs"]
+#[path = "../../drivers/mavlink-bridge/tests/peer/mod.rs"]
 mod peer;
 
 use std::os::unix::net::UnixDatagram;

@@ -7,7 +7,7 @@
 //! `scripts/setup-python-peers`).
 
 // The Python of the test peers (`HUSKY_PYTHON` or `.venv`), shared with the MAVLink tests.
-#[path = "../../../drivers/mavlink-bridge/tests/peer/mod.rs"]
+#[path = "../../drivers/mavlink-bridge/tests/peer/mod.rs"]
 mod peer;
 
 use std::collections::BTreeMap;

@@ -11,7 +11,7 @@
 //! bridge, so failsafe delays are measured across the processes. Tolerances are generous and
 //! stated where used (two shared cores, other builds running); no test asserts how long it runs.
 
-#[path = "../../../drivers/mavlink-bridge/tests/peer/mod.rs"]
+#[path = "../../drivers/mavlink-bridge/tests/peer/mod.rs"]
 mod peer;
 
 use std::io::Read;
