@@ -1008,6 +1008,18 @@ echo "RESULT left-running $left"
 echo "RESULT owner $(stat -c '%U' /tmp/iceoryx2/nodes)"
 "#;
 
+/// These tests mount a fresh tmpfs on /tmp in their namespace: a checkout under /tmp (the
+/// binary, CARGO_TARGET_TMPDIR) would vanish inside it and fail them obscurely. Say so instead.
+fn require_checkout_outside_tmp() {
+    for path in [env!("CARGO_BIN_EXE_husky"), env!("CARGO_TARGET_TMPDIR")] {
+        assert!(
+            !Path::new(path).starts_with("/tmp"),
+            "{path} is under /tmp, which this test's mount namespace replaces with a fresh tmpfs: \
+             run the tests from a checkout outside /tmp"
+        );
+    }
+}
+
 #[test]
 fn a_member_of_the_husky_group_reads_the_status_through_sudo_and_others_cannot() {
     // SAFETY: geteuid has no preconditions.
@@ -1015,6 +1027,7 @@ fn a_member_of_the_husky_group_reads_the_status_through_sudo_and_others_cannot()
         eprintln!("SKIP: needs root to make users in a private mount namespace");
         return;
     }
+    require_checkout_outside_tmp();
     for tool in ["sudo", "setpriv", "unshare", "systemd-tmpfiles"] {
         if Command::new("sh")
             .arg("-c")
@@ -1188,6 +1201,7 @@ fn the_hardened_units_run_the_stack_under_systemd_as_the_service_user() {
         );
         return;
     }
+    require_checkout_outside_tmp();
     let p = installed("real", None, &[]);
     // Outside /tmp (a fresh tmpfs in the namespace), readable by the service user.
     let work = Path::new(env!("CARGO_TARGET_TMPDIR")).join(format!(
