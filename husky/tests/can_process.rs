@@ -6,9 +6,8 @@
 
 mod common;
 
-use std::io::Read;
 use std::path::{Path, PathBuf};
-use std::process::{Child, Command, ExitStatus, Stdio};
+use std::process::Command;
 use std::sync::atomic::{AtomicU32, Ordering};
 use std::time::{Duration, Instant};
 
@@ -72,20 +71,7 @@ impl Setup {
     }
 
     fn spawn(&self, name: &str, args: &[&str]) -> Proc {
-        let log = self.dir.join(format!("{name}.log"));
-        let file = std::fs::File::create(&log).expect("log file");
-        let child = Command::new(BIN)
-            .args(args)
-            .env_remove("NOTIFY_SOCKET")
-            .env_remove("WATCHDOG_USEC")
-            .env_remove("JOURNAL_STREAM")
-            .env_remove("INVOCATION_ID")
-            .env("RUST_LOG", "info")
-            .stdout(Stdio::null())
-            .stderr(file)
-            .spawn()
-            .expect("spawn husky");
-        Proc { child, log }
+        Proc::spawn(args, self.dir.join(format!("{name}.log")), WAIT)
     }
 
     fn sim(&self) -> Proc {
@@ -148,63 +134,8 @@ impl Drop for Setup {
 }
 
 /// A child that is killed if the test ends without stopping it.
-struct Proc {
-    child: Child,
-    log: PathBuf,
-}
-
-impl Proc {
-    fn log(&self) -> String {
-        read(&self.log)
-    }
-
-    fn wait_for_log(&self, text: &str) {
-        let t0 = Instant::now();
-        while !self.log().contains(text) {
-            assert!(
-                t0.elapsed() < WAIT,
-                "no {text:?} in the log:\n{}",
-                self.log()
-            );
-            std::thread::sleep(Duration::from_millis(20));
-        }
-    }
-
-    fn terminate(&mut self) -> ExitStatus {
-        // SAFETY: a plain system call on our own child's pid.
-        let r = unsafe { libc::kill(self.child.id() as libc::pid_t, libc::SIGTERM) };
-        assert_eq!(r, 0, "kill(SIGTERM)");
-        let t0 = Instant::now();
-        loop {
-            if let Some(s) = self.child.try_wait().expect("wait") {
-                return s;
-            }
-            assert!(
-                t0.elapsed() < WAIT,
-                "still running after SIGTERM:\n{}",
-                self.log()
-            );
-            std::thread::sleep(Duration::from_millis(20));
-        }
-    }
-}
-
-impl Drop for Proc {
-    fn drop(&mut self) {
-        if let Ok(None) = self.child.try_wait() {
-            let _ = self.child.kill();
-            let _ = self.child.wait();
-        }
-    }
-}
-
-fn read(p: &Path) -> String {
-    let mut s = String::new();
-    if let Ok(mut f) = std::fs::File::open(p) {
-        let _ = f.read_to_string(&mut s);
-    }
-    s
-}
+/// A child with its log (the shared harness's).
+type Proc = common::LoggedProc;
 
 fn command(seq: u64, position: &[f64; JOINTS]) -> JointCommand {
     let mut c = JointCommand::zeroed();

@@ -11,7 +11,6 @@
 mod common;
 
 use std::path::PathBuf;
-use std::process::{Child, Command, ExitStatus, Stdio};
 use std::sync::atomic::{AtomicBool, AtomicU32, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
@@ -27,7 +26,6 @@ use ipc_types::{
 
 use common::counter;
 
-const BIN: &str = env!("CARGO_BIN_EXE_husky");
 /// Generous: the processes share two cores with other builds and tests.
 const WAIT: Duration = Duration::from_secs(60);
 const COMMAND_PERIOD: Duration = Duration::from_millis(5);
@@ -81,20 +79,7 @@ impl Setup {
     }
 
     fn spawn(&self, name: &str, args: &[&str]) -> Proc {
-        let log = self.dir.join(format!("{name}.log"));
-        let file = std::fs::File::create(&log).expect("log file");
-        let child = Command::new(BIN)
-            .args(args)
-            .env_remove("NOTIFY_SOCKET")
-            .env_remove("WATCHDOG_USEC")
-            .env_remove("JOURNAL_STREAM")
-            .env_remove("INVOCATION_ID")
-            .env("RUST_LOG", "info")
-            .stdout(Stdio::null())
-            .stderr(file)
-            .spawn()
-            .expect("spawn husky");
-        Proc { child, log }
+        Proc::spawn(args, self.dir.join(format!("{name}.log")), WAIT)
     }
 
     fn sim(&self, extra: &[&str]) -> Proc {
@@ -140,49 +125,8 @@ impl Drop for Setup {
     }
 }
 
-struct Proc {
-    child: Child,
-    log: PathBuf,
-}
-
-impl Proc {
-    fn log(&self) -> String {
-        std::fs::read_to_string(&self.log).unwrap_or_default()
-    }
-    fn wait_for_log(&self, text: &str) {
-        let t0 = Instant::now();
-        while !self.log().contains(text) {
-            assert!(t0.elapsed() < WAIT, "no {text:?} in:\n{}", self.log());
-            std::thread::sleep(Duration::from_millis(20));
-        }
-    }
-    fn signal(&mut self, sig: libc::c_int) -> u64 {
-        let t = husky_runtime::monotonic_ns();
-        // SAFETY: a plain system call on our own child's pid.
-        let r = unsafe { libc::kill(self.child.id() as libc::pid_t, sig) };
-        assert_eq!(r, 0, "kill({sig})");
-        t
-    }
-    fn wait(&mut self) -> ExitStatus {
-        let t0 = Instant::now();
-        loop {
-            if let Some(s) = self.child.try_wait().expect("wait") {
-                return s;
-            }
-            assert!(t0.elapsed() < WAIT, "still running:\n{}", self.log());
-            std::thread::sleep(Duration::from_millis(10));
-        }
-    }
-}
-
-impl Drop for Proc {
-    fn drop(&mut self) {
-        if let Ok(None) = self.child.try_wait() {
-            let _ = self.child.kill();
-            let _ = self.child.wait();
-        }
-    }
-}
+/// A child with its log (the shared harness's).
+type Proc = common::LoggedProc;
 
 /// Every frame on the four buses, stamped with CLOCK_MONOTONIC at reception.
 struct Listener {
