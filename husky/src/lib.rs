@@ -3,6 +3,7 @@
 
 #![warn(missing_docs)]
 
+pub mod hil_sim;
 pub mod introspect;
 pub mod latency;
 pub mod node;

@@ -252,6 +252,12 @@ struct SimArgs {
     /// Print the CSV columns with their units and exit.
     #[arg(long)]
     columns: bool,
+    /// The robot's own path in lockstep: the joints through the CAN driver's masters and
+    /// simulated ELMO drives (CiA 402 CSP at `can.bus.cycle_hz`), the fans and the attitude
+    /// through the MAVLink bridge and a simulated Pixhawk, the controller on its estimator;
+    /// no IPC, no sockets (docs/hil.md, "Lockstep").
+    #[arg(long)]
+    hil: bool,
 }
 
 fn main() -> ExitCode {
@@ -445,7 +451,7 @@ fn sim(a: SimArgs) -> anyhow::Result<ExitCode> {
     let mut next_report = 0.0;
     let mut io_err: Option<std::io::Error> = None;
     let started = std::time::Instant::now();
-    let summary = scenario::run(&config, &sc, |row| {
+    let sink = |row: &scenario::Row| {
         if let Some(w) = csv.as_mut()
             && io_err.is_none()
             && let Err(e) = scenario::write_csv_row(w, row)
@@ -456,7 +462,13 @@ fn sim(a: SimArgs) -> anyhow::Result<ExitCode> {
             next_report += 1.0;
             sim_progress(row, total, tty);
         }
-    })?;
+    };
+    let (summary, hil) = if a.hil {
+        let (s, c) = husky::hil_sim::run(&config, &sc, sink)?;
+        (s, Some(c))
+    } else {
+        (scenario::run(&config, &sc, sink)?, None)
+    };
     if tty {
         errln!();
     }
@@ -472,10 +484,27 @@ fn sim(a: SimArgs) -> anyhow::Result<ExitCode> {
         started.elapsed().as_secs_f64()
     );
     if a.json {
-        outln!("{}", serde_json::to_string_pretty(&summary)?);
+        let mut v = serde_json::to_value(summary)?;
+        if let (Some(c), Some(m)) = (&hil, v.as_object_mut()) {
+            m.insert("hardware_path".into(), serde_json::to_value(c)?);
+        }
+        outln!("{}", serde_json::to_string_pretty(&v)?);
     } else {
         outln!("{}", sim_heading(&a, &sc, &config));
         husky::out!("{}", summary.table());
+        if let Some(c) = &hil {
+            outln!(
+                "  hardware path (lockstep): up after {:.3} s; {} CAN cycles, {} JointStates, \
+                 {} BodyStates, {} thrust setpoints; errors: CAN {}, MAVLink {}",
+                c.bring_up_s,
+                c.can_cycles,
+                c.joint_states,
+                c.body_states,
+                c.thrust_sent,
+                c.can_errors,
+                c.mavlink_errors
+            );
+        }
     }
     if let Some(p) = csv_path {
         errln!("CSV: {} (columns: husky sim --columns)", p.display());

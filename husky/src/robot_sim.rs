@@ -284,6 +284,44 @@ impl Latency {
     }
 }
 
+/// The plant's joint references for the step from `now_ns` (`step_ns` long) from the simulated
+/// drives, each with its joint and scaling: the drive's interpolated CSP target, its rate over
+/// the step and its velocity offset 0x60B1 (`husky_can_driver::sim::SimDrive::csp_reference`).
+/// A joint without a drive holds where it is (`q`). Shared by `husky robot-sim` and the
+/// lockstep hardware path ([`crate::hil_sim`]).
+pub(crate) fn drive_references<'a>(
+    drives: impl Iterator<Item = (&'a SimDrive, &'a (usize, JointScaling))>,
+    q: &[f64; JOINTS],
+    now_ns: u64,
+    step_ns: u64,
+    targets: &mut CspTargets,
+) {
+    targets.position = *q;
+    targets.rate = [0.0; JOINTS];
+    targets.feed_forward = [0.0; JOINTS];
+    for (d, (j, s)) in drives {
+        let r = d.csp_reference(now_ns, step_ns);
+        targets.position[*j] = s.counts_f64_to_rad(r.position_counts);
+        targets.rate[*j] = s.counts_per_s_to_rad_per_s(r.rate_counts_s);
+        targets.feed_forward[*j] = s.counts_per_s_to_rad_per_s(r.velocity_offset_counts_s);
+    }
+}
+
+/// The plant's joint angle, rate and torque of `js` as each simulated drive's actual position,
+/// velocity and torque (what its TPDOs report).
+pub(crate) fn feed_back_drives<'a>(
+    drives: impl Iterator<Item = (&'a mut SimDrive, &'a (usize, JointScaling))>,
+    js: &JointState,
+) {
+    for (d, (j, s)) in drives {
+        d.set_actual(
+            s.rad_to_counts_f64(js.position[*j]),
+            s.rad_per_s_to_counts_per_s(js.velocity[*j]),
+            s.nm_to_permille(js.torque[*j]),
+        );
+    }
+}
+
 /// The simulated robot's front end (module docs).
 struct Robot {
     latency: Option<Latency>,
@@ -309,34 +347,24 @@ struct Robot {
 impl Robot {
     /// The drives' references for the tick from `now_ns`.
     fn references(&mut self, now_ns: u64, plant: &Plant) {
-        let q = plant.joint_positions();
-        for j in 0..JOINTS {
-            // A joint without a drive holds where it is.
-            self.targets.position[j] = q[j];
-            self.targets.rate[j] = 0.0;
-            self.targets.feed_forward[j] = 0.0;
-        }
-        for b in &self.buses {
-            for (d, (j, s)) in b.drives.iter().zip(&b.joints) {
-                let r = d.csp_reference(now_ns, self.period_ns);
-                self.targets.position[*j] = s.counts_f64_to_rad(r.position_counts);
-                self.targets.rate[*j] = s.counts_per_s_to_rad_per_s(r.rate_counts_s);
-                self.targets.feed_forward[*j] =
-                    s.counts_per_s_to_rad_per_s(r.velocity_offset_counts_s);
-            }
-        }
+        drive_references(
+            self.buses
+                .iter()
+                .flat_map(|b| b.drives.iter().zip(b.joints.iter())),
+            plant.joint_positions(),
+            now_ns,
+            self.period_ns,
+            &mut self.targets,
+        );
     }
 
     fn feed_back(&mut self, js: &JointState) {
-        for b in &mut self.buses {
-            for (d, (j, s)) in b.drives.iter_mut().zip(&b.joints) {
-                d.set_actual(
-                    s.rad_to_counts_f64(js.position[*j]),
-                    s.rad_per_s_to_counts_per_s(js.velocity[*j]),
-                    s.nm_to_permille(js.torque[*j]),
-                );
-            }
-        }
+        feed_back_drives(
+            self.buses
+                .iter_mut()
+                .flat_map(|b| b.drives.iter_mut().zip(b.joints.iter())),
+            js,
+        );
     }
 
     fn drives(&self) -> impl Iterator<Item = &SimDrive> {

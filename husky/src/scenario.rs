@@ -80,6 +80,39 @@ impl Scenario {
     }
 }
 
+/// The operator of a lockstep run: the scenario's command at each tick, a new event (sequence
+/// number) whenever the mode changes, the velocity a level.
+#[derive(Debug, Clone, Copy)]
+pub struct Operator {
+    cmd: OperatorCommand,
+    last_mode: Option<OperatorMode>,
+}
+
+impl Default for Operator {
+    fn default() -> Self {
+        Self {
+            cmd: OperatorCommand::zeroed(),
+            last_mode: None,
+        }
+    }
+}
+
+impl Operator {
+    /// The command of `scenario` at its time `t`, stamped `now_ns`.
+    pub fn at(&mut self, scenario: &Scenario, t: f64, now_ns: u64) -> &OperatorCommand {
+        let (v, mode) = scenario.operator_at(t);
+        let mut seq = self.cmd.header.seq;
+        if Some(mode) != self.last_mode {
+            seq += 1;
+            self.last_mode = Some(mode);
+        }
+        self.cmd.header = Header::new(Source::Software, 1, seq, now_ns);
+        self.cmd.velocity = v;
+        self.cmd.mode = mode as u32;
+        &self.cmd
+    }
+}
+
 /// One tick of the run: everything the CSV and the summary need.
 #[derive(Debug, Clone, Copy)]
 pub struct Row {
@@ -336,28 +369,19 @@ pub fn run_with_plant_samples(
     );
     let (mut js, mut bs, mut truth) = plant.sample();
     let ticks = (scenario.duration_s() / dt).round() as u64;
-    let mut op = OperatorCommand::zeroed();
-    let mut op_seq = 0u64;
-    let mut last_mode = None;
+    let mut operator = Operator::default();
     for k in 0..ticks {
         let t = k as f64 * dt;
         let now_ns = (t * 1e9).round() as u64;
         // Stamps: the plant's data is "now" in lockstep.
         js.header.stamp_ns = now_ns;
         bs.header.stamp_ns = now_ns;
-        let (v, mode) = scenario.operator_at(t);
-        if Some(mode) != last_mode {
-            op_seq += 1;
-            last_mode = Some(mode);
-        }
-        op.header = Header::new(Source::Software, 1, op_seq, now_ns);
-        op.velocity = v;
-        op.mode = mode as u32;
+        let op = operator.at(scenario, t, now_ns);
         let out = ctrl.step(&Inputs {
             now_ns,
             joint_state: Some(&js),
             body_state: Some(&bs),
-            operator: Some(&op),
+            operator: Some(op),
             rejected: 0,
             estop: false,
         });

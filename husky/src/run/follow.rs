@@ -246,11 +246,12 @@ impl Follow {
             self.pairing.truth.push_back(tr);
         }
         if a.hil && self.t0_ns.is_none() {
-            // The scenario starts with the stand-up (module docs).
+            // The scenario starts with the stand-up (module docs): the first tick that is not
+            // passive (the Hold while the drivers' first inputs are not yet fresh is not it).
             self.t0_ns = self
                 .tel_buf
                 .iter()
-                .find(|t| t.mode().is_some_and(|m| m != ControllerMode::Idle))
+                .find(|t| t.mode().is_some_and(|m| !m.is_passive()))
                 .map(|t| t.header.stamp_ns);
         }
     }

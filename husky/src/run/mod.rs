@@ -33,7 +33,8 @@
 //! sees JointState and BodyState of source Hardware and runs on its estimator. The drives must
 //! boot and the bridge must confirm the autopilot's failsafe parameters before the inputs are
 //! fresh, so the scenario's clock starts when the controller starts to stand (its first
-//! telemetry out of Idle), not at the plant's first sample; the summary has the same
+//! telemetry that is not passive: not Idle, nor the Hold while the inputs are not yet fresh),
+//! not at the plant's first sample; the summary has the same
 //! definitions, scored from SimTruth. robot-sim measures the latency of the command and
 //! attitude paths (`--latency-out`, [`crate::latency`]) and writes it at exit; the run prints it
 //! under the summary (`latency` in `--json`, `latency.json` and `summary.json` in the run

@@ -1,0 +1,95 @@
+//! The robot's own path in lockstep (`husky sim --hil`, `husky::hil_sim`): the controller drives
+//! the joints through the CAN driver's masters and simulated ELMO drives and the fans through
+//! the MAVLink bridge and a simulated Pixhawk, on the simulated clock, with the shipped
+//! configuration (the robot's own staleness limits, 500 Hz CSP, 100 Hz thrust, 250 Hz attitude).
+//! Judged on the rows (truth and telemetry), not on the summary alone. ~2 s.
+
+use husky::hil_sim;
+use husky::scenario::{self, Scenario};
+use husky_config::Config;
+use ipc_types::{ControllerMode, Source};
+
+#[test]
+fn the_hardware_path_in_lockstep_stands_and_walks_on_hardware_inputs() {
+    let config = Config::defaults();
+    let sc = Scenario {
+        walk_s: 3.0,
+        ..Scenario::default()
+    };
+    let mut rows = 0u64;
+    let mut passive_after_start = 0u64;
+    let mut not_hardware = 0u64;
+    let mut first_x = None;
+    let mut last_x = 0.0;
+    let mut max_tilt = 0.0f64;
+    let mut est_err_max = 0.0f64;
+    let (summary, counts) = hil_sim::run(&config, &sc, |row| {
+        rows += 1;
+        let tel = &row.out.telemetry;
+        if tel.mode().is_none_or(ControllerMode::is_passive) {
+            passive_after_start += 1;
+        }
+        if tel.plant_source != Source::Hardware as u32 {
+            not_hardware += 1;
+        }
+        first_x.get_or_insert(row.truth.position[0]);
+        last_x = row.truth.position[0];
+        let o = row.truth.orientation;
+        // Tilt of the body z axis from the vertical: 1 - 2 (x^2 + y^2) is its z component.
+        let cz = 1.0 - 2.0 * (o[1] * o[1] + o[2] * o[2]);
+        max_tilt = max_tilt.max(cz.clamp(-1.0, 1.0).acos());
+        if row.t > 1.0 {
+            // The controller runs on its estimator (no position comes over MAVLink): the
+            // estimated velocity follows the truth.
+            for a in 0..3 {
+                let e = (tel.est_velocity[a] - row.truth.velocity[a]).abs();
+                est_err_max = est_err_max.max(e);
+            }
+        }
+    })
+    .expect("the shipped configuration runs through the hardware path");
+    eprintln!("{}\n{counts:?}", summary.table());
+    let ticks = (sc.duration_s() * config.controller.rate_hz).round() as u64;
+    assert_eq!(rows, ticks, "every tick of the scenario is a row");
+    assert_eq!(
+        passive_after_start, 0,
+        "a Hold (or Idle) after the stand-up"
+    );
+    assert_eq!(
+        not_hardware, 0,
+        "the controller saw a plant source other than Hardware"
+    );
+    let walked = last_x - first_x.unwrap_or(0.0);
+    assert!(walked >= 0.4, "walked {walked} m in 3 s at 0.2 m/s");
+    assert!(max_tilt < 0.1, "tilted {max_tilt} rad");
+    assert!(
+        est_err_max < 0.1,
+        "estimated velocity off by {est_err_max} m/s"
+    );
+    // The drives booted and the streams came up within a second of simulated time.
+    assert!(
+        counts.bring_up_s > 0.0 && counts.bring_up_s < 1.0,
+        "{counts:?}"
+    );
+    // One JointState per bus cycle at 500 Hz; BodyStates from the 250 Hz attitude and IMU
+    // streams; thrust setpoints at 100 Hz: over the run plus the bring-up, within 2 %.
+    let span_s = sc.duration_s() + counts.bring_up_s;
+    let near = |n: u64, hz: f64| (n as f64 - hz * span_s).abs() <= 0.02 * hz * span_s;
+    assert!(near(counts.joint_states, 500.0), "{counts:?}");
+    assert!(near(counts.thrust_sent, 100.0), "{counts:?}");
+    assert!(
+        counts.body_states as f64 >= 250.0 * sc.duration_s(),
+        "{counts:?}"
+    );
+    assert_eq!(counts.can_errors, 0, "{counts:?}");
+    assert_eq!(counts.mavlink_errors, 0, "{counts:?}");
+    // The same scenario on plant-sim's direct path walks as far, within 5 %.
+    let direct = scenario::run(&config, &sc, |_| {}).expect("husky sim runs");
+    let ratio = summary.distance_m / direct.distance_m;
+    assert!(
+        (0.95..=1.05).contains(&ratio),
+        "{} vs {} m",
+        summary.distance_m,
+        direct.distance_m
+    );
+}
