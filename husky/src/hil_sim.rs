@@ -45,7 +45,7 @@ use husky_can_driver::sim::{Motion, SimDrive};
 use husky_can_driver::units::JointScaling;
 use husky_can_driver::{Outbox, bus_configs, runner};
 use husky_config::Config;
-use husky_controller::{Controller, Inputs};
+use husky_controller::Inputs;
 use husky_mavlink_bridge::bridge::{Bridge, BridgeConfig};
 use husky_mavlink_bridge::codec::{DecodeCounters, Decoder, DecoderConfig, Encoder};
 use husky_mavlink_bridge::link::LinkSettings;
@@ -55,8 +55,8 @@ use husky_plant_sim::{CspTargets, Plant};
 use ipc_types::{BodyState, Header, JOINTS, JointMode, JointState, Message, Source, ThrustCommand};
 
 use crate::robot_sim::{drive_references, feed_back_drives};
-use crate::scenario::{Operator, Row, RunError, Scenario};
-use crate::summary::{Summary, SummaryBuilder};
+use crate::scenario::{Operator, Row, RunError, Scenario, lockstep_parts};
+use crate::summary::Summary;
 
 /// The longest the hardware path may take to come up (drives enabled, attitude flowing, the
 /// controller standing) before the scenario starts, simulated s.
@@ -343,18 +343,10 @@ pub fn run(
     scenario: &Scenario,
     mut sink: impl FnMut(&Row),
 ) -> Result<(Summary, HilCounts), RunError> {
-    let mut plant = Plant::new(config).map_err(|e| RunError::Plant(e.to_string()))?;
-    let mut ctrl = Controller::new(config).map_err(|e| RunError::Controller(e.to_string()))?;
+    let (mut plant, mut ctrl, mut summary) = lockstep_parts(config)?;
     let mut path = HardwarePath::new(config, &plant)?;
     let dt = 1.0 / config.controller.rate_hz;
     let tick_ns = (dt * 1e9).round() as u64;
-    let mut summary = SummaryBuilder::new(config.ground.mu_coulomb, plant.params().weight(), dt);
-    summary.set_integrator(plant.integrator().name(), plant.substeps());
-    summary.set_ground(
-        config.ground.mu_coulomb,
-        config.ground.mu_static,
-        config.controller.mu,
-    );
     let (_, _, mut truth) = plant.sample();
     let ticks = (scenario.duration_s() / dt).round() as u64;
     let bring_up_ticks = (BRING_UP_MAX_S / dt).round() as u64;

@@ -341,6 +341,22 @@ pub enum RunError {
     Controller(String),
 }
 
+/// The plant, the controller and the summary of a lockstep run of `config` (the summary scored
+/// at the plant's ground, recording its integrator and the controller's mu).
+pub fn lockstep_parts(config: &Config) -> Result<(Plant, Controller, SummaryBuilder), RunError> {
+    let plant = Plant::new(config).map_err(|e| RunError::Plant(e.to_string()))?;
+    let ctrl = Controller::new(config).map_err(|e| RunError::Controller(e.to_string()))?;
+    let dt = 1.0 / config.controller.rate_hz;
+    let mut summary = SummaryBuilder::new(config.ground.mu_coulomb, plant.params().weight(), dt);
+    summary.set_integrator(plant.integrator().name(), plant.substeps());
+    summary.set_ground(
+        config.ground.mu_coulomb,
+        config.ground.mu_static,
+        config.controller.mu,
+    );
+    Ok((plant, ctrl, summary))
+}
+
 /// Runs `scenario` in lockstep; `sink` sees every row (for the CSV, progress). Returns the summary.
 pub fn run(
     config: &Config,
@@ -357,16 +373,8 @@ pub fn run_with_plant_samples(
     scenario: &Scenario,
     mut sink: impl FnMut(&Row, &JointState, &BodyState),
 ) -> Result<Summary, RunError> {
-    let mut plant = Plant::new(config).map_err(|e| RunError::Plant(e.to_string()))?;
-    let mut ctrl = Controller::new(config).map_err(|e| RunError::Controller(e.to_string()))?;
+    let (mut plant, mut ctrl, mut summary) = lockstep_parts(config)?;
     let dt = 1.0 / config.controller.rate_hz;
-    let mut summary = SummaryBuilder::new(config.ground.mu_coulomb, plant.params().weight(), dt);
-    summary.set_integrator(plant.integrator().name(), plant.substeps());
-    summary.set_ground(
-        config.ground.mu_coulomb,
-        config.ground.mu_static,
-        config.controller.mu,
-    );
     let (mut js, mut bs, mut truth) = plant.sample();
     let ticks = (scenario.duration_s() / dt).round() as u64;
     let mut operator = Operator::default();
