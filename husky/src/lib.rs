@@ -17,3 +17,4 @@ pub mod run;
 pub mod scenario;
 pub mod startcheck;
 pub mod summary;
+pub mod swap;

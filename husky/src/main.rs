@@ -110,7 +110,7 @@ enum Command {
     /// nobody confirmed. After --clear the controller is passive until an operator's Stand.
     Estop(husky::ops::EStopArgs),
     /// Off the robot: stop (--to none) or start (--to sim) the simulated plant; the controller runs on.
-    Swap(husky::ops::SwapArgs),
+    Swap(husky::swap::SwapArgs),
     /// Draw the paper's figures 5-10 of a recorded run as PNG (RUN_DIR/recording.mcap).
     Plot(husky::plot::PlotArgs),
 }
@@ -287,7 +287,7 @@ fn main() -> ExitCode {
         Command::Hz(a) => report("hz", husky::introspect::hz(&a)),
         Command::Cmd(a) => husky::ops::cmd_main(&a),
         Command::Estop(a) => husky::ops::estop_main(&a),
-        Command::Swap(a) => report("swap", husky::ops::swap(&a)),
+        Command::Swap(a) => report("swap", husky::swap::swap(&a)),
         Command::Plot(a) => husky::plot::cli(&a),
         Command::MavlinkBridge(a) => {
             let mut config = match load_config("mavlink-bridge", a.config.as_deref()) {
@@ -367,12 +367,22 @@ fn robot_sim(a: RobotSimArgs) -> ExitCode {
         fault_joint: a.fault_joint,
         latency_out: a.latency_out,
     };
-    match husky::robot_sim::run(
+    let pid_path = husky::procs::pid_file(&config.ipc.prefix, "robot-sim");
+    let mut pid_file = None;
+    let r = husky::robot_sim::run(
         &config,
         opts,
         Some(&husky::robot_sim::SimPixhawkAutopilot::make),
-        || {},
-    ) {
+        || {
+            // Once the channels are ours (`husky swap` waits for it and stops the robot by it).
+            match husky::procs::PidFile::create(&pid_path, "robot-sim") {
+                Ok(p) => pid_file = Some(p),
+                Err(e) => tracing::warn!("no pid file (`husky swap` cannot find this robot): {e}"),
+            }
+        },
+    );
+    drop(pid_file);
+    match r {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
             errln!("husky robot-sim: {e}");

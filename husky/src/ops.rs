@@ -1,4 +1,4 @@
-//! Operator commands: `husky status`, `husky top`, `husky cmd`, `husky swap`.
+//! Operator commands: `husky status`, `husky top`, `husky cmd`, `husky estop`.
 //!
 //! - `status` reads `husky/status/<node>` of every known node once (waiting up to two status
 //!   intervals) and prints health, mode, loop statistics, counters and age (`--json`: as JSON,
@@ -16,24 +16,18 @@
 //!   time from the command to its first EStop tick is printed), and every node whose NodeStatus
 //!   has an `estop` counter with it set. Exit 1 when nobody is subscribed or nobody confirmed;
 //!   the e-stop stays published (and latched where it arrived) meanwhile.
-//! - `swap --to none` stops the simulated plant through the pid file it writes
-//!   ([`crate::procs::plant_pid_file`]), with SIGTERM; `swap --to sim` starts a detached
-//!   `husky plant-sim` (same `--config`/`--prefix`) and waits for its pid file. Detached means
-//!   its own session (`setsid`: a Ctrl-C or a `timeout` on the caller's process group does not
-//!   reach it) and none of the caller's descriptors: stdin and stdout are /dev/null, stderr is
-//!   [`crate::procs::plant_log_file`] (so `x=$(husky swap --to sim 2>&1)` returns). The
-//!   controller keeps running either way (on the robot: `systemctl start husky-sim.target` or
-//!   `husky-hw.target`).
+//!
+//! `husky swap`: [`crate::swap`].
 
 use std::time::{Duration, Instant};
 
-use anyhow::{Context, bail};
+use anyhow::bail;
 use ipc_types::{
     ControllerMode, ControllerTelemetry, Header, Health, Message, NodeStatus, OperatorCommand,
     OperatorMode, SafetyAction, SafetyCommand, Source, operator_flags,
 };
 
-use crate::procs::{Common, is_live_plant, plant_log_file, plant_pid_file, read_pid_file};
+use crate::procs::Common;
 use crate::{errln, out, outln};
 
 /// Nodes `husky status` looks for.
@@ -100,17 +94,6 @@ pub const ESTOP_CONFIRM: Duration = Duration::from_secs(1);
 pub const CMD_CONFIRM: Duration = Duration::from_secs(1);
 /// Exit code for a refused argument value.
 pub const EXIT_BAD_INPUT: u8 = 2;
-
-/// Arguments of `husky swap`.
-#[derive(Debug, Clone, clap::Args)]
-pub struct SwapArgs {
-    #[command(flatten)]
-    /// `--config` and `--prefix`.
-    pub common: Common,
-    /// `none`: stop the simulated plant; `sim`: start one.
-    #[arg(long, value_parser = ["sim", "none"])]
-    pub to: String,
-}
 
 fn node(
     config: &husky_config::Config,
@@ -502,138 +485,4 @@ pub fn safety(config: &husky_config::Config, action: SafetyAction) -> anyhow::Re
         );
     }
     Ok(())
-}
-
-/// The live plant named by the pid file; an untrusted file is reported, not used.
-fn read_pid(path: &std::path::Path) -> Option<i32> {
-    match read_pid_file(path) {
-        Ok(pid) => pid.filter(|p| is_live_plant(*p)),
-        Err(why) => {
-            errln!("husky swap: ignoring the pid file {why}");
-            None
-        }
-    }
-}
-
-/// The last non-empty line of a (small, bounded) log file, for a plant that exited at start.
-fn last_log_line(path: &std::path::Path) -> Option<String> {
-    let bytes = husky_config::fsio::read_regular(path, 1 << 20, false).ok()?;
-    String::from_utf8_lossy(&bytes)
-        .lines()
-        .rev()
-        .find(|l| !l.trim().is_empty())
-        .map(|l| husky_config::clip(l.trim()).into_owned())
-}
-
-fn alive(pid: i32) -> bool {
-    let exists = husky_os::proc::exists(pid);
-    // An exited child its parent (`husky run`, a test, a supervisor) has not reaped yet is a
-    // zombie: it still exists for kill(2) but has stopped.
-    exists && !zombie(pid)
-}
-
-fn zombie(pid: i32) -> bool {
-    // /proc/PID/stat: "pid (comm) S ...": the state follows the last ')'.
-    std::fs::read_to_string(format!("/proc/{pid}/stat"))
-        .ok()
-        .and_then(|s| {
-            s.rfind(')')
-                .and_then(|i| s[i + 1..].trim_start().chars().next())
-        })
-        == Some('Z')
-}
-
-/// The detached plant's stderr: created or truncated, never through a symlink, only our own file.
-fn open_log(path: &std::path::Path) -> anyhow::Result<std::fs::File> {
-    use std::os::unix::fs::{MetadataExt, OpenOptionsExt};
-    let f = std::fs::OpenOptions::new()
-        .write(true)
-        .create(true)
-        .truncate(false)
-        .mode(0o600)
-        .custom_flags(husky_os::fs::NOFOLLOW | husky_os::fs::NONBLOCK | husky_os::fs::CLOEXEC)
-        .open(path)
-        .with_context(|| format!("cannot open the plant's log {}", path.display()))?;
-    let meta = f.metadata().context("plant log")?;
-    let me = husky_os::proc::euid();
-    if !meta.is_file() || meta.uid() != me {
-        bail!(
-            "refusing the plant's log {}: not a regular file of yours",
-            path.display()
-        );
-    }
-    f.set_len(0).context("plant log")?;
-    Ok(f)
-}
-
-/// `husky swap`.
-pub fn swap(a: &SwapArgs) -> anyhow::Result<()> {
-    let config = a.common.load().map_err(anyhow::Error::msg)?;
-    let path = plant_pid_file(&config.ipc.prefix);
-    let running = read_pid(&path);
-    match (a.to.as_str(), running) {
-        ("none", None) => bail!(
-            "no simulated plant is running (no live pid in {})",
-            path.display()
-        ),
-        ("none", Some(pid)) => {
-            // The pid the plant wrote (checked to be husky plant-sim); gone already is fine.
-            let _ = husky_os::proc::send_signal(pid, husky_os::proc::Signal::Term);
-            let until = Instant::now() + Duration::from_secs(5);
-            while alive(pid) && Instant::now() < until {
-                std::thread::sleep(Duration::from_millis(10));
-            }
-            if alive(pid) {
-                bail!("plant-sim (pid {pid}) did not stop within 5 s");
-            }
-            outln!("plant-sim (pid {pid}) stopped; the controller holds");
-            Ok(())
-        }
-        ("sim", Some(pid)) => bail!("a simulated plant is already running (pid {pid})"),
-        ("sim", None) => {
-            // A pid file the plant would refuse (a symlink, another user's): say so now, before
-            // a plant is started that nobody could find or stop through it.
-            if let Err(why) = read_pid_file(&path) {
-                bail!("cannot use the pid file {why}; remove it first");
-            }
-            let exe = std::env::current_exe().context("cannot find this executable")?;
-            let log_path = plant_log_file(&config.ipc.prefix);
-            let log = open_log(&log_path)?;
-            let mut cmd = std::process::Command::new(exe);
-            cmd.arg("plant-sim")
-                .args(a.common.to_args())
-                .env_remove("NOTIFY_SOCKET")
-                .env_remove("WATCHDOG_USEC")
-                .env_remove("WATCHDOG_PID")
-                .stdin(std::process::Stdio::null())
-                .stdout(std::process::Stdio::null())
-                .stderr(log);
-            husky_os::proc::new_session_before_exec(&mut cmd);
-            let mut child = cmd.spawn().context("cannot start husky plant-sim")?;
-            let until = Instant::now() + Duration::from_secs(10);
-            while Instant::now() < until {
-                if let Some(s) = child.try_wait().context("plant-sim")? {
-                    match last_log_line(&log_path) {
-                        Some(l) => bail!("husky plant-sim exited at start ({s}): {l}"),
-                        None => bail!("husky plant-sim exited at start ({s})"),
-                    }
-                }
-                if read_pid_file(&path).ok().flatten() == Some(child.id() as i32) {
-                    outln!(
-                        "plant-sim started (pid {}, log {}); the controller re-initialises and stands",
-                        child.id(),
-                        log_path.display()
-                    );
-                    return Ok(());
-                }
-                std::thread::sleep(Duration::from_millis(20));
-            }
-            // Not left running where nothing can find it.
-            // Our own, unreaped child.
-            let _ = husky_os::proc::send_signal(child.id() as i32, husky_os::proc::Signal::Term);
-            let _ = child.wait();
-            bail!("husky plant-sim did not start within 10 s (stopped it again)")
-        }
-        (other, _) => bail!("--to {other}: expected sim or none"),
-    }
 }

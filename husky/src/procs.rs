@@ -2,7 +2,8 @@
 //!
 //! Both take `--config FILE` (laid over the compiled-in defaults), `--prefix` (the iceoryx2
 //! prefix, over `ipc.prefix`), `--lockstep` and `--realtime-required`. `husky plant-sim` writes
-//! its pid to [`plant_pid_file`] while it runs: `husky swap --to none` stops it through that file.
+//! its pid to [`plant_pid_file`] while it runs (`husky robot-sim` to its own [`pid_file`]):
+//! `husky swap` ([`crate::swap`]) finds and stops them through those files.
 //!
 //! The pid file lives in `$RUNTIME_DIRECTORY` (systemd's `RuntimeDirectory=`, owner-only), else
 //! `$XDG_RUNTIME_DIR` (the login session's, owner-only), else the temporary directory, which is
@@ -135,12 +136,18 @@ pub fn runtime_dir() -> PathBuf {
 /// Where `husky plant-sim` under `prefix` writes its pid: [`runtime_dir`]
 /// `/husky-<prefix>plant-sim.pid`.
 pub fn plant_pid_file(prefix: &str) -> PathBuf {
-    runtime_dir().join(format!("husky-{prefix}plant-sim.pid"))
+    pid_file(prefix, "plant-sim")
 }
 
-/// Where a plant started by `husky swap --to sim` logs: next to its pid file.
-pub fn plant_log_file(prefix: &str) -> PathBuf {
-    runtime_dir().join(format!("husky-{prefix}plant-sim.log"))
+/// The pid file of the process `name` (a subcommand: `plant-sim`, `robot-sim`, `can-driver`,
+/// `mavlink-bridge`) under `prefix`: [`runtime_dir`] `/husky-<prefix><name>.pid`.
+pub fn pid_file(prefix: &str, name: &str) -> PathBuf {
+    runtime_dir().join(format!("husky-{prefix}{name}.pid"))
+}
+
+/// The log of the process `name` that `husky swap` started detached under `prefix`.
+pub fn log_file(prefix: &str, name: &str) -> PathBuf {
+    runtime_dir().join(format!("husky-{prefix}{name}.log"))
 }
 
 fn my_uid() -> u32 {
@@ -184,17 +191,21 @@ pub fn create_private_file(path: &Path) -> std::io::Result<std::fs::File> {
         .open(path)
 }
 
-/// True when `pid` is a live `husky plant-sim` (a stale file may name a recycled pid).
-pub fn is_live_plant(pid: i32) -> bool {
+/// True when `pid` is a live process with `name` among its arguments (`husky <name> ...`): a
+/// stale pid file may name a recycled pid.
+pub fn is_live(pid: i32, name: &str) -> bool {
     std::fs::read(format!("/proc/{pid}/cmdline"))
-        .is_ok_and(|c| c.split(|b| *b == 0).any(|a| a == b"plant-sim"))
+        .is_ok_and(|c| c.split(|b| *b == 0).any(|a| a == name.as_bytes()))
 }
 
-/// Removes the pid file when dropped (only if it still names this process).
-struct PidFile(PathBuf);
+/// A pid file of this process, removed when dropped (only if it still names this process).
+#[derive(Debug)]
+pub struct PidFile(PathBuf);
 
 impl PidFile {
-    fn create(path: &Path) -> Result<Self, String> {
+    /// Writes this process's pid into `path` (owner-only, never through a symlink); an existing
+    /// file is replaced only when it is our own and names no live `husky <name>`.
+    pub fn create(path: &Path, name: &str) -> Result<Self, String> {
         let me = std::process::id();
         let write = |path: &Path| -> std::io::Result<()> {
             let mut f = create_private_file(path)?;
@@ -210,9 +221,9 @@ impl PidFile {
         // Something is there: replace it only if it is our own stale pid file.
         match read_pid_file(path) {
             Err(why) => return Err(format!("refusing the pid file {why}")),
-            Ok(Some(pid)) if pid as u32 != me && is_live_plant(pid) => {
+            Ok(Some(pid)) if pid as u32 != me && is_live(pid, name) => {
                 return Err(format!(
-                    "{} names a live husky plant-sim (pid {pid})",
+                    "{} names a live husky {name} (pid {pid})",
                     path.display()
                 ));
             }
@@ -286,7 +297,7 @@ pub fn plant_sim(args: &ProcessArgs) -> std::process::ExitCode {
     let mut pid_file = None;
     let r = crate::node::plant_sim::run_with(&config, opts, || {
         // Only once the channels are ours: a refused second plant must not overwrite it.
-        match PidFile::create(&pid_path) {
+        match PidFile::create(&pid_path, "plant-sim") {
             Ok(p) => pid_file = Some(p),
             Err(e) => tracing::warn!("no pid file (`husky swap` cannot find this plant): {e}"),
         }

@@ -501,6 +501,33 @@ impl FrontEnd for Robot {
     }
 }
 
+/// The simulated robot's transports: every CAN bus on udp_multicast and the MAVLink URL on UDP,
+/// or an error for `what` (`--hil`, `--to robot`) that says so. A simulated robot on the robot's
+/// own buses (SocketCAN, the Pixhawk's serial port) would drive the real drives.
+pub fn require_simulated_transports(
+    config: &husky_config::Config,
+    what: &str,
+) -> Result<(), String> {
+    let sim_buses = config
+        .can
+        .bus
+        .iter()
+        .all(|b| b.transport == husky_config::CanTransportKind::UdpMulticast);
+    if !sim_buses || !config.mavlink.url.starts_with("udp") {
+        return Err(format!(
+            "{what} needs the CAN buses on udp_multicast and mavlink.url on UDP (this config: \
+             {}, url {}); try --config config/hil.toml (docs/hil.md)",
+            if sim_buses {
+                "udp_multicast"
+            } else {
+                "not all udp_multicast"
+            },
+            config.mavlink.url
+        ));
+    }
+    Ok(())
+}
+
 /// Builds the simulated autopilot once the plant exists (given the config, the plant and now).
 pub type MakeAutopilot = dyn Fn(&Config, &Plant, u64) -> Result<Box<dyn Autopilot>, String>;
 

@@ -51,17 +51,7 @@ impl Setup {
         // ephemeral range.
         assert!(n < 4, "more tests than ports");
         let base = 10000 + (pid % 500) * 20 + n * 5;
-        let toml = format!(
-            "[ipc]\nprefix = \"{prefix}\"\n\
-             [realtime]\nlock_memory = false\n\
-             [controller.safety]\nstale_after_ms = 100.0\nbody_stale_after_ms = 200.0\n\
-             [mavlink]\nurl = \"udpout:127.0.0.1:{}\"\n\
-             {}",
-            base + 4,
-            common::udp_can_buses(base)
-        );
-        let config_path = dir.join("husky.toml");
-        std::fs::write(&config_path, toml).expect("write config");
+        let config_path = common::write_hil_config(&dir, &prefix, base);
         Self {
             prefix,
             dir,
@@ -627,63 +617,6 @@ fn a_faulted_drive_on_the_simulated_robot_puts_the_controller_in_hold() {
     );
 }
 
-/// The controller's telemetry as the test reads it: (mode, plant source, plant epoch) of the
-/// newest tick, and every mode seen since the last call.
-struct Telemetry {
-    sub: ipc_types::Sub<ipc_types::ControllerTelemetry>,
-    _node: iceoryx2::node::Node<ipc_types::Ipc>,
-    newest: Option<(Option<ipc_types::ControllerMode>, u32, u64)>,
-}
-
-impl Telemetry {
-    fn open(config: &Config) -> Self {
-        let node = husky_runtime::create_node(config, "hil-swap").expect("node");
-        let sub = ipc_types::subscriber(&ipc_types::controller_telemetry(&node).expect("ch"), 1024)
-            .expect("sub");
-        Self {
-            sub,
-            _node: node,
-            newest: None,
-        }
-    }
-
-    /// Takes what arrived; returns the modes seen.
-    fn poll(&mut self) -> Vec<Option<ipc_types::ControllerMode>> {
-        let mut modes = Vec::new();
-        while let Ok(Some(t)) = self.sub.receive() {
-            let t = t.payload();
-            if modes.last() != Some(&t.mode()) {
-                modes.push(t.mode());
-            }
-            self.newest = Some((t.mode(), t.plant_source, t.plant_epoch));
-        }
-        modes
-    }
-
-    /// Waits until `what` holds for the newest tick; panics with `logs` after PATIENCE.
-    fn wait(
-        &mut self,
-        what: &str,
-        logs: impl Fn() -> String,
-        ok: impl Fn((Option<ipc_types::ControllerMode>, u32, u64)) -> bool,
-    ) {
-        let until = Instant::now() + PATIENCE;
-        loop {
-            self.poll();
-            if self.newest.is_some_and(&ok) {
-                return;
-            }
-            assert!(
-                Instant::now() < until,
-                "never {what} (newest {:?}):\n{}",
-                self.newest,
-                logs()
-            );
-            std::thread::sleep(Duration::from_millis(5));
-        }
-    }
-}
-
 /// The hot swap into the robot's own path while the controller runs: it walks on plant-sim,
 /// plant-sim goes, robot-sim and the real drivers come. The controller holds, takes the drivers'
 /// new epoch (source Hardware), does not stand before an operator's Stand, and then stands and
@@ -697,7 +630,7 @@ fn a_hot_swap_from_plant_sim_into_the_drivers_holds_stands_only_when_told_and_ne
     let config = s.config();
     let stop = Arc::new(AtomicBool::new(false));
     let (wire, spies) = listen(&config, Arc::clone(&stop));
-    let mut tel = Telemetry::open(&config);
+    let mut tel = common::Telemetry::open(&config, PATIENCE);
     let logs = || s.logs();
 
     let mut controller = s.spawn(&["controller"]);
@@ -733,12 +666,7 @@ fn a_hot_swap_from_plant_sim_into_the_drivers_holds_stands_only_when_told_and_ne
         src == Source::Hardware as u32 && epoch != sim_epoch
     });
     // Fresh inputs from the hardware path for 2 s, and no operator: it stays in Hold.
-    let until = Instant::now() + Duration::from_secs(2);
-    let mut seen = Vec::new();
-    while Instant::now() < until {
-        seen.extend(tel.poll());
-        std::thread::sleep(Duration::from_millis(5));
-    }
+    let seen = tel.modes_for(Duration::from_secs(2));
     assert!(
         seen.iter().all(|m| *m == Some(M::Hold)),
         "moved without an operator: {seen:?}\n{}",
@@ -757,12 +685,7 @@ fn a_hot_swap_from_plant_sim_into_the_drivers_holds_stands_only_when_told_and_ne
     tel.wait("walking on the drivers", logs, |(m, _, _)| {
         m == Some(M::Walking)
     });
-    let until = Instant::now() + Duration::from_secs(2);
-    let mut walked = Vec::new();
-    while Instant::now() < until {
-        walked.extend(tel.poll());
-        std::thread::sleep(Duration::from_millis(5));
-    }
+    let walked = tel.modes_for(Duration::from_secs(2));
     assert!(
         walked.iter().all(|m| *m == Some(M::Walking)),
         "the walk on the drivers: {walked:?}\n{}",

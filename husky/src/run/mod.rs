@@ -191,23 +191,8 @@ pub fn run(a: &RunArgs) -> anyhow::Result<std::process::ExitCode> {
 /// `--hil` needs the simulated robot's transports; the times must make sense.
 fn check_args(a: &RunArgs, config: &husky_config::Config) -> anyhow::Result<()> {
     if a.hil {
-        let sim_buses = config
-            .can
-            .bus
-            .iter()
-            .all(|b| b.transport == husky_config::CanTransportKind::UdpMulticast);
-        if !sim_buses || !config.mavlink.url.starts_with("udp") {
-            bail!(
-                "--hil needs the CAN buses on udp_multicast and mavlink.url on UDP (this config: \
-                 {}, url {}); try --config config/hil.toml (docs/hil.md)",
-                if sim_buses {
-                    "udp_multicast"
-                } else {
-                    "not all udp_multicast"
-                },
-                config.mavlink.url
-            );
-        }
+        crate::robot_sim::require_simulated_transports(config, "--hil")
+            .map_err(anyhow::Error::msg)?;
     }
     if !(a.duration.is_finite() && a.duration > 0.0 && a.stand.is_finite() && a.stand >= 0.0) {
         bail!("--duration must be positive and --stand non-negative");

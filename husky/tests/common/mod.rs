@@ -31,6 +31,25 @@ pub fn udp_can_buses(base: u32) -> String {
         .collect()
 }
 
+/// The config of a hardware-path test (tests/hil.rs, tests/hil_swap.rs) under `prefix`: the four
+/// CAN buses on udp_multicast at `base..base + 4`, the MAVLink link on `base + 4`, memory not
+/// locked, and hil.toml's staleness limits (a loaded 2-core machine stalls the loops), written
+/// into `dir/husky.toml`. Its path.
+pub fn write_hil_config(dir: &std::path::Path, prefix: &str, base: u32) -> std::path::PathBuf {
+    let toml = format!(
+        "[ipc]\nprefix = \"{prefix}\"\n\
+         [realtime]\nlock_memory = false\n\
+         [controller.safety]\nstale_after_ms = 100.0\nbody_stale_after_ms = 200.0\n\
+         [mavlink]\nurl = \"udpout:127.0.0.1:{}\"\n\
+         {}",
+        base + 4,
+        udp_can_buses(base)
+    );
+    let path = dir.join("husky.toml");
+    std::fs::write(&path, toml).expect("write config");
+    path
+}
+
 /// The built `husky` binary.
 pub const EXE: &str = env!("CARGO_BIN_EXE_husky");
 
@@ -150,6 +169,78 @@ impl Drop for LoggedProc {
         if let Ok(None) = self.child.try_wait() {
             let _ = self.child.kill();
             let _ = self.child.wait();
+        }
+    }
+}
+
+/// The controller's telemetry as a test reads it: (mode, plant source, plant epoch) of the
+/// newest tick, and every mode seen since the last look.
+pub struct Telemetry {
+    sub: ipc_types::Sub<ipc_types::ControllerTelemetry>,
+    _node: iceoryx2::node::Node<ipc_types::Ipc>,
+    /// The newest tick's (mode, plant source, plant epoch).
+    pub newest: Option<(Option<ipc_types::ControllerMode>, u32, u64)>,
+    patience: std::time::Duration,
+}
+
+impl Telemetry {
+    /// Subscribes under `config`'s prefix; [`Telemetry::wait`] gives up after `patience`.
+    pub fn open(config: &husky_config::Config, patience: std::time::Duration) -> Self {
+        let node = husky_runtime::create_node(config, "test-telemetry").expect("node");
+        let sub = ipc_types::subscriber(&ipc_types::controller_telemetry(&node).expect("ch"), 1024)
+            .expect("sub");
+        Self {
+            sub,
+            _node: node,
+            newest: None,
+            patience,
+        }
+    }
+
+    /// Takes what arrived; returns the modes seen.
+    pub fn poll(&mut self) -> Vec<Option<ipc_types::ControllerMode>> {
+        let mut modes = Vec::new();
+        while let Ok(Some(t)) = self.sub.receive() {
+            let t = t.payload();
+            if modes.last() != Some(&t.mode()) {
+                modes.push(t.mode());
+            }
+            self.newest = Some((t.mode(), t.plant_source, t.plant_epoch));
+        }
+        modes
+    }
+
+    /// The modes seen over the next `d`.
+    pub fn modes_for(&mut self, d: std::time::Duration) -> Vec<Option<ipc_types::ControllerMode>> {
+        let until = std::time::Instant::now() + d;
+        let mut seen = Vec::new();
+        while std::time::Instant::now() < until {
+            seen.extend(self.poll());
+            std::thread::sleep(std::time::Duration::from_millis(5));
+        }
+        seen
+    }
+
+    /// Waits until `ok` holds for the newest tick; panics with `logs` after the patience.
+    pub fn wait(
+        &mut self,
+        what: &str,
+        logs: impl Fn() -> String,
+        ok: impl Fn((Option<ipc_types::ControllerMode>, u32, u64)) -> bool,
+    ) {
+        let until = std::time::Instant::now() + self.patience;
+        loop {
+            self.poll();
+            if self.newest.is_some_and(&ok) {
+                return;
+            }
+            assert!(
+                std::time::Instant::now() < until,
+                "never {what} (newest {:?}):\n{}",
+                self.newest,
+                logs()
+            );
+            std::thread::sleep(std::time::Duration::from_millis(5));
         }
     }
 }
