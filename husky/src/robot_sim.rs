@@ -23,7 +23,9 @@
 //!
 //! Each tick, in order: every frame waiting on every bus goes to its drives (before the drives'
 //! timers, so a stalled simulation does not take its own stall for a silent master), the
-//! drives are polled (heartbeats, boot, faults) and their answers sent; the plant steps with
+//! drives are polled (heartbeats, boot, faults) and their answers sent (on udp_multicast one
+//! `recvmmsg` and one `sendmmsg` per bus and tick, not a system call per frame: they were most
+//! of the tick); the plant steps with
 //! the drives' references and the autopilot's thrust; the new joint state goes back into the
 //! drives, the new body state into the autopilot, and SimTruth out. Nothing allocates; sockets
 //! are non-blocking. The physics keeps the wall clock, as the robot's world does: a wake after
@@ -42,7 +44,7 @@ use std::sync::atomic::{AtomicBool, Ordering};
 
 use crate::node::plant_sim::{FrontEnd, Options, ProcessError, plant_publisher, run_front_end};
 use husky_can_driver::sim::{Motion, SimDrive};
-use husky_can_driver::transport::{CanTransport, TransportError};
+use husky_can_driver::transport::CanTransport;
 use husky_can_driver::units::JointScaling;
 use husky_can_driver::{Outbox, bus_configs, runner};
 use husky_config::Config;
@@ -58,9 +60,9 @@ use crate::latency::Probe;
 
 /// The node name (and `husky/status/robot-sim`).
 pub const NODE_NAME: &str = "robot-sim";
-/// Frames taken from one bus in one tick at most (a flood must not stall the physics): a bus
-/// cycle is SYNC + 3 x 2 RPDOs, plus SDO and NMT during boot.
-const MAX_FRAMES_PER_TICK: usize = 64;
+/// Room kept in the outbox for one frame's answers (a SYNC: two TPDOs from each of the bus's
+/// drives); fuller, it is sent before the next frame is handled.
+const ANSWER_ROOM: usize = 8;
 /// Physics ticks one wake may step to catch up with the wall clock after the loop was late
 /// (4 ms at 2 kHz). A longer stall is not made up: simulated time slips by the rest, counted.
 const MAX_CATCH_UP_TICKS: u64 = 8;
@@ -149,50 +151,52 @@ struct SimBus {
 }
 
 impl SimBus {
-    /// `probe`: the latency probe and this bus's index in it.
-    fn pump(&mut self, now_ns: u64, out: &mut Outbox, probe: Option<(&mut Probe, usize)>) {
+    /// Every frame waiting on the bus (one batch of system calls), to every drive; the drives'
+    /// answers and polls out in one batch. `probe`: the latency probe and this bus's index in it.
+    fn pump(
+        &mut self,
+        now_ns: u64,
+        inbox: &mut Outbox,
+        out: &mut Outbox,
+        probe: Option<(&mut Probe, usize)>,
+    ) {
         let mut probe = probe;
-        for _ in 0..MAX_FRAMES_PER_TICK {
-            match self.transport.try_recv() {
-                Ok(Some(f)) => {
-                    self.frames_rx += 1;
-                    let before: u64 = self.drives.iter().map(SimDrive::rpdos_applied).sum();
-                    for d in &mut self.drives {
-                        d.handle_frame(&f, now_ns, out);
-                    }
-                    if let Some((p, bus)) = probe.as_mut() {
-                        let after: u64 = self.drives.iter().map(SimDrive::rpdos_applied).sum();
-                        if after > before {
-                            // A SYNC actuated this bus's RPDOs: the drives follow these targets.
-                            let targets = self
-                                .drives
-                                .iter()
-                                .zip(&self.joints)
-                                .map(|(d, (j, _))| (*j, d.target_counts()));
-                            p.drive_targets(*bus, targets, monotonic_ns());
-                        }
-                    }
-                    self.flush(out);
-                }
-                Ok(None) => break,
-                Err(TransportError::Closed { .. }) | Err(_) => {
-                    self.errors += 1;
-                    break;
+        inbox.clear();
+        if self.transport.recv_waiting(inbox).is_err() {
+            self.errors += 1;
+        }
+        for f in inbox.frames() {
+            self.frames_rx += 1;
+            let before: u64 = self.drives.iter().map(SimDrive::rpdos_applied).sum();
+            for d in &mut self.drives {
+                d.handle_frame(f, now_ns, out);
+            }
+            if out.frames().len() + ANSWER_ROOM > husky_can_driver::frame::OUTBOX_CAPACITY {
+                self.send(out);
+            }
+            if let Some((p, bus)) = probe.as_mut() {
+                let after: u64 = self.drives.iter().map(SimDrive::rpdos_applied).sum();
+                if after > before {
+                    // A SYNC actuated this bus's RPDOs: the drives follow these targets.
+                    let targets = self
+                        .drives
+                        .iter()
+                        .zip(&self.joints)
+                        .map(|(d, (j, _))| (*j, d.target_counts()));
+                    p.drive_targets(*bus, targets, monotonic_ns());
                 }
             }
         }
         for d in &mut self.drives {
             d.poll(now_ns, out);
         }
-        self.flush(out);
+        self.send(out);
     }
 
-    fn flush(&mut self, out: &mut Outbox) {
-        for f in out.frames() {
-            if self.transport.send(f).is_err() {
-                // A lost frame is what a real bus does under errors; the master's timeouts cope.
-                self.errors += 1;
-            }
+    fn send(&mut self, out: &mut Outbox) {
+        // A lost frame is what a real bus does under errors; the master's timeouts cope.
+        if self.transport.send_all(out.frames()).is_err() {
+            self.errors += 1;
         }
         out.clear();
     }
@@ -328,6 +332,9 @@ struct Robot {
     buses: Vec<SimBus>,
     autopilot: Option<Box<dyn Autopilot>>,
     truth: Pub<SimTruth>,
+    /// The frames taken from one bus this tick: at most its capacity (64; a bus cycle is SYNC +
+    /// 3 x 2 RPDOs, plus SDO and NMT during boot), so a flood cannot stall the physics.
+    inbox: Outbox,
     out: Outbox,
     thrust: ThrustCommand,
     targets: CspTargets,
@@ -395,7 +402,7 @@ impl FrontEnd for Robot {
         }
         for (i, b) in self.buses.iter_mut().enumerate() {
             let probe = self.latency.as_mut().map(|l| (&mut l.probe, i));
-            b.pump(now_ns, &mut self.out, probe);
+            b.pump(now_ns, &mut self.inbox, &mut self.out, probe);
         }
         // The physics keeps the wall clock: the robot's world does not pause when this loop is
         // late. A wake after missed deadlines steps every tick it owes (at most
@@ -615,6 +622,7 @@ pub fn run(
                 buses,
                 autopilot,
                 truth,
+                inbox: Outbox::new(),
                 out: Outbox::new(),
                 thrust: ThrustCommand::zeroed(),
                 targets: CspTargets {

@@ -8,10 +8,12 @@
 //! - [`proc`]: user ids, signals to processes, signal handlers, what a forked child does before
 //!   `exec`.
 //! - [`fs`]: open flags, the free space of a file system, the identity of stderr, FIFOs.
+//! - [`net`]: batches of UDP datagrams in one system call (`recvmmsg`, `sendmmsg`).
 
 #![warn(missing_docs)]
 
 pub mod fs;
+pub mod net;
 pub mod poll;
 pub mod proc;
 pub mod sched;

@@ -91,6 +91,51 @@ fn udp_multicast_delivers_to_peers_and_drops_our_own_datagrams() {
     assert_eq!(a.recv_timeout(Duration::from_secs(10)).unwrap(), Some(g));
 }
 
+#[test]
+fn udp_multicast_batches_arrive_whole_in_order_and_our_own_are_dropped() {
+    use husky_can_driver::Outbox;
+    use husky_can_driver::frame::OUTBOX_CAPACITY;
+    let cfg = UdpMulticastConfig::loopback(DEFAULT_GROUP, 47312);
+    let mut a = UdpMulticastTransport::open("udp-a", cfg).unwrap();
+    let mut b = UdpMulticastTransport::open("udp-b", cfg).unwrap();
+    // More than one sendmmsg (16) and more than the inbox holds (64).
+    let frames: Vec<CanFrame> = (0..70u16)
+        .map(|i| frame(0x181 + (i % 3), &[i as u8, (i >> 8) as u8, 0xAA]))
+        .collect();
+    a.send_all(&frames).unwrap();
+    let mut got = Vec::new();
+    let mut inbox = Outbox::new();
+    let until = std::time::Instant::now() + Duration::from_secs(10);
+    while got.len() < frames.len() && std::time::Instant::now() < until {
+        inbox.clear();
+        let n = b.recv_waiting(&mut inbox).unwrap();
+        assert!(n <= OUTBOX_CAPACITY);
+        assert_eq!(n, inbox.frames().len());
+        got.extend_from_slice(inbox.frames());
+        std::thread::sleep(Duration::from_millis(1));
+    }
+    assert_eq!(
+        got, frames,
+        "every frame, in order, none lost to a full inbox"
+    );
+    assert_eq!(b.dropped(), 0);
+    // The sender's own socket saw them looped back and dropped every one.
+    std::thread::sleep(Duration::from_millis(50));
+    let mut own = Outbox::new();
+    assert_eq!(a.recv_waiting(&mut own).unwrap(), 0);
+    assert!(a.own_dropped() >= 64, "own dropped: {}", a.own_dropped());
+    // The per-frame path still reads what the batch path sent.
+    a.send_all(&frames[..2]).unwrap();
+    assert_eq!(
+        b.recv_timeout(Duration::from_secs(10)).unwrap(),
+        Some(frames[0])
+    );
+    assert_eq!(
+        b.recv_timeout(Duration::from_secs(10)).unwrap(),
+        Some(frames[1])
+    );
+}
+
 fn one_bus(transport: &str) -> BusConfig {
     let overlay = format!(
         "[[can.bus]]\ninterface = \"sim0\"\nbitrate = 1000000\ncycle_hz = 500.0\n{transport}\n\

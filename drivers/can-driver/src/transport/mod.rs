@@ -28,6 +28,27 @@ pub trait CanTransport: Send {
     fn try_recv(&mut self) -> Result<Option<CanFrame>, TransportError> {
         self.recv_timeout(Duration::ZERO)
     }
+    /// Every frame waiting, without blocking, into `inbox` until it is full (its capacity,
+    /// [`crate::frame::OUTBOX_CAPACITY`]); the number taken. The default takes them one by one;
+    /// a transport may take them in one system call.
+    fn recv_waiting(&mut self, inbox: &mut crate::frame::Outbox) -> Result<usize, TransportError> {
+        let mut n = 0;
+        while inbox.frames().len() < crate::frame::OUTBOX_CAPACITY {
+            match self.try_recv()? {
+                Some(f) => {
+                    inbox.push(f);
+                    n += 1;
+                }
+                None => break,
+            }
+        }
+        Ok(n)
+    }
+    /// Sends `frames` in order; stops at the first error. The default sends them one by one; a
+    /// transport may send them in one system call.
+    fn send_all(&mut self, frames: &[CanFrame]) -> Result<(), TransportError> {
+        frames.iter().try_for_each(|f| self.send(f))
+    }
     /// The interface name, for errors and logs.
     fn name(&self) -> &str;
     /// Received frames dropped because they are not CAN 2.0A data frames (or not decodable).
@@ -78,6 +99,12 @@ impl<T: CanTransport + ?Sized> CanTransport for Box<T> {
     }
     fn try_recv(&mut self) -> Result<Option<CanFrame>, TransportError> {
         (**self).try_recv()
+    }
+    fn recv_waiting(&mut self, inbox: &mut crate::frame::Outbox) -> Result<usize, TransportError> {
+        (**self).recv_waiting(inbox)
+    }
+    fn send_all(&mut self, frames: &[CanFrame]) -> Result<(), TransportError> {
+        (**self).send_all(frames)
     }
     fn name(&self) -> &str {
         (**self).name()

@@ -26,6 +26,8 @@ use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 use rmp::Marker;
 use socket2::{Domain, Protocol, Socket, Type};
 
+use husky_os::net::{RecvBatch, recv_batch, send_batch};
+
 use super::{CanTransport, TransportError, wait_readable};
 use crate::frame::{CanFrame, CobId};
 
@@ -260,7 +262,14 @@ pub struct UdpMulticastTransport {
     dropped: u64,
     own_dropped: u64,
     buf: Box<[u8; MAX_DATAGRAM]>,
+    /// [`CanTransport::recv_waiting`]'s datagrams (one `recvmmsg` takes up to 16).
+    batch: RecvBatch<BATCH, MAX_PACKED>,
+    /// [`CanTransport::send_all`]'s packed frames (one `sendmmsg` sends up to 16).
+    packed: Box<[[u8; MAX_PACKED]; BATCH]>,
 }
+
+/// Datagrams in one `recvmmsg` / `sendmmsg` call.
+const BATCH: usize = 16;
 
 impl UdpMulticastTransport {
     /// Joins `cfg.group` on `cfg.port`; `name` labels errors (the bus's interface name).
@@ -308,6 +317,8 @@ impl UdpMulticastTransport {
             dropped: 0,
             own_dropped: 0,
             buf: Box::new([0u8; MAX_DATAGRAM]),
+            batch: RecvBatch::new(),
+            packed: Box::new([[0u8; MAX_PACKED]; BATCH]),
         })
     }
 
@@ -368,6 +379,56 @@ impl CanTransport for UdpMulticastTransport {
 
     fn recv_timeout(&mut self, timeout: Duration) -> Result<Option<CanFrame>, TransportError> {
         self.read(timeout)
+    }
+
+    /// `recvmmsg`: up to 16 datagrams a call, our own looped-back ones dropped; a datagram over
+    /// the packed size of a classic frame is not one of ours and is dropped (counted).
+    fn recv_waiting(&mut self, inbox: &mut crate::frame::Outbox) -> Result<usize, TransportError> {
+        let fd = self.rx.as_raw_fd();
+        let mut n = 0;
+        loop {
+            let room = crate::frame::OUTBOX_CAPACITY - inbox.frames().len();
+            let got = recv_batch(fd, &mut self.batch, room).map_err(|e| self.io("receive", e))?;
+            for i in 0..got {
+                let (data, from) = self.batch.get(i);
+                if from.map(SocketAddr::V4) == Some(self.own) {
+                    self.own_dropped += 1;
+                    continue;
+                }
+                match data.map(unpack) {
+                    Some(Ok(f)) => {
+                        inbox.push(f);
+                        n += 1;
+                    }
+                    _ => self.dropped += 1,
+                }
+            }
+            // Fewer than asked: the socket is empty; a full inbox leaves the rest queued.
+            if got < room.min(BATCH) || inbox.frames().len() >= crate::frame::OUTBOX_CAPACITY {
+                return Ok(n);
+            }
+        }
+    }
+
+    /// `sendmmsg`: up to 16 frames a call, each its own datagram, in order.
+    fn send_all(&mut self, frames: &[CanFrame]) -> Result<(), TransportError> {
+        let ts = SystemTime::now()
+            .duration_since(UNIX_EPOCH)
+            .map_or(0.0, |d| d.as_secs_f64());
+        let fd = self.tx.as_raw_fd();
+        for chunk in frames.chunks(BATCH) {
+            let mut lens = [0usize; BATCH];
+            for (i, f) in chunk.iter().enumerate() {
+                lens[i] = pack(f, ts, &mut self.packed[i]);
+            }
+            let datagrams: [&[u8]; BATCH] = core::array::from_fn(|i| &self.packed[i][..lens[i]]);
+            let sent = send_batch(fd, &self.dest, &datagrams[..chunk.len()])
+                .map_err(|e| self.io("send", e))?;
+            if sent < chunk.len() {
+                return Err(self.io("send", io::Error::from(io::ErrorKind::WriteZero)));
+            }
+        }
+        Ok(())
     }
 
     fn name(&self) -> &str {

@@ -1,0 +1,288 @@
+//! Batches of UDP datagrams: everything waiting on a socket in one `recvmmsg(2)`, several
+//! datagrams to one address in one `sendmmsg(2)`. For a loop that handles tens of small
+//! datagrams a tick (the simulated robot's CAN buses over UDP multicast), where one system call
+//! per datagram is most of the tick's time. Nothing here allocates after [`RecvBatch::new`].
+
+use std::net::{Ipv4Addr, SocketAddrV4};
+use std::os::fd::RawFd;
+
+/// Room for up to `N` received datagrams of up to `B` bytes each, with their IPv4 sources.
+pub struct RecvBatch<const N: usize, const B: usize> {
+    bufs: Box<[[u8; B]; N]>,
+    lens: [usize; N],
+    truncated: [bool; N],
+    from: [Option<SocketAddrV4>; N],
+    count: usize,
+}
+
+impl<const N: usize, const B: usize> std::fmt::Debug for RecvBatch<N, B> {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("RecvBatch")
+            .field("capacity", &N)
+            .field("count", &self.count)
+            .finish()
+    }
+}
+
+impl<const N: usize, const B: usize> Default for RecvBatch<N, B> {
+    fn default() -> Self {
+        Self::new()
+    }
+}
+
+impl<const N: usize, const B: usize> RecvBatch<N, B> {
+    /// An empty batch (its buffers allocated here, once).
+    pub fn new() -> Self {
+        Self {
+            bufs: Box::new([[0u8; B]; N]),
+            lens: [0; N],
+            truncated: [false; N],
+            from: [None; N],
+            count: 0,
+        }
+    }
+
+    /// Datagrams of the last [`recv_batch`].
+    pub fn len(&self) -> usize {
+        self.count
+    }
+
+    /// True when the last [`recv_batch`] received nothing.
+    pub fn is_empty(&self) -> bool {
+        self.count == 0
+    }
+
+    /// Datagram `i` of the last [`recv_batch`]: its bytes (`None` when it was longer than `B`
+    /// and cut) and its source (`None` when not IPv4).
+    pub fn get(&self, i: usize) -> (Option<&[u8]>, Option<SocketAddrV4>) {
+        if i >= self.count {
+            return (None, None);
+        }
+        let data = (!self.truncated[i]).then(|| &self.bufs[i][..self.lens[i]]);
+        (data, self.from[i])
+    }
+}
+
+fn sockaddr_v4(a: &SocketAddrV4) -> libc::sockaddr_in {
+    libc::sockaddr_in {
+        sin_family: libc::AF_INET as libc::sa_family_t,
+        sin_port: a.port().to_be(),
+        sin_addr: libc::in_addr {
+            s_addr: u32::from(*a.ip()).to_be(),
+        },
+        sin_zero: [0; 8],
+    }
+}
+
+fn from_sockaddr(s: &libc::sockaddr_in, len: libc::socklen_t) -> Option<SocketAddrV4> {
+    if (len as usize) < std::mem::size_of::<libc::sockaddr_in>()
+        || i32::from(s.sin_family) != libc::AF_INET
+    {
+        return None;
+    }
+    Some(SocketAddrV4::new(
+        Ipv4Addr::from(u32::from_be(s.sin_addr.s_addr)),
+        u16::from_be(s.sin_port),
+    ))
+}
+
+/// Receives what is waiting on the datagram socket `fd`, up to `max` (at most `N`) datagrams, in
+/// one call, without waiting (`MSG_DONTWAIT`); the rest stays queued in the socket. The number
+/// received (0: none waiting, or `max` 0); `EINTR` is retried.
+pub fn recv_batch<const N: usize, const B: usize>(
+    fd: RawFd,
+    batch: &mut RecvBatch<N, B>,
+    max: usize,
+) -> std::io::Result<usize> {
+    batch.count = 0;
+    let want = max.min(N);
+    if want == 0 {
+        return Ok(0);
+    }
+    // SAFETY: all-zero is a valid value of these plain C structs.
+    let mut names: [libc::sockaddr_in; N] = unsafe { std::mem::zeroed() };
+    let mut iov: [libc::iovec; N] = core::array::from_fn(|i| libc::iovec {
+        iov_base: batch.bufs[i].as_mut_ptr().cast(),
+        iov_len: B,
+    });
+    // SAFETY: as above.
+    let mut msgs: [libc::mmsghdr; N] = unsafe { std::mem::zeroed() };
+    for i in 0..N {
+        msgs[i].msg_hdr.msg_name = (&mut names[i] as *mut libc::sockaddr_in).cast();
+        msgs[i].msg_hdr.msg_namelen = std::mem::size_of::<libc::sockaddr_in>() as libc::socklen_t;
+        msgs[i].msg_hdr.msg_iov = &mut iov[i];
+        msgs[i].msg_hdr.msg_iovlen = 1;
+    }
+    let n = loop {
+        // SAFETY: `msgs` holds N headers whose name and iovec pointers point into `names`,
+        // `iov` and the batch's buffers, all alive and unaliased for the call; the kernel writes
+        // at most `iov_len` bytes into each buffer and `msg_namelen` into each name.
+        let r = unsafe {
+            libc::recvmmsg(
+                fd,
+                msgs.as_mut_ptr(),
+                want as libc::c_uint,
+                libc::MSG_DONTWAIT,
+                std::ptr::null_mut(),
+            )
+        };
+        if r >= 0 {
+            break r as usize;
+        }
+        let e = std::io::Error::last_os_error();
+        match e.kind() {
+            std::io::ErrorKind::Interrupted => continue,
+            std::io::ErrorKind::WouldBlock => return Ok(0),
+            _ => return Err(e),
+        }
+    };
+    for (i, m) in msgs.iter().enumerate().take(n) {
+        batch.lens[i] = (m.msg_len as usize).min(B);
+        batch.truncated[i] = m.msg_hdr.msg_flags & libc::MSG_TRUNC != 0;
+        batch.from[i] = from_sockaddr(&names[i], m.msg_hdr.msg_namelen);
+    }
+    batch.count = n;
+    Ok(n)
+}
+
+/// Sends each of `datagrams` to `dest` from the datagram socket `fd`, in order, with as few
+/// `sendmmsg` calls as it takes (at most 16 datagrams a call). Returns the number sent; an error
+/// after some were sent ends the sending there.
+pub fn send_batch(fd: RawFd, dest: &SocketAddrV4, datagrams: &[&[u8]]) -> std::io::Result<usize> {
+    const CHUNK: usize = 16;
+    let mut name = sockaddr_v4(dest);
+    let mut sent = 0;
+    while sent < datagrams.len() {
+        let chunk = &datagrams[sent..(sent + CHUNK).min(datagrams.len())];
+        let mut iov: [libc::iovec; CHUNK] = core::array::from_fn(|i| libc::iovec {
+            iov_base: chunk
+                .get(i)
+                .map_or(std::ptr::null_mut(), |d| d.as_ptr().cast_mut().cast()),
+            iov_len: chunk.get(i).map_or(0, |d| d.len()),
+        });
+        // SAFETY: all-zero is a valid value of this plain C struct.
+        let mut msgs: [libc::mmsghdr; CHUNK] = unsafe { std::mem::zeroed() };
+        for i in 0..chunk.len() {
+            msgs[i].msg_hdr.msg_name = (&mut name as *mut libc::sockaddr_in).cast();
+            msgs[i].msg_hdr.msg_namelen =
+                std::mem::size_of::<libc::sockaddr_in>() as libc::socklen_t;
+            msgs[i].msg_hdr.msg_iov = &mut iov[i];
+            msgs[i].msg_hdr.msg_iovlen = 1;
+        }
+        // SAFETY: the first `chunk.len()` headers point at `name` and at iovecs over the
+        // caller's datagrams, alive for the call; the kernel only reads them.
+        let r = unsafe { libc::sendmmsg(fd, msgs.as_mut_ptr(), chunk.len() as libc::c_uint, 0) };
+        if r < 0 {
+            let e = std::io::Error::last_os_error();
+            if e.kind() == std::io::ErrorKind::Interrupted {
+                continue;
+            }
+            if sent > 0 {
+                return Ok(sent);
+            }
+            return Err(e);
+        }
+        if r == 0 {
+            break;
+        }
+        sent += r as usize;
+    }
+    Ok(sent)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::net::UdpSocket;
+    use std::os::fd::AsRawFd;
+
+    fn pair() -> (UdpSocket, UdpSocket, SocketAddrV4) {
+        let rx = UdpSocket::bind("127.0.0.1:0").unwrap();
+        rx.set_nonblocking(true).unwrap();
+        let tx = UdpSocket::bind("127.0.0.1:0").unwrap();
+        let dest = match rx.local_addr().unwrap() {
+            std::net::SocketAddr::V4(a) => a,
+            _ => unreachable!(),
+        };
+        (rx, tx, dest)
+    }
+
+    #[test]
+    fn a_batch_sent_is_received_whole_in_order_with_its_source() {
+        let (rx, tx, dest) = pair();
+        let data: Vec<Vec<u8>> = (0..20u8).map(|i| vec![i; 1 + i as usize]).collect();
+        let refs: Vec<&[u8]> = data.iter().map(Vec::as_slice).collect();
+        assert_eq!(send_batch(tx.as_raw_fd(), &dest, &refs).unwrap(), 20);
+        let mut batch = RecvBatch::<8, 64>::new();
+        let src = match tx.local_addr().unwrap() {
+            std::net::SocketAddr::V4(a) => a,
+            _ => unreachable!(),
+        };
+        let mut got = Vec::new();
+        for _ in 0..100 {
+            let n = recv_batch(rx.as_raw_fd(), &mut batch, 8).unwrap();
+            assert!(n <= 8);
+            for i in 0..n {
+                let (d, from) = batch.get(i);
+                assert_eq!(from, Some(src));
+                got.push(d.unwrap().to_vec());
+            }
+            if got.len() == 20 {
+                break;
+            }
+            std::thread::sleep(std::time::Duration::from_millis(1));
+        }
+        assert_eq!(got, data);
+        assert_eq!(
+            recv_batch(rx.as_raw_fd(), &mut batch, 8).unwrap(),
+            0,
+            "nothing left"
+        );
+        assert!(batch.is_empty());
+    }
+
+    #[test]
+    fn a_datagram_longer_than_the_buffer_is_reported_cut() {
+        let (rx, tx, dest) = pair();
+        let long = [7u8; 100];
+        assert_eq!(
+            send_batch(tx.as_raw_fd(), &dest, &[&long[..], &[1, 2]]).unwrap(),
+            2
+        );
+        let mut batch = RecvBatch::<4, 16>::new();
+        let mut seen = Vec::new();
+        for _ in 0..100 {
+            let n = recv_batch(rx.as_raw_fd(), &mut batch, 4).unwrap();
+            for i in 0..n {
+                seen.push(batch.get(i).0.map(<[u8]>::to_vec));
+            }
+            if seen.len() == 2 {
+                break;
+            }
+            std::thread::sleep(std::time::Duration::from_millis(1));
+        }
+        assert_eq!(seen, [None, Some(vec![1, 2])]);
+    }
+
+    #[test]
+    fn at_most_max_are_taken_and_the_rest_stays_queued() {
+        let (rx, tx, dest) = pair();
+        let data: Vec<[u8; 1]> = (0..5u8).map(|i| [i]).collect();
+        let refs: Vec<&[u8]> = data.iter().map(|d| &d[..]).collect();
+        assert_eq!(send_batch(tx.as_raw_fd(), &dest, &refs).unwrap(), 5);
+        std::thread::sleep(std::time::Duration::from_millis(20));
+        let mut batch = RecvBatch::<8, 8>::new();
+        assert_eq!(recv_batch(rx.as_raw_fd(), &mut batch, 2).unwrap(), 2);
+        assert_eq!(batch.get(1).0, Some(&[1u8][..]));
+        assert_eq!(recv_batch(rx.as_raw_fd(), &mut batch, 8).unwrap(), 3);
+        assert_eq!(batch.get(0).0, Some(&[2u8][..]));
+        assert_eq!(recv_batch(rx.as_raw_fd(), &mut batch, 0).unwrap(), 0);
+    }
+
+    #[test]
+    fn a_bad_descriptor_is_an_error() {
+        let mut batch = RecvBatch::<2, 8>::new();
+        assert!(recv_batch(-1, &mut batch, 2).is_err());
+        assert!(send_batch(-1, &SocketAddrV4::new(Ipv4Addr::LOCALHOST, 9), &[&[1]]).is_err());
+    }
+}
