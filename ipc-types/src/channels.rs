@@ -150,6 +150,8 @@ pub fn open_channel_as_owned<T: Message>(
         MAX_SAFETY_PUBLISHERS
     } else if name == OperatorCommand::SERVICE {
         MAX_OPERATOR_PUBLISHERS
+    } else if name == LogRecord::SERVICE {
+        MAX_LOG_PUBLISHERS
     } else {
         1
     };
@@ -227,6 +229,11 @@ pub fn sim_truth(node: &Node<Ipc>) -> Result<Channel<SimTruth>, ChannelError> {
 /// [`drain_safety`], never only the newest, and treat a malformed one as an e-stop.
 pub fn safety_command(node: &Node<Ipc>) -> Result<Channel<SafetyCommand>, ChannelError> {
     open_with_publishers::<SafetyCommand>(node, SafetyCommand::SERVICE, MAX_SAFETY_PUBLISHERS)
+}
+/// `husky/log`: every process's log lines; up to [`MAX_LOG_PUBLISHERS`] publishers (one per
+/// process). Nothing in a tick reads or writes it.
+pub fn log_record(node: &Node<Ipc>) -> Result<Channel<LogRecord>, ChannelError> {
+    open_with_publishers::<LogRecord>(node, LogRecord::SERVICE, MAX_LOG_PUBLISHERS)
 }
 /// `husky/record/progress`: the recorder's [`RecordProgress`].
 pub fn record_progress(node: &Node<Ipc>) -> Result<Channel<RecordProgress>, ChannelError> {

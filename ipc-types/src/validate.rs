@@ -179,3 +179,16 @@ pub(crate) fn check_enum(
         })
     }
 }
+
+/// A NUL-padded text field must be UTF-8 (it is read as a string).
+pub(crate) fn check_text(field: &'static str, bytes: &[u8]) -> Result<(), ValidationError> {
+    if core::str::from_utf8(bytes).is_ok() {
+        Ok(())
+    } else {
+        Err(ValidationError::UnknownEnum {
+            field,
+            index: None,
+            value: 0,
+        })
+    }
+}

@@ -51,6 +51,7 @@
 mod cycle;
 mod error;
 pub mod lifecycle;
+pub mod log_forward;
 mod logging;
 mod node;
 mod notify;

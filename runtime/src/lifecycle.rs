@@ -5,7 +5,8 @@
 //!
 //! 1. [`NodeShell::start`]: SIGINT/SIGTERM/SIGHUP to a stop request, the iceoryx2 node under
 //!    `ipc.prefix` (dead nodes cleaned up), a new epoch, the loop statistics (logged once a
-//!    second by their collector thread) and the NodeStatus publisher.
+//!    second by their collector thread), the NodeStatus publisher and the log forwarder (the
+//!    process's log lines on `husky/log`, [`crate::log_forward`]).
 //! 2. The process opens its ports and its devices.
 //! 3. [`NodeShell::ready`]: the systemd watchdog (pinged only while the loop makes progress), the
 //!    real-time settings of the spec (or normal scheduling), `READY=1`. Helper threads (the
@@ -30,6 +31,7 @@ use iceoryx2::node::Node;
 use iceoryx2::prelude::CallbackProgression;
 use ipc_types::{Health, Ipc, NodeStatus, Source};
 
+use crate::log_forward::LogForwarder;
 use crate::{
     Cycle, HelperThread, RtReport, RuntimeError, SdNotify, Shutdown, StatsReader, StatusPublisher,
     StatusUpdate, Tick, TickRecorder, apply_realtime, create_node, create_waitset,
@@ -89,6 +91,8 @@ pub struct NodeShell {
     lock_memory: bool,
     realtime: Option<RtProcess>,
     rt_report: Option<RtReport>,
+    /// Sends this process's log lines on `husky/log` (`None` without `init_tracing`).
+    _log: Option<LogForwarder>,
 }
 
 impl NodeShell {
@@ -116,6 +120,7 @@ impl NodeShell {
         };
         let status =
             StatusPublisher::new(&node, config, spec.name, spec.source, epoch, reader.clone())?;
+        let log = crate::log_forward::start_forwarder(config, spec.name, spec.source, epoch)?;
         Ok(Self {
             name: spec.name,
             shutdown,
@@ -132,6 +137,7 @@ impl NodeShell {
             lock_memory: config.realtime.lock_memory,
             realtime: spec.realtime.cloned(),
             rt_report: None,
+            _log: log,
         })
     }
 

@@ -6,6 +6,8 @@
 //! - `RUST_LOG`, when set, replaces `logging.level`.
 //! - Colour (ANSI) only on a terminal, and never when `NO_COLOR` is set to anything but the
 //!   empty string (<https://no-color.org>).
+//! - Every line also goes to the log channel `husky/log` once the process is a node
+//!   ([`crate::log_forward`]: never blocking the thread that logs).
 //! - iceoryx2's own log (it has its own logger) is forwarded into tracing at the same level,
 //!   under the target `iceoryx2`, so it lands in the journal with everything else.
 
@@ -18,6 +20,7 @@ use tracing_subscriber::layer::SubscriberExt;
 use tracing_subscriber::util::SubscriberInitExt;
 
 use crate::RuntimeError;
+use crate::log_forward::IpcLogLayer;
 
 /// Where log records go.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -80,6 +83,7 @@ pub fn init_tracing(logging: &Logging) -> Result<LogOutput, RuntimeError> {
             Ok(layer) => tracing_subscriber::registry()
                 .with(filter)
                 .with(layer)
+                .with(IpcLogLayer::new())
                 .try_init()
                 .map_err(|e| RuntimeError::Tracing {
                     reason: e.to_string(),
@@ -140,6 +144,7 @@ fn init_terminal(filter: EnvFilter, ansi: bool) -> Result<(), RuntimeError> {
                 .with_writer(std::io::stderr)
                 .with_ansi(ansi),
         )
+        .with(IpcLogLayer::new())
         .try_init()
         .map_err(|e| RuntimeError::Tracing {
             reason: e.to_string(),

@@ -24,6 +24,17 @@ impl Drop for HelperThread {
     }
 }
 
+impl HelperThread {
+    /// A thread of the caller's that stops when `stop` is set (checked at least every few
+    /// tens of milliseconds); set and joined on drop.
+    pub(crate) fn from_parts(stop: Arc<AtomicBool>, handle: JoinHandle<()>) -> Self {
+        Self {
+            stop,
+            handle: Some(handle),
+        }
+    }
+}
+
 /// Runs `job` every `interval` (first run one interval after the start) on a thread named
 /// `name`, with normal scheduling even when spawned from a SCHED_FIFO thread.
 pub(crate) fn spawn_periodic(

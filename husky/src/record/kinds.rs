@@ -3,13 +3,15 @@
 
 use iceoryx2::prelude::ZeroCopySend;
 use ipc_types::{
-    BodyState, ControllerTelemetry, GrfEstimate, Header, Ipc, JointCommand, JointState, Message,
-    NodeStatus, OperatorCommand, SUBSCRIBER_MAX_BUFFER, SafetyCommand, SimTruth, ThrustCommand,
+    BodyState, ControllerTelemetry, GrfEstimate, Header, Ipc, JointCommand, JointState, LogRecord,
+    Message, NodeStatus, OperatorCommand, SUBSCRIBER_MAX_BUFFER, SafetyCommand, SimTruth,
+    ThrustCommand,
 };
 use serde_json::Value;
 
 use super::Tap;
 use super::proto::{self, P};
+use super::wkt;
 
 macro_rules! message_kinds {
     ($($t:ident),* $(,)?) => {
@@ -79,8 +81,12 @@ macro_rules! message_kinds {
                     $(Self::$t => unsafe { <$t as ZeroCopySend>::type_name() },)*
                 }
             }
-            /// The JSON schema of the message, from the serde shape of its zeroed value.
+            /// The JSON schema of the message, from the serde shape of its zeroed value (the
+            /// log channel's: [`wkt::log_json_schema`]).
             pub fn json_schema(self) -> Value {
+                if self == Kind::LogRecord {
+                    return wkt::log_json_schema();
+                }
                 let v = match self {
                     $(Self::$t => serde_json::to_value($t::zeroed()),)*
                 };
@@ -99,13 +105,19 @@ macro_rules! message_kinds {
                 };
                 p.expect("every ipc-types struct has a protobuf form (tested)")
             }
-            /// The fully qualified protobuf message name (`husky.v1.BodyState`), the MCAP
-            /// schema name of the protobuf encoding.
+            /// The fully qualified protobuf message name (`husky.v1.BodyState`; the log
+            /// channel's `foxglove.Log`), the MCAP schema name of the protobuf encoding.
             pub fn proto_name(self) -> String {
+                if self == Kind::LogRecord {
+                    return wkt::LOG_SCHEMA.to_string();
+                }
                 proto::full_name(&self.proto_shape()).unwrap_or_default()
             }
             /// The encoded `FileDescriptorSet` of the message (the MCAP schema data).
             pub fn proto_schema(self) -> Vec<u8> {
+                if self == Kind::LogRecord {
+                    return wkt::log_proto_schema();
+                }
                 proto::file_descriptor_set(&self.proto_shape())
                     .expect("every ipc-types struct has a protobuf schema (tested)")
             }
@@ -132,6 +144,7 @@ message_kinds!(
     SimTruth,
     SafetyCommand,
     NodeStatus,
+    LogRecord,
 );
 
 /// Fields whose JSON form may be `null` (a non-finite value JSON has no number for), with what
@@ -183,6 +196,7 @@ pub fn channels() -> Vec<ChannelSpec> {
         fixed::<ControllerTelemetry>(Kind::ControllerTelemetry),
         fixed::<SimTruth>(Kind::SimTruth),
         fixed::<SafetyCommand>(Kind::SafetyCommand),
+        fixed::<LogRecord>(Kind::LogRecord),
     ];
     for node in crate::ops::KNOWN_NODES {
         v.push(ChannelSpec {

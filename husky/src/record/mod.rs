@@ -36,6 +36,7 @@ mod kinds;
 mod live;
 mod poll;
 pub mod proto;
+pub mod wkt;
 mod writer;
 
 use std::path::PathBuf;
@@ -109,10 +110,11 @@ impl Encoding {
             Self::Json => "jsonschema",
         }
     }
-    /// The schema name of a channel of `kind`.
+    /// The schema name of a channel of `kind` (the log channel's is `foxglove.Log` in both).
     pub fn schema_name(self, kind: Kind) -> String {
         match self {
             Self::Protobuf => kind.proto_name(),
+            Self::Json if kind == Kind::LogRecord => wkt::LOG_SCHEMA.to_string(),
             Self::Json => kind.type_name().to_string(),
         }
     }
@@ -123,11 +125,14 @@ impl Encoding {
             Self::Json => serde_json::to_vec(&kind.json_schema()).unwrap_or_default(),
         }
     }
-    /// Appends the message data of `msg` to `buf`.
-    pub fn write(self, msg: &AnyMsg, buf: &mut Vec<u8>) -> anyhow::Result<()> {
-        match self {
-            Self::Protobuf => msg.write_proto(buf)?,
-            Self::Json => msg.write_json(buf)?,
+    /// Appends the message data of `msg`, logged at `log_time`, to `buf` (a log line is a
+    /// `foxglove.Log` stamped with its log time).
+    pub fn write(self, msg: &AnyMsg, log_time: u64, buf: &mut Vec<u8>) -> anyhow::Result<()> {
+        match (self, msg) {
+            (Self::Protobuf, AnyMsg::LogRecord(r)) => wkt::write_log_proto(r, log_time, buf)?,
+            (Self::Json, AnyMsg::LogRecord(r)) => wkt::write_log_json(r, log_time, buf)?,
+            (Self::Protobuf, _) => msg.write_proto(buf)?,
+            (Self::Json, _) => msg.write_json(buf)?,
         }
         Ok(())
     }
@@ -588,8 +593,12 @@ mod tests {
     #[test]
     fn every_kind_has_a_protobuf_schema_named_in_the_husky_v1_package() {
         for s in channels() {
-            assert!(s.kind.proto_name().starts_with("husky.v1."), "{}", s.topic);
             assert!(!s.kind.proto_schema().is_empty());
+            if s.kind == Kind::LogRecord {
+                assert_eq!(s.kind.proto_name(), "foxglove.Log");
+                continue;
+            }
+            assert!(s.kind.proto_name().starts_with("husky.v1."), "{}", s.topic);
         }
     }
 
@@ -605,6 +614,10 @@ mod tests {
         for s in channels() {
             let schema = s.kind.json_schema();
             assert_eq!(schema["type"], "object", "{}", s.topic);
+            if s.kind == Kind::LogRecord {
+                assert_eq!(schema["title"], "foxglove.Log");
+                continue;
+            }
             assert_eq!(
                 schema["properties"]["header"]["properties"]["seq"]["type"],
                 "integer"

@@ -77,9 +77,13 @@ impl TimeBase {
 }
 
 impl Kind {
-    /// True for the channels stamped on the plant's clock (simulated time in lockstep).
+    /// True for the channels stamped on the plant's clock (simulated time in lockstep); the
+    /// processes' own (status, safety, log lines) are stamped `CLOCK_MONOTONIC` always.
     pub fn on_plant_clock(self) -> bool {
-        !matches!(self, Kind::NodeStatus | Kind::SafetyCommand)
+        !matches!(
+            self,
+            Kind::NodeStatus | Kind::SafetyCommand | Kind::LogRecord
+        )
     }
 }
 

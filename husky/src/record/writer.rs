@@ -40,7 +40,7 @@ pub(crate) fn writer_thread(
         let h = *item.msg.header();
         buf.clear();
         let r = (|| -> anyhow::Result<()> {
-            encoding.write(&item.msg, &mut buf)?;
+            encoding.write(&item.msg, item.log_time, &mut buf)?;
             let header = mcap::records::MessageHeader {
                 channel_id: ids[item.channel],
                 // The MCAP field is 32 bits; the full seq is in the message.

@@ -30,12 +30,14 @@ macro_rules! message_header {
 }
 
 mod commands;
+mod log;
 mod plant;
 mod safety;
 mod status;
 mod telemetry;
 
 pub use commands::*;
+pub use log::*;
 pub use plant::*;
 pub use safety::*;
 pub use status::*;
@@ -165,6 +167,7 @@ const _: () = assert!(core::mem::size_of::<SafetyCommand>() == 32 + 8 + 24);
 const _: () = assert!(core::mem::size_of::<RecordProgress>() == 32 + 16);
 const _: () = assert!(core::mem::size_of::<Counter>() == 32);
 const _: () = assert!(core::mem::size_of::<NodeStatus>() == 32 + 120 + 8 + 64 + 16 + 32 * 12);
+const _: () = assert!(core::mem::size_of::<LogRecord>() == 32 + 16 + 24 + 64 + 96 + 512);
 const _: () = assert!(core::mem::align_of::<JointState>() == 8);
 
 /// Serde for the NUL-padded text fields: a JSON string (the recorder's encoding), not an array

@@ -5,7 +5,7 @@ use serde::{Deserialize, Serialize};
 
 use super::{Header, Message, read_name, text, write_name};
 use crate::raw_enum;
-use crate::validate::{ValidationError, check_enum};
+use crate::validate::{ValidationError, check_enum, check_text};
 
 raw_enum! {
     /// What a [`SafetyCommand`] asks for. Raw value in [`SafetyCommand::action`].
@@ -85,14 +85,7 @@ impl Message for SafetyCommand {
             self.action,
             SafetyAction::from_raw(self.action).is_some(),
         )?;
-        if core::str::from_utf8(&self.origin).is_err() {
-            return Err(ValidationError::UnknownEnum {
-                field: "safety_command.origin",
-                index: None,
-                value: 0,
-            });
-        }
-        Ok(())
+        check_text("safety_command.origin", &self.origin)
     }
     fn zeroed() -> Self {
         Self {

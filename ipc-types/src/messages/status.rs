@@ -5,7 +5,7 @@ use serde::{Deserialize, Serialize};
 
 use super::{Header, Message, read_name, text, write_name};
 use crate::raw_enum;
-use crate::validate::{ValidationError, check_enum};
+use crate::validate::{ValidationError, check_enum, check_text};
 
 raw_enum! {
     /// Health of a node. Raw value in [`NodeStatus::health`].
@@ -116,14 +116,7 @@ impl Message for NodeStatus {
     fn validate(&self) -> Result<(), ValidationError> {
         self.header.validate()?;
         check_enum("node_status.health", self.health, self.health().is_some())?;
-        if core::str::from_utf8(&self.node).is_err() {
-            return Err(ValidationError::UnknownEnum {
-                field: "node_status.node",
-                index: None,
-                value: 0,
-            });
-        }
-        Ok(())
+        check_text("node_status.node", &self.node)
     }
     fn zeroed() -> Self {
         Self {
