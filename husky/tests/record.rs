@@ -24,6 +24,7 @@ use record_support::{
     PATIENCE, Proc, TempDir, assert_every_channel_typed, peer, prefix, read_with_python,
     read_with_python_args, start_recorder,
 };
+use record_support::{assert_enum_names, enum_values};
 
 #[test]
 fn lockstep_run_recording_has_every_channel_with_schemas_and_every_tick() {
@@ -389,7 +390,8 @@ fn live_view_accepts_a_websocket_client_and_advertises_every_channel() {
 }
 
 /// A message of `T` whose every field is set and distinct (non-integer doubles of both signs,
-/// an epoch above 2^53, text), the nullable fields (`erg_margin`) at +inf.
+/// an epoch above 2^53, text), the nullable fields (`erg_margin`) at +inf, the enum fields at
+/// a named value.
 fn distinct<T: Message>(k: u64, kind: Kind) -> T {
     fn fill(v: &mut Value, i: &mut u64) {
         match v {
@@ -416,6 +418,10 @@ fn distinct<T: Message>(k: u64, kind: Kind) -> T {
     fill(&mut v, &mut i);
     v["header"]["epoch"] = serde_json::json!((1u64 << 60) + k);
     v["header"]["seq"] = serde_json::json!(k);
+    for e in enum_values(kind) {
+        *v.pointer_mut(&format!("/{}", e.path.replace('.', "/")))
+            .expect("enum field") = serde_json::json!(e.raw);
+    }
     for (nk, field, _) in record::NULLABLE {
         if *nk == kind {
             v[*field] = Value::Null;
@@ -532,6 +538,11 @@ fn every_field_round_trips(encoding: record::Encoding) {
         let got = &read["channels"][topic]["messages"];
         assert_eq!(got.as_array().map(Vec::len), Some(1), "{topic}: {got}");
         assert_eq!(&got[0], v, "{topic}");
+    }
+    for spec in record::channels() {
+        if want.contains_key(&spec.topic) {
+            assert_enum_names(&read, &spec.topic, spec.kind, encoding);
+        }
     }
 }
 

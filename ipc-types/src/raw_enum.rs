@@ -19,11 +19,13 @@
 /// assert_eq!(Lamp::On.raw(), 1);
 /// assert_eq!(Lamp::On.name(), "on");
 /// assert_eq!(Lamp::ALL, [Lamp::Off, Lamp::On]);
+/// assert_eq!(Lamp::VARIANT_NAMES, ["Off", "On"]);
 /// ```
 ///
 /// The enumeration gets `#[repr($repr)]` with the values as its discriminants, the attributes
 /// written before it (documentation, derives), and:
 /// - `ALL`: every variant, in the order written (write them in raw order);
+/// - `VARIANT_NAMES`: their Rust names, in the same order;
 /// - `from_raw(v) -> Option<Self>`: the variant of raw value `v`, `None` for an unknown one;
 /// - `raw(self) -> $repr`: the raw value;
 /// - `name(self) -> &'static str`, only when every variant has a `=> "name"`.
@@ -74,6 +76,11 @@ macro_rules! raw_enum {
         impl $name {
             /// Every variant, in raw order.
             $vis const ALL: [Self; [$(stringify!($variant)),+].len()] = [$(Self::$variant),+];
+
+            /// The variants' names as written in Rust (`Hold`, `EStop`), in the order of `ALL`
+            /// (the recorder's protobuf enum values).
+            $vis const VARIANT_NAMES: [&'static str; [$(stringify!($variant)),+].len()] =
+                [$(stringify!($variant)),+];
 
             /// Decodes a raw value; `None` for an unknown one.
             $vis const fn from_raw(v: $repr) -> Option<Self> {

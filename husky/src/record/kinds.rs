@@ -96,6 +96,7 @@ macro_rules! message_kinds {
                     m.insert("title".into(), self.type_name().into());
                 }
                 patch_nullable(self, &mut s);
+                patch_enums(&self.proto_shape(), &mut s);
                 s
             }
             /// The protobuf shape of the message (its zeroed value's [`P`]).
@@ -162,6 +163,28 @@ fn patch_nullable(kind: Kind, schema: &mut Value) {
             && let Some(p) = schema.pointer_mut(&format!("/properties/{field}"))
         {
             *p = serde_json::json!({"type": ["number", "null"], "description": what});
+        }
+    }
+}
+
+/// The enum fields' names in the JSON schema: a title (the protobuf type) and a description
+/// of every value (`ControllerMode: 0 Idle, 1 Standing, ...`); the values stay numbers.
+fn patch_enums(shape: &P, schema: &mut Value) {
+    let P::Msg(name, fields) = shape else { return };
+    for e in super::enums::enum_fields() {
+        let pointer = if e.message == *name {
+            format!("/properties/{}", e.field)
+        } else if e.message == "Header" && fields.iter().any(|(f, _)| *f == "header") {
+            format!("/properties/header/properties/{}", e.field)
+        } else {
+            continue;
+        };
+        if let Some(p) = schema.pointer_mut(&pointer) {
+            *p = serde_json::json!({
+                "type": "integer",
+                "title": format!("{}.{}", proto::PACKAGE, e.type_path()),
+                "description": e.describe(),
+            });
         }
     }
 }

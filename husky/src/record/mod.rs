@@ -32,6 +32,7 @@
 
 mod csv;
 pub mod disk;
+pub mod enums;
 mod kinds;
 mod live;
 mod poll;

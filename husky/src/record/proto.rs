@@ -8,6 +8,8 @@
 //! - `u8`/`u16`/`u32` are `uint32`, `u64` is `uint64` (so an epoch above 2^53 keeps every
 //!   bit: protobuf decoders give it as a 64-bit integer), `f64` is `double` (`+inf`, e.g.
 //!   `erg_margin` while standing, is carried as it is), text fields are `string`;
+//! - a raw enumeration (`mode`, `source`, `health`, `action`: [`super::enums`]) is a protobuf
+//!   `enum` nested in its message, with the Rust variant names (the same varint on the wire);
 //! - a fixed-length array of numbers is a packed `repeated` field; an array of arrays
 //!   (`foot_force: [[f64; 3]; 4]`) is a `repeated husky.v1.Doubles` (one message with a packed
 //!   `repeated double values = 1` per row); an array of structs (`counters`) is a `repeated`
@@ -293,11 +295,15 @@ fn describe(
     }
     let mut d = DescriptorProto {
         name: Some(name.to_string()),
+        enum_type: super::enums::nested_in(name),
         ..Default::default()
     };
     for (i, (fname, p)) in fields.iter().enumerate() {
         let n = i as i32 + 1;
         let f = match p {
+            P::U32(_) if let Some(e) = super::enums::enum_of(name, fname) => {
+                field(fname, n, Label::Optional, Type::Enum, Some(&e.type_path()))
+            }
             P::Msg(sub, sub_fields) => {
                 describe(sub, sub_fields, out)?;
                 field(fname, n, Label::Optional, Type::Message, Some(sub))

@@ -359,3 +359,73 @@ pub fn start_recorder(prefix: &str, encoding: record::Encoding, out: &Path) -> P
     rec.line_starting(record::READY_LINE);
     rec
 }
+
+/// An enum field of a message, at the value the test sets it to (a valid, non-zero one: its
+/// last), with its protobuf type and the name of that value.
+pub struct EnumValue {
+    /// `mode`, `header.source`.
+    pub path: String,
+    pub raw: u32,
+    /// `husky.v1.Header.Source`.
+    pub ty: String,
+    pub name: String,
+}
+
+/// The enum fields of the message of `kind` (record::enums).
+pub fn enum_values(kind: record::Kind) -> Vec<EnumValue> {
+    let record::proto::P::Msg(message, _) = kind.proto_shape() else {
+        panic!("{kind:?} is not a message");
+    };
+    record::enums::enum_fields()
+        .into_iter()
+        .filter_map(|e| {
+            let path = if e.message == message {
+                e.field.to_string()
+            } else if e.message == "Header" {
+                format!("header.{}", e.field)
+            } else {
+                return None;
+            };
+            let (name, raw) = *e.values.last().expect("values");
+            Some(EnumValue {
+                path,
+                raw,
+                ty: format!("{}.{}", record::proto::PACKAGE, e.type_path()),
+                name: name.to_string(),
+            })
+        })
+        .collect()
+}
+
+/// The enum fields as the file names them: in protobuf the reader's names of the message's
+/// values, in JSON the schema's title and description (the values stay numbers).
+pub fn assert_enum_names(
+    read: &Value,
+    topic: &str,
+    kind: record::Kind,
+    encoding: record::Encoding,
+) {
+    let c = &read["channels"][topic];
+    let want = enum_values(kind);
+    assert!(!want.is_empty(), "{topic}: every message has header.source");
+    for e in &want {
+        match encoding {
+            record::Encoding::Protobuf => {
+                let got = &c["enum_names"][0][&e.path];
+                assert_eq!(
+                    got,
+                    &serde_json::json!([e.ty, e.name]),
+                    "{topic} {}",
+                    e.path
+                );
+            }
+            record::Encoding::Json => {
+                let p = format!("/properties/{}", e.path.replace('.', "/properties/"));
+                let s = c["schema"].pointer(&p).expect("schema of the field");
+                assert_eq!(s["title"], e.ty.as_str(), "{topic} {}", e.path);
+                let d = s["description"].as_str().unwrap_or("");
+                assert!(d.contains(&format!("{} {}", e.raw, e.name)), "{topic}: {d}");
+            }
+        }
+    }
+}
