@@ -19,35 +19,20 @@ use serde_json::Value;
 mod common;
 mod record_support;
 
-use common::{assert_released, husky, prefix_config};
+use common::{assert_released, prefix_config};
 use record_support::{
     PATIENCE, Proc, TempDir, assert_every_channel_typed, peer, prefix, read_with_python,
     read_with_python_args, start_recorder,
 };
-use record_support::{assert_enum_names, enum_values};
+use record_support::{assert_enum_names, enum_values, lockstep_run};
 
 #[test]
 fn lockstep_run_recording_has_every_channel_with_schemas_and_every_tick() {
     let p = prefix();
     let dir = TempDir::new();
     let run_dir = dir.0.join("run");
-    let out = husky(
-        &p,
-        &[
-            "run",
-            "--lockstep",
-            "--duration",
-            "1",
-            "--json",
-            "--out",
-            run_dir.to_str().expect("utf-8 path"),
-        ],
-    )
-    .stderr(Stdio::inherit())
-    .output()
-    .expect("husky run");
-    assert!(out.status.success(), "husky run failed: {:?}", out.status);
-    let printed: Value = serde_json::from_slice(&out.stdout).expect("JSON summary");
+    let stdout = lockstep_run(&p, &run_dir);
+    let printed: Value = serde_json::from_slice(&stdout).expect("JSON summary");
     let ticks = printed["summary"]["ticks"].as_u64().expect("ticks");
     assert!(ticks >= 4000, "{ticks} ticks for 2.5 s at 2 kHz");
     assert_released(&p);

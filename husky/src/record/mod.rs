@@ -37,6 +37,7 @@ mod kinds;
 mod live;
 mod poll;
 pub mod proto;
+pub mod viz;
 pub mod wkt;
 mod writer;
 
@@ -57,7 +58,7 @@ pub(crate) use live::{Live, start_live};
 pub use poll::TimeBase;
 pub(crate) use poll::{Item, Poller, Tap, Tapped, open_due};
 pub use writer::METADATA_NAME;
-pub(crate) use writer::{WriterProgress, open_mcap, writer_thread};
+pub(crate) use writer::{VizSink, WriterProgress, open_mcap, writer_thread};
 
 /// The recorder's node name (its status channel is `husky/status/recorder`).
 pub const NODE_NAME: &str = "recorder";
@@ -263,7 +264,7 @@ pub fn record(a: &RecordArgs) -> anyhow::Result<RecordReport> {
     let specs = channels();
     let mcap_path = out.join(MCAP_FILE);
     let time = TimeBase::now(a.lockstep);
-    let sinks = Sinks::open(a, &config.record, &out, &specs, &time)?;
+    let sinks = Sinks::open(a, &config, &out, &specs, &time)?;
 
     // The node lifecycle without a periodic loop: no statistics, normal scheduling; the
     // watchdog watches the poll loop's iterations.
@@ -431,17 +432,24 @@ struct Sinks {
     ids: Vec<u16>,
     csv: Option<CsvSet>,
     live: Option<Live>,
+    viz: Option<VizSink>,
 }
 
 impl Sinks {
     fn open(
         a: &RecordArgs,
-        limits: &husky_config::Record,
+        config: &husky_config::Config,
         out: &std::path::Path,
         specs: &[ChannelSpec],
         time: &TimeBase,
     ) -> anyhow::Result<Self> {
-        let (mcap, ids) = open_mcap(&out.join(MCAP_FILE), specs, a.encoding, time)?;
+        let limits = &config.record;
+        let (mut mcap, ids) = open_mcap(&out.join(MCAP_FILE), specs, a.encoding, time)?;
+        // The 3D channels are Foxglove's protobuf schemas: protobuf recordings only.
+        let viz = match a.encoding {
+            Encoding::Protobuf => Some(VizSink::add(&mut mcap, config)?),
+            Encoding::Json => None,
+        };
         let csv = if a.csv {
             let dir = out.join(CSV_DIR);
             std::fs::create_dir_all(&dir)
@@ -464,6 +472,7 @@ impl Sinks {
             ids,
             csv,
             live,
+            viz,
         })
     }
 
@@ -480,10 +489,11 @@ impl Sinks {
             ids,
             csv,
             live,
+            viz,
         } = self;
         std::thread::Builder::new()
             .name("record-writer".into())
-            .spawn(move || writer_thread(rx, mcap, ids, encoding, csv, live, progress, path))
+            .spawn(move || writer_thread(rx, mcap, ids, encoding, csv, live, viz, progress, path))
             .context("cannot start the writer thread")
     }
 }

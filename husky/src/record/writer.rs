@@ -10,6 +10,11 @@ use std::sync::mpsc::Receiver;
 
 use anyhow::Context;
 
+use foxglove::Encode;
+use foxglove::messages::{FrameTransform, SceneUpdate};
+use prost::Message as _;
+
+use super::viz::{SCENE_TOPIC, TF_TOPIC, Viz};
 use super::{CHUNK_SIZE, ChannelSpec, CsvSet, Encoding, Item, Live, TimeBase};
 
 /// Counters the writer thread shares with the progress line.
@@ -31,6 +36,7 @@ pub(crate) fn writer_thread(
     encoding: Encoding,
     mut csv: Option<CsvSet>,
     mut live: Option<Live>,
+    mut viz: Option<VizSink>,
     progress: Arc<WriterProgress>,
     path: PathBuf,
 ) -> anyhow::Result<u64> {
@@ -54,6 +60,9 @@ pub(crate) fn writer_thread(
             }
             if let Some(c) = csv.as_mut() {
                 c.write(item.channel, &item.msg)?;
+            }
+            if let Some(v) = viz.as_mut() {
+                v.write(&mut mcap, &item)?;
             }
             Ok(())
         })();
@@ -89,6 +98,64 @@ pub(crate) fn writer_thread(
     finished?;
     csv_done.context("writing the CSV files")?;
     Ok(std::fs::metadata(&path).map(|m| m.len()).unwrap_or(0))
+}
+
+/// The derived 3D channels ([`super::viz`]) and their MCAP channel ids.
+pub(crate) struct VizSink {
+    viz: Viz,
+    transform: u16,
+    scene: u16,
+    seq: u32,
+    buf: Vec<u8>,
+}
+
+impl VizSink {
+    /// Adds the two channels (protobuf, Foxglove's schemas) to `w`.
+    pub fn add(
+        w: &mut mcap::Writer<BufWriter<File>>,
+        config: &husky_config::Config,
+    ) -> anyhow::Result<Self> {
+        let mut channel = |topic: &str, schema: Option<foxglove::Schema>| -> anyhow::Result<u16> {
+            let s = schema.context("a foxglove message without its schema")?;
+            let sid = w.add_schema(&s.name, &s.encoding, &s.data)?;
+            Ok(w.add_channel(sid, topic, "protobuf", &BTreeMap::new())?)
+        };
+        let transform = channel(TF_TOPIC, FrameTransform::get_schema())?;
+        let scene = channel(SCENE_TOPIC, SceneUpdate::get_schema())?;
+        Ok(Self {
+            viz: Viz::new(config),
+            transform,
+            scene,
+            seq: 0,
+            buf: Vec::new(),
+        })
+    }
+
+    /// Takes `item`; writes a frame when one is due.
+    fn write(
+        &mut self,
+        mcap: &mut mcap::Writer<BufWriter<File>>,
+        item: &Item,
+    ) -> anyhow::Result<()> {
+        let Some(f) = self.viz.take(&item.msg, item.log_time) else {
+            return Ok(());
+        };
+        for (channel_id, data) in [
+            (self.transform, f.transform.encode_to_vec()),
+            (self.scene, f.scene.encode_to_vec()),
+        ] {
+            self.buf = data;
+            let header = mcap::records::MessageHeader {
+                channel_id,
+                sequence: self.seq,
+                log_time: item.log_time,
+                publish_time: f.stamp_ns,
+            };
+            mcap.write_to_known_channel(&header, &self.buf)?;
+        }
+        self.seq = self.seq.wrapping_add(1);
+        Ok(())
+    }
 }
 
 /// Creates the MCAP file with every channel, its schema and the `husky` metadata record.

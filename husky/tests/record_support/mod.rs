@@ -429,3 +429,25 @@ pub fn assert_enum_names(
         }
     }
 }
+
+/// `husky run --lockstep --duration 1 --json --out RUN_DIR` under `prefix`, which must succeed;
+/// its stdout (the JSON summary).
+pub fn lockstep_run(prefix: &str, run_dir: &Path) -> Vec<u8> {
+    let out = husky(
+        prefix,
+        &[
+            "run",
+            "--lockstep",
+            "--duration",
+            "1",
+            "--json",
+            "--out",
+            run_dir.to_str().expect("utf-8 path"),
+        ],
+    )
+    .stderr(Stdio::inherit())
+    .output()
+    .expect("husky run");
+    assert!(out.status.success(), "husky run failed: {:?}", out.status);
+    out.stdout
+}
