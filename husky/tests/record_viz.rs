@@ -1,7 +1,7 @@
 //! The robot for Foxglove's 3D panel (issue 20): a lockstep run's recording has the world ->
 //! body transform and the robot's scene, decoded by the Python `mcap` reader with the file's
 //! schemas (Foxglove's), each transform a BodyState's pose, at most 50 Hz, the feet on the
-//! ground while it stands.
+//! ground; and the Foxglove layout of the repository names only what such a recording has.
 
 use std::process::{Command, Stdio};
 
@@ -53,6 +53,83 @@ with open(sys.argv[1], "rb") as f:
 out["tf_unmatched"] = sum(1 for p in transforms if p not in poses)
 print(json.dumps(out))
 "#;
+
+/// Every topic and path of the Foxglove layout (argv[2]) against a recording (argv[1]): a
+/// topic must be a channel; a path `topic.field[i].field...` must name fields of the topic's
+/// schema, index repeated fields within the first message's length and end at a number; every
+/// panel a layout (or a tab's) names must be configured.
+const LAYOUT_CHECKER: &str = r#"
+import json, re, sys
+from mcap.reader import make_reader
+from mcap_protobuf.decoder import DecoderFactory
+layout = json.load(open(sys.argv[2]))
+cfg = layout["configById"]
+refs, bad = [], []
+def panels(node):
+    if isinstance(node, str):
+        return [node]
+    return panels(node["first"]) + panels(node["second"]) if isinstance(node, dict) else []
+ids = panels(layout["layout"])
+for pid, c in cfg.items():
+    for s in c.get("paths", []):
+        refs.append((pid, s["value"], "path"))
+    if "topicToRender" in c:
+        refs.append((pid, c["topicToRender"], "topic"))
+    for t in c.get("topics", {}):
+        refs.append((pid, t, "topic"))
+    for tab in c.get("tabs", []):
+        ids += panels(tab["layout"])
+bad += [f"panel {i} is not configured" for i in ids if i not in cfg]
+bad += [f"panel {p} is in no layout" for p in cfg if p not in ids]
+with open(sys.argv[1], "rb") as f:
+    reader = make_reader(f, decoder_factories=[DecoderFactory()])
+    topics = {c.topic for c in reader.get_summary().channels.values()}
+    def topic_of(ref):
+        return max((t for t in topics if ref.startswith(t + ".")), key=len, default=None)
+    wanted = {topic_of(r) for _, r, k in refs if k == "path"} - {None}
+    first = {}
+    for schema, ch, msg, m in reader.iter_decoded_messages(topics=sorted(wanted)):
+        first.setdefault(ch.topic, m)
+        if len(first) == len(wanted):
+            break
+for pid, ref, kind in refs:
+    if kind == "topic":
+        if ref not in topics:
+            bad.append(f"{pid}: no topic {ref}")
+        continue
+    topic = topic_of(ref)
+    if topic is None or topic not in first:
+        bad.append(f"{pid}: {ref}: no such topic, or no message on it")
+        continue
+    v = first[topic]
+    for part in ref[len(topic) + 1:].split("."):
+        mm = re.fullmatch(r"(\w+)(?:\[(\d+)\])?", part)
+        fd = v.DESCRIPTOR.fields_by_name.get(mm.group(1)) if mm and hasattr(v, "DESCRIPTOR") else None
+        if fd is None:
+            bad.append(f"{pid}: {ref}: no field {part}")
+            break
+        v = getattr(v, fd.name)
+        rep = fd.is_repeated if hasattr(fd, "is_repeated") else fd.label == fd.LABEL_REPEATED
+        if mm.group(2) is not None:
+            i = int(mm.group(2))
+            if not rep or i >= len(v):
+                bad.append(f"{pid}: {ref}: {part} is out of range or not repeated")
+                break
+            v = v[i]
+        elif rep:
+            bad.append(f"{pid}: {ref}: {part} is a list")
+            break
+    else:
+        if isinstance(v, bool) or not isinstance(v, (int, float)):
+            bad.append(f"{pid}: {ref}: not a number")
+print(json.dumps({"refs": len(refs), "panels": len(ids), "bad": bad}))
+"#;
+
+/// The layout file of the repository (docs/recording.md, "Foxglove layout").
+const LAYOUT: &str = concat!(
+    env!("CARGO_MANIFEST_DIR"),
+    "/../tools/foxglove/husky-layout.json"
+);
 
 #[test]
 fn a_lockstep_recording_shows_the_robot_in_foxglove_3d() {
@@ -117,4 +194,18 @@ fn a_lockstep_recording_shows_the_robot_in_foxglove_3d() {
         );
         assert!(z.iter().filter(|z| z.abs() < 0.03).count() >= 2, "{z:?}");
     }
+
+    // The layout file: its every topic and path is in this recording.
+    let py = Command::new(peer::python())
+        .arg("-c")
+        .arg(LAYOUT_CHECKER)
+        .arg(run_dir.join(record::MCAP_FILE))
+        .arg(LAYOUT)
+        .stderr(Stdio::inherit())
+        .output()
+        .expect("python");
+    assert!(py.status.success(), "the layout checker failed");
+    let r: Value = serde_json::from_slice(&py.stdout).expect("checker JSON");
+    assert_eq!(r["bad"], serde_json::json!([]), "{r}");
+    assert!(r["refs"].as_u64().expect("refs") > 60, "{r}");
 }
