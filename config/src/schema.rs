@@ -708,6 +708,12 @@ pub struct Record {
     /// Free space of the recording's file system below this, MB (1e6 bytes): the recording
     /// stops, its file finished and readable. 0: no limit.
     pub min_free_mb: f64,
+    /// A recording file larger than this, MB (1e6 bytes), is finished and the run goes on in
+    /// the next file (`recording-002.mcap`, ...). 0: no split by size.
+    pub split_mb: f64,
+    /// A recording file older than this, minutes, is finished and the run goes on in the next
+    /// file. 0: no split by time.
+    pub split_minutes: f64,
     /// The live view (`--live`) sends each channel at most this often, Hz (the file keeps every
     /// message). 0: every message.
     pub live_max_hz: f64,

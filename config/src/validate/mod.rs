@@ -65,6 +65,8 @@ fn record(c: &Config, v: &mut V) {
     let r = &c.record;
     v.non_negative("record.quota_gb", r.quota_gb);
     v.non_negative("record.min_free_mb", r.min_free_mb);
+    v.non_negative("record.split_mb", r.split_mb);
+    v.non_negative("record.split_minutes", r.split_minutes);
     v.non_negative("record.live_max_hz", r.live_max_hz);
     for (i, e) in r.live_channel_hz.iter().enumerate() {
         if let Err(why) = crate::parse_live_entry(e) {

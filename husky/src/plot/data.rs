@@ -55,6 +55,23 @@ pub struct RunData {
 pub const MAX_MCAP_BYTES: u64 = 4 << 30;
 
 impl RunData {
+    /// [`RunData::from_mcap`] of every part of a run (`record.split_mb`, `split_minutes`), in
+    /// order, as one run.
+    pub fn from_parts(paths: &[std::path::PathBuf]) -> Result<RunData, LoadError> {
+        let mut data = RunData::default();
+        for p in paths {
+            let part = RunData::from_mcap(p)?;
+            data.joint_state.extend(part.joint_state);
+            data.body_state.extend(part.body_state);
+            data.grf.extend(part.grf);
+            data.telemetry.extend(part.telemetry);
+            data.truth.extend(part.truth);
+            data.warnings.extend(part.warnings);
+        }
+        data.sort();
+        Ok(data)
+    }
+
     /// Reads every message of the channels above from an MCAP recording (message encoding
     /// `protobuf` or `json`, as `husky record` writes them). Other channels are ignored.
     ///

@@ -142,11 +142,12 @@ pub fn plot_run(run_dir: &Path, out: &Path, opts: &PlotOptions) -> Result<PlotRe
     if !run_dir.is_dir() {
         return Err(PlotError::NoRunDir(run_dir.display().to_string()));
     }
-    let rec = run_dir.join("recording.mcap");
-    if !rec.is_file() {
+    let parts = crate::record::parts::run_parts(run_dir);
+    if parts.is_empty() {
+        let rec = run_dir.join(crate::record::MCAP_FILE);
         return Err(PlotError::NoRecording(rec.display().to_string()));
     }
-    let data = RunData::from_mcap(&rec)?;
+    let data = RunData::from_parts(&parts)?;
     let mut report = PlotReport::default();
     report.notes.extend(data.warnings.iter().cloned());
     let rc = run_config(run_dir, &mut report.notes);

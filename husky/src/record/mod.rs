@@ -35,6 +35,7 @@ pub mod disk;
 pub mod enums;
 mod kinds;
 mod live;
+pub mod parts;
 mod poll;
 pub mod proto;
 pub mod viz;
@@ -288,7 +289,7 @@ pub fn record(a: &RecordArgs) -> anyhow::Result<RecordReport> {
 
     let progress = Arc::new(WriterProgress::default());
     let (tx, rx) = std::sync::mpsc::sync_channel::<Item>(QUEUE_DEPTH);
-    let writer = sinks.spawn_writer(rx, Arc::clone(&progress), mcap_path.clone(), a.encoding)?;
+    let writer = sinks.spawn_writer(rx, Arc::clone(&progress), a.encoding)?;
 
     announce(a, &taps, &mcap_path, &guard, &config.record);
     shell.ready("recording")?;
@@ -426,13 +427,11 @@ fn make_run_dir(a: &RecordArgs, limits: &husky_config::Record) -> anyhow::Result
     Ok(out)
 }
 
-/// Where the writer thread writes: the MCAP file, the CSV set, the live view.
+/// Where the writer thread writes: the MCAP parts, the CSV set, the live view.
 struct Sinks {
-    mcap: mcap::Writer<std::io::BufWriter<std::fs::File>>,
-    ids: Vec<u16>,
+    parts: parts::McapParts,
     csv: Option<CsvSet>,
     live: Option<Live>,
-    viz: Option<VizSink>,
 }
 
 impl Sinks {
@@ -443,13 +442,7 @@ impl Sinks {
         specs: &[ChannelSpec],
         time: &TimeBase,
     ) -> anyhow::Result<Self> {
-        let limits = &config.record;
-        let (mut mcap, ids) = open_mcap(&out.join(MCAP_FILE), specs, a.encoding, time)?;
-        // The 3D channels are Foxglove's protobuf schemas: protobuf recordings only.
-        let viz = match a.encoding {
-            Encoding::Protobuf => Some(VizSink::add(&mut mcap, config)?),
-            Encoding::Json => None,
-        };
+        let parts = parts::McapParts::open(out, specs, a.encoding, time, config)?;
         let csv = if a.csv {
             let dir = out.join(CSV_DIR);
             std::fs::create_dir_all(&dir)
@@ -460,40 +453,27 @@ impl Sinks {
         };
         let live = match &a.live {
             Some(addr) => {
-                let l = start_live(addr, specs, a.encoding, limits)?;
+                let l = start_live(addr, specs, a.encoding, &config.record)?;
                 let host = addr.rsplit_once(':').map_or("127.0.0.1", |(h, _)| h);
                 crate::errln!("{LIVE_LINE}{host}:{}", l.port());
                 Some(l)
             }
             None => None,
         };
-        Ok(Self {
-            mcap,
-            ids,
-            csv,
-            live,
-            viz,
-        })
+        Ok(Self { parts, csv, live })
     }
 
-    /// The writer thread over these sinks, fed by `rx`; it returns the MCAP file's size.
+    /// The writer thread over these sinks, fed by `rx`; it returns the bytes of the MCAP parts.
     fn spawn_writer(
         self,
         rx: std::sync::mpsc::Receiver<Item>,
         progress: Arc<WriterProgress>,
-        path: PathBuf,
         encoding: Encoding,
     ) -> anyhow::Result<std::thread::JoinHandle<anyhow::Result<u64>>> {
-        let Self {
-            mcap,
-            ids,
-            csv,
-            live,
-            viz,
-        } = self;
+        let Self { parts, csv, live } = self;
         std::thread::Builder::new()
             .name("record-writer".into())
-            .spawn(move || writer_thread(rx, mcap, ids, encoding, csv, live, viz, progress, path))
+            .spawn(move || writer_thread(rx, parts, encoding, csv, live, progress))
             .context("cannot start the writer thread")
     }
 }

@@ -2,8 +2,8 @@
 
 use std::collections::BTreeMap;
 use std::fs::File;
-use std::io::{BufWriter, Write};
-use std::path::{Path, PathBuf};
+use std::io::BufWriter;
+use std::path::Path;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::mpsc::Receiver;
@@ -14,6 +14,7 @@ use foxglove::Encode;
 use foxglove::messages::{FrameTransform, SceneUpdate};
 use prost::Message as _;
 
+use super::parts::McapParts;
 use super::viz::{SCENE_TOPIC, TF_TOPIC, Viz};
 use super::{CHUNK_SIZE, ChannelSpec, CsvSet, Encoding, Item, Live, TimeBase};
 
@@ -26,45 +27,31 @@ pub(crate) struct WriterProgress {
     pub errors: AtomicU64,
 }
 
-/// The writer thread: serializes every sample, writes the MCAP (and CSV, and the live view),
-/// finishes the file when the queue closes. Returns the MCAP file's size.
-#[allow(clippy::too_many_arguments)]
+/// The writer thread: serializes every sample, writes the MCAP parts (and CSV, and the live
+/// view), splits the run when a part is due, finishes the last part when the queue closes.
+/// Returns the bytes of every part.
 pub(crate) fn writer_thread(
     rx: Receiver<Item>,
-    mut mcap: mcap::Writer<BufWriter<File>>,
-    ids: Vec<u16>,
+    mut parts: McapParts,
     encoding: Encoding,
     mut csv: Option<CsvSet>,
     mut live: Option<Live>,
-    mut viz: Option<VizSink>,
     progress: Arc<WriterProgress>,
-    path: PathBuf,
 ) -> anyhow::Result<u64> {
     let mut buf = Vec::with_capacity(4096);
     let mut first_err: Option<anyhow::Error> = None;
     for item in rx {
-        let h = *item.msg.header();
         buf.clear();
         let r = (|| -> anyhow::Result<()> {
             encoding.write(&item.msg, item.log_time, &mut buf)?;
-            let header = mcap::records::MessageHeader {
-                channel_id: ids[item.channel],
-                // The MCAP field is 32 bits; the full seq is in the message.
-                sequence: h.seq as u32,
-                log_time: item.log_time,
-                publish_time: h.stamp_ns,
-            };
-            mcap.write_to_known_channel(&header, &buf)?;
+            parts.write(&item, &buf)?;
             if let Some(l) = live.as_mut() {
                 l.log(item.channel, &buf, item.log_time);
             }
             if let Some(c) = csv.as_mut() {
                 c.write(item.channel, &item.msg)?;
             }
-            if let Some(v) = viz.as_mut() {
-                v.write(&mut mcap, &item)?;
-            }
-            Ok(())
+            parts.split_if_due(std::time::Instant::now())
         })();
         match r {
             Ok(()) => {
@@ -85,19 +72,14 @@ pub(crate) fn writer_thread(
     if let Some(l) = live {
         l.stop();
     }
-    let finished = mcap
-        .finish()
-        .map(|_| ())
-        .map_err(anyhow::Error::from)
-        .and_then(|()| Ok(mcap.into_inner().flush()?))
-        .with_context(|| format!("cannot finish {}", path.display()));
+    let finished = parts.finish();
     let csv_done = csv.as_mut().map_or(Ok(()), CsvSet::finish);
     if let Some(e) = first_err {
         return Err(e.context("writing the recording"));
     }
-    finished?;
+    let bytes = finished?;
     csv_done.context("writing the CSV files")?;
-    Ok(std::fs::metadata(&path).map(|m| m.len()).unwrap_or(0))
+    Ok(bytes)
 }
 
 /// The derived 3D channels ([`super::viz`]) and their MCAP channel ids.
@@ -132,7 +114,7 @@ impl VizSink {
     }
 
     /// Takes `item`; writes a frame when one is due.
-    fn write(
+    pub fn write(
         &mut self,
         mcap: &mut mcap::Writer<BufWriter<File>>,
         item: &Item,
@@ -164,6 +146,7 @@ pub(crate) fn open_mcap(
     specs: &[ChannelSpec],
     encoding: Encoding,
     time: &TimeBase,
+    part: u32,
 ) -> anyhow::Result<(mcap::Writer<BufWriter<File>>, Vec<u16>)> {
     let f = File::create(path).with_context(|| format!("cannot create {}", path.display()))?;
     let mut w = mcap::WriteOptions::new()
@@ -188,16 +171,18 @@ pub(crate) fn open_mcap(
         };
         ids.push(w.add_channel(sid, &s.topic, encoding.message_encoding(), &BTreeMap::new())?);
     }
-    w.write_metadata(&metadata(encoding, time))?;
+    w.write_metadata(&metadata(encoding, time, part))?;
     Ok((w, ids))
 }
 
 /// The name of the MCAP metadata record that says how the file was made.
 pub const METADATA_NAME: &str = "husky";
 
-/// The `husky` metadata record: the encoding and the time base (docs/recording.md).
-pub(crate) fn metadata(encoding: Encoding, time: &TimeBase) -> mcap::records::Metadata {
+/// The `husky` metadata record: the encoding, the time base and the part of the run
+/// (docs/recording.md).
+pub(crate) fn metadata(encoding: Encoding, time: &TimeBase, part: u32) -> mcap::records::Metadata {
     let mut m = BTreeMap::new();
+    m.insert("part".into(), part.to_string());
     m.insert("encoding".into(), encoding.message_encoding().into());
     m.insert(
         "log_time".into(),
