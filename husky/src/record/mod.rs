@@ -32,10 +32,14 @@
 
 mod csv;
 pub mod disk;
+pub mod enums;
 mod kinds;
 mod live;
+pub mod parts;
 mod poll;
 pub mod proto;
+pub mod viz;
+pub mod wkt;
 mod writer;
 
 use std::path::PathBuf;
@@ -55,7 +59,7 @@ pub(crate) use live::{Live, start_live};
 pub use poll::TimeBase;
 pub(crate) use poll::{Item, Poller, Tap, Tapped, open_due};
 pub use writer::METADATA_NAME;
-pub(crate) use writer::{WriterProgress, open_mcap, writer_thread};
+pub(crate) use writer::{VizSink, WriterProgress, open_mcap, writer_thread};
 
 /// The recorder's node name (its status channel is `husky/status/recorder`).
 pub const NODE_NAME: &str = "recorder";
@@ -109,10 +113,11 @@ impl Encoding {
             Self::Json => "jsonschema",
         }
     }
-    /// The schema name of a channel of `kind`.
+    /// The schema name of a channel of `kind` (the log channel's is `foxglove.Log` in both).
     pub fn schema_name(self, kind: Kind) -> String {
         match self {
             Self::Protobuf => kind.proto_name(),
+            Self::Json if kind == Kind::LogRecord => wkt::LOG_SCHEMA.to_string(),
             Self::Json => kind.type_name().to_string(),
         }
     }
@@ -123,11 +128,14 @@ impl Encoding {
             Self::Json => serde_json::to_vec(&kind.json_schema()).unwrap_or_default(),
         }
     }
-    /// Appends the message data of `msg` to `buf`.
-    pub fn write(self, msg: &AnyMsg, buf: &mut Vec<u8>) -> anyhow::Result<()> {
-        match self {
-            Self::Protobuf => msg.write_proto(buf)?,
-            Self::Json => msg.write_json(buf)?,
+    /// Appends the message data of `msg`, logged at `log_time`, to `buf` (a log line is a
+    /// `foxglove.Log` stamped with its log time).
+    pub fn write(self, msg: &AnyMsg, log_time: u64, buf: &mut Vec<u8>) -> anyhow::Result<()> {
+        match (self, msg) {
+            (Self::Protobuf, AnyMsg::LogRecord(r)) => wkt::write_log_proto(r, log_time, buf)?,
+            (Self::Json, AnyMsg::LogRecord(r)) => wkt::write_log_json(r, log_time, buf)?,
+            (Self::Protobuf, _) => msg.write_proto(buf)?,
+            (Self::Json, _) => msg.write_json(buf)?,
         }
         Ok(())
     }
@@ -257,7 +265,7 @@ pub fn record(a: &RecordArgs) -> anyhow::Result<RecordReport> {
     let specs = channels();
     let mcap_path = out.join(MCAP_FILE);
     let time = TimeBase::now(a.lockstep);
-    let sinks = Sinks::open(a, &config.record, &out, &specs, &time)?;
+    let sinks = Sinks::open(a, &config, &out, &specs, &time)?;
 
     // The node lifecycle without a periodic loop: no statistics, normal scheduling; the
     // watchdog watches the poll loop's iterations.
@@ -281,7 +289,7 @@ pub fn record(a: &RecordArgs) -> anyhow::Result<RecordReport> {
 
     let progress = Arc::new(WriterProgress::default());
     let (tx, rx) = std::sync::mpsc::sync_channel::<Item>(QUEUE_DEPTH);
-    let writer = sinks.spawn_writer(rx, Arc::clone(&progress), mcap_path.clone(), a.encoding)?;
+    let writer = sinks.spawn_writer(rx, Arc::clone(&progress), a.encoding)?;
 
     announce(a, &taps, &mcap_path, &guard, &config.record);
     shell.ready("recording")?;
@@ -419,10 +427,9 @@ fn make_run_dir(a: &RecordArgs, limits: &husky_config::Record) -> anyhow::Result
     Ok(out)
 }
 
-/// Where the writer thread writes: the MCAP file, the CSV set, the live view.
+/// Where the writer thread writes: the MCAP parts, the CSV set, the live view.
 struct Sinks {
-    mcap: mcap::Writer<std::io::BufWriter<std::fs::File>>,
-    ids: Vec<u16>,
+    parts: parts::McapParts,
     csv: Option<CsvSet>,
     live: Option<Live>,
 }
@@ -430,12 +437,12 @@ struct Sinks {
 impl Sinks {
     fn open(
         a: &RecordArgs,
-        limits: &husky_config::Record,
+        config: &husky_config::Config,
         out: &std::path::Path,
         specs: &[ChannelSpec],
         time: &TimeBase,
     ) -> anyhow::Result<Self> {
-        let (mcap, ids) = open_mcap(&out.join(MCAP_FILE), specs, a.encoding, time)?;
+        let parts = parts::McapParts::open(out, specs, a.encoding, time, config)?;
         let csv = if a.csv {
             let dir = out.join(CSV_DIR);
             std::fs::create_dir_all(&dir)
@@ -446,38 +453,27 @@ impl Sinks {
         };
         let live = match &a.live {
             Some(addr) => {
-                let l = start_live(addr, specs, a.encoding, limits)?;
+                let l = start_live(addr, specs, a.encoding, &config.record)?;
                 let host = addr.rsplit_once(':').map_or("127.0.0.1", |(h, _)| h);
                 crate::errln!("{LIVE_LINE}{host}:{}", l.port());
                 Some(l)
             }
             None => None,
         };
-        Ok(Self {
-            mcap,
-            ids,
-            csv,
-            live,
-        })
+        Ok(Self { parts, csv, live })
     }
 
-    /// The writer thread over these sinks, fed by `rx`; it returns the MCAP file's size.
+    /// The writer thread over these sinks, fed by `rx`; it returns the bytes of the MCAP parts.
     fn spawn_writer(
         self,
         rx: std::sync::mpsc::Receiver<Item>,
         progress: Arc<WriterProgress>,
-        path: PathBuf,
         encoding: Encoding,
     ) -> anyhow::Result<std::thread::JoinHandle<anyhow::Result<u64>>> {
-        let Self {
-            mcap,
-            ids,
-            csv,
-            live,
-        } = self;
+        let Self { parts, csv, live } = self;
         std::thread::Builder::new()
             .name("record-writer".into())
-            .spawn(move || writer_thread(rx, mcap, ids, encoding, csv, live, progress, path))
+            .spawn(move || writer_thread(rx, parts, encoding, csv, live, progress))
             .context("cannot start the writer thread")
     }
 }
@@ -588,8 +584,12 @@ mod tests {
     #[test]
     fn every_kind_has_a_protobuf_schema_named_in_the_husky_v1_package() {
         for s in channels() {
-            assert!(s.kind.proto_name().starts_with("husky.v1."), "{}", s.topic);
             assert!(!s.kind.proto_schema().is_empty());
+            if s.kind == Kind::LogRecord {
+                assert_eq!(s.kind.proto_name(), "foxglove.Log");
+                continue;
+            }
+            assert!(s.kind.proto_name().starts_with("husky.v1."), "{}", s.topic);
         }
     }
 
@@ -605,6 +605,10 @@ mod tests {
         for s in channels() {
             let schema = s.kind.json_schema();
             assert_eq!(schema["type"], "object", "{}", s.topic);
+            if s.kind == Kind::LogRecord {
+                assert_eq!(schema["title"], "foxglove.Log");
+                continue;
+            }
             assert_eq!(
                 schema["properties"]["header"]["properties"]["seq"]["type"],
                 "integer"
