@@ -71,7 +71,8 @@ fn a_run_split_by_size_has_every_tick_once_across_complete_parts_and_plots() {
     let p = prefix();
     let dir = TempDir::new();
     let run_dir = dir.0.join("run");
-    // 0.2 MB: a lockstep run writes about 1 MB a second, the size is looked at every second.
+    // 0.2 MB: a lockstep run writes about 3 MB a second of wall time, the size is looked at
+    // every 0.1 s.
     let cfg = config(&dir.0, "split_mb = 0.2\nsplit_minutes = 0.0\n");
     let out = husky(
         &p,
@@ -106,10 +107,13 @@ fn a_run_split_by_size_has_every_tick_once_across_complete_parts_and_plots() {
     for w in seqs.windows(2) {
         assert_eq!(w[1], w[0] + 1, "a tick lost or repeated at a split");
     }
-    for p in &read {
+    // Every part but the last holds ticks (the last may hold only the status and log lines of
+    // the run's tail, after the plant stopped, when the split before it came late in the run).
+    for (k, p) in read.iter().enumerate().take(read.len() - 1) {
         assert!(
             !p["seqs"].as_array().expect("seqs").is_empty(),
-            "an empty part"
+            "part {} has no JointState",
+            k + 1
         );
     }
     // `husky plot` reads the split run.

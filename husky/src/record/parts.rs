@@ -12,8 +12,10 @@ use std::time::{Duration, Instant};
 
 use super::{ChannelSpec, Encoding, Item, MCAP_FILE, TimeBase, VizSink, open_mcap};
 
-/// How often the writer looks at the current file's size.
-const SIZE_CHECK: Duration = Duration::from_secs(1);
+/// How often the writer looks at the current file's size (one `stat` of the writer thread;
+/// a lockstep run writes ~3 MB a second of wall time, a checked size once a second let a short
+/// run end before its first look).
+const SIZE_CHECK: Duration = Duration::from_millis(100);
 
 /// The file of part `part` (1-based) of the run in `dir`.
 pub fn part_path(dir: &Path, part: u32) -> PathBuf {
@@ -118,7 +120,7 @@ impl McapParts {
     }
 
     /// Goes on in the next part when the open one is over its size or age (the size is read
-    /// once a second).
+    /// every 0.1 s).
     pub fn split_if_due(&mut self, now: Instant) -> anyhow::Result<()> {
         let old = self
             .rule
