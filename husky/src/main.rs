@@ -109,7 +109,7 @@ enum Command {
     /// node that reports an `estop` counter to confirm; exit 1 when nobody is subscribed or
     /// nobody confirmed. After --clear the controller is passive until an operator's Stand.
     Estop(husky::ops::EStopArgs),
-    /// Off the robot: stop (--to none) or start (--to sim) the simulated plant; the controller runs on.
+    /// Off the robot: move a running controller to another plant: plant-sim (--to sim), the simulated robot behind the real drivers (--to robot), or none; the controller runs on.
     Swap(husky::swap::SwapArgs),
     /// Draw the paper's figures 5-10 of a recorded run as PNG (RUN_DIR/recording.mcap).
     Plot(husky::plot::PlotArgs),
