@@ -12,19 +12,12 @@ use std::sync::atomic::{AtomicU32, Ordering};
 use std::time::{Duration, Instant};
 
 use husky_config::Config;
-use ipc_types::{
-    Header, Health, JOINTS, JointCommand, JointMode, JointState, Message, NodeStatus, Source,
-    drive_status,
-};
+use ipc_types::{Health, JOINTS, JointMode, JointState, Source, drive_status};
 
+use common::commander::{COMMAND_PERIOD, Commander, WAIT};
 use common::counter;
 
 const BIN: &str = env!("CARGO_BIN_EXE_husky");
-/// Generous: the processes share two cores with other builds and tests.
-const WAIT: Duration = Duration::from_secs(60);
-/// A JointCommand every 5 ms (the controller sends one every 0.5 ms; 200 Hz keeps the 20 ms
-/// command watchdog well satisfied).
-const COMMAND_PERIOD: Duration = Duration::from_millis(5);
 /// The test config's `can.quick_stop_ms` (the shipped value).
 const QUICK_STOP_MS: u64 = 200;
 
@@ -137,14 +130,6 @@ impl Drop for Setup {
 /// A child with its log (the shared harness's).
 type Proc = common::LoggedProc;
 
-fn command(seq: u64, position: &[f64; JOINTS]) -> JointCommand {
-    let mut c = JointCommand::zeroed();
-    c.header = Header::new(Source::Software, 7, seq, husky_runtime::monotonic_ns());
-    c.position = *position;
-    c.mode = JointMode::Track as u32;
-    c
-}
-
 /// Distinct targets per joint, inside every joint's range.
 fn targets() -> [f64; JOINTS] {
     core::array::from_fn(|j| 0.02 * (j as f64 + 1.0) * if j % 2 == 0 { 1.0 } else { -1.0 })
@@ -165,88 +150,6 @@ fn follows(s: &JointState, target: &[f64; JOINTS]) -> bool {
         .all(|(p, t)| (p - t).abs() < 1e-3)
 }
 
-/// The test's side of iceoryx2: JointCommand publisher, JointState and NodeStatus subscribers.
-struct Controller {
-    _node: iceoryx2::node::Node<ipc_types::Ipc>,
-    cmd: ipc_types::Pub<JointCommand>,
-    state: ipc_types::Sub<JointState>,
-    status: ipc_types::Sub<NodeStatus>,
-    seq: u64,
-}
-
-impl Controller {
-    fn new(config: &Config) -> Self {
-        let node = husky_runtime::create_node(config, "test-controller").expect("node");
-        let cmd = ipc_types::publisher(&ipc_types::joint_command(&node).expect("channel"))
-            .expect("publisher");
-        let state = ipc_types::subscriber(&ipc_types::joint_state(&node).expect("channel"), 1024)
-            .expect("subscriber");
-        let status = ipc_types::subscriber(
-            &ipc_types::node_status(&node, "can-driver").expect("channel"),
-            64,
-        )
-        .expect("subscriber");
-        Self {
-            _node: node,
-            cmd,
-            state,
-            status,
-            seq: 0,
-        }
-    }
-
-    fn send(&mut self, position: &[f64; JOINTS]) {
-        self.seq += 1;
-        ipc_types::send(&self.cmd, &command(self.seq, position)).expect("send JointCommand");
-    }
-
-    /// Every JointState received since the last call.
-    fn states(&self) -> Vec<JointState> {
-        let mut v = Vec::new();
-        while let Ok(Some(s)) = self.state.receive() {
-            v.push(*s.payload());
-        }
-        v
-    }
-
-    fn statuses(&self) -> Vec<NodeStatus> {
-        let mut v = Vec::new();
-        while let Ok(Some(s)) = self.status.receive() {
-            v.push(*s.payload());
-        }
-        v
-    }
-
-    /// Sends `position` every [`COMMAND_PERIOD`] until a JointState satisfies `done`; returns it.
-    fn command_until(
-        &mut self,
-        position: &[f64; JOINTS],
-        what: &str,
-        driver: &Proc,
-        mut done: impl FnMut(&JointState) -> bool,
-    ) -> JointState {
-        let t0 = Instant::now();
-        let mut last = None;
-        loop {
-            self.send(position);
-            for s in self.states() {
-                assert_eq!(s.header.source(), Some(Source::Hardware), "{s:?}");
-                assert!(s.validate().is_ok(), "{s:?}");
-                if done(&s) {
-                    return s;
-                }
-                last = Some(s);
-            }
-            assert!(
-                t0.elapsed() < WAIT,
-                "no JointState where {what}; last: {last:?}\ndriver log:\n{}",
-                driver.log()
-            );
-            std::thread::sleep(COMMAND_PERIOD);
-        }
-    }
-}
-
 /// SIGTERM to the driver, then to the simulated drives: both exit 0.
 fn stop_both(driver: &mut Proc, sim: &mut Proc) {
     let d = driver.terminate();
@@ -258,21 +161,29 @@ fn stop_both(driver: &mut Proc, sim: &mut Proc) {
 #[test]
 fn sim_and_driver_processes_enable_twelve_drives_and_follow_joint_commands() {
     let setup = Setup::new(None);
-    let mut ctl = Controller::new(&setup.config());
+    let mut ctl = Commander::new(&setup.config());
     let mut sim = setup.sim();
     let mut driver = setup.driver();
 
     let zero = [0.0; JOINTS];
-    let first = ctl.command_until(&zero, "all 12 joints are ENABLED", &driver, |s| {
-        all(s, drive_status::ENABLED)
-    });
+    let first = ctl.command_until(
+        JointMode::Track,
+        &zero,
+        "all 12 joints are ENABLED",
+        &driver,
+        |s| all(s, drive_status::ENABLED),
+    );
     assert!(first.header.epoch != 0);
     assert!(none(&first, drive_status::FAULT), "{first:?}");
 
     let target = targets();
-    let followed = ctl.command_until(&target, "positions follow the command", &driver, |s| {
-        follows(s, &target)
-    });
+    let followed = ctl.command_until(
+        JointMode::Track,
+        &target,
+        "positions follow the command",
+        &driver,
+        |s| follows(s, &target),
+    );
     assert!(all(&followed, drive_status::ENABLED), "{followed:?}");
     assert_eq!(
         followed.header.epoch, first.header.epoch,
@@ -282,7 +193,7 @@ fn sim_and_driver_processes_enable_twelve_drives_and_follow_joint_commands() {
     // NodeStatus at 10 Hz: healthy, counting cycles, with the bus-load line.
     let t0 = Instant::now();
     let status = loop {
-        ctl.send(&target);
+        ctl.send(JointMode::Track, &target);
         let _ = ctl.states();
         if let Some(s) = ctl
             .statuses()
@@ -320,21 +231,27 @@ fn sim_and_driver_processes_enable_twelve_drives_and_follow_joint_commands() {
 #[test]
 fn driver_process_holds_then_quick_stops_when_joint_commands_stop() {
     let setup = Setup::new(None);
-    let mut ctl = Controller::new(&setup.config());
+    let mut ctl = Commander::new(&setup.config());
     let mut sim = setup.sim();
     let mut driver = setup.driver();
 
     let target = targets();
-    ctl.command_until(&target, "all ENABLED and following", &driver, |s| {
-        all(s, drive_status::ENABLED) && follows(s, &target)
-    });
+    ctl.command_until(
+        JointMode::Track,
+        &target,
+        "all ENABLED and following",
+        &driver,
+        |s| all(s, drive_status::ENABLED) && follows(s, &target),
+    );
     // Commands flowing: no quick stop anywhere.
-    let flowing = ctl.command_until(&target, "a fresh sample", &driver, |_| true);
+    let flowing = ctl.command_until(JointMode::Track, &target, "a fresh sample", &driver, |_| {
+        true
+    });
     assert!(none(&flowing, drive_status::QUICK_STOP), "{flowing:?}");
 
     // The last command; then silence.
     let last_ns = husky_runtime::monotonic_ns();
-    ctl.send(&target);
+    ctl.send(JointMode::Track, &target);
     let t0 = Instant::now();
     let mut held = 0;
     let quick_stopped = loop {

@@ -20,15 +20,12 @@ use husky_can_driver::transport::udp_multicast::{UdpMulticastConfig, UdpMulticas
 use husky_can_driver::{CanFrame, CobId};
 use husky_config::Config;
 use ipc_types::{
-    Header, JOINTS, JointCommand, JointMode, JointState, Message, NodeStatus, SafetyAction,
-    SafetyCommand, Source, drive_status,
+    Header, JOINTS, JointMode, JointState, SafetyAction, SafetyCommand, Source, drive_status,
 };
 
+use common::commander::{COMMAND_PERIOD, Commander, WAIT};
 use common::counter;
 
-/// Generous: the processes share two cores with other builds and tests.
-const WAIT: Duration = Duration::from_secs(60);
-const COMMAND_PERIOD: Duration = Duration::from_millis(5);
 /// The shipped `can.heartbeat_consumer_ms` and `can.master_node_id`.
 const CONSUMER_MS: f64 = 150.0;
 const MASTER: u16 = 127;
@@ -203,107 +200,6 @@ fn nodes() -> impl Iterator<Item = (usize, u16)> {
     (0..JOINTS).map(|j| (j / 3, j as u16 + 1))
 }
 
-struct Controller {
-    _node: iceoryx2::node::Node<ipc_types::Ipc>,
-    cmd: ipc_types::Pub<JointCommand>,
-    safety: ipc_types::Pub<SafetyCommand>,
-    state: ipc_types::Sub<JointState>,
-    status: ipc_types::Sub<NodeStatus>,
-    seq: u64,
-}
-
-impl Controller {
-    fn new(config: &Config) -> Self {
-        let node = husky_runtime::create_node(config, "test-controller").expect("node");
-        let cmd = ipc_types::publisher(&ipc_types::joint_command(&node).expect("channel"))
-            .expect("publisher");
-        let safety = ipc_types::publisher(&ipc_types::safety_command(&node).expect("channel"))
-            .expect("publisher");
-        let state = ipc_types::subscriber(&ipc_types::joint_state(&node).expect("channel"), 1024)
-            .expect("subscriber");
-        let status = ipc_types::subscriber(
-            &ipc_types::node_status(&node, "can-driver").expect("channel"),
-            64,
-        )
-        .expect("subscriber");
-        Self {
-            _node: node,
-            cmd,
-            safety,
-            state,
-            status,
-            seq: 0,
-        }
-    }
-    fn send(&mut self, mode: JointMode, position: &[f64; JOINTS]) {
-        self.seq += 1;
-        let mut c = JointCommand::zeroed();
-        c.header = Header::new(Source::Software, 7, self.seq, husky_runtime::monotonic_ns());
-        c.position = *position;
-        c.mode = mode as u32;
-        ipc_types::send(&self.cmd, &c).expect("send JointCommand");
-    }
-    fn safety(&mut self, msg: &SafetyCommand) -> u64 {
-        let mut m = *msg;
-        if m.header.stamp_ns == 0 {
-            m.header = Header::new(Source::Software, 7, 1, husky_runtime::monotonic_ns());
-        }
-        let t = husky_runtime::monotonic_ns();
-        ipc_types::send(&self.safety, &m).expect("send SafetyCommand");
-        t
-    }
-    fn states(&self) -> Vec<JointState> {
-        let mut v = Vec::new();
-        while let Ok(Some(s)) = self.state.receive() {
-            v.push(*s.payload());
-        }
-        v
-    }
-    fn statuses(&self) -> Vec<NodeStatus> {
-        let mut v = Vec::new();
-        while let Ok(Some(s)) = self.status.receive() {
-            v.push(*s.payload());
-        }
-        v
-    }
-    /// Sends `mode`/`position` every [`COMMAND_PERIOD`] until a JointState satisfies `done`.
-    fn command_until(
-        &mut self,
-        mode: JointMode,
-        position: &[f64; JOINTS],
-        what: &str,
-        driver: &Proc,
-        mut done: impl FnMut(&JointState) -> bool,
-    ) -> JointState {
-        let t0 = Instant::now();
-        let mut last = None;
-        loop {
-            self.send(mode, position);
-            for s in self.states() {
-                if done(&s) {
-                    return s;
-                }
-                last = Some(s);
-            }
-            assert!(
-                t0.elapsed() < WAIT,
-                "no JointState where {what}; last: {last:?}\n{}",
-                driver.log()
-            );
-            std::thread::sleep(COMMAND_PERIOD);
-        }
-    }
-    /// Keeps commanding for `d`.
-    fn command_for(&mut self, mode: JointMode, position: &[f64; JOINTS], d: Duration) {
-        let t0 = Instant::now();
-        while t0.elapsed() < d {
-            self.send(mode, position);
-            let _ = self.states();
-            std::thread::sleep(COMMAND_PERIOD);
-        }
-    }
-}
-
 fn all(s: &JointState, flag: u32) -> bool {
     s.status.iter().all(|st| st & flag != 0)
 }
@@ -337,7 +233,7 @@ const FAULT: (u16, u16) = (0x4F, 0x08);
 #[test]
 fn sigterm_quick_stops_disables_and_sets_every_drive_pre_operational_in_order() {
     let setup = Setup::new();
-    let mut ctl = Controller::new(&setup.config());
+    let mut ctl = Commander::new(&setup.config());
     let _sim = setup.sim(&[]);
     let mut driver = setup.driver("can-driver");
     let target = targets();
@@ -433,7 +329,7 @@ fn sigterm_quick_stops_disables_and_sets_every_drive_pre_operational_in_order() 
 #[test]
 fn sigkill_faults_every_drive_by_its_heartbeat_consumer_and_only_a_reset_request_clears_it() {
     let setup = Setup::new();
-    let mut ctl = Controller::new(&setup.config());
+    let mut ctl = Commander::new(&setup.config());
     let _sim = setup.sim(&[]);
     let mut driver = setup.driver("can-driver");
     let target = targets();
@@ -529,7 +425,7 @@ fn hold_on_drives_resting_away_from_zero_never_sends_a_target_away_from_the_actu
         .map(|(j, r)| format!("{j}={r}"))
         .collect();
     let setup = Setup::new();
-    let mut ctl = Controller::new(&setup.config());
+    let mut ctl = Commander::new(&setup.config());
     let listen = Listener::start(&setup);
     let _sim = setup.sim(&["--initial-position", &arg.join(",")]);
     // The controller runs and holds before the driver starts (the hot swap).
@@ -580,7 +476,7 @@ fn hold_on_drives_resting_away_from_zero_never_sends_a_target_away_from_the_actu
 #[test]
 fn estop_and_malformed_safety_messages_quick_stop_then_disable_until_clear() {
     let setup = Setup::new();
-    let mut ctl = Controller::new(&setup.config());
+    let mut ctl = Commander::new(&setup.config());
     let _sim = setup.sim(&[]);
     let mut driver = setup.driver("can-driver");
     let target = targets();

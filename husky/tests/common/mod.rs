@@ -2,6 +2,8 @@
 // Each test binary uses a subset of these.
 #![allow(dead_code, unused_imports)]
 
+pub mod commander;
+
 pub use husky_test_support::process::{
     CHILD_PATIENCE, Proc, assert_released, counter, expect_counter, prefix_config, receive_until,
     text, unique_prefix,
