@@ -522,12 +522,15 @@ fn a_stalled_controller_sees_its_missed_deadlines_and_holds_until_a_stand() {
     let mut ctrl = start(&p, &["controller"]);
     let mut plant = start(&p, &["plant-sim"]);
     let walking = walk(&probe);
-    probe.telemetry_until(|t| t.header.stamp_ns > walking.header.stamp_ns + 300_000_000);
+    let before =
+        probe.telemetry_until(|t| t.header.stamp_ns > walking.header.stamp_ns + 300_000_000);
     ctrl.signal(libc::SIGSTOP);
     std::thread::sleep(Duration::from_millis(200));
     ctrl.signal(libc::SIGCONT);
-    // The first tick after the gap (in the controller's own stamps).
-    let mut prev: Option<u64> = None;
+    // The first tick after the gap (in the controller's own stamps), counted from the last tick
+    // taken before the stop: when the stop lands right after that tick, the next sample is
+    // already the one after the gap (starting from `None` missed it, ~1 run in 5).
+    let mut prev: Option<u64> = Some(before.header.stamp_ns);
     let first = probe.telemetry_until(|t| {
         let gap = prev.is_some_and(|p| t.header.stamp_ns > p + 100_000_000);
         prev = Some(t.header.stamp_ns);
