@@ -719,6 +719,9 @@ pub struct Record {
     pub live_max_hz: f64,
     /// Per-channel exceptions to `live_max_hz`: `"topic=Hz"` (0: every message).
     pub live_channel_hz: Vec<String>,
+    /// A compact recording (`husky record --encoding compact`, the service's) keeps these
+    /// channels at most at their rate, `"topic=Hz"`; every other channel keeps every message.
+    pub compact_channel_hz: Vec<String>,
 }
 
 impl Record {
@@ -733,9 +736,21 @@ impl Record {
         }
         Ok(self.live_max_hz)
     }
+
+    /// A compact recording's limit of `topic`, Hz (0: every message); `Err` names a malformed
+    /// entry of `compact_channel_hz`.
+    pub fn compact_hz(&self, topic: &str) -> Result<f64, String> {
+        for e in &self.compact_channel_hz {
+            let (t, hz) = parse_live_entry(e)?;
+            if t == topic {
+                return Ok(hz);
+            }
+        }
+        Ok(0.0)
+    }
 }
 
-/// One `live_channel_hz` entry: `"topic=Hz"`.
+/// One `live_channel_hz` (or `compact_channel_hz`) entry: `"topic=Hz"`.
 pub fn parse_live_entry(e: &str) -> Result<(&str, f64), String> {
     let (t, hz) = e
         .split_once('=')

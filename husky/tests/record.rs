@@ -418,30 +418,42 @@ fn distinct<T: Message>(k: u64, kind: Kind) -> T {
 /// What the Python reader prints for `msg` (its `walk`/`jwalk`): doubles as their IEEE bits,
 /// null as +inf; in protobuf an array of arrays is a list of `{"values": row}`.
 fn expected<T: Message>(msg: &T, encoding: record::Encoding) -> Value {
-    fn conv(v: &Value, proto: bool) -> Value {
+    use record::Encoding::{Compact, Protobuf};
+    // `field`: the name of the field `v` is (a row of an array of arrays: its parent's).
+    fn conv(v: &Value, e: record::Encoding, field: &str) -> Value {
+        let proto = matches!(e, Protobuf | Compact);
         match v {
             Value::Object(m) => {
-                Value::Object(m.iter().map(|(k, x)| (k.clone(), conv(x, proto))).collect())
+                Value::Object(m.iter().map(|(k, x)| (k.clone(), conv(x, e, k))).collect())
             }
             Value::Array(a) => Value::Array(
                 a.iter()
                     .map(|x| match x {
-                        Value::Array(_) if proto => serde_json::json!({"values": conv(x, proto)}),
-                        _ => conv(x, proto),
+                        Value::Array(_) if proto => {
+                            serde_json::json!({"values": conv(x, e, field)})
+                        }
+                        _ => conv(x, e, field),
                     })
                     .collect(),
             ),
             Value::Number(n) if n.is_f64() => {
-                serde_json::json!(n.as_f64().expect("f64").to_bits())
+                let x = n.as_f64().expect("f64");
+                let x = match e {
+                    // The compact rounding (record::compact), independent of the encoder's
+                    // tree: the field's resolution, then 12 significant bits, as a float.
+                    Compact => f64::from(record::compact::round(
+                        x,
+                        record::compact::resolution(field),
+                    )),
+                    _ => x,
+                };
+                serde_json::json!(x.to_bits())
             }
             Value::Null => serde_json::json!(f64::INFINITY.to_bits()),
             x => x.clone(),
         }
     }
-    conv(
-        &serde_json::to_value(msg).expect("json"),
-        encoding == record::Encoding::Protobuf,
-    )
+    conv(&serde_json::to_value(msg).expect("json"), encoding, "")
 }
 
 /// Sends one distinct message on `topic` as `T`; returns what the reader must print for it.
@@ -534,6 +546,13 @@ fn every_field_round_trips(encoding: record::Encoding) {
 #[test]
 fn every_field_of_every_channel_round_trips_through_python_protobuf() {
     every_field_round_trips(record::Encoding::Protobuf);
+}
+
+/// The compact encoding: every number decoded by Python as the float the rounding gives (and
+/// schemas of package husky.v1.compact with `float` fields: record::compact's unit tests).
+#[test]
+fn every_field_of_every_channel_round_trips_through_python_protobuf_compact() {
+    every_field_round_trips(record::Encoding::Compact);
 }
 
 #[test]

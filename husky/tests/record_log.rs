@@ -125,7 +125,11 @@ fn a_warning_of_the_controller_is_a_foxglove_log_named_controller_in_the_recordi
 /// one valid against its schema.
 #[test]
 fn a_log_record_is_a_foxglove_log_with_every_field_in_both_encodings() {
-    for encoding in [record::Encoding::Protobuf, record::Encoding::Json] {
+    for encoding in [
+        record::Encoding::Protobuf,
+        record::Encoding::Compact,
+        record::Encoding::Json,
+    ] {
         let p = prefix();
         let dir = TempDir::new();
         let out = dir.0.join("rec");
@@ -171,7 +175,7 @@ fn a_log_record_is_a_foxglove_log_with_every_field_in_both_encodings() {
         assert_eq!(m["file"], "a/b/c.rs", "{enc}");
         assert_eq!(m["line"], 4242, "{enc}");
         let (sec, nsec) = match encoding {
-            record::Encoding::Protobuf => {
+            record::Encoding::Protobuf | record::Encoding::Compact => {
                 assert_eq!(names["level"][1], "ERROR", "{names}");
                 ("seconds", "nanos")
             }

@@ -68,9 +68,14 @@ fn record(c: &Config, v: &mut V) {
     v.non_negative("record.split_mb", r.split_mb);
     v.non_negative("record.split_minutes", r.split_minutes);
     v.non_negative("record.live_max_hz", r.live_max_hz);
-    for (i, e) in r.live_channel_hz.iter().enumerate() {
-        if let Err(why) = crate::parse_live_entry(e) {
-            v.add(format!("record.live_channel_hz[{i}]"), why);
+    for (key, list) in [
+        ("live_channel_hz", &r.live_channel_hz),
+        ("compact_channel_hz", &r.compact_channel_hz),
+    ] {
+        for (i, e) in list.iter().enumerate() {
+            if let Err(why) = crate::parse_live_entry(e) {
+                v.add(format!("record.{key}[{i}]"), why);
+            }
         }
     }
     if r.runs_dir.trim().is_empty() {

@@ -95,14 +95,15 @@ impl RunData {
             reason: e.to_string(),
         })?;
         let mut data = RunData::default();
-        let shapes = [
+        let kinds = [
             Kind::JointState,
             Kind::BodyState,
             Kind::GrfEstimate,
             Kind::ControllerTelemetry,
             Kind::SimTruth,
-        ]
-        .map(Kind::proto_shape);
+        ];
+        let (full, compact) = (kinds.map(Kind::proto_shape), kinds.map(Kind::compact_shape));
+        let compact_package = format!("{}.", proto::COMPACT_PACKAGE);
         let mut bad = std::collections::BTreeMap::<String, (u64, String)>::new();
         for (messages, item) in stream.enumerate() {
             let msg = match item {
@@ -122,6 +123,11 @@ impl RunData {
             };
             let topic = msg.channel.topic.as_str();
             let enc = msg.channel.message_encoding.as_str();
+            // A compact recording's schemas are package husky.v1.compact (floats).
+            let shapes = match &msg.channel.schema {
+                Some(s) if s.name.starts_with(&compact_package) => &compact,
+                _ => &full,
+            };
             let r = match topic {
                 JointState::SERVICE => decode(enc, &shapes[0], &msg.data, &mut data.joint_state),
                 BodyState::SERVICE => decode(enc, &shapes[1], &msg.data, &mut data.body_state),

@@ -52,6 +52,13 @@ macro_rules! message_kinds {
                     $(Self::$t(m) => proto::encode_value(m, buf),)*
                 }
             }
+            /// The compact protobuf form of the message ([`super::compact`]), appended to `buf`.
+            pub fn write_compact(&self, buf: &mut Vec<u8>) -> Result<(), proto::Unsupported> {
+                let p = match self {
+                    $(Self::$t(m) => proto::to_p(m)?,)*
+                };
+                proto::encode(&super::compact::message(&p), buf)
+            }
             /// The kind of the message.
             pub fn kind(&self) -> Kind {
                 match self {
@@ -112,14 +119,34 @@ macro_rules! message_kinds {
                 if self == Kind::LogRecord {
                     return wkt::LOG_SCHEMA.to_string();
                 }
-                proto::full_name(&self.proto_shape()).unwrap_or_default()
+                proto::full_name(proto::PACKAGE, &self.proto_shape()).unwrap_or_default()
             }
             /// The encoded `FileDescriptorSet` of the message (the MCAP schema data).
             pub fn proto_schema(self) -> Vec<u8> {
                 if self == Kind::LogRecord {
                     return wkt::log_proto_schema();
                 }
-                proto::file_descriptor_set(&self.proto_shape())
+                proto::file_descriptor_set(proto::PACKAGE, &self.proto_shape())
+                    .expect("every ipc-types struct has a protobuf schema (tested)")
+            }
+            /// The shape of the message in a compact recording (every number a `float`).
+            pub fn compact_shape(self) -> P {
+                super::compact::message(&self.proto_shape())
+            }
+            /// The protobuf message name of a compact recording (`husky.v1.compact.BodyState`;
+            /// the log channel's `foxglove.Log`).
+            pub fn compact_name(self) -> String {
+                if self == Kind::LogRecord {
+                    return wkt::LOG_SCHEMA.to_string();
+                }
+                proto::full_name(proto::COMPACT_PACKAGE, &self.compact_shape()).unwrap_or_default()
+            }
+            /// The encoded `FileDescriptorSet` of the message in a compact recording.
+            pub fn compact_schema(self) -> Vec<u8> {
+                if self == Kind::LogRecord {
+                    return wkt::log_proto_schema();
+                }
+                proto::file_descriptor_set(proto::COMPACT_PACKAGE, &self.compact_shape())
                     .expect("every ipc-types struct has a protobuf schema (tested)")
             }
             pub(crate) fn subscribe(self, node: &iceoryx2::node::Node<Ipc>, service: &str) -> Result<Box<dyn Tap>, ipc_types::ChannelError> {

@@ -30,6 +30,7 @@
 //! cannot be opened is retried every [`RETRY_INTERVAL`]. A new publisher shows as a new
 //! `(source, epoch)` in the headers; each is logged.
 
+pub mod compact;
 mod csv;
 pub mod disk;
 pub mod enums;
@@ -83,6 +84,12 @@ pub const RETRY_INTERVAL: Duration = Duration::from_secs(1);
 pub const PROGRESS_INTERVAL: Duration = Duration::from_secs(1);
 /// MCAP chunk size before compression, bytes (the writer's memory for the open chunk).
 pub const CHUNK_SIZE: u64 = 1024 * 1024;
+/// A compact recording's chunk (uncompressed bytes: about 3 s of the stack at 2 kHz; 8 % smaller
+/// files than 1 MiB chunks, measured in docs/recording.md "Compact").
+pub const COMPACT_CHUNK_SIZE: u64 = 4 * 1024 * 1024;
+/// A compact recording's zstd level (the default, 3, for the others): 11 % smaller than 3, at
+/// 35 MB/s of one core here against the recording's 1.4 MB/s (docs/recording.md "Compact").
+pub const COMPACT_ZSTD_LEVEL: u32 = 9;
 /// The line `husky record` prints on stderr once every subscription is set up.
 pub const READY_LINE: &str = "husky record: ready";
 /// The line `husky record --live` prints on stderr with the address it serves.
@@ -91,25 +98,37 @@ pub const LIVE_LINE: &str = "husky record: live view on ws://";
 /// The message encoding of a recording.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, clap::ValueEnum)]
 pub enum Encoding {
-    /// protobuf with a FileDescriptorSet schema per channel (compact; Foxglove, PlotJuggler).
+    /// protobuf with a FileDescriptorSet schema per channel (lossless; Foxglove, PlotJuggler).
     #[default]
     Protobuf,
     /// JSON with a JSON schema per channel (readable as text; about 4 times the size).
     Json,
+    /// protobuf with every number a `float` rounded to what the robot measures, the channels
+    /// of `record.compact_channel_hz` at most at their rate, no message index (the service's:
+    /// a day on the Jetson; docs/recording.md "Compact").
+    Compact,
 }
 
 impl Encoding {
     /// The MCAP message encoding.
     pub fn message_encoding(self) -> &'static str {
         match self {
+            Self::Protobuf | Self::Compact => "protobuf",
+            Self::Json => "json",
+        }
+    }
+    /// The name of the encoding (`--encoding`, the `husky` metadata's `encoding`).
+    pub fn name(self) -> &'static str {
+        match self {
             Self::Protobuf => "protobuf",
             Self::Json => "json",
+            Self::Compact => "compact",
         }
     }
     /// The MCAP schema encoding.
     pub fn schema_encoding(self) -> &'static str {
         match self {
-            Self::Protobuf => "protobuf",
+            Self::Protobuf | Self::Compact => "protobuf",
             Self::Json => "jsonschema",
         }
     }
@@ -117,6 +136,7 @@ impl Encoding {
     pub fn schema_name(self, kind: Kind) -> String {
         match self {
             Self::Protobuf => kind.proto_name(),
+            Self::Compact => kind.compact_name(),
             Self::Json if kind == Kind::LogRecord => wkt::LOG_SCHEMA.to_string(),
             Self::Json => kind.type_name().to_string(),
         }
@@ -125,6 +145,7 @@ impl Encoding {
     pub fn schema_data(self, kind: Kind) -> Vec<u8> {
         match self {
             Self::Protobuf => kind.proto_schema(),
+            Self::Compact => kind.compact_schema(),
             Self::Json => serde_json::to_vec(&kind.json_schema()).unwrap_or_default(),
         }
     }
@@ -132,9 +153,12 @@ impl Encoding {
     /// `foxglove.Log` stamped with its log time).
     pub fn write(self, msg: &AnyMsg, log_time: u64, buf: &mut Vec<u8>) -> anyhow::Result<()> {
         match (self, msg) {
-            (Self::Protobuf, AnyMsg::LogRecord(r)) => wkt::write_log_proto(r, log_time, buf)?,
+            (Self::Protobuf | Self::Compact, AnyMsg::LogRecord(r)) => {
+                wkt::write_log_proto(r, log_time, buf)?
+            }
             (Self::Json, AnyMsg::LogRecord(r)) => wkt::write_log_json(r, log_time, buf)?,
             (Self::Protobuf, _) => msg.write_proto(buf)?,
+            (Self::Compact, _) => msg.write_compact(buf)?,
             (Self::Json, _) => msg.write_json(buf)?,
         }
         Ok(())
@@ -188,6 +212,10 @@ pub struct RecordReport {
     pub channels: Vec<ChannelCount>,
     /// Messages written to the MCAP file.
     pub written: u64,
+    /// Messages a compact recording kept out of the file (`record.compact_channel_hz`).
+    pub decimated: u64,
+    /// The channels limited in the file, `"topic=Hz"` (a compact recording's).
+    pub limited: Vec<String>,
     /// Size of the MCAP file, bytes.
     pub mcap_bytes: u64,
     /// Older runs removed for `record.quota_gb`.
@@ -351,6 +379,8 @@ pub fn record(a: &RecordArgs) -> anyhow::Result<RecordReport> {
             })
             .collect(),
         written: progress.written.load(Ordering::Relaxed),
+        decimated: progress.decimated.load(Ordering::Relaxed),
+        limited: limited_channels(&specs, a.encoding, &config.record)?,
         mcap_bytes,
         runs_removed: guard.removed,
         disk_stop,
@@ -399,7 +429,7 @@ fn announce(
         "recording {open} of {} channels into {} ({}{}{})",
         taps.len(),
         mcap_path.display(),
-        a.encoding.message_encoding(),
+        a.encoding.name(),
         if a.lockstep { ", lockstep" } else { "" },
         if a.csv { ", and CSV" } else { "" }
     );
@@ -514,13 +544,29 @@ fn stay_after_disk_stop(
     }
 }
 
-fn counters(taps: &[Tapped], progress: &WriterProgress, runs_removed: u64) -> [Counter; 6] {
+/// The channels a recording of `encoding` limits in the file, `"topic=Hz"`.
+fn limited_channels(
+    specs: &[ChannelSpec],
+    encoding: Encoding,
+    r: &husky_config::Record,
+) -> anyhow::Result<Vec<String>> {
+    let intervals = parts::file_intervals(specs, encoding, r)?;
+    Ok(specs
+        .iter()
+        .zip(intervals)
+        .filter(|(_, i)| *i > 0)
+        .map(|(s, i)| format!("{}={}", s.topic, 1e9 / i as f64))
+        .collect())
+}
+
+fn counters(taps: &[Tapped], progress: &WriterProgress, runs_removed: u64) -> [Counter; 7] {
     let sum = |f: fn(&Tapped) -> u64| taps.iter().map(f).sum::<u64>();
     [
         Counter::new("runs_removed", runs_removed),
         Counter::new("received", sum(|t| t.received)),
         Counter::new("lost", sum(|t| t.lost)),
         Counter::new("written", progress.written.load(Ordering::Relaxed)),
+        Counter::new("decimated", progress.decimated.load(Ordering::Relaxed)),
         Counter::new("write_errors", progress.errors.load(Ordering::Relaxed)),
         Counter::new(
             "channels_open",
@@ -540,6 +586,14 @@ pub fn main(a: &RecordArgs) -> std::process::ExitCode {
                 r.mcap_bytes as f64 / 1e6,
                 r.lost()
             );
+            if !r.limited.is_empty() {
+                crate::errln!(
+                    "husky record: compact: {} messages kept out of the file, at most {} \
+                     (record.compact_channel_hz)",
+                    r.decimated,
+                    r.limited.join(", ")
+                );
+            }
             for c in r.channels.iter().filter(|c| c.lost > 0) {
                 crate::errln!("husky record: {}: {} samples lost", c.topic, c.lost);
             }

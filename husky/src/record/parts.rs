@@ -72,6 +72,38 @@ pub(crate) struct McapParts {
     next_check: Instant,
     /// Bytes of the finished parts.
     finished: u64,
+    /// Per channel: the file's interval (ns; 0: every message) and the log time of the next
+    /// message it takes ([`file_intervals`]).
+    limits: Vec<(u64, u64)>,
+}
+
+/// The interval, ns, at which the file of `encoding` keeps each channel of `specs` (0: every
+/// message): `record.compact_channel_hz` in a compact recording, every message otherwise.
+/// A topic there that is not recorded is refused (a typo would keep the channel at full rate).
+pub fn file_intervals(
+    specs: &[ChannelSpec],
+    encoding: Encoding,
+    r: &husky_config::Record,
+) -> anyhow::Result<Vec<u64>> {
+    if encoding != Encoding::Compact {
+        return Ok(vec![0; specs.len()]);
+    }
+    for e in &r.compact_channel_hz {
+        let (t, _) = husky_config::parse_live_entry(e)
+            .map_err(|why| anyhow::anyhow!("record.compact_channel_hz: {why}"))?;
+        if !specs.iter().any(|s| s.topic == t) {
+            anyhow::bail!("record.compact_channel_hz: {t:?} is not a recorded channel");
+        }
+    }
+    specs
+        .iter()
+        .map(|s| {
+            let hz = r
+                .compact_hz(&s.topic)
+                .map_err(|why| anyhow::anyhow!("record.compact_channel_hz: {why}"))?;
+            Ok(if hz > 0.0 { (1e9 / hz) as u64 } else { 0 })
+        })
+        .collect()
 }
 
 impl McapParts {
@@ -83,6 +115,10 @@ impl McapParts {
         time: &TimeBase,
         config: &husky_config::Config,
     ) -> anyhow::Result<Self> {
+        let limits = file_intervals(specs, encoding, &config.record)?
+            .into_iter()
+            .map(|i| (i, 0))
+            .collect();
         let (mcap, ids, viz) = open_part(dir, 1, specs, encoding, time, config)?;
         let now = Instant::now();
         Ok(Self {
@@ -99,11 +135,21 @@ impl McapParts {
             opened: now,
             next_check: now + SIZE_CHECK,
             finished: 0,
+            limits,
         })
     }
 
-    /// Writes the message `data` of `item` (and the 3D frame it makes due).
-    pub fn write(&mut self, item: &Item, data: &[u8]) -> anyhow::Result<()> {
+    /// Writes the message `data` of `item` (and the 3D frame it makes due); `false`: the
+    /// message is over its channel's rate in the file (a compact recording's limits) and was
+    /// not written.
+    pub fn write(&mut self, item: &Item, data: &[u8]) -> anyhow::Result<bool> {
+        if let Some(v) = self.viz.as_mut() {
+            v.write(&mut self.mcap, item)?;
+        }
+        let (interval, next) = &mut self.limits[item.channel];
+        if *interval > 0 && !super::live::admit(next, *interval, item.log_time) {
+            return Ok(false);
+        }
         let h = *item.msg.header();
         let header = mcap::records::MessageHeader {
             channel_id: self.ids[item.channel],
@@ -113,10 +159,7 @@ impl McapParts {
             publish_time: h.stamp_ns,
         };
         self.mcap.write_to_known_channel(&header, data)?;
-        if let Some(v) = self.viz.as_mut() {
-            v.write(&mut self.mcap, item)?;
-        }
-        Ok(())
+        Ok(true)
     }
 
     /// Goes on in the next part when the open one is over its size or age (the size is read
@@ -184,10 +227,18 @@ fn open_part(
     time: &TimeBase,
     config: &husky_config::Config,
 ) -> anyhow::Result<(Mcap, Vec<u16>, Option<VizSink>)> {
-    let (mut mcap, ids) = open_mcap(&part_path(dir, part), specs, encoding, time, part)?;
+    let intervals = file_intervals(specs, encoding, &config.record)?;
+    let (mut mcap, ids) = open_mcap(
+        &part_path(dir, part),
+        specs,
+        encoding,
+        time,
+        part,
+        &intervals,
+    )?;
     // The 3D channels are Foxglove's protobuf schemas: protobuf recordings only.
     let viz = match encoding {
-        Encoding::Protobuf => Some(VizSink::add(&mut mcap, config)?),
+        Encoding::Protobuf | Encoding::Compact => Some(VizSink::add(&mut mcap, config)?),
         Encoding::Json => None,
     };
     Ok((mcap, ids, viz))

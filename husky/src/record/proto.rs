@@ -30,8 +30,13 @@ use serde::ser::{self, Impossible};
 
 /// The protobuf package of every recorded message.
 pub const PACKAGE: &str = "husky.v1";
+/// The protobuf package of the compact recordings' messages (`--encoding compact`: every
+/// `double` a `float`, [`super::compact`]).
+pub const COMPACT_PACKAGE: &str = "husky.v1.compact";
 /// The wrapper message of one row of an array of arrays.
 pub const DOUBLES: &str = "Doubles";
+/// The wrapper message of one row of an array of arrays of `float` (compact recordings).
+pub const FLOATS: &str = "Floats";
 
 /// A serde value in the terms protobuf needs: the width of integers, struct names.
 #[derive(Debug, Clone, PartialEq)]
@@ -42,6 +47,8 @@ pub enum P {
     U64(u64),
     /// `f64` (and `f32`).
     F64(f64),
+    /// A `float` of a compact recording ([`super::compact`]: never from serde).
+    F32(f32),
     /// A string.
     Str(String),
     /// A bool.
@@ -261,6 +268,7 @@ fn scalar_type(p: &P) -> Option<Type> {
         P::U32(_) => Type::Uint32,
         P::U64(_) => Type::Uint64,
         P::F64(_) => Type::Double,
+        P::F32(_) => Type::Float,
         P::Str(_) => Type::String,
         P::Bool(_) => Type::Bool,
         P::Seq(_) | P::Msg(..) => return None,
@@ -268,6 +276,7 @@ fn scalar_type(p: &P) -> Option<Type> {
 }
 
 fn field(
+    package: &str,
     name: &str,
     number: i32,
     label: Label,
@@ -279,13 +288,14 @@ fn field(
         number: Some(number),
         label: Some(label as i32),
         r#type: Some(ty as i32),
-        type_name: type_name.map(|n| format!(".{PACKAGE}.{n}")),
+        type_name: type_name.map(|n| format!(".{package}.{n}")),
         json_name: Some(name.to_string()),
         ..Default::default()
     }
 }
 
 fn describe(
+    package: &str,
     name: &str,
     fields: &[(&'static str, P)],
     out: &mut BTreeMap<String, DescriptorProto>,
@@ -301,28 +311,44 @@ fn describe(
     for (i, (fname, p)) in fields.iter().enumerate() {
         let n = i as i32 + 1;
         let f = match p {
-            P::U32(_) if let Some(e) = super::enums::enum_of(name, fname) => {
-                field(fname, n, Label::Optional, Type::Enum, Some(&e.type_path()))
-            }
+            P::U32(_) if let Some(e) = super::enums::enum_of(name, fname) => field(
+                package,
+                fname,
+                n,
+                Label::Optional,
+                Type::Enum,
+                Some(&e.type_path()),
+            ),
             P::Msg(sub, sub_fields) => {
-                describe(sub, sub_fields, out)?;
-                field(fname, n, Label::Optional, Type::Message, Some(sub))
+                describe(package, sub, sub_fields, out)?;
+                field(package, fname, n, Label::Optional, Type::Message, Some(sub))
             }
             P::Seq(items) => match items.first() {
                 Some(P::Msg(sub, sub_fields)) => {
-                    describe(sub, sub_fields, out)?;
-                    field(fname, n, Label::Repeated, Type::Message, Some(sub))
+                    describe(package, sub, sub_fields, out)?;
+                    field(package, fname, n, Label::Repeated, Type::Message, Some(sub))
                 }
                 Some(P::Seq(inner)) => {
-                    if !inner.iter().all(|x| matches!(x, P::F64(_))) {
+                    let Some(row) = row_shape(inner) else {
                         return unsupported(&format!(
                             "{name}.{fname}: an array of non-double arrays"
                         ));
-                    }
-                    describe(DOUBLES, &[("values", P::Seq(vec![P::F64(0.0)]))], out)?;
-                    field(fname, n, Label::Repeated, Type::Message, Some(DOUBLES))
+                    };
+                    let P::Msg(wrapper, wf) = &row else {
+                        unreachable!("row_shape gives a message")
+                    };
+                    describe(package, wrapper, wf, out)?;
+                    field(
+                        package,
+                        fname,
+                        n,
+                        Label::Repeated,
+                        Type::Message,
+                        Some(wrapper),
+                    )
                 }
                 Some(x) => field(
+                    package,
                     fname,
                     n,
                     Label::Repeated,
@@ -332,6 +358,7 @@ fn describe(
                 None => return unsupported(&format!("{name}.{fname}: an empty array")),
             },
             x => field(
+                package,
                 fname,
                 n,
                 Label::Optional,
@@ -345,25 +372,41 @@ fn describe(
     Ok(())
 }
 
-/// The fully qualified protobuf name of the message of `shape` (`husky.v1.BodyState`).
-pub fn full_name(shape: &P) -> Option<String> {
+/// The wrapper message of one row of an array of arrays whose first row is `inner`: `Doubles`
+/// (`repeated double values = 1`), `Floats` for a compact recording's; `None` for a row of
+/// anything else.
+fn row_shape(inner: &[P]) -> Option<P> {
+    let (name, item) = match inner.first() {
+        Some(P::F32(_)) => (FLOATS, P::F32(0.0)),
+        _ => (DOUBLES, P::F64(0.0)),
+    };
+    let same = |x: &P| std::mem::discriminant(x) == std::mem::discriminant(&item);
+    inner
+        .iter()
+        .all(same)
+        .then(|| P::Msg(name, vec![("values", P::Seq(vec![item]))]))
+}
+
+/// The fully qualified protobuf name of the message of `shape` in `package`
+/// (`husky.v1.BodyState`; a compact recording's `husky.v1.compact.BodyState`).
+pub fn full_name(package: &str, shape: &P) -> Option<String> {
     match shape {
-        P::Msg(name, _) => Some(format!("{PACKAGE}.{name}")),
+        P::Msg(name, _) => Some(format!("{package}.{name}")),
         _ => None,
     }
 }
 
-/// The `FileDescriptorSet` of the message of `shape` (one file holding it and every message it
-/// uses), encoded: the MCAP schema data.
-pub fn file_descriptor_set(shape: &P) -> Result<Vec<u8>, Unsupported> {
+/// The `FileDescriptorSet` of the message of `shape` in `package` (one file holding it and
+/// every message it uses), encoded: the MCAP schema data.
+pub fn file_descriptor_set(package: &str, shape: &P) -> Result<Vec<u8>, Unsupported> {
     let P::Msg(name, fields) = shape else {
         return unsupported("a top-level value that is not a struct");
     };
     let mut msgs = BTreeMap::new();
-    describe(name, fields, &mut msgs)?;
+    describe(package, name, fields, &mut msgs)?;
     let file = FileDescriptorProto {
-        name: Some(format!("husky/v1/{name}.proto")),
-        package: Some(PACKAGE.to_string()),
+        name: Some(format!("{}/{name}.proto", package.replace('.', "/"))),
+        package: Some(package.to_string()),
         syntax: Some("proto3".to_string()),
         message_type: msgs.into_values().collect(),
         ..Default::default()
@@ -376,6 +419,7 @@ pub fn file_descriptor_set(shape: &P) -> Result<Vec<u8>, Unsupported> {
 const VARINT: u32 = 0;
 const I64: u32 = 1;
 const LEN: u32 = 2;
+const I32: u32 = 5;
 
 fn varint(mut v: u64, buf: &mut Vec<u8>) {
     while v >= 0x80 {
@@ -402,6 +446,7 @@ fn packed(items: &[P], buf: &mut Vec<u8>) {
             P::U64(v) => varint(*v, buf),
             P::Bool(v) => varint((*v).into(), buf),
             P::F64(v) => buf.extend_from_slice(&v.to_bits().to_le_bytes()),
+            P::F32(v) => buf.extend_from_slice(&v.to_bits().to_le_bytes()),
             _ => {}
         }
     }
@@ -432,6 +477,11 @@ pub fn encode(p: &P, buf: &mut Vec<u8>) -> Result<(), Unsupported> {
             P::F64(x) if x.to_bits() == 0 => {}
             P::F64(x) => {
                 key(n, I64, buf);
+                buf.extend_from_slice(&x.to_bits().to_le_bytes());
+            }
+            P::F32(x) if x.to_bits() == 0 => {}
+            P::F32(x) => {
+                key(n, I32, buf);
                 buf.extend_from_slice(&x.to_bits().to_le_bytes());
             }
             P::Str(s) if s.is_empty() => {}
@@ -535,6 +585,10 @@ impl<'a> Reader<'a> {
         let b = self.take(8)?;
         Ok(u64::from_le_bytes(b.try_into().expect("8 bytes")))
     }
+    fn fixed32(&mut self) -> Result<u32, DecodeError> {
+        let b = self.take(4)?;
+        Ok(u32::from_le_bytes(b.try_into().expect("4 bytes")))
+    }
 }
 
 fn scalar_json(shape: &P, wire: u32, r: &mut Reader) -> Result<serde_json::Value, DecodeError> {
@@ -545,6 +599,8 @@ fn scalar_json(shape: &P, wire: u32, r: &mut Reader) -> Result<serde_json::Value
         (P::Bool(_), VARINT) => Value::from(r.varint()? != 0),
         // A non-finite double has no JSON number: null (`erg_margin`'s +inf reads back so).
         (P::F64(_), I64) => serde_json::Number::from_f64(f64::from_bits(r.fixed64()?))
+            .map_or(Value::Null, Value::Number),
+        (P::F32(_), I32) => serde_json::Number::from_f64(f32::from_bits(r.fixed32()?).into())
             .map_or(Value::Null, Value::Number),
         (P::Str(_), LEN) => {
             let n = r.varint()? as usize;
@@ -560,7 +616,7 @@ fn default_json(shape: &P) -> serde_json::Value {
     use serde_json::Value;
     match shape {
         P::U32(_) | P::U64(_) => Value::from(0u64),
-        P::F64(_) => Value::from(0.0),
+        P::F64(_) | P::F32(_) => Value::from(0.0),
         P::Str(_) => Value::from(""),
         P::Bool(_) => Value::from(false),
         P::Seq(_) => Value::Array(Vec::new()),
@@ -581,7 +637,7 @@ fn skip(wire: u32, r: &mut Reader) -> Result<(), DecodeError> {
             let n = r.varint()? as usize;
             r.take(n).map(|_| ())
         }
-        5 => r.take(4).map(|_| ()),
+        I32 => r.take(4).map(|_| ()),
         _ => bad("unknown wire type"),
     }
 }
@@ -619,12 +675,12 @@ pub fn decode_json(shape: &P, data: &[u8]) -> Result<serde_json::Value, DecodeEr
                         let n = r.varint()? as usize;
                         arr.push(decode_json(item, r.take(n)?)?);
                     }
-                    P::Seq(_) => {
+                    P::Seq(inner) => {
                         let n = r.varint()? as usize;
-                        let row = decode_json(
-                            &P::Msg(DOUBLES, vec![("values", P::Seq(vec![P::F64(0.0)]))]),
-                            r.take(n)?,
-                        )?;
+                        let Some(row_shape) = row_shape(inner) else {
+                            return bad("an array of non-number arrays");
+                        };
+                        let row = decode_json(&row_shape, r.take(n)?)?;
                         arr.push(row["values"].clone());
                     }
                     P::Str(_) => arr.push(scalar_json(item, wire, &mut r)?),
@@ -633,6 +689,7 @@ pub fn decode_json(shape: &P, data: &[u8]) -> Result<serde_json::Value, DecodeEr
                         let mut sub = Reader { buf: r.take(n)? };
                         let inner = match item {
                             P::F64(_) => I64,
+                            P::F32(_) => I32,
                             _ => VARINT,
                         };
                         while !sub.buf.is_empty() {
@@ -701,7 +758,7 @@ mod tests {
         encode_value(&n, &mut buf).unwrap();
         let back: NodeStatus = decode(&shape, &buf).unwrap();
         assert_eq!(back, n);
-        assert!(file_descriptor_set(&shape).unwrap().len() > 100);
-        assert_eq!(full_name(&shape).unwrap(), "husky.v1.NodeStatus");
+        assert!(file_descriptor_set(PACKAGE, &shape).unwrap().len() > 100);
+        assert_eq!(full_name(PACKAGE, &shape).unwrap(), "husky.v1.NodeStatus");
     }
 }

@@ -16,7 +16,10 @@ use prost::Message as _;
 
 use super::parts::McapParts;
 use super::viz::{SCENE_TOPIC, TF_TOPIC, Viz};
-use super::{CHUNK_SIZE, ChannelSpec, CsvSet, Encoding, Item, Live, TimeBase};
+use super::{
+    CHUNK_SIZE, COMPACT_CHUNK_SIZE, COMPACT_ZSTD_LEVEL, ChannelSpec, CsvSet, Encoding, Item, Live,
+    TimeBase,
+};
 
 /// Counters the writer thread shares with the progress line.
 #[derive(Debug, Default)]
@@ -25,6 +28,8 @@ pub(crate) struct WriterProgress {
     /// Message bytes before compression.
     pub data_bytes: AtomicU64,
     pub errors: AtomicU64,
+    /// Messages a compact recording's channel limits kept out of the file.
+    pub decimated: AtomicU64,
 }
 
 /// The writer thread: serializes every sample, writes the MCAP parts (and CSV, and the live
@@ -42,23 +47,27 @@ pub(crate) fn writer_thread(
     let mut first_err: Option<anyhow::Error> = None;
     for item in rx {
         buf.clear();
-        let r = (|| -> anyhow::Result<()> {
+        let r = (|| -> anyhow::Result<bool> {
             encoding.write(&item.msg, item.log_time, &mut buf)?;
-            parts.write(&item, &buf)?;
+            let written = parts.write(&item, &buf)?;
             if let Some(l) = live.as_mut() {
                 l.log(item.channel, &buf, item.log_time);
             }
             if let Some(c) = csv.as_mut() {
                 c.write(item.channel, &item.msg)?;
             }
-            parts.split_if_due(std::time::Instant::now())
+            parts.split_if_due(std::time::Instant::now())?;
+            Ok(written)
         })();
         match r {
-            Ok(()) => {
+            Ok(true) => {
                 progress.written.fetch_add(1, Ordering::Relaxed);
                 progress
                     .data_bytes
                     .fetch_add(buf.len() as u64, Ordering::Relaxed);
+            }
+            Ok(false) => {
+                progress.decimated.fetch_add(1, Ordering::Relaxed);
             }
             Err(e) => {
                 // Keep draining the queue (the polling side must not block); report at the end.
@@ -147,11 +156,21 @@ pub(crate) fn open_mcap(
     encoding: Encoding,
     time: &TimeBase,
     part: u32,
+    intervals: &[u64],
 ) -> anyhow::Result<(mcap::Writer<BufWriter<File>>, Vec<u16>)> {
     let f = File::create(path).with_context(|| format!("cannot create {}", path.display()))?;
+    // Compact: larger chunks and no message index (16 bytes a message, uncompressed: 0.5 GB/h
+    // at 2 kHz x 4 channels); readers find messages through the chunk index.
+    let compact = encoding == Encoding::Compact;
     let mut w = mcap::WriteOptions::new()
         .compression(Some(mcap::Compression::Zstd))
-        .chunk_size(Some(CHUNK_SIZE))
+        .chunk_size(Some(if compact {
+            COMPACT_CHUNK_SIZE
+        } else {
+            CHUNK_SIZE
+        }))
+        .emit_message_indexes(!compact)
+        .compression_level(if compact { COMPACT_ZSTD_LEVEL } else { 0 })
         .profile("")
         .library(concat!("husky record ", env!("CARGO_PKG_VERSION")))
         .create(BufWriter::new(f))
@@ -171,7 +190,23 @@ pub(crate) fn open_mcap(
         };
         ids.push(w.add_channel(sid, &s.topic, encoding.message_encoding(), &BTreeMap::new())?);
     }
-    w.write_metadata(&metadata(encoding, time, part))?;
+    let mut meta = metadata(encoding, time, part);
+    if compact {
+        let limited: Vec<String> = specs
+            .iter()
+            .zip(intervals)
+            .filter(|(_, i)| **i > 0)
+            .map(|(s, i)| format!("{}={}", s.topic, 1e9 / *i as f64))
+            .collect();
+        meta.metadata.insert(
+            "compact".into(),
+            format!(
+                "every number a float, rounded (docs/recording.md \"Compact\"); at most Hz in the file: {}",
+                if limited.is_empty() { "none".to_string() } else { limited.join(", ") }
+            ),
+        );
+    }
+    w.write_metadata(&meta)?;
     Ok((w, ids))
 }
 
@@ -183,7 +218,7 @@ pub const METADATA_NAME: &str = "husky";
 pub(crate) fn metadata(encoding: Encoding, time: &TimeBase, part: u32) -> mcap::records::Metadata {
     let mut m = BTreeMap::new();
     m.insert("part".into(), part.to_string());
-    m.insert("encoding".into(), encoding.message_encoding().into());
+    m.insert("encoding".into(), encoding.name().into());
     m.insert(
         "log_time".into(),
         match time.lockstep_zero_unix_ns {

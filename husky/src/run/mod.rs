@@ -93,6 +93,9 @@ pub struct RunArgs {
     /// The run directory (default: runs/<UTC time>): recording.mcap, summary.json.
     #[arg(long, value_name = "DIR", conflicts_with = "no_record")]
     pub out: Option<std::path::PathBuf>,
+    /// The recording's encoding (`husky record --encoding`; `compact` is the service's).
+    #[arg(long, value_enum, default_value_t = crate::record::Encoding::Protobuf, conflicts_with = "no_record")]
+    pub encoding: crate::record::Encoding,
     /// The robot's own path: `husky robot-sim` + `husky can-driver` + `husky mavlink-bridge`
     /// instead of `husky plant-sim` (the config's CAN buses on `udp_multicast`, its MAVLink
     /// URL on UDP; docs/hil.md).
@@ -242,7 +245,12 @@ fn start_recorder(
     taps: &Taps,
     shutdown: &husky_runtime::Shutdown,
 ) -> anyhow::Result<Proc> {
-    let mut out = vec!["--out".to_string(), dir.display().to_string()];
+    let mut out = vec![
+        "--out".to_string(),
+        dir.display().to_string(),
+        "--encoding".into(),
+        a.encoding.name().into(),
+    ];
     if a.lockstep {
         out.push("--lockstep".into());
     }

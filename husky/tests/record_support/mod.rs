@@ -151,7 +151,7 @@ def walk(m, names, path=""):
         def one(x):
             if f.type == f.TYPE_MESSAGE:
                 return walk(x, names, path + f.name + ".")
-            if f.type == f.TYPE_DOUBLE:
+            if f.type in (f.TYPE_DOUBLE, f.TYPE_FLOAT):
                 return bits(x)
             if f.type == f.TYPE_ENUM:
                 ev = f.enum_type.values_by_number.get(x)
@@ -284,7 +284,7 @@ pub fn read_with_python_args(mcap: &Path, args: &[&str]) -> Value {
 pub fn assert_every_channel_typed(read: &Value, encoding: record::Encoding, lockstep: bool) {
     assert_eq!(read["summary"], true, "no MCAP summary");
     let md = &read["metadata"][record::METADATA_NAME];
-    assert_eq!(md["encoding"], encoding.message_encoding(), "{md}");
+    assert_eq!(md["encoding"], encoding.name(), "{md}");
     let offset: i128 = md["monotonic_to_unix_ns"]
         .as_str()
         .expect("offset")
@@ -327,7 +327,16 @@ pub fn assert_every_channel_typed(read: &Value, encoding: record::Encoding, lock
         assert_eq!(c["schema_errors"], serde_json::json!([]), "{}", spec.topic);
         assert_eq!(c["bad_publish_time"], 0, "{}", spec.topic);
         assert_eq!(c["bad_sequence"], 0, "{}", spec.topic);
-        assert_eq!(c["gaps"], 0, "{}: samples lost", spec.topic);
+        // A compact recording's limited channels have gaps by design (record_compact.rs
+        // checks their rate).
+        let limited = encoding == record::Encoding::Compact
+            && husky_config::Config::defaults()
+                .record
+                .compact_hz(&spec.topic)
+                .is_ok_and(|hz| hz > 0.0);
+        if !limited {
+            assert_eq!(c["gaps"], 0, "{}: samples lost", spec.topic);
+        }
         if !lockstep && let Some(d) = c["log_minus_stamp"].as_array() {
             for x in d {
                 assert_eq!(x.as_i64().map(i128::from), Some(offset), "{}", spec.topic);
@@ -338,10 +347,7 @@ pub fn assert_every_channel_typed(read: &Value, encoding: record::Encoding, lock
 
 /// The `--encoding` value of `encoding`.
 pub fn encoding_arg(encoding: record::Encoding) -> &'static str {
-    match encoding {
-        record::Encoding::Protobuf => "protobuf",
-        record::Encoding::Json => "json",
-    }
+    encoding.name()
 }
 
 /// `husky record --encoding E --out OUT` under `prefix`, once it has said it is ready.
@@ -410,14 +416,15 @@ pub fn assert_enum_names(
     assert!(!want.is_empty(), "{topic}: every message has header.source");
     for e in &want {
         match encoding {
-            record::Encoding::Protobuf => {
+            record::Encoding::Protobuf | record::Encoding::Compact => {
                 let got = &c["enum_names"][0][&e.path];
-                assert_eq!(
-                    got,
-                    &serde_json::json!([e.ty, e.name]),
-                    "{topic} {}",
-                    e.path
-                );
+                let ty = match encoding {
+                    record::Encoding::Compact => {
+                        e.ty.replacen(record::proto::PACKAGE, record::proto::COMPACT_PACKAGE, 1)
+                    }
+                    _ => e.ty.clone(),
+                };
+                assert_eq!(got, &serde_json::json!([ty, e.name]), "{topic} {}", e.path);
             }
             record::Encoding::Json => {
                 let p = format!("/properties/{}", e.path.replace('.', "/properties/"));
@@ -433,21 +440,19 @@ pub fn assert_enum_names(
 /// `husky run --lockstep --duration 1 --json --out RUN_DIR` under `prefix`, which must succeed;
 /// its stdout (the JSON summary).
 pub fn lockstep_run(prefix: &str, run_dir: &Path) -> Vec<u8> {
-    let out = husky(
-        prefix,
-        &[
-            "run",
-            "--lockstep",
-            "--duration",
-            "1",
-            "--json",
-            "--out",
-            run_dir.to_str().expect("utf-8 path"),
-        ],
-    )
-    .stderr(Stdio::inherit())
-    .output()
-    .expect("husky run");
+    lockstep_run_with(prefix, run_dir, &["--duration", "1"])
+}
+
+/// `husky run --lockstep --json --out RUN_DIR` and `args` under `prefix`, which must succeed;
+/// its stdout.
+pub fn lockstep_run_with(prefix: &str, run_dir: &Path, args: &[&str]) -> Vec<u8> {
+    let dir = run_dir.to_str().expect("utf-8 path");
+    let mut all = vec!["run", "--lockstep", "--json", "--out", dir];
+    all.extend_from_slice(args);
+    let out = husky(prefix, &all)
+        .stderr(Stdio::inherit())
+        .output()
+        .expect("husky run");
     assert!(out.status.success(), "husky run failed: {:?}", out.status);
     out.stdout
 }
