@@ -729,16 +729,24 @@ fn live_view_sends_each_channel_at_most_at_its_limit() {
         .arg(format!("ws://{addr}"))
         .arg(record::FOXGLOVE_SUBPROTOCOL)
         .arg("4")
-        .args(["husky/plant/joint_state", "husky/plant/body_state"])
+        .args([
+            "husky/plant/joint_state",
+            "husky/plant/body_state",
+            "husky/viz/transform",
+            "husky/viz/scene",
+        ])
         .stderr(Stdio::inherit())
         .output()
         .expect("python");
     assert!(o.status.success(), "the WebSocket client failed");
     let got: Value = serde_json::from_slice(&o.stdout).expect("client JSON");
     eprintln!("live view at the limits: {got}");
+    // The 3D channels too, at the file's 50 Hz (record::viz).
     for (topic, hz) in [
         ("husky/plant/joint_state", 50.0),
         ("husky/plant/body_state", 100.0),
+        ("husky/viz/transform", 50.0),
+        ("husky/viz/scene", 50.0),
     ] {
         let t = &got["topics"][topic];
         let n = t["n"].as_u64().expect("n");

@@ -4,7 +4,12 @@ use std::sync::Arc;
 
 use anyhow::Context;
 
-use super::{ChannelSpec, Encoding};
+use foxglove::Encode;
+use foxglove::messages::{FrameTransform, SceneUpdate};
+use prost::Message as _;
+
+use super::viz::{SCENE_TOPIC, TF_TOPIC, Viz};
+use super::{ChannelSpec, Encoding, Item};
 
 /// The live view: a Foxglove WebSocket server with one channel per recorded channel, each
 /// sent at most at its rate limit (`record.live_max_hz`, `record.live_channel_hz`).
@@ -17,6 +22,15 @@ pub(crate) struct Live {
     /// the log time before which the next one is dropped.
     interval_ns: Vec<u64>,
     next_ns: Vec<u64>,
+    /// The 3D channels (protobuf encodings), at the file's rate ([`super::viz::VIZ_HZ`]).
+    viz: Option<LiveViz>,
+}
+
+/// The 3D channels of the live view, as in the file ([`super::viz`]).
+struct LiveViz {
+    viz: Viz,
+    transform: Arc<foxglove::RawChannel>,
+    scene: Arc<foxglove::RawChannel>,
 }
 
 /// The live view's message interval of `limit_hz` (0: none), ns.
@@ -60,6 +74,22 @@ impl Live {
             },
         );
     }
+    /// Feeds the 3D view with `item`; sends its frame when one is due (at most
+    /// [`super::viz::VIZ_HZ`] a second, whatever `record.live_max_hz` says).
+    pub fn take(&mut self, item: &Item) {
+        let Some(v) = self.viz.as_mut() else {
+            return;
+        };
+        let Some(f) = v.viz.take(&item.msg, item.log_time) else {
+            return;
+        };
+        let meta = foxglove::PartialMetadata {
+            log_time: Some(item.log_time),
+        };
+        v.transform
+            .log_with_meta(&f.transform.encode_to_vec(), meta);
+        v.scene.log_with_meta(&f.scene.encode_to_vec(), meta);
+    }
     /// Stops the server.
     pub fn stop(self) {
         let _ = self.server.stop();
@@ -78,8 +108,9 @@ pub(crate) fn start_live(
     addr: &str,
     specs: &[ChannelSpec],
     encoding: Encoding,
-    limits: &husky_config::Record,
+    config: &husky_config::Config,
 ) -> anyhow::Result<Live> {
+    let limits = &config.record;
     let interval_ns = specs
         .iter()
         .map(|s| limits.live_hz(&s.topic).map(interval_ns))
@@ -105,6 +136,24 @@ pub(crate) fn start_live(
             .with_context(|| format!("live channel {}", s.topic))?;
         channels.push(ch);
     }
+    let viz = match encoding {
+        Encoding::Json => None,
+        Encoding::Protobuf | Encoding::Compact => {
+            let channel = |topic: &str, schema: Option<foxglove::Schema>| {
+                let s = schema.context("a foxglove message without its schema")?;
+                ctx.channel_builder(topic)
+                    .message_encoding("protobuf")
+                    .schema(s)
+                    .build_raw()
+                    .with_context(|| format!("live channel {topic}"))
+            };
+            Some(LiveViz {
+                viz: Viz::new(config),
+                transform: channel(TF_TOPIC, FrameTransform::get_schema())?,
+                scene: channel(SCENE_TOPIC, SceneUpdate::get_schema())?,
+            })
+        }
+    };
     let server = foxglove::WebSocketServer::new()
         .name("husky record")
         .context(&ctx)
@@ -117,6 +166,7 @@ pub(crate) fn start_live(
         channels,
         next_ns: vec![0; interval_ns.len()],
         interval_ns,
+        viz,
     })
 }
 

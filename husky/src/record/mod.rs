@@ -483,7 +483,7 @@ impl Sinks {
         };
         let live = match &a.live {
             Some(addr) => {
-                let l = start_live(addr, specs, a.encoding, &config.record)?;
+                let l = start_live(addr, specs, a.encoding, config)?;
                 let host = addr.rsplit_once(':').map_or("127.0.0.1", |(h, _)| h);
                 crate::errln!("{LIVE_LINE}{host}:{}", l.port());
                 Some(l)

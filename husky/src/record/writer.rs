@@ -52,6 +52,7 @@ pub(crate) fn writer_thread(
             let written = parts.write(&item, &buf)?;
             if let Some(l) = live.as_mut() {
                 l.log(item.channel, &buf, item.log_time);
+                l.take(&item);
             }
             if let Some(c) = csv.as_mut() {
                 c.write(item.channel, &item.msg)?;
