@@ -84,4 +84,4 @@ pub use stats::{
     LoopSnapshot, LoopStats, RunningStats, StatsCollector, StatsReader, TickRecorder, percentiles,
     start_loop_stats,
 };
-pub use status::{StatusPublisher, StatusUpdate, new_epoch};
+pub use status::{LOG_DROPPED_COUNTER, StatusPublisher, StatusUpdate, add_log_dropped, new_epoch};

@@ -335,6 +335,33 @@ mod tests {
     }
 
     #[test]
+    fn a_full_queue_drops_lines_and_every_node_status_counts_them() {
+        use tracing_subscriber::layer::SubscriberExt;
+        // No forwarder drains the queue here: 300 lines, 256 fit.
+        let sub = tracing_subscriber::registry().with(IpcLogLayer::new());
+        tracing::subscriber::with_default(sub, || {
+            for i in 0..300 {
+                tracing::warn!("line {i}");
+            }
+        });
+        let dropped = (300 - LOG_QUEUE_DEPTH) as u64;
+        assert_eq!(dropped_log_lines(), dropped);
+        let mut counters = [ipc_types::Counter::default(); ipc_types::STATUS_COUNTERS];
+        counters[0] = ipc_types::Counter::new("ticks", 5);
+        crate::status::add_log_dropped(&mut counters);
+        assert_eq!(counters[0].value, 5, "the node's own counter stays");
+        assert_eq!(counters[1].name(), crate::status::LOG_DROPPED_COUNTER);
+        assert_eq!(counters[1].value, dropped);
+        // Again: the same slot, not a second one.
+        crate::status::add_log_dropped(&mut counters);
+        assert!(counters[2..].iter().all(|c| c.name[0] == 0));
+        // A node that uses every slot keeps them all.
+        let mut full = [ipc_types::Counter::new("x", 1); ipc_types::STATUS_COUNTERS];
+        crate::status::add_log_dropped(&mut full);
+        assert!(full.iter().all(|c| c.name() == "x"));
+    }
+
+    #[test]
     fn an_event_becomes_a_record_with_its_fields_after_the_message() {
         use tracing_subscriber::layer::SubscriberExt;
         struct Take(Arc<Mutex<Vec<LogRecord>>>);

@@ -4,12 +4,36 @@
 //! [`StatusPublisher::publish_if_due`] is meant to be called every tick: it compares the time with
 //! the next due time and, when due, fills the message on the stack and copies it into shared
 //! memory. No allocation, no lock, no log; a failed send is counted, not reported.
+//!
+//! After the node's own counters, in the first free slot, every NodeStatus carries
+//! [`LOG_DROPPED_COUNTER`]: the process's log lines its log queue had no room for
+//! ([`crate::log_forward`]; one atomic load).
 
 use iceoryx2::port::SendError;
 use iceoryx2::prelude::*;
 use ipc_types::{Counter, Header, Health, Ipc, Message, NodeStatus, Pub, Source};
 
 use crate::{LoopSnapshot, RuntimeError, StatsReader};
+
+/// The counter of log lines the process dropped (its log queue was full), in every NodeStatus
+/// that has a free slot after the node's own counters.
+pub const LOG_DROPPED_COUNTER: &str = "log_dropped";
+
+/// Puts [`LOG_DROPPED_COUNTER`] into `counters`: its slot if it has one, else the first free one
+/// (none free: left out).
+pub fn add_log_dropped(counters: &mut [Counter]) {
+    let c = Counter::new(LOG_DROPPED_COUNTER, crate::log_forward::dropped_log_lines());
+    let slot = match counters
+        .iter()
+        .position(|x| x.name() == LOG_DROPPED_COUNTER)
+    {
+        Some(i) => Some(i),
+        None => counters.iter().position(|x| x.name[0] == 0),
+    };
+    if let Some(i) = slot {
+        counters[i] = c;
+    }
+}
 
 /// What the node says about itself in one status message.
 #[derive(Debug, Clone, Copy)]
@@ -121,6 +145,7 @@ impl StatusPublisher {
         m.header = self.template.header;
         m.header.stamp_ns = stamp;
         m.node = self.template.node;
+        add_log_dropped(&mut m.counters);
         match self.publisher.send_copy(m) {
             Ok(_) => {
                 self.template.header.seq += 1;
@@ -154,6 +179,7 @@ impl StatusPublisher {
         for (slot, c) in msg.counters.iter_mut().zip(update.counters) {
             *slot = *c;
         }
+        add_log_dropped(&mut msg.counters);
         msg
     }
 

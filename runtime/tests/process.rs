@@ -503,7 +503,10 @@ fn status_publisher_publishes_at_the_configured_rate_with_the_loop_statistics() 
             assert_eq!((m.ticks, m.overruns), (100, 1));
             assert_eq!(m.counters[0].name(), "rejected");
             assert_eq!(m.counters[1].value, 2);
-            assert_eq!(m.counters[2], Counter::default());
+            // Then every node's count of dropped log lines (none here), then nothing.
+            assert_eq!(m.counters[2].name(), husky_runtime::LOG_DROPPED_COUNTER);
+            assert_eq!(m.counters[2].value, 0);
+            assert_eq!(m.counters[3], Counter::default());
         }
     }
     assert_only_the_persistent_segment_is_left(&prefix);
