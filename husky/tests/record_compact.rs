@@ -68,6 +68,16 @@ fn a_compact_recording_keeps_the_control_channels_whole_and_limits_the_others() 
             count(&full, topic)
         );
     }
+    // The run's summary says what was decimated.
+    let summary: Value = serde_json::from_slice(
+        &std::fs::read(compact_dir.join("summary.json")).expect("summary.json"),
+    )
+    .expect("summary JSON");
+    assert_eq!(summary["recording_encoding"], "compact");
+    assert_eq!(
+        summary["recording_decimated"],
+        serde_json::json!(config.record.compact_channel_hz)
+    );
     let md = compact["metadata"][record::METADATA_NAME]["compact"]
         .as_str()
         .expect("the compact metadata");

@@ -544,6 +544,15 @@ fn stay_after_disk_stop(
     }
 }
 
+/// The channels a recording of `encoding` with `[record]` = `r` limits in the file,
+/// `"topic=Hz"` (a compact recording's `record.compact_channel_hz`; none otherwise).
+pub fn decimated_channels(
+    encoding: Encoding,
+    r: &husky_config::Record,
+) -> anyhow::Result<Vec<String>> {
+    limited_channels(&channels(), encoding, r)
+}
+
 /// The channels a recording of `encoding` limits in the file, `"topic=Hz"`.
 fn limited_channels(
     specs: &[ChannelSpec],

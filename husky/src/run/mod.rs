@@ -374,6 +374,7 @@ fn report(
         .collect();
     if let Some(dir) = run_dir {
         let path = dir.join("summary.json");
+        let decimated = crate::record::decimated_channels(a.encoding, &config.record)?;
         let v = serde_json::json!({
             "summary": s,
             "config": config,
@@ -389,11 +390,21 @@ fn report(
             "missed": follow.pairing.missed,
             "holds": holds_json,
             "recording": crate::record::MCAP_FILE,
+            "recording_encoding": a.encoding.name(),
+            "recording_decimated": decimated,
             "latency": latency,
         });
         std::fs::write(&path, serde_json::to_string_pretty(&v)? + "\n")
             .with_context(|| format!("cannot write {}", path.display()))?;
         crate::errln!("husky run: recorded into {}", dir.display());
+        if !decimated.is_empty() {
+            crate::errln!(
+                "husky run: recorded {}: at most (Hz) {}, every other channel whole \
+                 (record.compact_channel_hz)",
+                a.encoding.name(),
+                decimated.join(", ")
+            );
+        }
         plots(dir);
     }
     if a.json {
