@@ -4,7 +4,9 @@
 //! The file contract (`husky plot` reads it; docs/recording.md has the whole of it):
 //! - `DIR/recording.mcap`: one MCAP channel per iceoryx2 service, topic = the service name.
 //!   Encoding `protobuf` (the default: [`proto`], schema = a `FileDescriptorSet`, schema name
-//!   `husky.v1.<Type>`) or `json` (`--encoding json`: `serde_json` of the ipc-types struct,
+//!   `husky.v1.<Type>`), `compact` (`--encoding compact`, the service's: the same with every
+//!   number a rounded `float`, `husky.v1.compact.<Type>`, some channels limited in rate:
+//!   [`compact`]) or `json` (`--encoding json`: `serde_json` of the ipc-types struct,
 //!   schema encoding `jsonschema`, schema name = the iceoryx2 type name `husky.BodyState.v1`).
 //!   Log time: one time base for the file ([`TimeBase`]); publish time = `header.stamp_ns`;
 //!   sequence = `header.seq` (low 32 bits). zstd chunks; the summary section (index,
