@@ -58,6 +58,11 @@ impl Live {
     pub fn port(&self) -> u16 {
         self.server.port()
     }
+    /// Whether a message of `channel` at `log_time` would go out now (its rate limit; no
+    /// change).
+    pub fn wants(&self, channel: usize, log_time: u64) -> bool {
+        log_time >= self.next_ns[channel]
+    }
     /// Sends one message of `channel` with the file's log time, unless its rate limit drops it.
     pub fn log(&mut self, channel: usize, data: &[u8], log_time: u64) {
         if !admit(

@@ -139,17 +139,19 @@ impl McapParts {
         })
     }
 
-    /// Writes the message `data` of `item` (and the 3D frame it makes due); `false`: the
-    /// message is over its channel's rate in the file (a compact recording's limits) and was
-    /// not written.
-    pub fn write(&mut self, item: &Item, data: &[u8]) -> anyhow::Result<bool> {
+    /// Takes `item` for the 3D channels (writing the frame it makes due); whether the file
+    /// keeps `item` itself (`false`: over its channel's rate, a compact recording's limits;
+    /// then it is not to be encoded or written).
+    pub fn take(&mut self, item: &Item) -> anyhow::Result<bool> {
         if let Some(v) = self.viz.as_mut() {
             v.write(&mut self.mcap, item)?;
         }
         let (interval, next) = &mut self.limits[item.channel];
-        if *interval > 0 && !super::live::admit(next, *interval, item.log_time) {
-            return Ok(false);
-        }
+        Ok(*interval == 0 || super::live::admit(next, *interval, item.log_time))
+    }
+
+    /// Writes the message `data` of `item`, which [`Self::take`] kept.
+    pub fn write(&mut self, item: &Item, data: &[u8]) -> anyhow::Result<()> {
         let h = *item.msg.header();
         let header = mcap::records::MessageHeader {
             channel_id: self.ids[item.channel],
@@ -159,7 +161,7 @@ impl McapParts {
             publish_time: h.stamp_ns,
         };
         self.mcap.write_to_known_channel(&header, data)?;
-        Ok(true)
+        Ok(())
     }
 
     /// Goes on in the next part when the open one is over its size or age (the size is read

@@ -48,17 +48,28 @@ pub(crate) fn writer_thread(
     for item in rx {
         buf.clear();
         let r = (|| -> anyhow::Result<bool> {
-            encoding.write(&item.msg, item.log_time, &mut buf)?;
-            let written = parts.write(&item, &buf)?;
+            let kept = parts.take(&item)?;
+            // The live view has its own limits: it may want a message the file does not.
+            let live_wants = live
+                .as_ref()
+                .is_some_and(|l| l.wants(item.channel, item.log_time));
+            if kept || live_wants {
+                encoding.write(&item.msg, item.log_time, &mut buf)?;
+            }
+            if kept {
+                parts.write(&item, &buf)?;
+            }
             if let Some(l) = live.as_mut() {
-                l.log(item.channel, &buf, item.log_time);
+                if live_wants {
+                    l.log(item.channel, &buf, item.log_time);
+                }
                 l.take(&item);
             }
             if let Some(c) = csv.as_mut() {
                 c.write(item.channel, &item.msg)?;
             }
             parts.split_if_due(std::time::Instant::now())?;
-            Ok(written)
+            Ok(kept)
         })();
         match r {
             Ok(true) => {
