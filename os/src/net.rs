@@ -190,6 +190,59 @@ pub fn send_batch(fd: RawFd, dest: &SocketAddrV4, datagrams: &[&[u8]]) -> std::i
     Ok(sent)
 }
 
+/// Makes the kernel drop every datagram from `source` that arrives on the UDP socket `fd`,
+/// before it is queued: a classic BPF socket filter on the UDP source port and the IPv4 source
+/// address. For a multicast member that also sends to its group with loopback on (the
+/// simulated drives on a bus shared with the CAN driver): its own datagrams cost no copy, no
+/// slot in a batch and no system call.
+///
+/// The program: `ldh [0]` (a UDP socket's filter sees the packet from the UDP header: the source
+/// port), not `source`'s port -> accept; `ld [SKF_NET_OFF + 12]` (the IPv4 header's source
+/// address), not `source`'s address -> accept; else drop.
+pub fn drop_datagrams_from(fd: RawFd, source: &SocketAddrV4) -> std::io::Result<()> {
+    let stmt = |code: u32, k: u32| libc::sock_filter {
+        code: code as u16,
+        jt: 0,
+        jf: 0,
+        k,
+    };
+    let jeq = |k: u32, jt: u8, jf: u8| libc::sock_filter {
+        code: (libc::BPF_JMP | libc::BPF_JEQ | libc::BPF_K) as u16,
+        jt,
+        jf,
+        k,
+    };
+    let mut prog = [
+        stmt(libc::BPF_LD | libc::BPF_H | libc::BPF_ABS, 0),
+        jeq(u32::from(source.port()), 0, 3),
+        stmt(
+            libc::BPF_LD | libc::BPF_W | libc::BPF_ABS,
+            (libc::SKF_NET_OFF + 12) as u32,
+        ),
+        jeq(u32::from(*source.ip()), 0, 1),
+        stmt(libc::BPF_RET | libc::BPF_K, 0),
+        stmt(libc::BPF_RET | libc::BPF_K, u32::MAX),
+    ];
+    let fprog = libc::sock_fprog {
+        len: prog.len() as u16,
+        filter: prog.as_mut_ptr(),
+    };
+    // SAFETY: `fprog` points at `prog`, alive for the call; the kernel copies the program.
+    let r = unsafe {
+        libc::setsockopt(
+            fd,
+            libc::SOL_SOCKET,
+            libc::SO_ATTACH_FILTER,
+            (&fprog as *const libc::sock_fprog).cast(),
+            std::mem::size_of::<libc::sock_fprog>() as libc::socklen_t,
+        )
+    };
+    if r < 0 {
+        return Err(std::io::Error::last_os_error());
+    }
+    Ok(())
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -205,6 +258,37 @@ mod tests {
             _ => unreachable!(),
         };
         (rx, tx, dest)
+    }
+
+    #[test]
+    fn datagrams_from_the_filtered_source_never_arrive_and_the_others_do() {
+        let (rx, tx, dest) = pair();
+        let other = UdpSocket::bind("127.0.0.1:0").unwrap();
+        let own = match tx.local_addr().unwrap() {
+            std::net::SocketAddr::V4(a) => a,
+            _ => unreachable!(),
+        };
+        drop_datagrams_from(rx.as_raw_fd(), &own).unwrap();
+        for i in 0..10u8 {
+            tx.send_to(&[i], dest).unwrap();
+            other.send_to(&[100 + i], dest).unwrap();
+        }
+        // A sender on the same port of another address is not filtered: 127.0.0.2 has it.
+        let same_port = UdpSocket::bind(SocketAddrV4::new(Ipv4Addr::new(127, 0, 0, 2), own.port()));
+        if let Ok(s) = &same_port {
+            s.send_to(&[200], dest).unwrap();
+        }
+        std::thread::sleep(std::time::Duration::from_millis(50));
+        let mut batch = RecvBatch::<32, 16>::new();
+        let n = recv_batch(rx.as_raw_fd(), &mut batch, 32).unwrap();
+        let mut got: Vec<u8> = (0..n).map(|i| batch.get(i).0.unwrap()[0]).collect();
+        got.sort_unstable();
+        let mut want: Vec<u8> = (100..110).collect();
+        if same_port.is_ok() {
+            want.push(200);
+        }
+        assert_eq!(got, want, "only the other senders' datagrams");
+        assert!((0..n).all(|i| batch.get(i).1 != Some(own)));
     }
 
     #[test]

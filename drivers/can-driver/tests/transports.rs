@@ -85,7 +85,12 @@ fn udp_multicast_delivers_to_peers_and_drops_our_own_datagrams() {
     a.send(&f).unwrap();
     assert_eq!(b.recv_timeout(Duration::from_secs(10)).unwrap(), Some(f));
     assert_eq!(a.recv_timeout(Duration::from_millis(200)).unwrap(), None);
-    assert!(a.own_dropped() >= 1);
+    // Dropped by the kernel's filter (none reached the socket), or here without it.
+    if a.own_filtered() {
+        assert_eq!(a.own_dropped(), 0);
+    } else {
+        assert!(a.own_dropped() >= 1);
+    }
     let g = frame(0x000, &[0x01, 0x00]);
     b.send(&g).unwrap();
     assert_eq!(a.recv_timeout(Duration::from_secs(10)).unwrap(), Some(g));
@@ -119,11 +124,13 @@ fn udp_multicast_batches_arrive_whole_in_order_and_our_own_are_dropped() {
         "every frame, in order, none lost to a full inbox"
     );
     assert_eq!(b.dropped(), 0);
-    // The sender's own socket saw them looped back and dropped every one.
+    // None of them reached the sender's own socket: the kernel's filter dropped them (Linux
+    // here always attaches it), or the check on each datagram did.
     std::thread::sleep(Duration::from_millis(50));
     let mut own = Outbox::new();
     assert_eq!(a.recv_waiting(&mut own).unwrap(), 0);
-    assert!(a.own_dropped() >= 64, "own dropped: {}", a.own_dropped());
+    assert!(a.own_filtered(), "the socket filter did not attach");
+    assert_eq!(a.own_dropped(), 0, "own datagrams got past the filter");
     // The per-frame path still reads what the batch path sent.
     a.send_all(&frames[..2]).unwrap();
     assert_eq!(

@@ -26,7 +26,7 @@ use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 use rmp::Marker;
 use socket2::{Domain, Protocol, Socket, Type};
 
-use husky_os::net::{RecvBatch, recv_batch, send_batch};
+use husky_os::net::{RecvBatch, drop_datagrams_from, recv_batch, send_batch};
 
 use super::{CanTransport, TransportError, wait_readable};
 use crate::frame::{CanFrame, CobId};
@@ -261,6 +261,7 @@ pub struct UdpMulticastTransport {
     name: Arc<str>,
     dropped: u64,
     own_dropped: u64,
+    own_filtered: bool,
     buf: Box<[u8; MAX_DATAGRAM]>,
     /// [`CanTransport::recv_waiting`]'s datagrams (one `recvmmsg` takes up to 16).
     batch: RecvBatch<BATCH, MAX_PACKED>,
@@ -308,10 +309,17 @@ impl UdpMulticastTransport {
             .map_err(io("bind the sending socket"))?;
         let tx: UdpSocket = tx.into();
         let own = tx.local_addr().map_err(io("read the sending address"))?;
+        // Our own datagrams looped back are dropped by the kernel; should the filter not
+        // attach, the check on every datagram below still drops them (counted).
+        let own_filtered = match own {
+            SocketAddr::V4(a) => drop_datagrams_from(rx.as_raw_fd(), &a).is_ok(),
+            SocketAddr::V6(_) => false,
+        };
         Ok(Self {
             rx,
             tx,
             own,
+            own_filtered,
             dest: SocketAddrV4::new(cfg.group, cfg.port),
             name,
             dropped: 0,
@@ -322,9 +330,16 @@ impl UdpMulticastTransport {
         })
     }
 
-    /// Our own datagrams seen and dropped (multicast loopback).
+    /// Our own datagrams seen and dropped here (multicast loopback) because the kernel's
+    /// filter did not drop them: 0 while [`Self::own_filtered`].
     pub fn own_dropped(&self) -> u64 {
         self.own_dropped
+    }
+
+    /// The kernel drops our own looped-back datagrams before they are queued (a socket filter,
+    /// `husky_os::net::drop_datagrams_from`).
+    pub fn own_filtered(&self) -> bool {
+        self.own_filtered
     }
 
     fn io(&self, op: &'static str, source: io::Error) -> TransportError {
