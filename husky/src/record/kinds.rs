@@ -116,18 +116,11 @@ macro_rules! message_kinds {
             /// The fully qualified protobuf message name (`husky.v1.BodyState`; the log
             /// channel's `foxglove.Log`), the MCAP schema name of the protobuf encoding.
             pub fn proto_name(self) -> String {
-                if self == Kind::LogRecord {
-                    return wkt::LOG_SCHEMA.to_string();
-                }
-                proto::full_name(proto::PACKAGE, &self.proto_shape()).unwrap_or_default()
+                self.schema_name_in(false)
             }
             /// The encoded `FileDescriptorSet` of the message (the MCAP schema data).
             pub fn proto_schema(self) -> Vec<u8> {
-                if self == Kind::LogRecord {
-                    return wkt::log_proto_schema();
-                }
-                proto::file_descriptor_set(proto::PACKAGE, &self.proto_shape())
-                    .expect("every ipc-types struct has a protobuf schema (tested)")
+                self.schema_in(false)
             }
             /// The shape of the message in a compact recording (every number a `float`).
             pub fn compact_shape(self) -> P {
@@ -136,17 +129,33 @@ macro_rules! message_kinds {
             /// The protobuf message name of a compact recording (`husky.v1.compact.BodyState`;
             /// the log channel's `foxglove.Log`).
             pub fn compact_name(self) -> String {
-                if self == Kind::LogRecord {
-                    return wkt::LOG_SCHEMA.to_string();
-                }
-                proto::full_name(proto::COMPACT_PACKAGE, &self.compact_shape()).unwrap_or_default()
+                self.schema_name_in(true)
             }
             /// The encoded `FileDescriptorSet` of the message in a compact recording.
             pub fn compact_schema(self) -> Vec<u8> {
+                self.schema_in(true)
+            }
+            /// The package and the shape of the lossless (`compact` false) or compact form.
+            fn form(self, compact: bool) -> (&'static str, P) {
+                if compact {
+                    (proto::COMPACT_PACKAGE, self.compact_shape())
+                } else {
+                    (proto::PACKAGE, self.proto_shape())
+                }
+            }
+            fn schema_name_in(self, compact: bool) -> String {
+                if self == Kind::LogRecord {
+                    return wkt::LOG_SCHEMA.to_string();
+                }
+                let (package, shape) = self.form(compact);
+                proto::full_name(package, &shape).unwrap_or_default()
+            }
+            fn schema_in(self, compact: bool) -> Vec<u8> {
                 if self == Kind::LogRecord {
                     return wkt::log_proto_schema();
                 }
-                proto::file_descriptor_set(proto::COMPACT_PACKAGE, &self.compact_shape())
+                let (package, shape) = self.form(compact);
+                proto::file_descriptor_set(package, &shape)
                     .expect("every ipc-types struct has a protobuf schema (tested)")
             }
             pub(crate) fn subscribe(self, node: &iceoryx2::node::Node<Ipc>, service: &str) -> Result<Box<dyn Tap>, ipc_types::ChannelError> {
