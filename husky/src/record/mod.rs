@@ -562,12 +562,7 @@ fn limited_channels(
     r: &husky_config::Record,
 ) -> anyhow::Result<Vec<String>> {
     let intervals = parts::file_intervals(specs, encoding, r)?;
-    Ok(specs
-        .iter()
-        .zip(intervals)
-        .filter(|(_, i)| *i > 0)
-        .map(|(s, i)| format!("{}={}", s.topic, 1e9 / i as f64))
-        .collect())
+    Ok(parts::limit_entries(specs, &intervals))
 }
 
 fn counters(taps: &[Tapped], progress: &WriterProgress, runs_removed: u64) -> [Counter; 7] {

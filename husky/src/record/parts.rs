@@ -106,6 +106,16 @@ pub fn file_intervals(
         .collect()
 }
 
+/// The limited channels of `intervals` (of [`file_intervals`]) as `"topic=Hz"`.
+pub fn limit_entries(specs: &[ChannelSpec], intervals: &[u64]) -> Vec<String> {
+    specs
+        .iter()
+        .zip(intervals)
+        .filter(|(_, i)| **i > 0)
+        .map(|(s, i)| format!("{}={}", s.topic, 1e9 / *i as f64))
+        .collect()
+}
+
 impl McapParts {
     /// Part 1 of the run in `dir`.
     pub fn open(

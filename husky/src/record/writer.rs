@@ -204,12 +204,7 @@ pub(crate) fn open_mcap(
     }
     let mut meta = metadata(encoding, time, part);
     if compact {
-        let limited: Vec<String> = specs
-            .iter()
-            .zip(intervals)
-            .filter(|(_, i)| **i > 0)
-            .map(|(s, i)| format!("{}={}", s.topic, 1e9 / *i as f64))
-            .collect();
+        let limited = super::parts::limit_entries(specs, intervals);
         meta.metadata.insert(
             "compact".into(),
             format!(
