@@ -141,9 +141,18 @@ impl Config {
 
     /// Lays `text` over the defaults, deserialises and validates. `origin` names the source in errors.
     pub fn from_toml_str(text: &str, origin: &str) -> Result<Self, ConfigError> {
+        Self::from_layers(&[(text, origin)], origin)
+    }
+
+    /// Lays each `(text, origin)` over the defaults and the layers before it, in order (a later
+    /// layer's key wins; a table merges key by key, any other value, an array of tables such as
+    /// `[[can.bus]]` included, is replaced whole), then deserialises and validates. A syntax error
+    /// names its layer's origin; a value error names `origin`.
+    fn from_layers(layers: &[(&str, &str)], origin: &str) -> Result<Self, ConfigError> {
         let mut base = parse_table(DEFAULT_TOML, "compiled-in defaults")?;
-        let over = parse_table(text, origin)?;
-        merge(&mut base, over);
+        for (text, o) in layers {
+            merge(&mut base, parse_table(text, o)?);
+        }
         let value = toml::Value::Table(base);
         let config: Config = serde_path_to_error::deserialize(value).map_err(|e| {
             let key = e.path().to_string();
@@ -177,30 +186,54 @@ impl Config {
         }
     }
 
-    /// Reads `path` (a regular file of at most [`MAX_CONFIG_BYTES`], opened without blocking:
-    /// see [`fsio`]) and loads it over the defaults.
-    pub fn from_file(path: &Path) -> Result<Self, ConfigError> {
+    /// The text of the configuration file `path` (a regular file of at most
+    /// [`MAX_CONFIG_BYTES`], opened without blocking: see [`fsio`]).
+    fn read_text(path: &Path) -> Result<String, ConfigError> {
         let io = |reason: String| ConfigError::Io {
             path: path.display().to_string(),
             reason,
         };
         let bytes =
             fsio::read_regular(path, MAX_CONFIG_BYTES, true).map_err(|e| io(e.to_string()))?;
-        let text = String::from_utf8(bytes).map_err(|e| {
+        String::from_utf8(bytes).map_err(|e| {
             io(format!(
                 "not UTF-8 text (byte {} is invalid)",
                 e.utf8_error().valid_up_to()
             ))
-        })?;
-        Self::from_toml_str(&text, &path.display().to_string())
+        })
     }
 
-    /// Loads `path` if given, else the compiled-in defaults.
-    pub fn load(path: Option<&Path>) -> Result<Self, ConfigError> {
-        match path {
-            Some(p) => Self::from_file(p),
-            None => Self::from_toml_str("", "defaults"),
+    /// Loads the files `paths` laid over the defaults in order, each over the ones before it (a
+    /// later file's keys win: `--config husky.toml --config hil.toml`); none: the compiled-in
+    /// defaults. Errors name the file (a syntax error) or [`Self::origin_of`] the files.
+    pub fn load<P: AsRef<Path>>(paths: &[P]) -> Result<Self, ConfigError> {
+        let texts = paths
+            .iter()
+            .map(|p| Self::read_text(p.as_ref()))
+            .collect::<Result<Vec<String>, ConfigError>>()?;
+        let names: Vec<String> = paths
+            .iter()
+            .map(|p| p.as_ref().display().to_string())
+            .collect();
+        let layers: Vec<(&str, &str)> = texts
+            .iter()
+            .zip(&names)
+            .map(|(t, n)| (t.as_str(), n.as_str()))
+            .collect();
+        Self::from_layers(&layers, &Self::origin_of(paths))
+    }
+
+    /// How errors and summaries name the configuration of `paths`: `defaults`, the file, or the
+    /// files joined by ` + ` in the order they are laid.
+    pub fn origin_of<P: AsRef<Path>>(paths: &[P]) -> String {
+        if paths.is_empty() {
+            return "defaults".into();
         }
+        paths
+            .iter()
+            .map(|p| p.as_ref().display().to_string())
+            .collect::<Vec<_>>()
+            .join(" + ")
     }
 
     /// Every problem with the values (empty when valid).
@@ -257,6 +290,84 @@ mod tests {
             Ok(_) => vec![],
             Err(e) => e.issues().iter().map(|i| i.key.clone()).collect(),
         }
+    }
+
+    /// Files in a folder of this test's own, removed when dropped.
+    struct Files(std::path::PathBuf);
+
+    impl Files {
+        fn new(tag: &str) -> Self {
+            let d = std::env::temp_dir().join(format!("husky-config-{tag}-{}", std::process::id()));
+            std::fs::create_dir_all(&d).unwrap();
+            Files(d)
+        }
+        fn write(&self, name: &str, text: &str) -> std::path::PathBuf {
+            let p = self.0.join(name);
+            std::fs::write(&p, text).unwrap();
+            p
+        }
+    }
+
+    impl Drop for Files {
+        fn drop(&mut self) {
+            std::fs::remove_dir_all(&self.0).ok();
+        }
+    }
+
+    #[test]
+    fn files_are_laid_in_order_and_a_later_key_wins() {
+        let d = Files::new("layers");
+        let a = d.write("a.toml", "[robot]\nmass_kg = 9.5\nthigh_m = 0.31\n");
+        let buses: String = (0..4)
+            .map(|i| {
+                format!(
+                    "[[can.bus]]\ninterface = \"vcan{i}\"\nbitrate = 500000\ncycle_hz = 250.0\n\
+                     transport = \"socketcan\"\n"
+                )
+            })
+            .collect();
+        let b = d.write("b.toml", &format!("[robot]\nmass_kg = 9.0\n{buses}"));
+        let c = Config::load(&[&a, &b]).unwrap();
+        assert_eq!(c.robot.mass_kg, 9.0, "the later file wins");
+        assert_eq!(c.robot.thigh_m, 0.31, "a key only the first sets stays");
+        assert_eq!(c.robot.shank_m, Config::defaults().robot.shank_m);
+        // An array of tables is replaced whole by the layer that gives it.
+        let names: Vec<&str> = c.can.bus.iter().map(|b| b.interface.as_str()).collect();
+        assert_eq!(names, ["vcan0", "vcan1", "vcan2", "vcan3"]);
+        assert_eq!(c.can.bus[0].bitrate, 500_000);
+        let c = Config::load(&[&b, &a]).unwrap();
+        assert_eq!(c.robot.mass_kg, 9.5);
+        assert_eq!(
+            c.can.bus[3].interface, "vcan3",
+            "a layer without [[can.bus]] keeps the one before"
+        );
+        let none: [&Path; 0] = [];
+        assert_eq!(Config::load(&none).unwrap(), Config::defaults());
+    }
+
+    #[test]
+    fn a_bad_layer_is_named() {
+        let d = Files::new("bad");
+        let good = d.write("good.toml", "[robot]\nmass_kg = 9.5\n");
+        let broken = d.write("broken.toml", "[robot\nmass_kg = 1\n");
+        let e = Config::load(&[&good, &broken]).unwrap_err().to_string();
+        assert!(e.contains("broken.toml") && !e.contains("good.toml"), "{e}");
+        let negative = d.write("negative.toml", "[robot]\nmass_kg = -1.0\n");
+        let e = Config::load(&[&good, &negative]).unwrap_err().to_string();
+        assert!(e.contains("robot.mass_kg"), "{e}");
+        assert!(
+            e.contains(&format!("{} + {}", good.display(), negative.display())),
+            "a value error names the layers: {e}"
+        );
+        let missing = d.0.join("missing.toml");
+        let e = Config::load(&[&good, &missing]).unwrap_err().to_string();
+        assert!(e.contains("missing.toml"), "{e}");
+        // A later layer may repair an earlier one's value: only the result is validated.
+        let repair = d.write("repair.toml", "[robot]\nmass_kg = 8.5\n");
+        assert_eq!(
+            Config::load(&[&negative, &repair]).unwrap().robot.mass_kg,
+            8.5
+        );
     }
 
     #[test]

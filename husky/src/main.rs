@@ -25,16 +25,17 @@ struct Cli {
 
 #[derive(Debug, Subcommand)]
 enum Command {
-    /// Validate a configuration file laid over the compiled-in defaults (no FILE: the defaults).
+    /// Validate configuration files laid over the compiled-in defaults (no FILE: the defaults).
     ///
     /// Checks the values and everything a process would refuse at start (the plant's RK4 bound,
     /// the MAVLink URL and signing key file, the CAN bus plan and drive map): exit 0 with a
     /// one-line summary when valid, so "ok" means the services start; exit 2 with one line per
-    /// problem otherwise.
+    /// problem otherwise. Several files are laid in order, a later file's keys winning, as the
+    /// processes lay their repeated `--config`.
     CheckConfig {
-        /// TOML file, e.g. /etc/husky/husky.toml.
-        file: Option<PathBuf>,
-        /// Print the complete effective configuration (defaults plus the file) as TOML on
+        /// TOML files, e.g. /etc/husky/husky.toml (and /etc/husky/hil.toml over it).
+        files: Vec<PathBuf>,
+        /// Print the complete effective configuration (defaults plus the files) as TOML on
         /// stdout: a valid configuration file itself (the summary stays on stderr).
         #[arg(long)]
         print: bool,
@@ -127,9 +128,10 @@ fn report(name: &str, r: anyhow::Result<()>) -> ExitCode {
 
 #[derive(Debug, clap::Args)]
 struct MavlinkBridgeArgs {
-    /// Configuration file laid over the compiled-in defaults.
-    #[arg(long, short)]
-    config: Option<PathBuf>,
+    /// Configuration file laid over the compiled-in defaults. Repeat it to lay several, in
+    /// order: a later file's keys win (`--config husky.toml --config hil.toml`).
+    #[arg(long, short, value_name = "FILE")]
+    config: Vec<PathBuf>,
     /// iceoryx2 prefix (overrides ipc.prefix).
     #[arg(long)]
     prefix: Option<String>,
@@ -143,9 +145,10 @@ struct MavlinkBridgeArgs {
 
 #[derive(Debug, clap::Args)]
 struct CanDriverArgs {
-    /// Configuration file laid over the compiled-in defaults.
-    #[arg(long, short)]
-    config: Option<PathBuf>,
+    /// Configuration file laid over the compiled-in defaults. Repeat it to lay several, in
+    /// order: a later file's keys win (`--config husky.toml --config hil.toml`).
+    #[arg(long, short, value_name = "FILE")]
+    config: Vec<PathBuf>,
     /// iceoryx2 prefix (overrides ipc.prefix).
     #[arg(long)]
     prefix: Option<String>,
@@ -172,9 +175,10 @@ struct RobotSimArgs {
 
 #[derive(Debug, clap::Args)]
 struct CanSimArgs {
-    /// Configuration file laid over the compiled-in defaults.
-    #[arg(long, short)]
-    config: Option<PathBuf>,
+    /// Configuration file laid over the compiled-in defaults. Repeat it to lay several, in
+    /// order: a later file's keys win (`--config husky.toml --config hil.toml`).
+    #[arg(long, short, value_name = "FILE")]
+    config: Vec<PathBuf>,
     /// Where a joint's simulated drive rests at power-on: JOINT=RAD (joint 0..11), comma
     /// separated or repeated, e.g. `--initial-position 2=0.63,5=0.63`; others rest at 0.
     #[arg(long, value_name = "JOINT=RAD", value_delimiter = ',', value_parser = joint_position)]
@@ -203,9 +207,10 @@ fn joint_position(s: &str) -> Result<(usize, f64), String> {
 
 #[derive(Debug, clap::Args)]
 struct SimArgs {
-    /// Configuration file laid over the compiled-in defaults.
-    #[arg(long, short)]
-    config: Option<PathBuf>,
+    /// Configuration file laid over the compiled-in defaults. Repeat it to lay several, in
+    /// order: a later file's keys win (`--config husky.toml --config hil.toml`).
+    #[arg(long, short, value_name = "FILE")]
+    config: Vec<PathBuf>,
     /// Walking time, s.
     #[arg(long, default_value_t = 10.0)]
     duration: f64,
@@ -263,7 +268,7 @@ struct SimArgs {
 fn main() -> ExitCode {
     let cli = Cli::parse();
     match cli.command {
-        Command::CheckConfig { file, print } => check_config(file, print),
+        Command::CheckConfig { files, print } => check_config(&files, print),
         Command::Sim(args) => match sim(args) {
             Ok(code) => code,
             Err(e) => {
@@ -290,7 +295,7 @@ fn main() -> ExitCode {
         Command::Swap(a) => report("swap", husky::swap::swap(&a)),
         Command::Plot(a) => husky::plot::cli(&a),
         Command::MavlinkBridge(a) => {
-            let mut config = match load_config("mavlink-bridge", a.config.as_deref()) {
+            let mut config = match load_config("mavlink-bridge", &a.config) {
                 Ok(c) => c,
                 Err(code) => return code,
             };
@@ -318,7 +323,7 @@ fn main() -> ExitCode {
 }
 
 fn can_driver(a: CanDriverArgs) -> ExitCode {
-    let mut config = match load_config("can-driver", a.config.as_deref()) {
+    let mut config = match load_config("can-driver", &a.config) {
         Ok(c) => c,
         Err(code) => return code,
     };
@@ -346,7 +351,7 @@ fn can_driver(a: CanDriverArgs) -> ExitCode {
 }
 
 fn robot_sim(a: RobotSimArgs) -> ExitCode {
-    let mut config = match load_config("robot-sim", a.common.config.as_deref()) {
+    let mut config = match load_config("robot-sim", &a.common.config) {
         Ok(c) => c,
         Err(code) => return code,
     };
@@ -392,7 +397,7 @@ fn robot_sim(a: RobotSimArgs) -> ExitCode {
 }
 
 fn can_sim(a: CanSimArgs) -> ExitCode {
-    let config = match load_config("can-sim", a.config.as_deref()) {
+    let config = match load_config("can-sim", &a.config) {
         Ok(c) => c,
         Err(code) => return code,
     };
@@ -412,8 +417,8 @@ fn can_sim(a: CanSimArgs) -> ExitCode {
     }
 }
 
-fn load_config(name: &str, path: Option<&std::path::Path>) -> Result<Config, ExitCode> {
-    husky::startcheck::load(path).map_err(|e| {
+fn load_config(name: &str, paths: &[PathBuf]) -> Result<Config, ExitCode> {
+    husky::startcheck::load(paths).map_err(|e| {
         husky::procs::print_refusal(name, &e);
         ExitCode::from(EXIT_BAD_CONFIG)
     })
@@ -525,7 +530,7 @@ fn sim(a: SimArgs) -> anyhow::Result<ExitCode> {
 /// The configuration of `husky sim`: the file, then the flags over it, validated. `Ok(Err)` is
 /// the exit code of a configuration refused (the reasons are printed).
 fn sim_config(a: &SimArgs) -> anyhow::Result<Result<husky_config::Config, ExitCode>> {
-    let mut config = match load_config("sim", a.config.as_deref()) {
+    let mut config = match load_config("sim", &a.config) {
         Ok(c) => c,
         Err(code) => return Ok(Err(code)),
     };
@@ -638,12 +643,13 @@ fn sim_heading(a: &SimArgs, sc: &Scenario, config: &husky_config::Config) -> Str
     )
 }
 
-fn check_config(file: Option<PathBuf>, print: bool) -> ExitCode {
-    let origin = file
-        .as_ref()
-        .map(|p| p.display().to_string())
-        .unwrap_or_else(|| "compiled-in defaults".into());
-    match husky::startcheck::load(file.as_deref()) {
+fn check_config(files: &[PathBuf], print: bool) -> ExitCode {
+    let origin = if files.is_empty() {
+        "compiled-in defaults".into()
+    } else {
+        Config::origin_of(files)
+    };
+    match husky::startcheck::load(files) {
         Ok(c) => {
             if print {
                 let text = match toml::to_string_pretty(&c) {

@@ -22,9 +22,10 @@ use husky_config::Config;
 /// Options every process and operator command shares.
 #[derive(Debug, Clone, Default, clap::Args)]
 pub struct Common {
-    /// Configuration file laid over the compiled-in defaults.
-    #[arg(long, short)]
-    pub config: Option<PathBuf>,
+    /// Configuration file laid over the compiled-in defaults. Repeat it to lay several, in
+    /// order: a later file's keys win (`--config husky.toml --config hil.toml`).
+    #[arg(long, short, value_name = "FILE")]
+    pub config: Vec<PathBuf>,
     /// iceoryx2 resource prefix, over `ipc.prefix` (processes with different prefixes never
     /// see each other; tests use one each).
     #[arg(long)]
@@ -36,7 +37,7 @@ impl Common {
     /// commands (`status`, `top`, `cmd`, `swap`), which start nothing: an operator may not
     /// be able to read, say, the signing key file, and needs no start checks to read a status.
     pub fn load(&self) -> Result<Config, String> {
-        let mut c = Config::load(self.config.as_deref()).map_err(|e| e.to_string())?;
+        let mut c = Config::load(&self.config).map_err(|e| e.to_string())?;
         if let Some(p) = &self.prefix {
             c.ipc.prefix = p.clone();
         }
@@ -46,7 +47,7 @@ impl Common {
     /// [`Self::load`] plus everything a process refuses at start ([`crate::startcheck`]), for
     /// the processes and `husky run`.
     pub fn load_for_start(&self) -> Result<Config, String> {
-        let mut c = crate::startcheck::load(self.config.as_deref()).map_err(|e| e.to_string())?;
+        let mut c = crate::startcheck::load(&self.config).map_err(|e| e.to_string())?;
         if let Some(p) = &self.prefix {
             c.ipc.prefix = p.clone();
         }
@@ -56,7 +57,7 @@ impl Common {
     /// The same options as command-line arguments for a child process.
     pub fn to_args(&self) -> Vec<String> {
         let mut a = Vec::new();
-        if let Some(c) = &self.config {
+        for c in &self.config {
             a.push("--config".into());
             a.push(c.display().to_string());
         }
@@ -251,7 +252,7 @@ fn start(
     args: &ProcessArgs,
     settings: impl Fn(&Config) -> &husky_config::RtProcess,
 ) -> Result<Config, std::process::ExitCode> {
-    let mut config = crate::startcheck::load(args.common.config.as_deref()).map_err(|e| {
+    let mut config = crate::startcheck::load(&args.common.config).map_err(|e| {
         print_refusal(name, &e);
         std::process::ExitCode::from(2)
     })?;

@@ -116,14 +116,14 @@ pub fn start_issues(c: &Config) -> Vec<ConfigIssue> {
 
 /// [`Config::load`] followed by [`start_issues`]: the configuration every `husky` subcommand
 /// runs on, or every reason a process would refuse it.
-pub fn load(path: Option<&Path>) -> Result<Config, ConfigError> {
-    let c = Config::load(path)?;
+pub fn load<P: AsRef<Path>>(paths: &[P]) -> Result<Config, ConfigError> {
+    let c = Config::load(paths)?;
     let issues = start_issues(&c);
     if issues.is_empty() {
         Ok(c)
     } else {
         Err(ConfigError::Invalid {
-            origin: path.map_or_else(|| "defaults".into(), |p| p.display().to_string()),
+            origin: Config::origin_of(paths),
             issues,
         })
     }

@@ -60,7 +60,7 @@ impl Setup {
     }
 
     fn config(&self) -> Config {
-        Config::load(Some(&self.config_path)).expect("test config is valid")
+        Config::load(&[&self.config_path]).expect("test config is valid")
     }
 
     fn spawn(&self, name: &str, args: &[&str]) -> Proc {
@@ -119,7 +119,7 @@ impl Setup {
 
 impl Drop for Setup {
     fn drop(&mut self) {
-        if let Ok(c) = Config::load(Some(&self.config_path)) {
+        if let Ok(c) = Config::load(&[&self.config_path]) {
             let _ = husky_runtime::release_prefix(&c);
         }
         let _ = std::fs::remove_dir_all(&self.dir);

@@ -61,7 +61,7 @@ impl Setup {
     }
 
     fn config(&self) -> Config {
-        Config::load(Some(&self.config_path)).expect("test config is valid")
+        Config::load(&[&self.config_path]).expect("test config is valid")
     }
 
     /// `husky run --hil` with `args`, stdout piped, stderr into a file.

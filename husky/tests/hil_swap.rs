@@ -40,7 +40,7 @@ impl Setup {
     }
 
     fn config(&self) -> Config {
-        Config::load(Some(&self.config_path)).expect("test config is valid")
+        Config::load(&[&self.config_path]).expect("test config is valid")
     }
 
     /// `husky <args>` with this test's config and prefix; the pid files and the detached

@@ -279,6 +279,39 @@ fn check_config_print_output_is_itself_a_valid_config() {
 }
 
 #[test]
+fn repeated_configs_are_laid_in_order_by_every_subcommand() {
+    let d = Dir::new("layers");
+    let base = d.write("base.toml", "[robot]\nmass_kg = 8.5\nthigh_m = 0.31\n");
+    let over = d.write("over.toml", "[robot]\nmass_kg = 9.0\n");
+    let (b, o) = (base.to_str().unwrap(), over.to_str().unwrap());
+    let r = output(husky(&["check-config", b, o], &d.0), "check-config a b");
+    assert_eq!(r.status.code(), Some(0), "{}", text(&r.stderr));
+    let out = text(&r.stdout);
+    assert!(out.contains(&format!("{b} + {o}: ok")), "{out}");
+    assert!(out.contains("mass 9 kg"), "the later file wins: {out}");
+    let r = output(husky(&["check-config", o, b, "--print"], &d.0), "--print");
+    let printed = text(&r.stdout);
+    assert!(printed.contains("mass_kg = 8.5") && printed.contains("thigh_m = 0.31"));
+    // The processes take `--config` repeated: a value error names both files.
+    let bad = d.write("bad.toml", "[robot]\nmass_kg = -1.0\n");
+    let bad = bad.to_str().unwrap();
+    let p = prefix();
+    let r = output(
+        husky(
+            &["plant-sim", "--prefix", &p, "--config", b, "-c", bad],
+            &d.0,
+        ),
+        "plant-sim --config a -c bad",
+    );
+    assert_eq!(r.status.code(), Some(2), "{}", text(&r.stderr));
+    let err = text(&r.stderr);
+    assert!(
+        err.contains(&format!("{b} + {bad}")) && err.contains("robot.mass_kg"),
+        "{err}"
+    );
+}
+
+#[test]
 fn no_color_turns_off_the_colour_of_log_lines_on_a_terminal() {
     if Command::new("script").arg("--version").output().is_err() {
         eprintln!("skipped: no `script` to give the child a terminal");

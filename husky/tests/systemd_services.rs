@@ -67,7 +67,7 @@ impl Setup {
     }
 
     fn config(&self) -> husky_config::Config {
-        husky_config::Config::load(Some(&self.config_path)).expect("test config is valid")
+        husky_config::Config::load(&[&self.config_path]).expect("test config is valid")
     }
 
     /// Starts `husky <args> --config FILE` as its unit does, with a notify socket of its own.
