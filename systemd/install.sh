@@ -19,16 +19,18 @@
 #                  IFACE (a systemd .link file). Repeat per adapter; kept across later runs.
 #                  `udevadm info /sys/class/net/can0` shows both (docs/bring-up.md).
 #   --uninstall    remove everything this script installs, the user and the group; a husky.toml
-#                  you changed is kept (say --purge to remove it too). Recordings in
+#                  or hil.toml you changed is kept (say --purge to remove it too). Recordings in
 #                  /var/lib/husky are never removed.
 #
 # Installs: the binary (/usr/local/bin/husky); the units and targets (/etc/systemd/system); the
 # controller's CPU-affinity drop-in (only if absent: it is yours to edit); the configuration
-# /etc/husky/husky.toml (never overwriting one you changed: the new default goes beside it as
-# husky.toml.new); then, from the configuration in effect (read with `husky check-config --print`,
-# so the units and the config cannot disagree): the serial device the MAVLink bridge may open,
-# the CAN interfaces the driver waits for, and one systemd-networkd file per SocketCAN bus with
-# its bit rate (/etc/systemd/network/80-husky-IFACE.network). Also: tmpfiles.d for iceoryx2's
+# /etc/husky/husky.toml and the simulated robot's overlay /etc/husky/hil.toml (never overwriting
+# one you changed: the new default goes beside it as husky.toml.new, hil.toml.new); then, from the
+# configuration in effect (read with `husky check-config --print`, so the units and the config
+# cannot disagree): the serial device the MAVLink bridge may open, the CAN interfaces the driver
+# waits for, and one systemd-networkd file per SocketCAN bus with its bit rate
+# (/etc/systemd/network/80-husky-IFACE.network); for husky-hil.target's units (simulated robot,
+# HIL CAN driver and bridge) the same from hil.toml laid over husky.toml. Also: tmpfiles.d for iceoryx2's
 # folder (/tmp/iceoryx2, made at boot for the service user), modules-load.d for SocketCAN, a
 # sudoers rule for the `husky` group (`sudo -u husky husky status|top|cmd|estop|echo|hz`), the README
 # and the bring-up guide where the units' Documentation= points (/usr/local/share/doc/husky),
@@ -56,7 +58,7 @@ while [ $# -gt 0 ]; do
     --can-link=*) links+=("${1#--can-link=}"); shift ;;
     --uninstall) uninstall=1; shift ;;
     --purge) purge=1; shift ;;
-    -h|--help) sed -n '2,35p' "$0" | sed 's/^# \{0,1\}//'; exit 0 ;;
+    -h|--help) sed -n '2,37p' "$0" | sed 's/^# \{0,1\}//'; exit 0 ;;
     *) echo "install.sh: unknown argument $1 (see --help)" >&2; exit 2 ;;
   esac
 done
@@ -75,6 +77,7 @@ docdir=/usr/local/share/doc/husky
 unitdir=/etc/systemd/system
 netdir=/etc/systemd/network
 conf=/etc/husky/husky.toml
+hilconf=/etc/husky/hil.toml
 dropin=$unitdir/husky-controller.service.d/cpu-affinity.conf
 units=()
 for u in "$here"/*.service "$here"/*.target; do units+=("$(basename "$u")"); done
@@ -128,12 +131,14 @@ if [ $uninstall -eq 1 ]; then
   remove "$docdir/bring-up.md"
   remove_dir "$docdir"
   remove "$bindir/husky"
-  remove "$conf.new"
-  if [ -f "$prefix$conf" ] && ! cmp -s "$repo/config/husky.toml" "$prefix$conf" && [ $purge -eq 0 ]; then
-    say "keep $conf (changed locally; --purge removes it)"
-  else
-    remove "$conf"
-  fi
+  for c in "$conf" "$hilconf"; do
+    remove "$c.new"
+    if [ -f "$prefix$c" ] && ! cmp -s "$repo/config/$(basename "$c")" "$prefix$c" && [ $purge -eq 0 ]; then
+      say "keep $c (changed locally; --purge removes it)"
+    else
+      remove "$c"
+    fi
+  done
   remove_dir /etc/husky
   if [ -z "$prefix" ]; then
     if id husky >/dev/null 2>&1; then say "remove user husky"; run userdel husky; fi
@@ -170,86 +175,124 @@ install_file() {
 }
 
 install_file "$binary" "$bindir/husky" 0755
-if [ ! -f "$prefix$conf" ]; then
-  install_file "$repo/config/husky.toml" "$conf" 0644
-elif cmp -s "$repo/config/husky.toml" "$prefix$conf"; then
-  say "unchanged $conf"
-else
-  say "keep $conf (changed locally); new defaults in $conf.new"
-  install_file "$repo/config/husky.toml" "$conf.new" 0644
-fi
+# install_conf SRC DEST: a configuration file, never overwriting one changed locally (the new
+# default goes beside it as DEST.new).
+install_conf() {
+  local src=$1 dest=$2
+  if [ ! -f "$prefix$dest" ]; then
+    install_file "$src" "$dest" 0644
+  elif cmp -s "$src" "$prefix$dest"; then
+    say "unchanged $dest"
+  else
+    say "keep $dest (changed locally); new defaults in $dest.new"
+    install_file "$src" "$dest.new" 0644
+  fi
+}
+install_conf "$repo/config/husky.toml" "$conf"
+install_conf "$repo/config/hil.toml" "$hilconf"
 
-# The configuration in effect (defaults + the file), as the services will load it.
-effective_from=$prefix$conf
-[ -f "$effective_from" ] || effective_from=$repo/config/husky.toml
-if ! "$binary" check-config --print "$effective_from" > "$tmp/effective.toml" 2> "$tmp/check.err"; then
-  cat "$tmp/check.err" >&2
-  die "the configuration $conf does not validate (or $binary cannot run on this machine): fix it and run again"
-fi
-# toml_values SECTION KEY: the values of KEY in every [SECTION] / [[SECTION]] table, in order.
+# The configuration in effect (defaults + the files), as the services will load it: OUT gets
+# `husky check-config --print` of the files given (installed, else the repo's).
+effective() {
+  local out=$1 what=$2 f src
+  shift 2
+  local files=()
+  for f in "$@"; do
+    src=$prefix$f
+    [ -f "$src" ] || src=$repo/config/$(basename "$f")
+    files+=("$src")
+  done
+  if ! "$binary" check-config --print "${files[@]}" > "$out" 2> "$tmp/check.err"; then
+    cat "$tmp/check.err" >&2
+    die "the configuration $what does not validate (or $binary cannot run on this machine): fix it and run again"
+  fi
+}
+effective "$tmp/effective.toml" "$conf" "$conf"
+effective "$tmp/effective-hil.toml" "$conf + $hilconf" "$conf" "$hilconf"
+# toml_values FILE SECTION KEY: the values of KEY in every [SECTION] / [[SECTION]] table of
+# FILE, in order.
 toml_values() {
-  awk -v sec="$1" -v key="$2" '
+  awk -v sec="$2" -v key="$3" '
     /^\[/ { s = $0; gsub(/^\[+|\]+[[:space:]]*$/, "", s); insec = (s == sec); next }
     insec && $1 == key && $2 == "=" {
       v = $0; sub(/^[^=]*=[[:space:]]*/, "", v); sub(/[[:space:]]*(#.*)?$/, "", v); gsub(/^"|"$/, "", v); print v
-    }' "$tmp/effective.toml"
+    }' "$1"
 }
-mapfile -t bus_if < <(toml_values can.bus interface)
-mapfile -t bus_rate < <(toml_values can.bus bitrate)
-mapfile -t bus_tr < <(toml_values can.bus transport)
-url=$(toml_values mavlink url | head -1)
-[ ${#bus_if[@]} -gt 0 ] && [ ${#bus_if[@]} -eq ${#bus_rate[@]} ] && [ ${#bus_if[@]} -eq ${#bus_tr[@]} ] ||
-  die "cannot read can.bus[].interface/bitrate/transport from 'husky check-config --print'"
-[ -n "$url" ] || die "cannot read mavlink.url from 'husky check-config --print'"
 
-# The units' lines that come from the configuration.
-can_lines=""
-can_net=""
-udp=0
-for i in "${!bus_if[@]}"; do
-  if [ "${bus_tr[$i]}" = socketcan ]; then
-    dev="sys-subsystem-net-devices-$(systemd-escape "${bus_if[$i]}").device"
-    can_lines+="Wants=$dev"$'\n'"After=$dev"$'\n'
+# unit_lines EFFECTIVE DIR: the units' lines that come from the configuration EFFECTIVE, into
+# DIR/can_lines, DIR/can_net and DIR/link; sets bus_if, bus_rate, bus_tr and url from it.
+unit_lines() {
+  local eff=$1 dir=$2
+  mkdir -p "$dir"
+  mapfile -t bus_if < <(toml_values "$eff" can.bus interface)
+  mapfile -t bus_rate < <(toml_values "$eff" can.bus bitrate)
+  mapfile -t bus_tr < <(toml_values "$eff" can.bus transport)
+  url=$(toml_values "$eff" mavlink url | head -1)
+  [ ${#bus_if[@]} -gt 0 ] && [ ${#bus_if[@]} -eq ${#bus_rate[@]} ] && [ ${#bus_if[@]} -eq ${#bus_tr[@]} ] ||
+    die "cannot read can.bus[].interface/bitrate/transport from 'husky check-config --print'"
+  [ -n "$url" ] || die "cannot read mavlink.url from 'husky check-config --print'"
+  local can_lines can_net link udp i dev device host
+  can_lines=""
+  can_net=""
+  udp=0
+  for i in "${!bus_if[@]}"; do
+    if [ "${bus_tr[$i]}" = socketcan ]; then
+      dev="sys-subsystem-net-devices-$(systemd-escape "${bus_if[$i]}").device"
+      can_lines+="Wants=$dev"$'\n'"After=$dev"$'\n'
+    else
+      udp=1
+    fi
+  done
+  [ -n "$can_lines" ] || can_lines="# (none: every bus is udp_multicast)"$'\n'
+  if [ $udp -eq 1 ]; then
+    can_net="# udp_multicast bus(es) in the config: IPv4 on loopback and multicast only."$'\n'
+    can_net+="RestrictAddressFamilies=AF_UNIX AF_CAN AF_INET"$'\n'"IPAddressDeny=any"$'\n'"IPAddressAllow=localhost multicast"$'\n'
   else
-    udp=1
+    can_net="# socketcan only: no IP."$'\n'"RestrictAddressFamilies=AF_UNIX AF_CAN"$'\n'"IPAddressDeny=any"$'\n'
   fi
-done
-[ -n "$can_lines" ] || can_lines="# (none: every bus is udp_multicast)"$'\n'
-if [ $udp -eq 1 ]; then
-  can_net="# udp_multicast bus(es) in the config: IPv4 on loopback and multicast only."$'\n'
-  can_net+="RestrictAddressFamilies=AF_UNIX AF_CAN AF_INET"$'\n'"IPAddressDeny=any"$'\n'"IPAddressAllow=localhost multicast"$'\n'
-else
-  can_net="# socketcan only: no IP."$'\n'"RestrictAddressFamilies=AF_UNIX AF_CAN"$'\n'"IPAddressDeny=any"$'\n'
-fi
-case "$url" in
-  serial:*)
-    device=${url#serial:}
-    device=${device%:*}
-    [[ "$device" == /dev/* ]] || die "mavlink.url $url: the serial device must be a /dev path"
-    link="# mavlink.url = \"$url\": this serial device only, no network. No PrivateDevices= (0.2):"$'\n'
-    link+="# the device ACL below is the protection (a private /dev would not follow a USB re-plug)."$'\n'
-    link+="DevicePolicy=closed"$'\n'"DeviceAllow=$device rw"$'\n'
-    link+="PrivateNetwork=yes"$'\n'"IPAddressDeny=any"$'\n'"RestrictAddressFamilies=AF_UNIX"$'\n'
-    ;;
-  udpin:*|udpout:*)
-    host=${url#*:}
-    host=${host%:*}
-    link="# mavlink.url = \"$url\": UDP, no device."$'\n'"PrivateDevices=yes"$'\n'
-    link+="RestrictAddressFamilies=AF_UNIX AF_INET AF_INET6"$'\n'
-    case "$host" in
-      127.*|localhost|::1) link+="IPAddressDeny=any"$'\n'"IPAddressAllow=localhost"$'\n' ;;
-      *) link+="# A remote peer ($host): IP stays open (PrivateNetwork= 0.5, IPAddressDeny= 0.2)."$'\n' ;;
-    esac
-    ;;
-  *) die "mavlink.url $url: want serial:DEVICE:BAUD, udpin:HOST:PORT or udpout:HOST:PORT" ;;
-esac
-printf '%s' "$can_lines" > "$tmp/can_lines"
-printf '%s' "$can_net" > "$tmp/can_net"
-printf '%s' "$link" > "$tmp/link"
+  case "$url" in
+    serial:*)
+      device=${url#serial:}
+      device=${device%:*}
+      [[ "$device" == /dev/* ]] || die "mavlink.url $url: the serial device must be a /dev path"
+      link="# mavlink.url = \"$url\": this serial device only, no network. No PrivateDevices= (0.2):"$'\n'
+      link+="# the device ACL below is the protection (a private /dev would not follow a USB re-plug)."$'\n'
+      link+="DevicePolicy=closed"$'\n'"DeviceAllow=$device rw"$'\n'
+      link+="PrivateNetwork=yes"$'\n'"IPAddressDeny=any"$'\n'"RestrictAddressFamilies=AF_UNIX"$'\n'
+      ;;
+    udpin:*|udpout:*)
+      host=${url#*:}
+      host=${host%:*}
+      link="# mavlink.url = \"$url\": UDP, no device."$'\n'"PrivateDevices=yes"$'\n'
+      link+="RestrictAddressFamilies=AF_UNIX AF_INET AF_INET6"$'\n'
+      case "$host" in
+        127.*|localhost|::1) link+="IPAddressDeny=any"$'\n'"IPAddressAllow=localhost"$'\n' ;;
+        *) link+="# A remote peer ($host): IP stays open (PrivateNetwork= 0.5, IPAddressDeny= 0.2)."$'\n' ;;
+      esac
+      ;;
+    *) die "mavlink.url $url: want serial:DEVICE:BAUD, udpin:HOST:PORT or udpout:HOST:PORT" ;;
+  esac
+  printf '%s' "$can_lines" > "$dir/can_lines"
+  printf '%s' "$can_net" > "$dir/can_net"
+  printf '%s' "$link" > "$dir/link"
+}
 
-# render UNIT > OUT: @BINDIR@ and the lines from the configuration.
+# The simulated robot's units (husky-hil.target) load hil.toml over husky.toml: their lines come
+# from that. It must keep every bus on udp_multicast and the link on UDP (husky robot-sim
+# refuses anything else); said here, not fatal: the robot's own units do not depend on it.
+unit_lines "$tmp/effective-hil.toml" "$tmp/hil"
+if printf '%s\n' "${bus_tr[@]}" | grep -qvx udp_multicast || [[ "$url" != udp* ]]; then
+  say "warning: $hilconf puts a CAN bus off udp_multicast or mavlink.url ($url) off UDP: husky-hil.target will not start (husky robot-sim refuses it; docs/hil.md)"
+fi
+# The robot's own units: from husky.toml (bus_if, bus_rate, bus_tr stay set from it below).
+unit_lines "$tmp/effective.toml" "$tmp/hw"
+
+# render UNIT > OUT: @BINDIR@ and the lines from the configuration (the HIL units' from
+# hil.toml over husky.toml, the others' from husky.toml).
 render() {
-  awk -v bindir="$bindir" -v f1="$tmp/can_lines" -v f2="$tmp/can_net" -v f3="$tmp/link" '
+  local d=$tmp/hw
+  case "$(basename "$1")" in husky-hil-*|husky-robot-sim.service) d=$tmp/hil ;; esac
+  awk -v bindir="$bindir" -v f1="$d/can_lines" -v f2="$d/can_net" -v f3="$d/link" '
     function cat(f,   l) { while ((getline l < f) > 0) print l; close(f) }
     $0 == "@CAN_INTERFACES@" { cat(f1); next }
     $0 == "@CAN_NETWORK@" { cat(f2); next }

@@ -32,12 +32,15 @@ fn unit_names() -> Vec<String> {
     v
 }
 
-const SERVICES: [&str; 5] = [
+const SERVICES: [&str; 8] = [
     "husky-can-driver.service",
     "husky-controller.service",
+    "husky-hil-can-driver.service",
+    "husky-hil-mavlink-bridge.service",
     "husky-mavlink-bridge.service",
     "husky-plant-sim.service",
     "husky-record.service",
+    "husky-robot-sim.service",
 ];
 
 /// A unit file as (section, key) -> values, in order; space-separated lists split.
@@ -227,7 +230,7 @@ fn systemd_analyze_verify_is_clean_on_the_installed_tree() {
             .unwrap();
         assert!(cp.success());
         let names = unit_names();
-        assert_eq!(names.len(), 8, "5 services and 3 targets: {names:?}");
+        assert_eq!(names.len(), 12, "8 services and 4 targets: {names:?}");
         let o = Command::new("systemd-analyze")
             .arg("verify")
             .arg(format!("--root={}", root.display()))
@@ -380,12 +383,15 @@ fn units_order_the_swap_and_are_part_of_the_umbrella_target() {
         );
         assert_eq!(u.get("Service", "RestrictRealtime").is_some(), !rt, "{s}");
     }
-    // The controller and the recorder survive a swap: in both targets, part of neither.
+    // The controller and the recorder survive a swap: in the three targets, part of none.
+    let hil = unit("husky-hil.target");
     for s in ["husky-controller.service", "husky-record.service"] {
         let u = unit(s);
         assert_eq!(u.list("Unit", "PartOf"), ["husky.target"], "{s}");
         assert!(
-            sim.has("Unit", "Wants", s) && hw.has("Unit", "Wants", s),
+            sim.has("Unit", "Wants", s)
+                && hw.has("Unit", "Wants", s)
+                && hil.has("Unit", "Wants", s),
             "{s}"
         );
     }
@@ -405,6 +411,87 @@ fn units_order_the_swap_and_are_part_of_the_umbrella_target() {
     }
 }
 
+/// `a` and `b` cannot run together and a start of one waits for the stop of the other: a
+/// Conflicts= and one ordering (`first` Before= `second`, `second` After= `first`), each stated
+/// in both files, never the contrary one (a cycle).
+fn exclusive_and_ordered(first: &str, second: &str) {
+    let dir = repo().join("systemd");
+    let (a, b) = (Unit::read(&dir.join(first)), Unit::read(&dir.join(second)));
+    assert!(
+        a.has("Unit", "Conflicts", second),
+        "{first} !Conflicts {second}"
+    );
+    assert!(
+        b.has("Unit", "Conflicts", first),
+        "{second} !Conflicts {first}"
+    );
+    assert!(a.has("Unit", "Before", second), "{first} !Before {second}");
+    assert!(b.has("Unit", "After", first), "{second} !After {first}");
+    assert!(!a.has("Unit", "After", second) && !b.has("Unit", "Before", first));
+}
+
+#[test]
+fn the_simulated_robot_is_a_third_plant_exclusive_of_the_other_two() {
+    let dir = repo().join("systemd");
+    let unit = |n: &str| Unit::read(&dir.join(n));
+    let hil = unit("husky-hil.target");
+    for t in ["husky-sim.target", "husky-hw.target"] {
+        assert!(hil.has("Unit", "Conflicts", t), "{t}");
+        assert!(unit(t).has("Unit", "Conflicts", "husky-hil.target"), "{t}");
+    }
+    let hil_units = [
+        "husky-robot-sim.service",
+        "husky-hil-can-driver.service",
+        "husky-hil-mavlink-bridge.service",
+    ];
+    for s in hil_units {
+        assert!(hil.has("Unit", "Wants", s), "{s}");
+        assert!(unit(s).has("Unit", "PartOf", "husky-hil.target"), "{s}");
+        assert_eq!(unit(s).list("Install", "WantedBy"), ["husky-hil.target"]);
+        // The simulated plant out before any of them starts, and back only once they are gone.
+        exclusive_and_ordered("husky-plant-sim.service", s);
+        // The overlay over the robot's config, in that order (the later file wins).
+        let exec = unit(s).get("Service", "ExecStart").unwrap();
+        assert!(
+            exec.contains("--config /etc/husky/husky.toml --config /etc/husky/hil.toml"),
+            "{s}: {exec}"
+        );
+    }
+    // The robot's own drivers out before the simulated robot or its drivers start.
+    for (real, sim) in [
+        ("husky-can-driver.service", "husky-robot-sim.service"),
+        ("husky-mavlink-bridge.service", "husky-robot-sim.service"),
+        ("husky-can-driver.service", "husky-hil-can-driver.service"),
+        (
+            "husky-mavlink-bridge.service",
+            "husky-hil-mavlink-bridge.service",
+        ),
+    ] {
+        exclusive_and_ordered(real, sim);
+    }
+    // The drives listen before the driver boots them; the drivers stop before the controller.
+    let robot = unit("husky-robot-sim.service");
+    for d in [
+        "husky-hil-can-driver.service",
+        "husky-hil-mavlink-bridge.service",
+    ] {
+        assert!(robot.has("Unit", "Before", d), "{d}");
+        assert!(
+            unit(d).has("Unit", "After", "husky-robot-sim.service"),
+            "{d}"
+        );
+        assert!(
+            unit(d).has("Unit", "After", "husky-controller.service"),
+            "{d}"
+        );
+    }
+    // The recorder starts before all of them.
+    let rec = unit("husky-record.service");
+    for s in hil_units {
+        assert!(rec.has("Unit", "Before", s), "recorder not before {s}");
+    }
+}
+
 /// The files an install with the shipped config writes.
 fn expected_files() -> BTreeSet<String> {
     let mut expected: BTreeSet<String> = [
@@ -412,6 +499,7 @@ fn expected_files() -> BTreeSet<String> {
         "/usr/local/share/doc/husky/README.md",
         "/usr/local/share/doc/husky/bring-up.md",
         "/etc/husky/husky.toml",
+        "/etc/husky/hil.toml",
         "/etc/systemd/system/husky-controller.service.d/cpu-affinity.conf",
         "/etc/tmpfiles.d/husky.conf",
         "/etc/modules-load.d/husky-can.conf",
@@ -452,14 +540,15 @@ fn install_writes_every_file_the_units_name_is_idempotent_and_uninstall_leaves_n
         let mut words = exec.split_whitespace();
         let bin = words.next().unwrap();
         assert_eq!(bin, "/usr/local/bin/husky", "{s}: the installed binary");
-        let conf = exec
+        let confs: Vec<&str> = exec
             .split("--config ")
-            .nth(1)
-            .unwrap()
-            .split(' ')
-            .next()
-            .unwrap();
-        assert!(expected.contains(conf), "{s}: {conf}");
+            .skip(1)
+            .map(|c| c.split(' ').next().unwrap())
+            .collect();
+        assert!(!confs.is_empty(), "{s}: {exec}");
+        for conf in confs {
+            assert!(expected.contains(conf), "{s}: {conf}");
+        }
         for doc in u.list("Unit", "Documentation") {
             let path = doc.strip_prefix("file://").expect("a file:// URI");
             assert!(
@@ -548,9 +637,13 @@ fn boot_enables_exactly_the_chosen_target_and_a_rerun_keeps_it() {
     std::fs::remove_dir_all(&prefix).ok();
 }
 
+/// The unit `n` as installed under the prefix `p`.
+fn sys(p: &Path, n: &str) -> Unit {
+    Unit::read(&p.join("etc/systemd/system").join(n))
+}
+
 #[test]
 fn serial_device_and_can_interfaces_come_from_the_config() {
-    let sys = |p: &Path, n: &str| Unit::read(&p.join("etc/systemd/system").join(n));
     // The shipped config: TELEM2 on ttyTHS1, four SocketCAN buses at 1 Mbit/s.
     let p = installed("link", None, &[]);
     let bridge = sys(&p, "husky-mavlink-bridge.service");
@@ -625,6 +718,73 @@ fn serial_device_and_can_interfaces_come_from_the_config() {
     let o = run_install(&p, &[]);
     assert_eq!(o.status.code(), Some(1));
     assert!(String::from_utf8_lossy(&o.stderr).contains("does not validate"));
+    std::fs::remove_dir_all(&p).ok();
+}
+
+#[test]
+fn the_simulated_robots_units_take_their_lines_from_hil_toml_over_husky_toml() {
+    // The shipped files: the robot on SocketCAN and a serial port, the overlay on loopback.
+    let p = installed("hil-lines", None, &[]);
+    let can = sys(&p, "husky-hil-can-driver.service");
+    assert!(
+        !can.list("Unit", "After")
+            .iter()
+            .any(|u| u.ends_with(".device")),
+        "no CAN interface to wait for on udp_multicast"
+    );
+    assert!(can.has("Service", "RestrictAddressFamilies", "AF_INET"));
+    assert_eq!(
+        can.list("Service", "IPAddressAllow"),
+        ["localhost", "multicast"]
+    );
+    let bridge = sys(&p, "husky-hil-mavlink-bridge.service");
+    assert!(bridge.list("Service", "DeviceAllow").is_empty());
+    assert_eq!(
+        bridge.get("Service", "PrivateDevices").as_deref(),
+        Some("yes")
+    );
+    assert_eq!(bridge.list("Service", "IPAddressAllow"), ["localhost"]);
+    // ... while the robot's own units keep husky.toml's serial port and SocketCAN.
+    let real = sys(&p, "husky-mavlink-bridge.service");
+    assert_eq!(real.list("Service", "DeviceAllow"), ["/dev/ttyTHS1", "rw"]);
+    assert!(!sys(&p, "husky-can-driver.service").has(
+        "Service",
+        "RestrictAddressFamilies",
+        "AF_INET"
+    ));
+    // An overlay changed locally is kept (the new default beside it); one that puts a bus on
+    // SocketCAN is said to keep husky-hil.target from starting, and the robot's units install.
+    let hil = p.join("etc/husky/hil.toml");
+    let shipped = std::fs::read_to_string(&hil).unwrap();
+    let changed = shipped.replacen(
+        "transport = \"udp_multicast\"",
+        "transport = \"socketcan\"",
+        1,
+    );
+    assert_ne!(changed, shipped);
+    std::fs::write(&hil, &changed).unwrap();
+    let out = install(&p, &[]);
+    assert!(
+        out.contains("keep /etc/husky/hil.toml (changed locally)"),
+        "{out}"
+    );
+    assert_eq!(std::fs::read_to_string(&hil).unwrap(), changed);
+    assert_eq!(
+        std::fs::read_to_string(p.join("etc/husky/hil.toml.new")).unwrap(),
+        shipped
+    );
+    assert!(out.contains("husky-hil.target will not start"), "{out}");
+    let can = sys(&p, "husky-hil-can-driver.service");
+    assert!(can.has("Unit", "After", "sys-subsystem-net-devices-can0.device"));
+    // An overlay that does not parse is refused, named.
+    std::fs::write(&hil, "[mavlink\n").unwrap();
+    let o = run_install(&p, &[]);
+    assert_eq!(o.status.code(), Some(1));
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        err.contains("hil.toml") && err.contains("does not validate"),
+        "{err}"
+    );
     std::fs::remove_dir_all(&p).ok();
 }
 
@@ -822,13 +982,20 @@ step() {
   done
   sleep 0.2
 }
-state() { echo "$(date +%s.%N) state $(systemctl --user is-active husky-controller husky-plant-sim husky-can-driver husky-mavlink-bridge husky-record | tr '\n' ' ')" >> "$log"; }
+state() { echo "$(date +%s.%N) state $(systemctl --user is-active husky-controller husky-plant-sim husky-can-driver husky-mavlink-bridge husky-record husky-robot-sim husky-hil-can-driver husky-hil-mavlink-bridge | tr '\n' ' ')" >> "$log"; }
 step start husky-sim.target
 step start husky-hw.target
 step start husky-sim.target
 step stop husky.target
 state
 step start husky-controller.service
+step stop husky.target
+state
+step start husky-sim.target
+step start husky-hil.target
+step start husky-hw.target
+step start husky-hil.target
+step start husky-sim.target
 step stop husky.target
 state
 kill $mpid; wait $mpid 2>/dev/null
@@ -902,38 +1069,52 @@ fn systemd_runs_the_swap_stop_before_start_in_both_directions() {
         return;
     };
     let steps: Vec<f64> = ev.iter().filter(|e| e.1 == "step").map(|e| e.0).collect();
-    assert_eq!(steps.len(), 6, "{ev:#?}");
+    assert_eq!(steps.len(), 12, "{ev:#?}");
     assert!(!ev.iter().any(|e| e.1 == "failed"), "{ev:#?}");
-    // sim -> hw: the plant has exited before either driver starts.
-    let plant_gone = first(&ev, steps[1], "stopped", "husky-plant-sim");
-    for d in ["husky-can-driver", "husky-mavlink-bridge"] {
-        let started = first(&ev, steps[1], "start", d);
-        assert!(
-            plant_gone < started,
-            "{d} started before the plant exited: {ev:#?}"
-        );
+    // Every swap among the three plants (sim -> hw, hw -> sim, then sim -> hil -> hw -> hil ->
+    // sim): every unit of the plant going out has exited before any unit of the one coming in
+    // starts.
+    let sim = ["husky-plant-sim"];
+    let hw = ["husky-can-driver", "husky-mavlink-bridge"];
+    let hil = [
+        "husky-robot-sim",
+        "husky-hil-can-driver",
+        "husky-hil-mavlink-bridge",
+    ];
+    let swaps: [(usize, &[&str], &[&str]); 6] = [
+        (1, &sim, &hw),
+        (2, &hw, &sim),
+        (7, &sim, &hil),
+        (8, &hil, &hw),
+        (9, &hw, &hil),
+        (10, &hil, &sim),
+    ];
+    for (k, out, into) in swaps {
+        for o in out {
+            let gone = first(&ev, steps[k], "stopped", o);
+            for i in into {
+                let started = first(&ev, steps[k], "start", i);
+                assert!(
+                    gone < started,
+                    "step {k}: {i} started before {o} exited: {ev:#?}"
+                );
+            }
+        }
     }
-    // hw -> sim: both drivers have exited before the plant starts.
-    let plant_back = first(&ev, steps[2], "start", "husky-plant-sim");
-    for d in ["husky-can-driver", "husky-mavlink-bridge"] {
-        let gone = first(&ev, steps[2], "stopped", d);
-        assert!(
-            gone < plant_back,
-            "the plant started before {d} exited: {ev:#?}"
-        );
-    }
-    // The controller and the recorder ran through both swaps: started once each.
-    for s in ["husky-controller", "husky-record"] {
-        let starts = ev[..]
-            .iter()
-            .filter(|e| e.0 < steps[3] && e.1 == "start" && e.2 == s)
-            .count();
-        assert_eq!(starts, 1, "{s}: {ev:#?}");
+    // The controller and the recorder ran through every swap: started once in each sequence.
+    for (from, to) in [(0.0, steps[3]), (steps[6], steps[11])] {
+        for s in ["husky-controller", "husky-record"] {
+            let starts = ev
+                .iter()
+                .filter(|e| e.0 >= from && e.0 < to && e.1 == "start" && e.2 == s)
+                .count();
+            assert_eq!(starts, 1, "{s} restarted by a swap: {ev:#?}");
+        }
     }
     // systemctl stop husky.target stops everything, and returns when it has; also when
     // husky.target itself was not started (a unit started by hand).
     let states: Vec<&String> = ev.iter().filter(|e| e.1 == "state").map(|e| &e.2).collect();
-    assert_eq!(states.len(), 2, "{ev:#?}");
+    assert_eq!(states.len(), 3, "{ev:#?}");
     for s in states {
         assert!(
             s.split_whitespace().all(|w| w == "inactive"),
@@ -1162,9 +1343,11 @@ mkfifo $i/fifo; python3 -c "import socket; socket.socket(socket.AF_UNIX).bind('$
 systemd-tmpfiles --create "$work/husky.conf"
 mkdir -p "$work/xdg" "$work/config/systemd/user" && chmod 700 "$work/xdg"
 export XDG_RUNTIME_DIR=$work/xdg XDG_CONFIG_HOME=$work/config
-for n in husky-controller.service husky-plant-sim.service husky-record.service husky.target husky-sim.target; do
+for n in husky-controller.service husky-plant-sim.service husky-record.service husky.target husky-sim.target \
+    husky-hil.target husky-robot-sim.service husky-hil-can-driver.service husky-hil-mavlink-bridge.service; do
   sed -e "s|^WorkingDirectory=/var/lib/husky|WorkingDirectory=%S/husky|" \
       -e "s|/usr/local/bin/husky|$bin|g" -e "s|/etc/husky/husky.toml|$work/husky.toml|g" \
+      -e "s|/etc/husky/hil.toml|$work/hil.toml|g" \
       -e "s|^Restart=on-failure|Restart=no|" "$units/$n" > "$work/config/systemd/user/$n"
   case $n in *.service)
     printf '[Service]\nStandardOutput=append:%s/%s.log\nStandardError=append:%s/%s.log\n' "$work" "$n" "$work" "$n" >> "$work/config/systemd/user/$n" ;;
@@ -1185,8 +1368,25 @@ for i in $(seq 300); do
 done
 echo "RESULT healthy $ok"
 echo "RESULT active $(systemctl --user is-active husky-controller husky-plant-sim husky-record | tr '\n' ' ')"
+# The swap into the third plant: the simulated robot behind the robot's own drivers.
+ctl=$(systemctl --user show -p MainPID --value husky-controller)
+timeout 60 systemctl --user start husky-hil.target; echo "RESULT hil-start $?"
+ok=0
+for i in $(seq 300); do
+  setpriv --reuid husky --regid husky --init-groups "$bin" status --config "$work/husky.toml" > "$work/status-hil.txt" 2>&1
+  grep -q '^controller *ok' "$work/status-hil.txt" && grep -q '^robot-sim *ok' "$work/status-hil.txt" &&
+    grep -q '^can-driver *ok' "$work/status-hil.txt" && grep -q '^mavlink-bridge *ok' "$work/status-hil.txt" &&
+    { ok=1; break; }
+  sleep 0.1
+done
+echo "RESULT hil-healthy $ok"
+# What the controller now reads: the CAN driver's JointState, from the hardware path.
+setpriv --reuid husky --regid husky --init-groups "$bin" echo joint_state --json -n 1 --timeout 5 --config "$work/husky.toml" > "$work/joint_state.json" 2>&1
+echo "RESULT hil-source $(grep -o '"source":[0-9]*' "$work/joint_state.json" | head -1)"
+echo "RESULT hil-active $(systemctl --user is-active husky-plant-sim husky-robot-sim husky-hil-can-driver husky-hil-mavlink-bridge husky-record | tr '\n' ' ')"
+echo "RESULT hil-controller $([ "$(systemctl --user show -p MainPID --value husky-controller)" = "$ctl" ] && echo kept || echo restarted)"
 timeout 60 systemctl --user stop husky.target; echo "RESULT stop $?"
-echo "RESULT after $(systemctl --user is-active husky-controller husky-plant-sim husky-record | tr '\n' ' ')"
+echo "RESULT after $(systemctl --user is-active husky-controller husky-plant-sim husky-record husky-robot-sim husky-hil-can-driver husky-hil-mavlink-bridge | tr '\n' ' ')"
 f=$(find "$work/config/husky/runs" -name recording.mcap | head -1)
 echo "RESULT recording $(stat -c '%U:%G %a %s' "$f")"
 kill $mpid; wait $mpid 2>/dev/null
@@ -1222,6 +1422,20 @@ fn the_hardened_units_run_the_stack_under_systemd_as_the_service_user() {
     )
     .unwrap();
     std::fs::set_permissions(&conf, std::fs::Permissions::from_mode(0o644)).unwrap();
+    // The installed overlay of the simulated robot, on ports of this test's own.
+    let base = 40000 + (std::process::id() % 400) * 5;
+    let mut hil = std::fs::read_to_string(p.join("etc/husky/hil.toml")).unwrap();
+    for i in 0..4 {
+        hil = hil.replace(
+            &format!("udp_port = {}", 43113 + i),
+            &format!("udp_port = {}", base + i),
+        );
+    }
+    hil = hil.replace("127.0.0.1:14540", &format!("127.0.0.1:{}", base + 4));
+    assert!(hil.contains(&format!("udp_port = {}", base + 3)), "{hil}");
+    let hil_conf = work.join("hil.toml");
+    std::fs::write(&hil_conf, hil).unwrap();
+    std::fs::set_permissions(&hil_conf, std::fs::Permissions::from_mode(0o644)).unwrap();
     // The installed units, outside /tmp too.
     let units = work.join("units");
     std::fs::create_dir_all(&units).unwrap();
@@ -1246,7 +1460,12 @@ fn the_hardened_units_run_the_stack_under_systemd_as_the_service_user() {
         "husky-controller.service.log",
         "husky-plant-sim.service.log",
         "husky-record.service.log",
+        "husky-robot-sim.service.log",
+        "husky-hil-can-driver.service.log",
+        "husky-hil-mavlink-bridge.service.log",
         "status.txt",
+        "status-hil.txt",
+        "joint_state.json",
         "manager.log",
     ]
     .iter()
@@ -1274,6 +1493,16 @@ fn the_hardened_units_run_the_stack_under_systemd_as_the_service_user() {
     assert_eq!(result("start"), "0", "{out}\n{logs}");
     assert_eq!(result("healthy"), "1", "{out}\n{logs}");
     assert_eq!(result("active"), "active active active", "{out}\n{logs}");
+    assert_eq!(result("hil-start"), "0", "{out}\n{logs}");
+    assert_eq!(result("hil-healthy"), "1", "{out}\n{logs}");
+    assert_eq!(
+        result("hil-active"),
+        "inactive active active active active",
+        "the plant out, the simulated robot and the drivers in: {out}\n{logs}"
+    );
+    assert_eq!(result("hil-controller"), "kept", "{out}\n{logs}");
+    // Source::Hardware (2, ipc-types): the drivers' JointState, not the simulated plant's.
+    assert_eq!(result("hil-source"), "\"source\":2", "{out}\n{logs}");
     assert_eq!(result("stop"), "0");
     assert!(
         result("after").split_whitespace().all(|s| s == "inactive"),
