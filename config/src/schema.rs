@@ -83,6 +83,13 @@ pub struct Ground {
     pub stribeck_velocity_m_s: f64,
     /// Smoothing of sgn(v) as tanh(v / eps), m/s.
     pub sign_smoothing_m_s: f64,
+    /// Shear spring of a stuck foot per axis and per newton of its normal load, 1/m (N/m per N;
+    /// the stick-slip step; 0: rigid stick). The foot sticks until it is `mu_static / this`
+    /// from where it stuck.
+    pub shear_stiffness_1_m: f64,
+    /// Shear damper of a stuck foot per axis and per newton of its normal load, s/m (N s/m per N;
+    /// the stick-slip step).
+    pub shear_damping_s_m: f64,
 }
 
 /// The simulated plant.

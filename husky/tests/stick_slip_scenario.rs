@@ -1,8 +1,9 @@
 //! The paper's scenario on the stick-slip contact step (issue 19): agreement with the RK4
 //! reference at 160 sub-steps on the default ground, and the walk on stiff ground.
 //!
-//! Slip and cone are judged as before issue 18, over the scheduled stance feet (the summary's
-//! `scheduled_*` figures); over every loaded foot: `operating_range.rs`, docs/operating-range.md.
+//! Slip and cone are judged over every loaded foot (the summary's `slip_pct`, `cone_pct`,
+//! `cone_euclid_pct`) and over the scheduled stance feet (`scheduled_*`). Runtime: about 8 s
+//! (the reference at 160 sub-steps is most of it).
 
 use husky::scenario::{Scenario, run};
 use husky::summary::Summary;
@@ -46,20 +47,18 @@ fn on_the_default_ground_it_matches_rk4_at_160_substeps_in_distance_slip_and_obs
         s.distance_m,
         r.distance_m
     );
-    assert!(
-        (s.scheduled_slip_pct - r.scheduled_slip_pct).abs() <= 0.1,
-        "slip {} vs {}",
-        s.scheduled_slip_pct,
-        r.scheduled_slip_pct
-    );
-    // NOT met (issue 19): the cone share, 74.9 % against the reference's 0.052 %. The stance
-    // feet are not exactly kinematically consistent (sub-mm/s relative motion from the drives'
-    // tracking); the smoothed law absorbs that by creep at a fraction of mu f_n, the true Coulomb
-    // law only by sliding at the full s(v) f_n ~ 0.3 f_n > mu_c f_n. Recorded, not asserted.
-    eprintln!(
-        "cone {} % vs the reference's {} %",
-        s.scheduled_cone_pct, r.scheduled_cone_pct
-    );
+    // Within 0.1 percentage point, every figure (measured: slip 0.1962 vs 0.1962 %, cone
+    // 0.884 vs 0.884 %, scheduled cone 0.058 vs 0.058 %).
+    for (what, a, b) in [
+        ("slip", s.slip_pct, r.slip_pct),
+        ("cone (pyramid)", s.cone_pct, r.cone_pct),
+        ("cone (Euclidean)", s.cone_euclid_pct, r.cone_euclid_pct),
+        ("scheduled slip", s.scheduled_slip_pct, r.scheduled_slip_pct),
+        ("scheduled cone", s.scheduled_cone_pct, r.scheduled_cone_pct),
+    ] {
+        eprintln!("{what}: {a} % vs the reference's {b} %");
+        assert!((a - b).abs() <= 0.1, "{what}: {a} % vs {b} %");
+    }
     for ax in 0..3 {
         eprintln!(
             "observer RMSE axis {ax}: {} vs {} ({:.2} %)",
@@ -85,12 +84,14 @@ fn on_stiff_ground_of_1e5_and_1e6_n_m_the_scenario_walks_without_slip() {
             (s.mean_speed_last_5s_m_s - 0.2).abs() < 0.02,
             "k {k}: {s:?}"
         );
-        assert!(
-            s.scheduled_slip_pct <= 1.0,
-            "k {k}: slip {} %",
-            s.scheduled_slip_pct
-        );
-        // NOT met: the cone share (73 % at 1e5; see the agreement test for why).
-        eprintln!("k {k}: cone {} %", s.scheduled_cone_pct);
+        // The criteria of `husky sim` over every loaded foot (measured: slip 0 / 0.02 %, cone
+        // 0.75 / 0.52 % pyramid, 0.82 / 0.63 % Euclidean at 1e5 / 1e6 N/m).
+        for (what, v) in [
+            ("slip", s.slip_pct),
+            ("cone (pyramid)", s.cone_pct),
+            ("cone (Euclidean)", s.cone_euclid_pct),
+        ] {
+            assert!(v <= 1.0, "k {k}: {what} {v} %");
+        }
     }
 }

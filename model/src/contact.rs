@@ -17,6 +17,31 @@
 //! within `mu_s f_n` per axis does not move at all; beyond it, it slides with the Stribeck force.
 //! The smoothed law has no such state: it carries every load by a creep `eps atanh(f / mu_s f_n)`.
 //!
+//! # The stuck foot's shear spring
+//! With a rigid stick (`ground.shear_stiffness_1_m = 0`) every stuck foot's velocity is exactly
+//! zero. Several stuck feet on one rigid body then must keep their distances to the micrometre,
+//! and in this plant they do not: the legs follow position loops, and the feet sink into the
+//! compliant ground by different depths, so a roll moves them by different amounts. The rigid law
+//! can absorb such a mismatch only by a slide at the full `s f_n`, and the internal force between
+//! stuck feet is indeterminate: measured on the paper's scenario, the stance feet's tangential
+//! forces jumped between `+0.3 f_n` and `-0.3 f_n` (cone share 80.8 % against the reference's
+//! 0.88 %). So a stuck foot is held to the point `a` where it stuck by a shear spring and damper
+//! per axis, both proportional to its normal load (a bristle, as in the Dahl and LuGre models,
+//! whose stiffness is a stiffness per newton of load):
+//!
+//! ```text
+//! f_a = -f_n (kappa (x_a - a_a) + beta u_a) - mu_v u_a      while |kappa (x_a - a_a) + beta u_a| <= s
+//! f_a = -s f_n sgn - mu_v u_a, and a_a follows the foot      beyond it (sliding)
+//! ```
+//!
+//! The foot sticks until it is `mu_s / kappa` from its anchor (75 um at the defaults, kappa =
+//! 4000 1/m, beta = 200 s/m); under a constant load it then does not move. Proportional to the
+//! load, a foot's tangential force falls with its normal force as the reference's does (with a
+//! constant shear spring, 1e5 N/m and 3000 N s/m, the default ground agreed too, but the stiff
+//! grounds' cone shares were 1.2 and 1.5 %: unloading feet kept their shear load). The values
+//! are chosen by agreement with the reference (`docs/contact.md`); beta is of the order of the
+//! reference's own slope at rest, `mu_s / eps` = 300 s/m.
+//!
 //! # The step (derivation)
 //! Split the body's forces into the *smooth* part (gravity, thrust, a constant external force,
 //! the gyroscopic term) and the *contact* part. One sub-step `h` from `t` is a Strang splitting,
@@ -54,6 +79,11 @@
 //!   like, L-stable): nothing of the friction's infinite stiffness at `u = 0` limits `h`, and
 //!   a sliding foot that comes to rest sticks in that sub-step without ringing. Each of these
 //!   impulses opposes the velocity it is evaluated on, so they only remove energy.
+//! - **The shear spring too is explicit at the midpoint** (its deflection there) and its damper
+//!   implicit, both scaled by the foot's normal impulse of the same kick: the stick row is
+//!   `L_a = L_n (-kappa delta_a - beta u_a) - h mu_v u_a`, a compliant row like the normal one,
+//!   and outside `|L_a + h mu_v u_a| <= s L_n` the slide row below. After the kick a sliding
+//!   foot's anchor moves so that the spring carries the friction force.
 //! - **The Stribeck coefficient is lagged**: `s(u_a^0)` at the foot's slip at the start of the
 //!   sub-step. This keeps every row of the problem monotone (the Stribeck branch has a negative
 //!   slope) at an `O(h)` error in the coefficient; a stuck foot (`u^0 = 0`) gets the static
@@ -73,16 +103,19 @@
 //!
 //! ```text
 //! normal:  L_n = max(0, h (-k z - d u_n^0) / (1 + h d W_nn))                u^0: u without this row's impulse
-//! stick:   L_a = -u_a^0 / W_aa                     if |L_a| <= s L_n        (then u_a = 0)
-//! slide:   L_a = -(sgn(u_a^0) s L_n + h mu_v u_a^0) / (1 + h mu_v W_aa)    otherwise
+//! stick:   L_a = (-kappa delta_a L_n - c u_a^0) / (1 + c W_aa),  c = beta L_n + h mu_v
+//!                                                  if |L_a + h mu_v u_a| <= s L_n
+//! slide:   L_a = (sgn(L_a,stick) s L_n - h mu_v u_a^0) / (1 + h mu_v W_aa)   otherwise
+//! rigid:   L_a = -u_a^0 / W_aa (then u_a = 0), slide with sgn(-u_a^0)      (shear_stiffness_1_m = 0)
 //! ```
 //!
 //! warm-started from the previous sub-step's impulses and swept until no row changes a foot
-//! velocity by more than [`ContactSolver::tolerance_m_s`] (1e-10 m/s; a stuck foot's residual
-//! velocity is below that). The body's velocity change is kept as a 6-vector and updated per
-//! foot, so a sweep costs about 200 flops. Four stance feet on one rigid body are statically
-//! indeterminate in their tangential forces (12 rows, 6 degrees of freedom); the body's motion is
-//! what the solution fixes, and the warm start keeps the force split continuous in time.
+//! velocity by more than [`ContactSolver::tolerance_m_s`] (1e-8 m/s: a stuck foot's residual
+//! velocity is below that, a hundredth of the 1e-6 m/s a stuck foot may creep). The body's
+//! velocity change is kept as a 6-vector and updated per foot, so a sweep costs about 200
+//! flops. With the shear spring every row is compliant and the solution unique. With a rigid
+//! stick, four stance feet on one rigid body are statically indeterminate in their tangential
+//! forces (12 rows, 6 degrees of freedom), and an active-set polish (`direct`) fixes the split.
 //!
 //! **Order.** First order overall (the implicit damper and friction, the lagged coefficient, the
 //! contact set decided at midpoints). For the smooth flight it is RK4's, and for the undamped
@@ -101,6 +134,10 @@
 //!   statically indeterminate (choosing the mode's forces *is* the complementarity problem
 //!   above), stick-slip can chatter into accumulating events, and the cost per tick becomes
 //!   variable: a poor fit for a plant that must finish every 0.5 ms tick.
+//! - *A bristle model alone* (LuGre's internal state integrated with the body, no set-valued
+//!   law): its stick is the bristle's spring, which is stiff where it must hold (kappa f_n), so
+//!   an explicit integration of it is bound by that stiffness much as RK4 is by `eps`; here the
+//!   same spring sits inside the implicit kick, and the set-valued law decides stick or slide.
 //! - *Time stepping with the complementarity problem* (this module): fixed cost per sub-step,
 //!   no event detection, exact stick, stability independent of the friction and of the damper,
 //!   symplectic for the spring, four sub-steps or fewer per tick from 1e4 to 1e6 N/m.
@@ -114,7 +151,7 @@ use crate::{LEGS, Params};
 
 /// Default convergence tolerance of [`ContactSolver`]: the largest change of a foot velocity
 /// that one row update may still make, m/s.
-pub const DEFAULT_TOLERANCE_M_S: f64 = 1e-10;
+pub const DEFAULT_TOLERANCE_M_S: f64 = 1e-8;
 /// Default cap on Gauss-Seidel sweeps per kick.
 pub const DEFAULT_MAX_SWEEPS: u32 = 100;
 /// `h omega_n` at which Stormer-Verlet on the ground spring becomes unstable.
@@ -143,6 +180,8 @@ pub struct FootContact {
     pub rho: [f64; 3],
     /// The foot's height at the kick (the midpoint), m: in contact when `<= 0`.
     pub z: f64,
+    /// The foot's horizontal position (world x, y) at the kick, m: the shear spring's end.
+    pub xy: [f64; 2],
     /// The foot's end-of-sub-step velocity without contact impulses, world, m/s.
     pub u_free: [f64; 3],
     /// The foot's tangential (x, y) velocity at the start of the sub-step, m/s (the lagged
@@ -174,10 +213,18 @@ pub struct ContactSolver {
     k: f64,
     d: f64,
     mu_v: f64,
+    /// Shear spring and damper of a stuck foot per newton of its normal load, 1/m and s/m
+    /// (`k_shear = 0`: rigid stick).
+    k_shear: f64,
+    d_shear: f64,
     ground: GroundParams,
     inv_mass: f64,
     /// Impulses of the last kick (the warm start), `[leg][x, y, n]`.
     warm: [[f64; 3]; LEGS],
+    /// Where each foot's shear spring is anchored (world x, y), and whether it is: set at
+    /// touchdown, moved with a sliding foot, dropped at lift-off.
+    anchor: [[f64; 2]; LEGS],
+    anchored: [bool; LEGS],
     tolerance: f64,
     max_sweeps: u32,
 }
@@ -189,9 +236,13 @@ impl ContactSolver {
             k: ground.k,
             d: ground.d,
             mu_v: ground.mu_v,
+            k_shear: ground.k_shear,
+            d_shear: ground.d_shear,
             ground: *ground,
             inv_mass: 1.0 / mass,
             warm: [[0.0; 3]; LEGS],
+            anchor: [[0.0; 2]; LEGS],
+            anchored: [false; LEGS],
             tolerance: DEFAULT_TOLERANCE_M_S,
             max_sweeps: DEFAULT_MAX_SWEEPS,
         }
@@ -211,6 +262,7 @@ impl ContactSolver {
     /// Forgets the warm start (after a jump of the state).
     pub fn reset(&mut self) {
         self.warm = [[0.0; 3]; LEGS];
+        self.anchored = [false; LEGS];
     }
 
     /// Solves one kick of a sub-step of length `h` (s) for the feet `feet`, with `inv_inertia_w`
@@ -231,12 +283,24 @@ impl ContactSolver {
         let mut lam = [[0.0; 3]; LEGS];
         let mut dv = Vector3::zeros();
         let mut dw = Vector3::zeros();
+        // Compliant stick: per foot and axis the spring's impulse `-h k_s delta` at the midpoint
+        // (explicit) and the damper's coefficient (implicit, with the viscous term).
+        let shear = self.k_shear > 0.0;
+        let mut a_s = [[0.0; 2]; LEGS];
         for i in 0..LEGS {
             let f = &feet[i];
             if f.z.is_nan() || f.z > 0.0 {
+                self.anchored[i] = false;
                 continue;
             }
             active[i] = true;
+            if !self.anchored[i] {
+                self.anchor[i] = f.xy;
+                self.anchored[i] = true;
+            }
+            for a in 0..2 {
+                a_s[i][a] = -self.k_shear * (f.xy[a] - self.anchor[i][a]);
+            }
             let rho = Vector3::from(f.rho);
             let sr = skew(&rho);
             let wii = Matrix3::identity() * im - sr * iw * sr;
@@ -267,9 +331,10 @@ impl ContactSolver {
         // Two or more feet in contact: their tangential split is indeterminate, and Gauss-Seidel
         // from a warm start keeps (and ratchets up) internal forces in that null space. The
         // active-set solve fixes the split by the loads, without memory: always finish with it.
-        let several = active.iter().filter(|&&a| a).count() >= 2;
+        let several = !shear && active.iter().filter(|&&a| a).count() >= 2;
         while sweeps < self.max_sweeps || (several && !polished) {
-            if (sweeps >= PGS_SWEEPS_BEFORE_DIRECT || (several && converged)) && !polished {
+            if !shear && (sweeps >= PGS_SWEEPS_BEFORE_DIRECT || (several && converged)) && !polished
+            {
                 polished = true;
                 if let Some((v, om)) = self.direct(h, iw, feet, &active, &s, &mut lam) {
                     dv = v;
@@ -304,11 +369,24 @@ impl ContactSolver {
                     let beta = s[i][a] * l[2];
                     let waa = wi[a][a];
                     let u0 = u[a] - waa * l[a];
-                    let stick = -u0 / waa;
-                    let la = if stick.abs() <= beta {
-                        stick
+                    let la = if shear {
+                        // Spring and damper, implicit in the end velocity; the Coulomb part
+                        // (all but the viscous term) inside the bound, else at it.
+                        let c_s = self.d_shear * l[2] + h * mu_v;
+                        let stick = (a_s[i][a] * l[2] - c_s * u0) / (1.0 + c_s * waa);
+                        let coulomb = stick + h * mu_v * (u0 + waa * stick);
+                        if coulomb.abs() <= beta {
+                            stick
+                        } else {
+                            (beta.copysign(coulomb) - h * mu_v * u0) / (1.0 + h * mu_v * waa)
+                        }
                     } else {
-                        -(beta.copysign(u0) + h * mu_v * u0) / (1.0 + h * mu_v * waa)
+                        let stick = -u0 / waa;
+                        if stick.abs() <= beta {
+                            stick
+                        } else {
+                            -(beta.copysign(u0) + h * mu_v * u0) / (1.0 + h * mu_v * waa)
+                        }
                     };
                     let dl = la - l[a];
                     for r in 0..3 {
@@ -345,6 +423,21 @@ impl ContactSolver {
             kick.u_end[i] = [f.u_free[0] + du.x, f.u_free[1] + du.y, f.u_free[2] + du.z];
             let l = lam[i];
             kick.impulse[i] = [l[0], l[1], l[2]];
+            if shear && active[i] {
+                // A foot at its friction bound slides: the spring's anchor follows it, so the
+                // spring holds what friction holds (no load, no bound: the spring relaxes).
+                for a in 0..2 {
+                    let coulomb = l[a] + h * mu_v * kick.u_end[i][a];
+                    let beta = s[i][a] * l[2].max(0.0);
+                    if coulomb.abs() >= beta * (1.0 - 1e-9) {
+                        self.anchor[i][a] = if l[2] > 0.0 {
+                            f.xy[a] + coulomb / (self.k_shear * l[2])
+                        } else {
+                            f.xy[a]
+                        };
+                    }
+                }
+            }
         }
         self.warm = lam;
         kick

@@ -81,6 +81,12 @@ pub struct GroundParams {
     pub v_s: f64,
     /// Smoothing velocity of sgn, m/s: `sgn(v) ~ tanh(v / eps)`.
     pub eps: f64,
+    /// Shear stiffness of a stuck foot per axis and per newton of normal load, 1/m (the
+    /// stick-slip step; 0: rigid stick).
+    pub k_shear: f64,
+    /// Shear damping of a stuck foot per axis and per newton of normal load, s/m (the
+    /// stick-slip step).
+    pub d_shear: f64,
 }
 
 /// Clamp on `v^2 / v_s^2` in the Stribeck term: `exp(-40) < 4.3e-18`, below half an ulp of any
@@ -99,6 +105,8 @@ impl GroundParams {
             mu_v: g.mu_viscous_n_s_m,
             v_s: g.stribeck_velocity_m_s,
             eps: g.sign_smoothing_m_s,
+            k_shear: g.shear_stiffness_1_m,
+            d_shear: g.shear_damping_s_m,
         }
     }
 

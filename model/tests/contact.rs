@@ -59,6 +59,7 @@ impl Block {
                 feet[0] = FootContact {
                     rho: [0.0; 3],
                     z: m.p.z,
+                    xy: [m.p.x, m.p.y],
                     u_free: u.into(),
                     u_prev: [start.v.x, start.v.y],
                 };
@@ -81,10 +82,20 @@ fn a_foot_under_0_9_mu_s_f_n_sticks_and_carries_the_load() {
     let push = 0.9 * p.ground.mu_s * p.weight();
     let mut b = Block::new(&c, push);
     let x0 = b.s.p.x;
-    let mut max_v: f64 = 0.0;
+    // The push loads the foot's shear spring (overdamped: its slow pole at about k_s / d_s);
+    // after 0.5 s it holds still.
+    let settle = 2000;
     let n = 8000; // 2 s
-    for _ in 0..n {
+    let mut max_v: f64 = 0.0;
+    let mut x_settled = x0;
+    for k in 0..n {
         let l = b.step(H);
+        if k == settle {
+            x_settled = b.s.p.x;
+        }
+        if k < settle {
+            continue;
+        }
         max_v = max_v.max(b.s.v.x.abs());
         // The ground carries the push and the weight, every sub-step.
         assert!((l[0] / H + push).abs() < 1e-6 * push, "f_x {}", l[0] / H);
@@ -96,22 +107,31 @@ fn a_foot_under_0_9_mu_s_f_n_sticks_and_carries_the_load() {
             l[2] / H
         );
     }
-    let creep = (b.s.p.x - x0).abs() / (n as f64 * H);
+    let creep = (b.s.p.x - x_settled).abs() / ((n - settle) as f64 * H);
     assert!(creep < 1e-6, "mean creep {creep:e} m/s");
     assert!(max_v < 1e-6, "max |v_x| {max_v:e} m/s");
+    // Held where the spring carries the push: the static deflection push / (k_s f_n), k_s per
+    // newton of the normal load.
+    let deflection = b.s.p.x - x0;
+    let closed = push / (p.ground.k_shear * p.weight());
+    assert!(
+        (deflection - closed).abs() < 1e-4 * closed,
+        "deflection {deflection:e} vs {closed:e}"
+    );
     // The smoothed law of the RK4 reference carries the same load by creeping at eps atanh(0.9).
     let smoothed = p.ground.creep_speed(push, p.weight()).unwrap();
     assert!(smoothed > 1e-3, "{smoothed}");
 }
 
-/// `m dv/dt = F - s(v) m g - mu_v v` from rest, by RK4 at 1 us: the law's sliding rate.
-fn law_velocity(p: &Params, push: f64, t_end: f64) -> f64 {
+/// `m dv/dt = F - s(v) m g - mu_v v` from `v0` for `duration` s, by RK4 at 1 us: the law's
+/// sliding rate.
+fn law_velocity(p: &Params, push: f64, v0: f64, duration: f64) -> f64 {
     let (m, n) = (p.mass, p.weight());
     let g = &p.ground;
     let a = |v: f64| (push - g.stribeck(v) * n - g.mu_v * v) / m;
     let dt = 1e-6;
-    let mut v = 0.0;
-    for _ in 0..(t_end / dt).round() as usize {
+    let mut v = v0;
+    for _ in 0..(duration / dt).round() as usize {
         let k1 = a(v);
         let k2 = a(v + 0.5 * dt * k1);
         let k3 = a(v + 0.5 * dt * k2);
@@ -127,20 +147,30 @@ fn a_foot_under_1_1_mu_s_f_n_slides_at_the_rate_of_the_stribeck_law() {
     let p = Params::from_config(&c);
     let push = 1.1 * p.ground.mu_s * p.weight();
     let checkpoints = [0.05, 0.1, 0.2, 0.4];
-    let law: Vec<f64> = checkpoints
-        .iter()
-        .map(|&t| law_velocity(&p, push, t))
-        .collect();
-    // Relative velocity errors at the checkpoints for sub-step h.
+    // Relative velocity errors at the checkpoints (s after the slide began) for sub-step h,
+    // against the law from the state where it began: the shear spring first loads until its
+    // force reaches the static limit (a few ms), then the foot slides by the law.
     let errors = |h: f64| -> Vec<f64> {
         let mut b = Block::new(&c, push);
         let mut t = 0.0;
+        let v_start = loop {
+            let v_prev = b.s.v.x;
+            let l = b.step(h);
+            t += h;
+            let coulomb = l[0] + h * p.ground.mu_v * b.s.v.x;
+            if coulomb.abs() >= p.ground.stribeck(v_prev) * l[2] * (1.0 - 1e-9) {
+                break b.s.v.x;
+            }
+            assert!(t < 0.05, "no slide within 50 ms");
+        };
+        let t_start = t;
         let mut out = Vec::new();
-        for (&checkpoint, &law) in checkpoints.iter().zip(&law) {
-            while t < checkpoint - 1e-12 {
+        for &checkpoint in &checkpoints {
+            while t - t_start < checkpoint - 1e-12 {
                 b.step(h);
                 t += h;
             }
+            let law = law_velocity(&p, push, v_start, t - t_start);
             out.push((b.s.v.x - law).abs() / law);
         }
         // Far past the Stribeck drop (v_s = 0.02 m/s): the friction is Coulomb's, it slides on.
@@ -168,14 +198,18 @@ fn launch(h: f64) -> f64 {
     for _ in 0..n {
         b.step(h);
     }
-    assert!(b.s.v.x.abs() < 1e-9, "stuck at the end: {}", b.s.v.x);
+    // Stuck: what still moves is the shear spring's ring-down (overdamped, its slow pole near
+    // k_s / d_s = 20 /s), under the creep bound.
+    assert!(b.s.v.x.abs() < 1e-6, "stuck at the end: {}", b.s.v.x);
     b.s.p.x
 }
 
 #[test]
 fn stick_after_slide_converges_at_first_order() {
     let reference = launch(0.5e-3 / 256.0);
-    let hs = [0.5e-3, 0.25e-3, 0.125e-3, 0.0625e-3];
+    // From the default sub-step (250 us, two per tick) down: at one sub-step per tick (500 us)
+    // the shear spring's stick is not yet resolved (the first halving from there: order 0.4).
+    let hs = [0.25e-3, 0.125e-3, 0.0625e-3, 0.03125e-3];
     let err: Vec<f64> = hs.iter().map(|&h| (launch(h) - reference).abs()).collect();
     eprintln!("errors {err:?}");
     for w in err.windows(2) {

@@ -182,6 +182,8 @@ fn ground(c: &Config, v: &mut V) {
         );
     }
     v.non_negative("ground.mu_viscous_n_s_m", g.mu_viscous_n_s_m);
+    v.non_negative("ground.shear_stiffness_1_m", g.shear_stiffness_1_m);
+    v.non_negative("ground.shear_damping_s_m", g.shear_damping_s_m);
     v.positive("ground.stribeck_velocity_m_s", g.stribeck_velocity_m_s);
     v.positive("ground.sign_smoothing_m_s", g.sign_smoothing_m_s);
     if g.sign_smoothing_m_s.is_finite()

@@ -211,9 +211,11 @@ impl Plant {
             let rho = rm * end.foot(i);
             let u = v_end + w_end.cross(&rho) + rm * end.foot_rate(i);
             let u0 = start.v + rs * (start.w.cross(&now.foot(i)) + now.foot_rate(i));
+            let p_mid = m.p + rm * mid.foot(i);
             feet[i] = FootContact {
                 rho: rho.into(),
-                z: m.p.z + (rm * mid.foot(i)).z,
+                z: p_mid.z,
+                xy: [p_mid.x, p_mid.y],
                 u_free: u.into(),
                 u_prev: [u0.x, u0.y],
             };

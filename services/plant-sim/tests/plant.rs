@@ -55,10 +55,11 @@ fn starts_settled(c: &husky_config::Config) {
     joints.validate().unwrap();
     body.validate().unwrap();
     truth.validate().unwrap();
-    // Nothing moves after a tick of holding.
+    // Nothing moves after a tick of holding (to the contact solver's tolerance).
     let mut plant = plant;
     plant.step(&hold(), &no_thrust());
-    assert!(plant.state().v.norm() < 1e-12, "{}", plant.state().v);
+    let tolerance = husky_model::contact::DEFAULT_TOLERANCE_M_S;
+    assert!(plant.state().v.norm() < tolerance, "{}", plant.state().v);
 }
 
 #[test]

@@ -29,11 +29,13 @@ fn stiff(mut c: Config, k: f64) -> Config {
 }
 
 /// Largest horizontal speed of a foot over `ticks` ticks under a lateral push `push` (N) at
-/// the CoM, after 1 s of settling.
+/// the CoM, after 4 s of settling (on the stick-slip step the push first shifts the load to one
+/// side, and the unloading feet slip at their limit until the roll settles: 5 mm in the first
+/// 2 s, still by 4 s).
 fn feet_speed_under_push(c: &Config, push: f64, ticks: usize) -> (f64, Plant) {
     let mut plant = plant_with(c, PlantOptions::default());
     plant.set_external_force(Vector3::new(0.0, push, 0.0));
-    for _ in 0..2000 {
+    for _ in 0..8000 {
         plant.step(&hold(), &no_thrust());
     }
     let f0 = plant.foot_positions();
@@ -251,9 +253,12 @@ fn at_rest_on_1e4_to_1e6_n_m_the_plant_is_stable_without_energy_growth_over_60_s
 #[test]
 fn a_trotting_second_converges_at_first_order_in_the_substep() {
     let c = stick_slip_config();
+    // A trot whose feet stay inside their static limit: at 3 cm of sweep and 1.5 cm of lift a
+    // foot reaches its limit near 0.6 s and slides 20 um or not depending on the sub-step (the
+    // same way only from 96 sub-steps on), a threshold that hides the order of the smooth parts.
     let mut trot = Trot::new(&c);
-    trot.sweep_m = 0.03;
-    trot.lift_m = 0.015;
+    trot.sweep_m = 0.02;
+    trot.lift_m = 0.01;
     let run = |substeps: u32| {
         let mut cc = c.clone();
         cc.sim.stick_slip_substeps = substeps;
@@ -269,18 +274,19 @@ fn a_trotting_second_converges_at_first_order_in_the_substep() {
         let s: BodyState = *plant.state();
         s.p
     };
-    let reference = run(64);
-    let err: Vec<f64> = [2, 4, 8, 16]
+    let reference = run(512);
+    let err: Vec<f64> = [2, 4, 8, 16, 32, 64]
         .iter()
         .map(|&n| (run(n) - reference).norm())
         .collect();
     eprintln!("trot errors {err:?}");
-    // Every halving helps; over the range (2 -> 16 sub-steps) the observed order is at least the
-    // claimed first (touchdowns and stick-slip events make single halvings irregular).
+    // Every halving helps, and over the range (2 -> 64 sub-steps) the observed order is at least
+    // the claimed first (measured 1.27: 1.6e-4 to 2.0e-6 m; touchdowns found at midpoints make
+    // single halvings irregular).
     for w in err.windows(2) {
         assert!(w[1] < w[0], "{err:?}");
     }
-    let order = (err[0] / err[3]).log2() / 3.0;
+    let order = (err[0] / err[5]).log2() / 5.0;
     assert!(order > 0.9, "observed order {order} (errors {err:?})");
     assert!(err[0] < 1e-3, "{err:?}");
 }
