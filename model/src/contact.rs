@@ -225,6 +225,8 @@ pub struct ContactSolver {
     /// touchdown, moved with a sliding foot, dropped at lift-off.
     anchor: [[f64; 2]; LEGS],
     anchored: [bool; LEGS],
+    /// [`Self::shear_energy`].
+    shear_energy: f64,
     tolerance: f64,
     max_sweeps: u32,
 }
@@ -243,6 +245,7 @@ impl ContactSolver {
             warm: [[0.0; 3]; LEGS],
             anchor: [[0.0; 2]; LEGS],
             anchored: [false; LEGS],
+            shear_energy: 0.0,
             tolerance: DEFAULT_TOLERANCE_M_S,
             max_sweeps: DEFAULT_MAX_SWEEPS,
         }
@@ -259,10 +262,18 @@ impl ContactSolver {
         self.max_sweeps = max_sweeps.max(1);
     }
 
+    /// The energy in the shear springs at the last kick, J: per foot in contact `f_n kappa
+    /// |delta|^2 / 2` with its deflection after the kick (a sliding foot's anchor moved), so
+    /// never more than `f_n s^2 / (2 kappa)` per axis.
+    pub fn shear_energy(&self) -> f64 {
+        self.shear_energy
+    }
+
     /// Forgets the warm start (after a jump of the state).
     pub fn reset(&mut self) {
         self.warm = [[0.0; 3]; LEGS];
         self.anchored = [false; LEGS];
+        self.shear_energy = 0.0;
     }
 
     /// Solves one kick of a sub-step of length `h` (s) for the feet `feet`, with `inv_inertia_w`
@@ -283,8 +294,8 @@ impl ContactSolver {
         let mut lam = [[0.0; 3]; LEGS];
         let mut dv = Vector3::zeros();
         let mut dw = Vector3::zeros();
-        // Compliant stick: per foot and axis the spring's impulse `-h k_s delta` at the midpoint
-        // (explicit) and the damper's coefficient (implicit, with the viscous term).
+        // Compliant stick: per foot and axis the spring's impulse per unit normal impulse,
+        // `-kappa delta` at the midpoint (explicit); the damper is implicit, in the sweep.
         let shear = self.k_shear > 0.0;
         let mut a_s = [[0.0; 2]; LEGS];
         for i in 0..LEGS {
@@ -410,6 +421,7 @@ impl ContactSolver {
                 break;
             }
         }
+        let mut shear_energy = 0.0;
         let mut kick = Kick {
             dv: dv.into(),
             dw: dw.into(),
@@ -426,6 +438,7 @@ impl ContactSolver {
             if shear && active[i] {
                 // A foot at its friction bound slides: the spring's anchor follows it, so the
                 // spring holds what friction holds (no load, no bound: the spring relaxes).
+                let mut d2 = 0.0;
                 for a in 0..2 {
                     let coulomb = l[a] + h * mu_v * kick.u_end[i][a];
                     let beta = s[i][a] * l[2].max(0.0);
@@ -436,9 +449,13 @@ impl ContactSolver {
                             f.xy[a]
                         };
                     }
+                    let da = f.xy[a] - self.anchor[i][a];
+                    d2 += da * da;
                 }
+                shear_energy += 0.5 * self.k_shear * (l[2] / h) * d2;
             }
         }
+        self.shear_energy = shear_energy;
         self.warm = lam;
         kick
     }

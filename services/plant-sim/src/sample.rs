@@ -77,18 +77,20 @@ impl Plant {
         (js, bs, st)
     }
 
-    /// Mechanical energy now: kinetic + gravitational (zero at z = 0) + ground springs, J.
-    /// The drives and the thrusters do work on it; the ground damper and friction take it away.
+    /// Mechanical energy now: kinetic + gravitational (zero at z = 0) + ground springs (and the
+    /// stick-slip step's shear springs, as at the tick's last kick), J. The drives and the
+    /// thrusters do work on it; the ground damper and friction take it away.
     pub fn energy(&self) -> f64 {
         let b = &self.body;
         let mut e = self.params.kinetic_energy(b) - self.params.mass * self.gravity.dot(&b.p);
         if self.options.contact {
             for i in 0..LEGS {
-                let z = b.point_to_world(&self.legs.kin.foot(i)).z;
-                if z < 0.0 {
-                    e += 0.5 * self.params.ground.k * z * z;
+                let p = b.point_to_world(&self.legs.kin.foot(i));
+                if p.z < 0.0 {
+                    e += 0.5 * self.params.ground.k * p.z * p.z;
                 }
             }
+            e += self.solver.shear_energy();
         }
         e
     }
