@@ -113,7 +113,9 @@
 //! velocity by more than [`ContactSolver::tolerance_m_s`] (1e-8 m/s: a stuck foot's residual
 //! velocity is below that, a hundredth of the 1e-6 m/s a stuck foot may creep). The body's
 //! velocity change is kept as a 6-vector and updated per foot, so a sweep costs about 200
-//! flops. With the shear spring every row is compliant and the solution unique. With a rigid
+//! flops. With the shear spring every row is compliant and the solution unique, and the solver
+//! first solves the modes of its warm start exactly (one 6 x 6 system per mode change,
+//! `contact/compliant.rs`), sweeping only when that does not settle (a cold start). With a rigid
 //! stick, four stance feet on one rigid body are statically indeterminate in their tangential
 //! forces (12 rows, 6 degrees of freedom), and an active-set polish (`direct`) fixes the split.
 //!
@@ -148,6 +150,8 @@ use crate::dynamics::{BodyRate, BodyState, skew};
 use crate::ground::GroundParams;
 use crate::integrate::rk4_step;
 use crate::{LEGS, Params};
+
+mod compliant;
 
 /// Default convergence tolerance of [`ContactSolver`]: the largest change of a foot velocity
 /// that one row update may still make, m/s.
@@ -343,7 +347,16 @@ impl ContactSolver {
         // from a warm start keeps (and ratchets up) internal forces in that null space. The
         // active-set solve fixes the split by the loads, without memory: always finish with it.
         let several = !shear && active.iter().filter(|&&a| a).count() >= 2;
-        while sweeps < self.max_sweeps || (several && !polished) {
+        // With the shear springs: the exact solve of the warm start's modes, the sweeps only
+        // where it does not settle.
+        if shear
+            && let Some((v, om)) = self.direct_compliant(h, iw, feet, &active, &s, &a_s, &mut lam)
+        {
+            dv = v;
+            dw = om;
+            converged = true;
+        }
+        while !(shear && converged) && (sweeps < self.max_sweeps || (several && !polished)) {
             if !shear && (sweeps >= PGS_SWEEPS_BEFORE_DIRECT || (several && converged)) && !polished
             {
                 polished = true;
@@ -484,15 +497,8 @@ impl ContactSolver {
         lam: &mut [[f64; 3]; LEGS],
     ) -> Option<(Vector3<f64>, Vector3<f64>)> {
         let (k, d, mu_v) = (self.k, self.d, self.mu_v);
-        let inertia_w = iw.try_inverse()?;
-        let mass = 1.0 / self.inv_mass;
-        // Row jacobians in (dv world, dw world): u_a = e_a . dv + (rho x e_a) . dw.
-        let jrow = |i: usize, a: usize| -> Vector6<f64> {
-            let mut e = Vector3::zeros();
-            e[a] = 1.0;
-            let r = Vector3::from(feet[i].rho).cross(&e);
-            Vector6::new(e.x, e.y, e.z, r.x, r.y, r.z)
-        };
+        let m0 = self.mass_matrix(iw)?;
+        let jrow = |i: usize, a: usize| jacobian_row(&feet[i], a);
         // Modes from the iterate.
         let mut normal = [false; LEGS];
         let mut mode = [[Mode::Stick; 2]; LEGS];
@@ -528,11 +534,7 @@ impl ContactSolver {
             }
         }
         for _ in 0..DIRECT_ITERATIONS {
-            let mut a_mat = Matrix6::zeros();
-            for r in 0..3 {
-                a_mat[(r, r)] = mass;
-            }
-            a_mat.fixed_view_mut::<3, 3>(3, 3).copy_from(&inertia_w);
+            let mut a_mat = m0;
             let mut b = Vector6::zeros();
             let mut js = SMatrix::<f64, STICK_ROWS, 6>::zeros();
             let mut f_s = SVector::<f64, STICK_ROWS>::zeros();
@@ -659,6 +661,28 @@ impl ContactSolver {
             }
         }
         None
+    }
+}
+
+/// Row `a` (x, y, n) of `foot`'s contact Jacobian in (dv world, dw world): `u_a = e_a . dv +
+/// (rho x e_a) . dw`.
+fn jacobian_row(foot: &FootContact, a: usize) -> Vector6<f64> {
+    let mut e = Vector3::zeros();
+    e[a] = 1.0;
+    let r = Vector3::from(foot.rho).cross(&e);
+    Vector6::new(e.x, e.y, e.z, r.x, r.y, r.z)
+}
+
+impl ContactSolver {
+    /// The body's mass matrix in (dv world, dw world), `diag(m I, I_w)`, from the world-frame
+    /// inverse inertia `iw`; `None` if that is not invertible.
+    fn mass_matrix(&self, iw: &Matrix3<f64>) -> Option<Matrix6<f64>> {
+        let mut m = Matrix6::zeros();
+        for r in 0..3 {
+            m[(r, r)] = 1.0 / self.inv_mass;
+        }
+        m.fixed_view_mut::<3, 3>(3, 3).copy_from(&iw.try_inverse()?);
+        Some(m)
     }
 }
 

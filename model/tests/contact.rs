@@ -221,3 +221,96 @@ fn stick_after_slide_converges_at_first_order() {
     }
     assert!(err[0] < 1e-4, "{err:?}");
 }
+
+/// Kicks of four feet in contact under the robot's mass and inertia, one of them dragged fast
+/// enough to slide: the impulses satisfy every condition of the law, checked here from the kick's
+/// own end velocities. The first kick, cold, to the sweeps' tolerance; the second, warm-started
+/// with the same feet, by the exact solve of the modes (no sweep) to rounding.
+#[test]
+fn kicks_of_four_feet_meet_the_stick_and_slide_conditions() {
+    let c = Config::defaults();
+    let p = Params::from_config(&c);
+    let g = p.ground;
+    let mut solver = ContactSolver::new(&g, p.mass);
+    let h = H;
+    let iw = p.inertia_inv;
+    let z = -p.weight() / (4.0 * g.k);
+    let rho = [
+        [0.175, 0.12, -0.47],
+        [0.175, -0.12, -0.47],
+        [-0.175, 0.12, -0.47],
+        [-0.175, -0.12, -0.47],
+    ];
+    // Feet 0-2 nearly at rest, foot 3 dragged at 0.2 m/s.
+    let u_free = [
+        [1e-4, -2e-4, -1e-3],
+        [-1e-4, 0.0, -1e-3],
+        [2e-4, 1e-4, -1e-3],
+        [0.2, -0.05, -1e-3],
+    ];
+    let feet: [FootContact; LEGS] = core::array::from_fn(|i| FootContact {
+        rho: rho[i],
+        z,
+        xy: [rho[i][0], rho[i][1]],
+        u_free: u_free[i],
+        u_prev: [u_free[i][0], u_free[i][1]],
+    });
+    for (kick, tolerance) in [(0, 1e-4), (1, 1e-9)] {
+        let k = solver.solve(h, &iw, &feet);
+        assert!(k.converged);
+        if kick == 1 {
+            assert_eq!(
+                k.sweeps, 0,
+                "the warm kick is solved exactly, without sweeps"
+            );
+        }
+        let mut total = [0.0; 3];
+        let (mut stuck, mut sliding) = (0, 0);
+        for i in 0..LEGS {
+            let (l, u) = (k.impulse[i], k.u_end[i]);
+            let ln = h * (-g.k * z - g.d * u[2]);
+            assert!(
+                (l[2] - ln.max(0.0)).abs() < tolerance * ln.abs(),
+                "kick {kick} foot {i}: {l:?} {ln}"
+            );
+            for a in 0..2 {
+                let beta = g.stribeck(feet[i].u_prev[a]) * l[2];
+                let coulomb = l[a] + h * g.mu_v * u[a];
+                if coulomb.abs() < beta * (1.0 - tolerance) {
+                    // Stuck (where it stuck: no deflection): the shear damper carries it.
+                    let held = l[2] * (-g.d_shear * u[a]) - h * g.mu_v * u[a];
+                    assert!(
+                        (l[a] - held).abs() < tolerance * beta,
+                        "kick {kick} foot {i} axis {a}: {} vs {held}",
+                        l[a]
+                    );
+                    stuck += 1;
+                } else {
+                    // Sliding: at the bound, against the slip.
+                    assert!(
+                        (coulomb.abs() - beta).abs() < tolerance * beta,
+                        "kick {kick} foot {i} axis {a}"
+                    );
+                    assert!(coulomb * u[a] < 0.0, "kick {kick} foot {i} axis {a}");
+                    sliding += 1;
+                }
+            }
+            for ax in 0..3 {
+                total[ax] += l[ax];
+            }
+        }
+        assert!(
+            stuck >= 6 && sliding >= 1,
+            "stuck {stuck}, sliding {sliding}"
+        );
+        // The body takes the impulses' sum.
+        for ax in 0..3 {
+            assert!(
+                (k.dv[ax] - total[ax] / p.mass).abs() < 1e-9 * total[ax].abs() / p.mass + 1e-15,
+                "kick {kick} axis {ax}: {} vs {}",
+                k.dv[ax],
+                total[ax] / p.mass
+            );
+        }
+    }
+}
