@@ -347,16 +347,21 @@ impl ContactSolver {
         // from a warm start keeps (and ratchets up) internal forces in that null space. The
         // active-set solve fixes the split by the loads, without memory: always finish with it.
         let several = !shear && active.iter().filter(|&&a| a).count() >= 2;
-        // With the shear springs: the exact solve of the warm start's modes, the sweeps only
-        // where it does not settle.
-        if shear
-            && let Some((v, om)) = self.direct_compliant(h, iw, feet, &active, &s, &a_s, &mut lam)
-        {
-            dv = v;
-            dw = om;
-            converged = true;
-        }
-        while !(shear && converged) && (sweeps < self.max_sweeps || (several && !polished)) {
+        while sweeps < self.max_sweeps || (several && !polished) {
+            // With the shear springs: after one sweep that did not converge (a foot standing
+            // still needs no more), the exact solve of the modes it shows; the sweeps go on only
+            // where that does not settle.
+            if shear && sweeps == 1 && !polished {
+                polished = true;
+                if let Some((v, om)) =
+                    self.direct_compliant(h, iw, feet, &active, &s, &a_s, &mut lam)
+                {
+                    dv = v;
+                    dw = om;
+                    converged = true;
+                    break;
+                }
+            }
             if !shear && (sweeps >= PGS_SWEEPS_BEFORE_DIRECT || (several && converged)) && !polished
             {
                 polished = true;

@@ -225,7 +225,8 @@ fn stick_after_slide_converges_at_first_order() {
 /// Kicks of four feet in contact under the robot's mass and inertia, one of them dragged fast
 /// enough to slide: the impulses satisfy every condition of the law, checked here from the kick's
 /// own end velocities. The first kick, cold, to the sweeps' tolerance; the second, warm-started
-/// with the same feet, by the exact solve of the modes (no sweep) to rounding.
+/// with the same feet, by the exact solve of the modes (after one sweep), to the settling of the
+/// normal impulse that scales the shear damper (1e-6 of it).
 #[test]
 fn kicks_of_four_feet_meet_the_stick_and_slide_conditions() {
     let c = Config::defaults();
@@ -255,13 +256,13 @@ fn kicks_of_four_feet_meet_the_stick_and_slide_conditions() {
         u_free: u_free[i],
         u_prev: [u_free[i][0], u_free[i][1]],
     });
-    for (kick, tolerance) in [(0, 1e-4), (1, 1e-9)] {
+    for (kick, tolerance) in [(0, 1e-4), (1, 1e-6)] {
         let k = solver.solve(h, &iw, &feet);
         assert!(k.converged);
         if kick == 1 {
-            assert_eq!(
-                k.sweeps, 0,
-                "the warm kick is solved exactly, without sweeps"
+            assert!(
+                k.sweeps <= 1,
+                "the warm kick: one sweep, then the exact solve"
             );
         }
         let mut total = [0.0; 3];
