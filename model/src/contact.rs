@@ -113,9 +113,10 @@
 //! velocity by more than [`ContactSolver::tolerance_m_s`] (1e-8 m/s: a stuck foot's residual
 //! velocity is below that, a hundredth of the 1e-6 m/s a stuck foot may creep). The body's
 //! velocity change is kept as a 6-vector and updated per foot, so a sweep costs about 200
-//! flops. With the shear spring every row is compliant and the solution unique, and the solver
-//! first solves the modes of its warm start exactly (one 6 x 6 system per mode change,
-//! `contact/compliant.rs`), sweeping only when that does not settle (a cold start). With a rigid
+//! flops. With the shear spring every row is compliant and the solution unique: after one sweep
+//! (for feet standing still, the solution) the solver solves the modes that sweep shows exactly
+//! (one 6 x 6 system per mode change, `contact/compliant.rs`), sweeping on only when that does
+//! not settle (a cold start). With a rigid
 //! stick, four stance feet on one rigid body are statically indeterminate in their tangential
 //! forces (12 rows, 6 degrees of freedom), and an active-set polish (`direct`) fixes the split.
 //!

@@ -14,8 +14,9 @@
 //! with `u = u_free + J dnu`, so `M dnu = sum_r J_r^T L_r` is one 6 x 6 linear system. Its
 //! solution is checked against every condition (normal impulse >= 0; a stuck axis's spring and
 //! damper within `s L_n`; a sliding one's beyond it, pulling its way; the normal impulse the
-//! damper was scaled with); a violated mode switches and it repeats. It replaces the Gauss-Seidel
-//! sweeps when it settles (one or two solves in a gait), and they take over when it does not.
+//! damper was scaled with); a violated mode switches and it repeats. It follows the first
+//! Gauss-Seidel sweep (the modes it shows) and replaces the rest when it settles (one or two
+//! solves in a gait); the sweeps go on when it does not.
 
 use nalgebra::{Matrix3, Vector3, Vector6};
 
