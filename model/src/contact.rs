@@ -170,6 +170,19 @@ const DIRECT_ITERATIONS: usize = 6;
 /// Relative compliance of the stick rows in the active-set solve (see [`ContactSolver`]).
 const STICK_REGULARISATION: f64 = 1e-9;
 
+/// What the exact solves of a kick's modes (`direct`, `direct_compliant`) take: the sub-step,
+/// the world-frame inverse inertia, the feet, which are in contact, their lagged Stribeck
+/// coefficients and (with the shear springs) each stick row's spring impulse per unit normal
+/// impulse, `-kappa delta`.
+struct KickRows<'a> {
+    h: f64,
+    iw: &'a Matrix3<f64>,
+    feet: &'a [FootContact; LEGS],
+    active: &'a [bool; LEGS],
+    s: &'a [[f64; 2]; LEGS],
+    a_s: &'a [[f64; 2]; LEGS],
+}
+
 /// A foot's tangential mode in the active-set solve.
 #[derive(Debug, Clone, Copy, PartialEq)]
 enum Mode {
@@ -348,15 +361,21 @@ impl ContactSolver {
         // from a warm start keeps (and ratchets up) internal forces in that null space. The
         // active-set solve fixes the split by the loads, without memory: always finish with it.
         let several = !shear && active.iter().filter(|&&a| a).count() >= 2;
+        let rows = KickRows {
+            h,
+            iw,
+            feet,
+            active: &active,
+            s: &s,
+            a_s: &a_s,
+        };
         while sweeps < self.max_sweeps || (several && !polished) {
             // With the shear springs: after one sweep that did not converge (a foot standing
             // still needs no more), the exact solve of the modes it shows; the sweeps go on only
             // where that does not settle.
             if shear && sweeps == 1 && !polished {
                 polished = true;
-                if let Some((v, om)) =
-                    self.direct_compliant(h, iw, feet, &active, &s, &a_s, &mut lam)
-                {
+                if let Some((v, om)) = self.direct_compliant(&rows, &mut lam) {
                     dv = v;
                     dw = om;
                     converged = true;
@@ -366,7 +385,7 @@ impl ContactSolver {
             if !shear && (sweeps >= PGS_SWEEPS_BEFORE_DIRECT || (several && converged)) && !polished
             {
                 polished = true;
-                if let Some((v, om)) = self.direct(h, iw, feet, &active, &s, &mut lam) {
+                if let Some((v, om)) = self.direct(&rows, &mut lam) {
                     dv = v;
                     dw = om;
                     converged = true;
@@ -492,16 +511,19 @@ impl ContactSolver {
     /// does) at a residual stick velocity below 1e-12 m/s. The solution is checked against every
     /// condition (normal impulse >= 0, stick inside the bound, slide with the sign of its slip);
     /// violated modes switch and it repeats. `None` if it does not settle in a few iterations.
-    #[allow(clippy::too_many_arguments)]
     fn direct(
         &self,
-        h: f64,
-        iw: &Matrix3<f64>,
-        feet: &[FootContact; LEGS],
-        active: &[bool; LEGS],
-        s: &[[f64; 2]; LEGS],
+        rows: &KickRows,
         lam: &mut [[f64; 3]; LEGS],
     ) -> Option<(Vector3<f64>, Vector3<f64>)> {
+        let KickRows {
+            h,
+            iw,
+            feet,
+            active,
+            s,
+            ..
+        } = *rows;
         let (k, d, mu_v) = (self.k, self.d, self.mu_v);
         let m0 = self.mass_matrix(iw)?;
         let jrow = |i: usize, a: usize| jacobian_row(&feet[i], a);

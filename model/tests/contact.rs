@@ -226,11 +226,21 @@ fn stick_after_slide_converges_at_first_order() {
 /// enough to slide: the impulses satisfy every condition of the law, checked here from the kick's
 /// own end velocities. The first kick, cold, to the sweeps' tolerance; the second, warm-started
 /// with the same feet, by the exact solve of the modes (after one sweep), to the settling of the
-/// normal impulse that scales the shear damper (1e-6 of it).
+/// normal impulse that scales the shear damper (1e-6 of it). And the same with the rigid stick
+/// (`shear_stiffness_1_m = 0`), whose stuck feet do not move at all.
 #[test]
 fn kicks_of_four_feet_meet_the_stick_and_slide_conditions() {
-    let c = Config::defaults();
-    let p = Params::from_config(&c);
+    for rigid in [false, true] {
+        let mut c = Config::defaults();
+        if rigid {
+            c.ground.shear_stiffness_1_m = 0.0;
+        }
+        four_feet_kicks(&c, rigid);
+    }
+}
+
+fn four_feet_kicks(c: &Config, rigid: bool) {
+    let p = Params::from_config(c);
     let g = p.ground;
     let mut solver = ContactSolver::new(&g, p.mass);
     let h = H;
@@ -259,7 +269,7 @@ fn kicks_of_four_feet_meet_the_stick_and_slide_conditions() {
     for (kick, tolerance) in [(0, 1e-4), (1, 1e-6)] {
         let k = solver.solve(h, &iw, &feet);
         assert!(k.converged);
-        if kick == 1 {
+        if kick == 1 && !rigid {
             assert!(
                 k.sweeps <= 1,
                 "the warm kick: one sweep, then the exact solve"
@@ -277,7 +287,15 @@ fn kicks_of_four_feet_meet_the_stick_and_slide_conditions() {
             for a in 0..2 {
                 let beta = g.stribeck(feet[i].u_prev[a]) * l[2];
                 let coulomb = l[a] + h * g.mu_v * u[a];
-                if coulomb.abs() < beta * (1.0 - tolerance) {
+                if rigid && coulomb.abs() < beta * (1.0 - tolerance) {
+                    // Rigidly stuck: it does not move (to the sweeps' tolerance).
+                    assert!(
+                        u[a].abs() < 1e-8,
+                        "rigid kick {kick} foot {i} axis {a}: {}",
+                        u[a]
+                    );
+                    stuck += 1;
+                } else if coulomb.abs() < beta * (1.0 - tolerance) {
                     // Stuck (where it stuck: no deflection): the shear damper carries it.
                     let held = l[2] * (-g.d_shear * u[a]) - h * g.mu_v * u[a];
                     assert!(
@@ -300,9 +318,14 @@ fn kicks_of_four_feet_meet_the_stick_and_slide_conditions() {
                 total[ax] += l[ax];
             }
         }
+        // With the shear springs the three nearly still feet stick and the dragged one slides.
+        // Rigidly, three stuck feet cannot meet free velocities that differ by 1e-4 m/s on one
+        // rigid body: measured, 2 axes stick and 6 slide at the bound (the fight that the
+        // shear spring removes, docs/contact.md).
+        let (min_stuck, min_sliding) = if rigid { (1, 2) } else { (6, 1) };
         assert!(
-            stuck >= 6 && sliding >= 1,
-            "stuck {stuck}, sliding {sliding}"
+            stuck >= min_stuck && sliding >= min_sliding,
+            "rigid {rigid}: stuck {stuck}, sliding {sliding}"
         );
         // The body takes the impulses' sum.
         for ax in 0..3 {

@@ -18,29 +18,31 @@
 //! Gauss-Seidel sweep (the modes it shows) and replaces the rest when it settles (one or two
 //! solves in a gait); the sweeps go on when it does not.
 
-use nalgebra::{Matrix3, Vector3, Vector6};
+use nalgebra::{Vector3, Vector6};
 
-use super::{ContactSolver, DIRECT_ITERATIONS, FootContact, Mode, jacobian_row};
+use super::{ContactSolver, DIRECT_ITERATIONS, KickRows, Mode, jacobian_row};
 use crate::LEGS;
 
 /// Relative change of a normal impulse below which the damper's lagged scale counts as settled.
 const NORMAL_SETTLED: f64 = 1e-6;
 
 impl ContactSolver {
-    /// The exact solution of the compliant kick for the modes the impulses `lam` show (the
-    /// module docs); writes the impulses to `lam`. `a_s`: each stick row's spring impulse per
-    /// unit normal impulse, `-kappa delta`. `None` if it does not settle in a few iterations.
-    #[allow(clippy::too_many_arguments)]
+    /// The exact solution of the compliant kick `rows` for the modes the impulses `lam` show
+    /// (the module docs); writes the impulses to `lam`. `None` if it does not settle in a few
+    /// iterations.
     pub(super) fn direct_compliant(
         &self,
-        h: f64,
-        iw: &Matrix3<f64>,
-        feet: &[FootContact; LEGS],
-        active: &[bool; LEGS],
-        s: &[[f64; 2]; LEGS],
-        a_s: &[[f64; 2]; LEGS],
+        rows: &KickRows,
         lam: &mut [[f64; 3]; LEGS],
     ) -> Option<(Vector3<f64>, Vector3<f64>)> {
+        let KickRows {
+            h,
+            iw,
+            feet,
+            active,
+            s,
+            a_s,
+        } = *rows;
         let (k, d, mu_v) = (self.k, self.d, self.mu_v);
         let m0 = self.mass_matrix(iw)?;
         let jrow = |i: usize, a: usize| jacobian_row(&feet[i], a);
