@@ -186,22 +186,57 @@ pub struct ErgOutput {
 
 /// Free response (E, Edot) at `tau` of `Eddot + 2 zeta omega Edot + omega^2 E = 0` from (e0, edot0).
 pub fn mode_response(omega: f64, zeta: f64, e0: f64, edot0: f64, tau: f64) -> (f64, f64) {
-    if zeta >= 1.0 - 1e-9 {
-        // Critically damped: E = (A + B t) e^(-w t).
-        let a = e0;
-        let b = edot0 + omega * e0;
-        let ex = (-omega * tau).exp();
-        ((a + b * tau) * ex, (b - omega * (a + b * tau)) * ex)
-    } else {
-        let wd = omega * (1.0 - zeta * zeta).sqrt();
-        let sigma = zeta * omega;
-        let a = e0;
-        let b = (edot0 + sigma * e0) / wd;
-        let ex = (-sigma * tau).exp();
-        let (sn, cs) = (wd * tau).sin_cos();
-        let e = ex * (a * cs + b * sn);
-        let edot = ex * ((-sigma * a + wd * b) * cs + (-sigma * b - wd * a) * sn);
-        (e, edot)
+    ModeBasis::at(omega, zeta, tau).response(omega, zeta, e0, edot0)
+}
+
+/// The parts of the free response at one `tau` that do not depend on the initial state: the
+/// decay and, when under-damped, the phase. The governor computes them once per prediction
+/// sample (they depend only on the parameters), so a tick's margin costs no `exp` or `sin_cos`.
+#[derive(Debug, Clone, Copy, Default)]
+struct ModeBasis {
+    tau: f64,
+    ex: f64,
+    sn: f64,
+    cs: f64,
+}
+
+impl ModeBasis {
+    fn at(omega: f64, zeta: f64, tau: f64) -> Self {
+        if zeta >= 1.0 - 1e-9 {
+            let ex = (-omega * tau).exp();
+            Self {
+                tau,
+                ex,
+                sn: 0.0,
+                cs: 0.0,
+            }
+        } else {
+            let wd = omega * (1.0 - zeta * zeta).sqrt();
+            let sigma = zeta * omega;
+            let ex = (-sigma * tau).exp();
+            let (sn, cs) = (wd * tau).sin_cos();
+            Self { tau, ex, sn, cs }
+        }
+    }
+
+    /// (E, Edot) at this sample from (e0, edot0).
+    fn response(&self, omega: f64, zeta: f64, e0: f64, edot0: f64) -> (f64, f64) {
+        let (tau, ex) = (self.tau, self.ex);
+        if zeta >= 1.0 - 1e-9 {
+            // Critically damped: E = (A + B t) e^(-w t).
+            let a = e0;
+            let b = edot0 + omega * e0;
+            ((a + b * tau) * ex, (b - omega * (a + b * tau)) * ex)
+        } else {
+            let wd = omega * (1.0 - zeta * zeta).sqrt();
+            let sigma = zeta * omega;
+            let a = e0;
+            let b = (edot0 + sigma * e0) / wd;
+            let (sn, cs) = (self.sn, self.cs);
+            let e = ex * (a * cs + b * sn);
+            let edot = ex * ((-sigma * a + wd * b) * cs + (-sigma * b - wd * a) * sn);
+            (e, edot)
+        }
     }
 }
 
@@ -209,8 +244,8 @@ pub fn mode_response(omega: f64, zeta: f64, e0: f64, edot0: f64, tau: f64) -> (f
 #[derive(Debug, Clone)]
 pub struct Erg {
     p: ErgParams,
-    times: [f64; MAX_SAMPLES],
-    n_times: usize,
+    samples: [ModeBasis; MAX_SAMPLES],
+    n_samples: usize,
     v_w: [f64; 2],
     enabled: bool,
 }
@@ -218,10 +253,10 @@ pub struct Erg {
 impl Erg {
     /// A governor with v_w = 0. `enabled = false` applies r directly (the A/B comparison).
     pub fn new(p: ErgParams, enabled: bool) -> Self {
-        let mut times = [0.0; MAX_SAMPLES];
+        let mut samples = [ModeBasis::default(); MAX_SAMPLES];
         let mut n = 0;
         for &t in EARLY_SAMPLES_S.iter().filter(|&&t| t <= p.horizon_s) {
-            times[n] = t;
+            samples[n] = ModeBasis::at(p.omega, p.zeta_t, t);
             n += 1;
         }
         let mut k = 1;
@@ -231,15 +266,15 @@ impl Erg {
                 break;
             }
             if t > EARLY_SAMPLES_S[EARLY_SAMPLES_S.len() - 1] {
-                times[n] = t;
+                samples[n] = ModeBasis::at(p.omega, p.zeta_t, t);
                 n += 1;
             }
             k += 1;
         }
         Self {
             p,
-            times,
-            n_times: n,
+            samples,
+            n_samples: n,
             v_w: [0.0; 2],
             enabled,
         }
@@ -273,7 +308,8 @@ impl Erg {
         let edot0 = [v_w[0] - s.v[0], v_w[1] - s.v[1]];
         let force_static = -p.gravity * p.mass - s.thrust_force;
         let moment = -s.thrust_moment;
-        for &tau in &self.times[..self.n_times] {
+        for basis in &self.samples[..self.n_samples] {
+            let tau = basis.tau;
             let mut mask = 0u32;
             for (i, f) in s.feet.iter().enumerate() {
                 if tau >= f.from_s && tau < f.until_s {
@@ -286,7 +322,7 @@ impl Erg {
             let mut acc = [0.0; 2];
             let mut pos = s.p;
             for ax in 0..2 {
-                let (e, edot) = mode_response(p.omega, p.zeta_t, s.e[ax], edot0[ax], tau);
+                let (e, edot) = basis.response(p.omega, p.zeta_t, s.e[ax], edot0[ax]);
                 acc[ax] = p.omega * p.omega * e + 2.0 * p.zeta_t * p.omega * edot;
                 pos[ax] += v_w[ax] * tau - e + s.e[ax];
             }

@@ -89,6 +89,31 @@ fn skew(a: &Vector3<f64>) -> Matrix3<f64> {
     Matrix3::new(0.0, -a.z, a.y, a.z, 0.0, -a.x, -a.y, a.x, 0.0)
 }
 
+/// `P -= K B^T` for N x 3 `K` and `B`, in place, with no temporary: the 2 kHz tick's largest
+/// product. Each element sums its three products in the order `K * B^T` does in nalgebra (first,
+/// second, third), so the result is the same to the bit.
+fn rank3_downdate(p: &mut SMatrix<f64, N, N>, k: &SMatrix<f64, N, 3>, b: &SMatrix<f64, N, 3>) {
+    let (k0, rest) = k.as_slice().split_at(N);
+    let (k1, k2) = rest.split_at(N);
+    for (j, col) in p.as_mut_slice().chunks_exact_mut(N).enumerate() {
+        let (b0, b1, b2) = (b[(j, 0)], b[(j, 1)], b[(j, 2)]);
+        for (i, pij) in col.iter_mut().enumerate() {
+            *pij -= k0[i] * b0 + k1[i] * b1 + k2[i] * b2;
+        }
+    }
+}
+
+/// `P = (P + P^T) / 2`, in place.
+fn symmetrise(p: &mut SMatrix<f64, N, N>) {
+    for j in 0..N {
+        for i in j + 1..N {
+            let m = (p[(i, j)] + p[(j, i)]) * 0.5;
+            p[(i, j)] = m;
+            p[(j, i)] = m;
+        }
+    }
+}
+
 /// Noise parameters (standard deviations; `controller.estimator`) and the tick.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct EstimatorParams {
@@ -268,7 +293,7 @@ impl Estimator {
             let y = vz - (self.velocity() + m * self.gyro_bias());
             self.correct(&pht, &hph, &r_vel, &y);
         }
-        self.p = (self.p + self.p.transpose()) * 0.5;
+        symmetrise(&mut self.p);
         for i in 0..LEGS {
             if s.contact & (1 << i) == 0 {
                 self.place_foot(i, &(rm * s.r[i]), r_pos.x);
@@ -365,7 +390,7 @@ impl Estimator {
         };
         let k = pht * s_inv;
         self.x += k * y;
-        self.p -= k * pht.transpose();
+        rank3_downdate(&mut self.p, &k, pht);
     }
 }
 
