@@ -68,7 +68,7 @@
 
 use nalgebra::Vector3;
 
-use crate::split::split_wrench;
+use crate::split::{PairSplit, split_wrench};
 
 /// Early prediction samples, s, covering the leg-tracking transient (1/omega ~ 4 ms at 40 Hz).
 const EARLY_SAMPLES_S: [f64; 5] = [0.0, 0.001, 0.002, 0.004, 0.007];
@@ -221,21 +221,62 @@ impl ModeBasis {
 
     /// (E, Edot) at this sample from (e0, edot0).
     fn response(&self, omega: f64, zeta: f64, e0: f64, edot0: f64) -> (f64, f64) {
-        let (tau, ex) = (self.tau, self.ex);
+        ModeStart::new(omega, zeta, e0, edot0).at(self)
+    }
+}
+
+/// The parts of the free response that depend on the initial state only, computed once per
+/// prediction: with [`ModeBasis`] the response at a sample is four products and two sums.
+#[derive(Debug, Clone, Copy)]
+struct ModeStart {
+    critical: bool,
+    omega: f64,
+    a: f64,
+    b: f64,
+    /// Edot's coefficients of cos and sin (under-damped).
+    ca: f64,
+    cb: f64,
+}
+
+impl ModeStart {
+    fn new(omega: f64, zeta: f64, e0: f64, edot0: f64) -> Self {
         if zeta >= 1.0 - 1e-9 {
             // Critically damped: E = (A + B t) e^(-w t).
-            let a = e0;
             let b = edot0 + omega * e0;
-            ((a + b * tau) * ex, (b - omega * (a + b * tau)) * ex)
+            Self {
+                critical: true,
+                omega,
+                a: e0,
+                b,
+                ca: 0.0,
+                cb: 0.0,
+            }
         } else {
             let wd = omega * (1.0 - zeta * zeta).sqrt();
             let sigma = zeta * omega;
             let a = e0;
             let b = (edot0 + sigma * e0) / wd;
-            let (sn, cs) = (self.sn, self.cs);
-            let e = ex * (a * cs + b * sn);
-            let edot = ex * ((-sigma * a + wd * b) * cs + (-sigma * b - wd * a) * sn);
-            (e, edot)
+            Self {
+                critical: false,
+                omega,
+                a,
+                b,
+                ca: -sigma * a + wd * b,
+                cb: -sigma * b - wd * a,
+            }
+        }
+    }
+
+    /// (E, Edot) at the sample `basis`.
+    #[inline]
+    fn at(&self, basis: &ModeBasis) -> (f64, f64) {
+        let (tau, ex) = (basis.tau, basis.ex);
+        let (a, b) = (self.a, self.b);
+        if self.critical {
+            ((a + b * tau) * ex, (b - self.omega * (a + b * tau)) * ex)
+        } else {
+            let (sn, cs) = (basis.sn, basis.cs);
+            (ex * (a * cs + b * sn), ex * (self.ca * cs + self.cb * sn))
         }
     }
 }
@@ -308,6 +349,8 @@ impl Erg {
         let edot0 = [v_w[0] - s.v[0], v_w[1] - s.v[1]];
         let force_static = -p.gravity * p.mass - s.thrust_force;
         let moment = -s.thrust_moment;
+        let start = [0, 1].map(|ax| ModeStart::new(p.omega, p.zeta_t, s.e[ax], edot0[ax]));
+        let mut pair: Option<(u32, PairSplit)> = None;
         for basis in &self.samples[..self.n_samples] {
             let tau = basis.tau;
             let mut mask = 0u32;
@@ -322,23 +365,40 @@ impl Erg {
             let mut acc = [0.0; 2];
             let mut pos = s.p;
             for ax in 0..2 {
-                let (e, edot) = basis.response(p.omega, p.zeta_t, s.e[ax], edot0[ax]);
+                let (e, edot) = start[ax].at(basis);
                 acc[ax] = p.omega * p.omega * e + 2.0 * p.zeta_t * p.omega * edot;
                 pos[ax] += v_w[ax] * tau - e + s.e[ax];
             }
             let force = force_static + Vector3::new(p.mass * acc[0], p.mass * acc[1], 0.0);
+            let margin = |u: &Vector3<f64>| {
+                let cap = p.mu * u.z;
+                (cap - u.x.abs()).min(cap - u.y.abs()).min(u.z - p.uz_min)
+            };
+            if mask.count_ones() == 2 {
+                // Two feet (the trot): the pair's support line is the same over the samples.
+                let (i, j) = (
+                    mask.trailing_zeros() as usize,
+                    31 - mask.leading_zeros() as usize,
+                );
+                let split = match pair {
+                    Some((m, split)) if m == mask => split,
+                    _ => {
+                        let split = PairSplit::new(&(s.feet[j].pos - s.feet[i].pos));
+                        pair = Some((mask, split));
+                        split
+                    }
+                };
+                let (f1, f2) = split.split(&(s.feet[i].pos - pos), &force, &moment);
+                min_h = min_h.min(margin(&f1)).min(margin(&f2));
+                continue;
+            }
             // Feet outside the mask are ignored by the split.
             let rho = s.feet.map(|f| f.pos - pos);
             let u = split_wrench(&rho, mask, &force, &moment);
             for (i, ui) in u.iter().enumerate() {
-                if mask & (1 << i) == 0 {
-                    continue;
+                if mask & (1 << i) != 0 {
+                    min_h = min_h.min(margin(ui));
                 }
-                let cap = p.mu * ui.z;
-                let h = (cap - ui.x.abs())
-                    .min(cap - ui.y.abs())
-                    .min(ui.z - p.uz_min);
-                min_h = min_h.min(h);
             }
         }
         min_h
@@ -516,6 +576,103 @@ mod tests {
         let out = erg.update(&st, [0.2, 0.0]);
         assert_eq!(out.v_w, [0.0, 0.0]);
         assert!(out.margin.is_infinite());
+    }
+
+    /// The margin's two-foot fast path (one support line per pair, kept while the pair lasts)
+    /// against a reference that splits every sample by a pseudo-inverse (SVD): of the wrench map
+    /// with four feet, of the two-foot rule's constraints (the split module's docs) with two, over
+    /// a horizon that goes from one diagonal pair through all four feet to the other pair.
+    #[test]
+    fn the_margin_splits_as_the_pseudo_inverse_does_over_a_changing_stance() {
+        let erg = Erg::new(params(), true);
+        let p = *erg.params();
+        let p0 = Vector3::new(0.01, -0.005, 0.48);
+        let window = |x: f64, y: f64, from_s: f64, until_s: f64| PredFoot {
+            pos: Vector3::new(x, y, 0.0),
+            from_s,
+            until_s,
+        };
+        let st = PredState {
+            p: p0,
+            v: [0.15, -0.03],
+            e: [0.004, -0.002],
+            thrust_force: Vector3::new(0.5, -0.2, 14.0),
+            thrust_moment: Vector3::new(0.1, -0.3, 0.05),
+            feet: [
+                window(0.19, -0.13, 0.0, 0.12),
+                window(0.16, 0.11, 0.1, f64::INFINITY),
+                window(-0.18, -0.12, 0.1, f64::INFINITY),
+                window(-0.17, 0.12, 0.0, 0.12),
+            ],
+        };
+        let v_w = [0.2, 0.01];
+        let mut reference = f64::INFINITY;
+        let mut masks = Vec::new();
+        for basis in &erg.samples[..erg.n_samples] {
+            let tau = basis.tau;
+            let legs: Vec<usize> = (0..4)
+                .filter(|&i| tau >= st.feet[i].from_s && tau < st.feet[i].until_s)
+                .collect();
+            masks.push(legs.len());
+            let mut pos = st.p;
+            let mut force = -p.gravity * p.mass - st.thrust_force;
+            for ax in 0..2 {
+                let (e, edot) = mode_response(p.omega, p.zeta_t, st.e[ax], v_w[ax] - st.v[ax], tau);
+                force[ax] += p.mass * (p.omega * p.omega * e + 2.0 * p.zeta_t * p.omega * edot);
+                pos[ax] += v_w[ax] * tau - e + st.e[ax];
+            }
+            let wrench = nalgebra::DVector::from_iterator(
+                6,
+                force.iter().chain((-st.thrust_moment).iter()).copied(),
+            );
+            let mut b = nalgebra::DMatrix::zeros(6, 3 * legs.len());
+            for (c, &i) in legs.iter().enumerate() {
+                let rho = st.feet[i].pos - pos;
+                for a in 0..3 {
+                    b[(a, 3 * c + a)] = 1.0;
+                    let m = rho.cross(&Vector3::ith(a, 1.0));
+                    for r in 0..3 {
+                        b[(3 + r, 3 * c + a)] = m[r];
+                    }
+                }
+            }
+            let u = if legs.len() == 2 {
+                // Two feet: the force exactly, the moment about foot 1 less its part along the
+                // support line L (the tipping moment, left to the thrusters), minimum norm:
+                // [I I; 0 [L]x] [f1; f2] = [F; K - e (e.K)], K = M - rho_1 x F.
+                let rho1 = st.feet[legs[0]].pos - pos;
+                let l = st.feet[legs[1]].pos - st.feet[legs[0]].pos;
+                let e = l.normalize();
+                let k = -st.thrust_moment - rho1.cross(&force);
+                let k_perp = k - e * e.dot(&k);
+                let mut a = nalgebra::DMatrix::zeros(6, 6);
+                for r in 0..3 {
+                    a[(r, r)] = 1.0;
+                    a[(r, 3 + r)] = 1.0;
+                    for c in 0..3 {
+                        a[(3 + r, 3 + c)] = l.cross(&Vector3::ith(c, 1.0))[r];
+                    }
+                }
+                let c =
+                    nalgebra::DVector::from_iterator(6, force.iter().chain(k_perp.iter()).copied());
+                a.pseudo_inverse(1e-12).expect("svd") * c
+            } else {
+                b.pseudo_inverse(1e-12).expect("svd") * wrench
+            };
+            for c in 0..legs.len() {
+                let cap = p.mu * u[3 * c + 2];
+                let h = (cap - u[3 * c].abs())
+                    .min(cap - u[3 * c + 1].abs())
+                    .min(u[3 * c + 2] - p.uz_min);
+                reference = reference.min(h);
+            }
+        }
+        assert!(masks.contains(&2) && masks.contains(&4), "{masks:?}");
+        let fast = erg.margin(&st, v_w);
+        assert!(
+            (fast - reference).abs() < 1e-9 * reference.abs().max(1.0),
+            "{fast} against {reference}"
+        );
     }
 
     proptest! {

@@ -111,15 +111,53 @@ pub fn split_two(
     force: &Vector3<f64>,
     moment: &Vector3<f64>,
 ) -> (Vector3<f64>, Vector3<f64>) {
-    let l = rho2 - rho1;
-    let l2 = l.norm_squared();
-    if l2 < MIN_SPAN_M * MIN_SPAN_M {
-        return (force * 0.5, force * 0.5);
+    PairSplit::new(&(rho2 - rho1)).split(rho1, force, moment)
+}
+
+/// The two-foot closed form for one support line `L = rho_2 - rho_1`, its constants computed
+/// once: the ERG splits a wrench over the same pair at every sample of its horizon, where only
+/// the CoM (so `rho_1`) and the wrench change.
+#[derive(Debug, Clone, Copy)]
+pub struct PairSplit {
+    l: Vector3<f64>,
+    inv_l2: f64,
+    e: Vector3<f64>,
+    degenerate: bool,
+}
+
+impl PairSplit {
+    /// For the support line `l` (foot 2 minus foot 1).
+    pub fn new(l: &Vector3<f64>) -> Self {
+        let l2 = l.norm_squared();
+        let degenerate = l2 < MIN_SPAN_M * MIN_SPAN_M;
+        let (inv_l2, e) = if degenerate {
+            (0.0, Vector3::zeros())
+        } else {
+            (1.0 / l2, l / l2.sqrt())
+        };
+        Self {
+            l: *l,
+            inv_l2,
+            e,
+            degenerate,
+        }
     }
-    let e = l / l2.sqrt();
-    let k = moment - rho1.cross(force);
-    let f2 = k.cross(&l) / l2 + e * (e.dot(force) * 0.5);
-    (force - f2, f2)
+
+    /// `(f_1, f_2)` for foot 1 at `rho1` from the CoM.
+    #[inline]
+    pub fn split(
+        &self,
+        rho1: &Vector3<f64>,
+        force: &Vector3<f64>,
+        moment: &Vector3<f64>,
+    ) -> (Vector3<f64>, Vector3<f64>) {
+        if self.degenerate {
+            return (force * 0.5, force * 0.5);
+        }
+        let k = moment - rho1.cross(force);
+        let f2 = k.cross(&self.l) * self.inv_l2 + self.e * (self.e.dot(force) * 0.5);
+        (force - f2, f2)
+    }
 }
 
 #[cfg(test)]
