@@ -89,24 +89,75 @@ fn skew(a: &Vector3<f64>) -> Matrix3<f64> {
     Matrix3::new(0.0, -a.z, a.y, a.z, 0.0, -a.x, -a.y, a.x, 0.0)
 }
 
-/// `P -= K B^T` for N x 3 `K` and `B`, in place, with no temporary: the 2 kHz tick's largest
-/// product. Each element sums its three products in the order `K * B^T` does in nalgebra (first,
-/// second, third), so the result is the same to the bit.
-fn rank3_downdate(p: &mut SMatrix<f64, N, N>, k: &SMatrix<f64, N, 3>, b: &SMatrix<f64, N, 3>) {
+/// The states the corrections keep: p, v, the bias and the feet in contact, as index ranges.
+/// A foot in the air is re-placed under the body at the end of every update (its state and its
+/// rows and columns of `P`, from the body's), so updating it in between would be thrown away: the
+/// live block's values never read it, and it is left out of the N x N work.
+#[derive(Debug, Clone, Copy)]
+struct Live {
+    ranges: [(usize, usize); 1 + LEGS],
+    n_ranges: usize,
+    index: [usize; N],
+    n: usize,
+}
+
+impl Live {
+    fn new(contact: u32) -> Self {
+        let mut live = Self {
+            ranges: [(0, 0); 1 + LEGS],
+            n_ranges: 0,
+            index: [0; N],
+            n: 0,
+        };
+        let feet = (0..LEGS).filter(|i| contact & (1 << i) != 0);
+        for (lo, hi) in core::iter::once((0, foot(0))).chain(feet.map(|i| (foot(i), foot(i) + 3))) {
+            live.ranges[live.n_ranges] = (lo, hi);
+            live.n_ranges += 1;
+            for k in lo..hi {
+                live.index[live.n] = k;
+                live.n += 1;
+            }
+        }
+        live
+    }
+
+    fn ranges(&self) -> &[(usize, usize)] {
+        &self.ranges[..self.n_ranges]
+    }
+
+    fn indices(&self) -> &[usize] {
+        &self.index[..self.n]
+    }
+}
+
+/// `P -= K B^T` on the live block, for N x 3 `K` and `B`, in place, with no temporary: the 2 kHz
+/// tick's largest product. Each element sums its three products in the order `K * B^T` does in
+/// nalgebra (first, second, third), so the result is the same to the bit.
+fn rank3_downdate(
+    p: &mut SMatrix<f64, N, N>,
+    k: &SMatrix<f64, N, 3>,
+    b: &SMatrix<f64, N, 3>,
+    live: &Live,
+) {
     let (k0, rest) = k.as_slice().split_at(N);
     let (k1, k2) = rest.split_at(N);
-    for (j, col) in p.as_mut_slice().chunks_exact_mut(N).enumerate() {
+    for &j in live.indices() {
         let (b0, b1, b2) = (b[(j, 0)], b[(j, 1)], b[(j, 2)]);
-        for (i, pij) in col.iter_mut().enumerate() {
-            *pij -= k0[i] * b0 + k1[i] * b1 + k2[i] * b2;
+        let col = &mut p.as_mut_slice()[j * N..(j + 1) * N];
+        for &(lo, hi) in live.ranges() {
+            let rows = col[lo..hi].iter_mut().zip(&k0[lo..hi]);
+            for (((pij, a0), a1), a2) in rows.zip(&k1[lo..hi]).zip(&k2[lo..hi]) {
+                *pij -= a0 * b0 + a1 * b1 + a2 * b2;
+            }
         }
     }
 }
 
-/// `P = (P + P^T) / 2`, in place.
-fn symmetrise(p: &mut SMatrix<f64, N, N>) {
-    for j in 0..N {
-        for i in j + 1..N {
+/// `P = (P + P^T) / 2` on the live block, in place.
+fn symmetrise(p: &mut SMatrix<f64, N, N>, live: &Live) {
+    let idx = live.indices();
+    for (c, &j) in idx.iter().enumerate() {
+        for &i in &idx[c + 1..] {
             let m = (p[(i, j)] + p[(j, i)]) * 0.5;
             p[(i, j)] = m;
             p[(j, i)] = m;
@@ -256,6 +307,7 @@ impl Estimator {
             return;
         }
         self.predict(&(rm * s.specific_force + self.prm.gravity), s.contact);
+        let live = Live::new(s.contact);
         let r_pos = Vector3::repeat(self.prm.kin_position_noise.powi(2));
         let (h, z) = (
             self.prm.kin_velocity_noise.powi(2),
@@ -281,7 +333,7 @@ impl Estimator {
                 }
             }
             let y = rw - (self.foot(i) - self.position());
-            self.correct(&pht, &hph, &r_pos, &y);
+            self.correct(&pht, &hph, &r_pos, &y, &live);
             // Velocity: z = -R (w x r_i + rdot_i), h(x) = v + M b with M = R skew(r_i) (the
             // gyroscope reads w + b: -R ((w + b) x r) = -R (w x r) + R (r x b)).
             let vz = -(rm * (s.w.cross(&s.r[i]) + s.r_dot[i]));
@@ -291,9 +343,9 @@ impl Estimator {
             let hph: Matrix3<f64> =
                 pht.fixed_rows::<3>(V).into_owned() + m * pht.fixed_rows::<3>(B);
             let y = vz - (self.velocity() + m * self.gyro_bias());
-            self.correct(&pht, &hph, &r_vel, &y);
+            self.correct(&pht, &hph, &r_vel, &y, &live);
         }
-        symmetrise(&mut self.p);
+        symmetrise(&mut self.p, &live);
         for i in 0..LEGS {
             if s.contact & (1 << i) == 0 {
                 self.place_foot(i, &(rm * s.r[i]), r_pos.x);
@@ -383,6 +435,7 @@ impl Estimator {
         hph: &Matrix3<f64>,
         var: &Vector3<f64>,
         y: &Vector3<f64>,
+        live: &Live,
     ) {
         let s = hph + Matrix3::from_diagonal(var);
         let Some(s_inv) = s.try_inverse() else {
@@ -390,7 +443,7 @@ impl Estimator {
         };
         let k = pht * s_inv;
         self.x += k * y;
-        rank3_downdate(&mut self.p, &k, pht);
+        rank3_downdate(&mut self.p, &k, pht, live);
     }
 }
 
@@ -592,6 +645,29 @@ mod tests {
         for a in (0..12).chain(18..21) {
             for b in (0..12).chain(18..21) {
                 assert_relative_eq!(e.p[(a, b)], p_ref[(a, b)], epsilon = 1e-10);
+            }
+        }
+        // The feet in the air (left out of the corrections' N x N work) are placed under the
+        // corrected body: at p + R r_i, with p's covariance and its correlations, plus sigma_r^2.
+        let var = prm.kin_position_noise.powi(2);
+        for i in [1usize, 2] {
+            let placed = x_ref.fixed_rows::<3>(P) + rm * r[i];
+            for a in 0..3 {
+                assert_relative_eq!(e.x[foot(i) + a], placed[a], epsilon = 1e-10);
+                for k in (0..12).chain(18..21) {
+                    assert_relative_eq!(e.p[(k, foot(i) + a)], p_ref[(k, P + a)], epsilon = 1e-10);
+                    assert_relative_eq!(e.p[(foot(i) + a, k)], p_ref[(k, P + a)], epsilon = 1e-10);
+                }
+                for j in [1usize, 2] {
+                    for b in 0..3 {
+                        let diag = if i == j && a == b { var } else { 0.0 };
+                        assert_relative_eq!(
+                            e.p[(foot(i) + a, foot(j) + b)],
+                            p_ref[(P + a, P + b)] + diag,
+                            epsilon = 1e-10
+                        );
+                    }
+                }
             }
         }
     }
