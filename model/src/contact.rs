@@ -373,19 +373,20 @@ impl ContactSolver {
             // With the shear springs: after one sweep that did not converge (a foot standing
             // still needs no more), the exact solve of the modes it shows; the sweeps go on only
             // where that does not settle.
-            if shear && sweeps == 1 && !polished {
+            // Rigid stick: after a few sweeps, or once several feet have converged.
+            let due = if shear {
+                sweeps == 1
+            } else {
+                sweeps >= PGS_SWEEPS_BEFORE_DIRECT || (several && converged)
+            };
+            if due && !polished {
                 polished = true;
-                if let Some((v, om)) = self.direct_compliant(&rows, &mut lam) {
-                    dv = v;
-                    dw = om;
-                    converged = true;
-                    break;
-                }
-            }
-            if !shear && (sweeps >= PGS_SWEEPS_BEFORE_DIRECT || (several && converged)) && !polished
-            {
-                polished = true;
-                if let Some((v, om)) = self.direct(&rows, &mut lam) {
+                let exact = if shear {
+                    self.direct_compliant(&rows, &mut lam)
+                } else {
+                    self.direct(&rows, &mut lam)
+                };
+                if let Some((v, om)) = exact {
                     dv = v;
                     dw = om;
                     converged = true;
