@@ -152,6 +152,7 @@ use crate::ground::GroundParams;
 use crate::integrate::rk4_step;
 use crate::{LEGS, Params};
 
+mod block6;
 mod compliant;
 
 /// Default convergence tolerance of [`ContactSolver`]: the largest change of a foot velocity

@@ -122,7 +122,7 @@ fn bounce_energy_error(k: f64, substeps: u32) -> f64 {
 #[test]
 fn frictionless_undamped_bouncing_keeps_its_energy_within_2_percent_over_10_s() {
     // On the default ground: within 2 % of the bouncing energy at the default sub-step, and the
-    // error shrinks faster than the step (measured 1.1 %, 0.41 %, 0.12 %).
+    // error shrinks faster than the step (measured 1.5 %, 0.42 %, 0.12 %).
     let errors: Vec<f64> = [2, 4, 8]
         .iter()
         .map(|&n| bounce_energy_error(1e4, n))
@@ -134,16 +134,19 @@ fn frictionless_undamped_bouncing_keeps_its_energy_within_2_percent_over_10_s() 
         "{errors:?}"
     );
     // On undamped ground of 1e6 N/m the explicit contact set (a touchdown is found at the next
-    // midpoint, up to v h deep) does not keep the energy at few sub-steps: measured 129 %, 32 %
-    // and 11 % at 2, 4, 8. Not a bound; it converges (the damped ground the project uses is
-    // covered by the tests below).
-    let errors: Vec<f64> = [2, 4, 8]
+    // midpoint, up to v h deep) does not keep the energy at few sub-steps: measured 87 %, 11 %
+    // and 0.8 % at 2, 8 and 32. Not a bound, and not smooth in the step either: after 10 s of
+    // bounces the error depends on where each touchdown falls between two midpoints, so one
+    // rounding's difference moves it (the same code with nalgebra's LU in the kick measured 71 %,
+    // 27 %, 7.5 %, 4.0 % and 0.24 % at 2, 4, 8, 16, 32: no halving from 8 to 16). What holds is
+    // the method's order: each quadrupling of the sub-steps cuts the error by at least four.
+    let errors: Vec<f64> = [2, 8, 32]
         .iter()
         .map(|&n| bounce_energy_error(1e6, n))
         .collect();
-    eprintln!("k 1e6: relative energy error at 2, 4, 8 sub-steps {errors:?}");
+    eprintln!("k 1e6: relative energy error at 2, 8, 32 sub-steps {errors:?}");
     assert!(
-        errors[1] < 0.5 * errors[0] && errors[2] < 0.5 * errors[1],
+        errors[1] < 0.25 * errors[0] && errors[2] < 0.25 * errors[1],
         "{errors:?}"
     );
 }

@@ -1,0 +1,193 @@
+//! The kick's 6 x 6 solve ([`solve`]) by blocks: the body's velocity change `(dv, dw)` splits
+//! the matrix of the exact solve into 3 x 3 blocks
+//!
+//! ```text
+//! [ P  Q ] [ dv ]   [ b1 ]      P = m I + the feet's terms in dv (the translational block)
+//! [ R  T ] [ dw ] = [ b2 ]      S = T - R P^-1 Q (its Schur complement)
+//! ```
+//!
+//! solved as `dw = S^-1 (b2 - R P^-1 b1)`, `dv = P^-1 b1 - P^-1 Q dw` with closed-form 3 x 3
+//! inverses: about 150 multiply-adds and two divisions, no pivot search and no branch. In a loop
+//! of a million solves on this machine: 80-90 ns, against 180-210 ns for nalgebra's pivoted
+//! 6 x 6 LU (and 155-170 ns for the same LU written out on a plain array).
+//!
+//! Without pivoting the blocks need `P` and `S` well conditioned, and `P` is: the body's mass
+//! `m I` minus the feet's translational terms, whose diagonal (the dampers and the viscous
+//! friction, `c_n`, `c_t`, `h mu_v`) only adds to it and whose off-diagonal terms (a tangential
+//! row's pull on the normal velocity) are multiples of the normal damper's `c_n = h d`, small
+//! beside `m`. Whatever the matrix, the solution is checked a posteriori: a residual
+//! `|A x - b|` above 1e-12 of `|A| |x| + |b|` (or a singular block, or a non-finite result)
+//! hands the system to nalgebra's LU with partial pivoting.
+
+use nalgebra::{Matrix3, Matrix6, Vector3, Vector6};
+
+/// Relative residual above which the block solution is replaced by the pivoted LU's.
+const RESIDUAL: f64 = 1e-12;
+
+/// The kick's matrix and right-hand side as 3 x 3 blocks (module docs).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub(super) struct Blocks {
+    pub p: Matrix3<f64>,
+    pub q: Matrix3<f64>,
+    pub r: Matrix3<f64>,
+    pub t: Matrix3<f64>,
+    pub b1: Vector3<f64>,
+    pub b2: Vector3<f64>,
+}
+
+impl Blocks {
+    fn matrix(&self) -> Matrix6<f64> {
+        let mut m = Matrix6::zeros();
+        m.fixed_view_mut::<3, 3>(0, 0).copy_from(&self.p);
+        m.fixed_view_mut::<3, 3>(0, 3).copy_from(&self.q);
+        m.fixed_view_mut::<3, 3>(3, 0).copy_from(&self.r);
+        m.fixed_view_mut::<3, 3>(3, 3).copy_from(&self.t);
+        m
+    }
+}
+
+/// The solution `(dv, dw)`, or `None` if the matrix is singular.
+#[inline]
+pub(super) fn solve(a: &Blocks) -> Option<(Vector3<f64>, Vector3<f64>)> {
+    if let Some((dv, dw)) = by_blocks(a) {
+        let r1 = a.p * dv + a.q * dw - a.b1;
+        let r2 = a.r * dv + a.t * dw - a.b2;
+        let norm = a.p.amax().max(a.q.amax()).max(a.r.amax()).max(a.t.amax());
+        let scale = norm * dv.amax().max(dw.amax()) + a.b1.amax().max(a.b2.amax());
+        if r1.amax().max(r2.amax()) <= RESIDUAL * scale {
+            return Some((dv, dw));
+        }
+    }
+    let b = Vector6::new(a.b1.x, a.b1.y, a.b1.z, a.b2.x, a.b2.y, a.b2.z);
+    let x = a.matrix().lu().solve(&b)?;
+    Some((
+        Vector3::new(x[0], x[1], x[2]),
+        Vector3::new(x[3], x[4], x[5]),
+    ))
+}
+
+/// The block elimination; `None` if a block is singular or the result is not finite.
+#[inline(always)]
+fn by_blocks(a: &Blocks) -> Option<(Vector3<f64>, Vector3<f64>)> {
+    let pi = a.p.try_inverse()?;
+    let piq = pi * a.q;
+    let si = (a.t - a.r * piq).try_inverse()?;
+    let y1 = pi * a.b1;
+    let dw = si * (a.b2 - a.r * y1);
+    let dv = y1 - piq * dw;
+    (dv.iter().chain(dw.iter()).all(|v| v.is_finite())).then_some((dv, dw))
+}
+
+#[cfg(test)]
+mod tests {
+    use proptest::prelude::*;
+
+    use super::*;
+
+    /// A kick's matrix: `diag(m I, I_w)` plus, per foot in contact, the negated `J^T K J` with
+    /// the foot's rows `[e_a; rho x e_a]` and `K` its dampers (normal `c_n`, tangential `c_t`) and
+    /// a tangential row's coupling to the normal one (`coupling c_n`; up to 20 `c_n` where a
+    /// linearised stick damper meets a fast foot).
+    fn kick_matrix(feet: &[(Vector3<f64>, f64, f64, [f64; 2])]) -> Matrix6<f64> {
+        let mut a = Matrix6::zeros();
+        for d in 0..3 {
+            a[(d, d)] = 12.0;
+        }
+        let iw = Matrix3::new(0.12, 0.01, 0.0, 0.01, 0.25, 0.02, 0.0, 0.02, 0.3);
+        a.fixed_view_mut::<3, 3>(3, 3).copy_from(&iw);
+        for &(rho, c_n, c_t, coupling) in feet {
+            let rows: [Vector6<f64>; 3] = core::array::from_fn(|ax| {
+                let mut e = Vector3::zeros();
+                e[ax] = 1.0;
+                let t = rho.cross(&e);
+                Vector6::new(e.x, e.y, e.z, t.x, t.y, t.z)
+            });
+            a += rows[2] * rows[2].transpose() * c_n;
+            for ax in 0..2 {
+                let g = rows[2] * (coupling[ax] * c_n) - rows[ax] * c_t;
+                a -= rows[ax] * g.transpose();
+            }
+        }
+        a
+    }
+
+    fn foot() -> impl Strategy<Value = (Vector3<f64>, f64, f64, [f64; 2])> {
+        (
+            (-0.25f64..0.25, -0.2f64..0.2, -0.55f64..-0.3),
+            0.0f64..1.0,
+            0.0f64..6.0,
+            (-20.0f64..20.0, -20.0f64..20.0),
+        )
+            .prop_map(|((x, y, z), c_n, c_t, (kx, ky))| (Vector3::new(x, y, z), c_n, c_t, [kx, ky]))
+    }
+
+    fn blocks(m: &Matrix6<f64>, b: &Vector6<f64>) -> Blocks {
+        Blocks {
+            p: m.fixed_view::<3, 3>(0, 0).into_owned(),
+            q: m.fixed_view::<3, 3>(0, 3).into_owned(),
+            r: m.fixed_view::<3, 3>(3, 0).into_owned(),
+            t: m.fixed_view::<3, 3>(3, 3).into_owned(),
+            b1: b.fixed_rows::<3>(0).into_owned(),
+            b2: b.fixed_rows::<3>(3).into_owned(),
+        }
+    }
+
+    fn joined((dv, dw): (Vector3<f64>, Vector3<f64>)) -> Vector6<f64> {
+        Vector6::new(dv.x, dv.y, dv.z, dw.x, dw.y, dw.z)
+    }
+
+    proptest! {
+        #[test]
+        fn it_solves_kick_matrices_as_the_pivoted_lu_does(
+            feet in proptest::collection::vec(foot(), 0..=4),
+            b in proptest::array::uniform6(-1.0f64..1.0),
+        ) {
+            let m = kick_matrix(&feet);
+            let b = Vector6::from(b);
+            let lu = m.lu().solve(&b).expect("a kick's matrix is regular");
+            let a = blocks(&m, &b);
+            prop_assert_eq!(a.matrix(), m);
+            let x = joined(by_blocks(&a).expect("and its blocks are"));
+            let err = (x - lu).amax() / lu.amax();
+            prop_assert!(err < 1e-12, "{} against {} ({:e})", x, lu, err);
+            let res = (m * x - b).amax() / (m.amax() * x.amax() + b.amax());
+            prop_assert!(res < RESIDUAL, "residual {:e}", res);
+        }
+    }
+
+    #[test]
+    fn a_matrix_the_blocks_cannot_take_goes_to_the_pivoted_lu() {
+        // P singular (a permutation that swaps the halves): the blocks fail, the LU does not.
+        let mut m = Matrix6::zeros();
+        for i in 0..3 {
+            m[(i, i + 3)] = 2.0;
+            m[(i + 3, i)] = 1.0 + i as f64;
+        }
+        m[(0, 1)] = 0.5;
+        let b = Vector6::new(1.0, -2.0, 3.0, 0.5, 0.25, -1.0);
+        assert_eq!(by_blocks(&blocks(&m, &b)), None);
+        let x = joined(solve(&blocks(&m, &b)).expect("regular"));
+        assert!((m * x - b).amax() < 1e-14, "{x}");
+        // P nearly singular: the blocks' result is inaccurate, the residual check catches it.
+        let mut m2 = m;
+        for i in 0..3 {
+            m2[(i, i)] = 1e-15;
+        }
+        let rel = |x: &Vector6<f64>| (m2 * x - b).amax() / (m2.amax() * x.amax() + b.amax());
+        if let Some(x) = by_blocks(&blocks(&m2, &b)) {
+            let x = joined(x);
+            assert!(
+                rel(&x) > RESIDUAL,
+                "the blocks alone: {x}, residual {:e}",
+                rel(&x)
+            );
+        }
+        let x = joined(solve(&blocks(&m2, &b)).expect("regular"));
+        assert!(rel(&x) < RESIDUAL, "{x}");
+        // Singular: no solution.
+        assert_eq!(solve(&blocks(&Matrix6::zeros(), &b)), None);
+        let mut m3 = Matrix6::identity();
+        m3[(4, 4)] = 0.0;
+        assert_eq!(solve(&blocks(&m3, &b)), None);
+    }
+}
