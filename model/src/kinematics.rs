@@ -180,11 +180,8 @@ impl LegTrig {
 #[inline(always)]
 pub fn leg_offset_jacobian(l1: f64, l2: f64, t: &LegTrig) -> (Vector3<f64>, Matrix3<f64>) {
     let (sg, cg) = t.hf;
-    let (shs, chs) = t.hs;
     let (shk, chk) = t.shank;
-    let a = l1 * shs + l2 * shk;
-    let b = l1 * chs + l2 * chk;
-    let l = (a * a + b * b).sqrt();
+    let (a, b, l) = leg_plane(l1, l2, t);
     // dl/dK = l2 (a cos(HS+K) - b sin(HS+K)) / l = -l1 l2 sin K / l; dl/dHS = 0.
     let dl_dk = l2 * (a * chk - b * shk) / l;
     let d = Vector3::new(-cg * a, l * sg, -cg * b);
@@ -201,6 +198,26 @@ pub fn leg_offset_jacobian(l1: f64, l2: f64, t: &LegTrig) -> (Vector3<f64>, Matr
         cg * l2 * shk,
     );
     (d, j)
+}
+
+/// The foot offset of [`leg_offset_jacobian`] alone (the same bits), for a caller that needs no
+/// velocity.
+#[inline(always)]
+pub fn leg_offset_trig(l1: f64, l2: f64, t: &LegTrig) -> Vector3<f64> {
+    let (sg, cg) = t.hf;
+    let (a, b, l) = leg_plane(l1, l2, t);
+    Vector3::new(-cg * a, l * sg, -cg * b)
+}
+
+/// The foot in the leg's plane: `a = l1 sin HS + l2 sin(HS + K)`, `b` the same with cosines,
+/// and the hip-to-foot length `l = |(a, b)|`.
+#[inline(always)]
+fn leg_plane(l1: f64, l2: f64, t: &LegTrig) -> (f64, f64, f64) {
+    let (shs, chs) = t.hs;
+    let (shk, chk) = t.shank;
+    let a = l1 * shs + l2 * shk;
+    let b = l1 * chs + l2 * chk;
+    (a, b, (a * a + b * b).sqrt())
 }
 
 /// Foot offset `d(q)` from the hip, body frame: `virtual_to_d(motor_to_virtual(q))`.

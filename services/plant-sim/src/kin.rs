@@ -1,7 +1,7 @@
 //! The legs' kinematics at one time, as the body's rate function reads them: feet and their
 //! velocities relative to the body, structure of arrays so that the four feet vectorise.
 
-use husky_model::kinematics::{LegTrig, leg_offset_jacobian};
+use husky_model::kinematics::{LegTrig, leg_offset_jacobian, leg_offset_trig};
 use husky_model::{JOINTS, LEGS, Params};
 use nalgebra::Vector3;
 
@@ -25,6 +25,18 @@ impl Kin {
             for a in 0..3 {
                 self.r[a][i] = params.hip[i][a] + d[a];
                 self.rd[a][i] = rd[a];
+            }
+        }
+    }
+
+    /// The feet alone (`r`); `rd` keeps what it held. For the stick-slip step's midpoint, whose
+    /// kick reads only the feet's heights there.
+    #[inline(always)]
+    pub(crate) fn fill_feet(&mut self, params: &Params, trig: &[LegTrig; LEGS]) {
+        for i in 0..LEGS {
+            let d = leg_offset_trig(params.l1, params.l2, &trig[i]);
+            for a in 0..3 {
+                self.r[a][i] = params.hip[i][a] + d[a];
             }
         }
     }
@@ -79,6 +91,9 @@ mod tests {
             qd[j] = 1.5 - 0.3 * j as f64;
         }
         let kin = Kin::new(&params, &trig::exact(&q), &qd);
+        let mut feet = Kin::default();
+        feet.fill_feet(&params, &trig::exact(&q));
+        assert_eq!(feet.r, kin.r, "the feet alone are the same bits");
         for i in 0..LEGS {
             let ql = [q[3 * i], q[3 * i + 1], q[3 * i + 2]];
             let qdl = [qd[3 * i], qd[3 * i + 1], qd[3 * i + 2]];

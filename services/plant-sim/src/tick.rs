@@ -100,10 +100,10 @@ impl Plant {
             );
             trig::advance_all(&now.trig, &now.joints.q, &mid.joints.q, &mut mid.trig);
             trig::advance_all(&now.trig, &now.joints.q, &end.joints.q, &mut end.trig);
-            mid.kin.fill(&self.params, &mid.trig, &mid.joints.qd);
             end.kin.fill(&self.params, &end.trig, &end.joints.qd);
             match self.integrator {
                 Integrator::Rk4 => {
+                    mid.kin.fill(&self.params, &mid.trig, &mid.joints.qd);
                     let stages = [&now.kin, &mid.kin, &mid.kin, &end.kin];
                     body = rk4_step(
                         &body,
@@ -115,6 +115,8 @@ impl Plant {
                     );
                 }
                 Integrator::StickSlip => {
+                    // The kick reads the midpoint's feet only (their heights).
+                    mid.kin.fill_feet(&self.params, &mid.trig);
                     let start = body;
                     body = contact::step(
                         &start,
