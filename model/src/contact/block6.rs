@@ -52,9 +52,15 @@ pub(super) fn solve(a: &Blocks) -> Option<(Vector3<f64>, Vector3<f64>)> {
     if let Some((dv, dw)) = by_blocks(a) {
         let r1 = a.p * dv + a.q * dw - a.b1;
         let r2 = a.r * dv + a.t * dw - a.b2;
-        let norm = a.p.amax().max(a.q.amax()).max(a.r.amax()).max(a.t.amax());
-        let scale = norm * dv.amax().max(dw.amax()) + a.b1.amax().max(a.b2.amax());
-        if r1.amax().max(r2.amax()) <= RESIDUAL * scale {
+        let norm = amax(&[
+            a.p.as_slice(),
+            a.q.as_slice(),
+            a.r.as_slice(),
+            a.t.as_slice(),
+        ]);
+        let scale = norm * amax(&[dv.as_slice(), dw.as_slice()])
+            + amax(&[a.b1.as_slice(), a.b2.as_slice()]);
+        if amax(&[r1.as_slice(), r2.as_slice()]) <= RESIDUAL * scale {
             return Some((dv, dw));
         }
     }
@@ -64,6 +70,22 @@ pub(super) fn solve(a: &Blocks) -> Option<(Vector3<f64>, Vector3<f64>)> {
         Vector3::new(x[0], x[1], x[2]),
         Vector3::new(x[3], x[4], x[5]),
     ))
+}
+
+/// The largest magnitude in `parts` (plain loops: nalgebra's `amax` goes through its generic
+/// SIMD comparisons, several times the cost here).
+#[inline(always)]
+fn amax(parts: &[&[f64]]) -> f64 {
+    let mut m = 0.0f64;
+    for part in parts {
+        for v in *part {
+            // A compare-and-select (one `maxpd`): a NaN never wins it, and a NaN anywhere in
+            // the system has already made the solution non-finite.
+            let a = v.abs();
+            m = if a > m { a } else { m };
+        }
+    }
+    m
 }
 
 /// The block elimination; `None` if a block is singular or the result is not finite.
