@@ -130,9 +130,11 @@ impl Live {
     }
 }
 
-/// `P -= K B^T` on the live block, for N x 3 `K` and `B`, in place, with no temporary: the 2 kHz
-/// tick's largest product. Each element sums its three products in the order `K * B^T` does in
-/// nalgebra (first, second, third), so the result is the same to the bit.
+/// `P -= K B^T` on the live block, for N x 3 `K = B S^-1` and `B = P H^T`, in place, with no
+/// temporary: the 2 kHz tick's largest product. `K B^T = B S^-1 B^T` is symmetric (`S` is), so
+/// only the upper triangle is computed and each element is mirrored: half the multiply-adds,
+/// and the block stays exactly symmetric. Each element sums its three products in the order
+/// `K * B^T` does in nalgebra (first, second, third).
 fn rank3_downdate(
     p: &mut SMatrix<f64, N, N>,
     k: &SMatrix<f64, N, 3>,
@@ -141,13 +143,18 @@ fn rank3_downdate(
 ) {
     let (k0, rest) = k.as_slice().split_at(N);
     let (k1, k2) = rest.split_at(N);
+    let pm = p.as_mut_slice();
     for &j in live.indices() {
         let (b0, b1, b2) = (b[(j, 0)], b[(j, 1)], b[(j, 2)]);
-        let col = &mut p.as_mut_slice()[j * N..(j + 1) * N];
         for &(lo, hi) in live.ranges() {
-            let rows = col[lo..hi].iter_mut().zip(&k0[lo..hi]);
-            for (((pij, a0), a1), a2) in rows.zip(&k1[lo..hi]).zip(&k2[lo..hi]) {
-                *pij -= a0 * b0 + a1 * b1 + a2 * b2;
+            if lo > j {
+                break;
+            }
+            // Rows lo..=j of column j (the ranges ascend), then the same values into row j.
+            for i in lo..hi.min(j + 1) {
+                let v = pm[j * N + i] - (k0[i] * b0 + k1[i] * b1 + k2[i] * b2);
+                pm[j * N + i] = v;
+                pm[i * N + j] = v;
             }
         }
     }
