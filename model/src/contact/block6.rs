@@ -6,18 +6,17 @@
 //! [ R  T ] [ dw ] = [ b2 ]      S = T - R P^-1 Q (its Schur complement)
 //! ```
 //!
-//! solved as `dw = S^-1 (b2 - R P^-1 b1)`, `dv = P^-1 b1 - P^-1 Q dw` with closed-form 3 x 3
-//! inverses: about 150 multiply-adds and two divisions, no pivot search and no branch. In a loop
-//! of a million solves on this machine: 80-90 ns, against 180-210 ns for nalgebra's pivoted
-//! 6 x 6 LU (and 155-170 ns for the same LU written out on a plain array).
+//! solved as `dw = S^-1 (b2 - R P^-1 b1)`, `dv = P^-1 b1 - P^-1 Q dw` with two closed-form
+//! 3 x 3 inverses (nalgebra's adjugate over the determinant): about 150 multiply-adds, no pivot
+//! search. In a loop of a million solves on this machine: 80-90 ns, against 180-210 ns for
+//! nalgebra's pivoted 6 x 6 LU (and 155-170 ns for the same LU written out on a plain array).
 //!
 //! Without pivoting the blocks need `P` and `S` well conditioned, and `P` is: the body's mass
-//! `m I` minus the feet's translational terms, whose diagonal (the dampers and the viscous
-//! friction, `c_n`, `c_t`, `h mu_v`) only adds to it and whose off-diagonal terms (a tangential
-//! row's pull on the normal velocity) are multiples of the normal damper's `c_n = h d`, small
-//! beside `m`. Whatever the matrix, the solution is checked a posteriori: a residual
-//! `|A x - b|` above 1e-12 of `|A| |x| + |b|` (or a singular block, or a non-finite result)
-//! hands the system to nalgebra's LU with partial pivoting.
+//! `m I` minus the feet's translational terms, where a normal row has only its own damper `c_n`
+//! and a tangential row its own (`c_t` or `h mu_v`) and its pull on the normal velocity. So `P`
+//! is upper triangular with a diagonal of at least `m`. Whatever the matrix, the solution is
+//! checked a posteriori: a residual `|A x - b|` above 1e-12 of `|A| |x| + |b|` (or a singular
+//! block, or a non-finite result) hands the system to nalgebra's LU with partial pivoting.
 
 use nalgebra::{Matrix3, Matrix6, Vector3, Vector6};
 

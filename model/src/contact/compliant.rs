@@ -13,13 +13,14 @@
 //!
 //! with `u = u_free + J dnu`. The product is linearised about the last iterate `(L_n0, u_a0)`
 //! (a Newton step: `L_n u_a ~ L_n0 u_a + u_a0 L_n - L_n0 u_a0`), so `M dnu = sum_r J_r^T L_r`
-//! is one 6 x 6 linear system. Its solution is checked against every condition (a normal
-//! impulse of at least 0; a stuck axis's spring and damper within `s L_n`; a sliding one's beyond it, pulling its
-//! way) and against the linearisation: what it missed, `beta (L_n - L_n0) (u_a - u_a0)`, may be
-//! at most 1e-7 of the axis's friction bound `s L_n`. A violated mode switches, a missed product
-//! moves the linearisation point, and it repeats. It follows the first Gauss-Seidel sweep (the
-//! modes it shows, the iterate it starts from) and replaces the rest when it settles (one or two
-//! solves in a gait); the sweeps go on when it does not.
+//! is one 6 x 6 linear system (solved by blocks, `block6.rs`). Its solution is checked against
+//! every condition (a normal impulse of at least 0; a stuck axis's spring and damper within
+//! `s L_n`; a sliding one's beyond it, pulling its way) and against the linearisation: what it
+//! missed, `beta (L_n - L_n0) (u_a - u_a0)`, may be at most 1e-7 of the axis's friction bound
+//! `s L_n`. A violated mode switches, a missed product moves the linearisation point, and it
+//! repeats. It follows the first Gauss-Seidel sweep (the modes it shows, the iterate it starts
+//! from) and replaces the rest when it settles (one or two solves in a gait); the sweeps go on
+//! when it does not.
 //!
 //! (The first version lagged only the damper's scale, `beta L_n0 u_a`, and repeated until the
 //! normal impulse stopped changing by 1e-6 of itself: 2.03 solves a kick in the plant bench's

@@ -137,9 +137,9 @@ fn frictionless_undamped_bouncing_keeps_its_energy_within_2_percent_over_10_s() 
     // midpoint, up to v h deep) does not keep the energy at few sub-steps: measured 87 %, 11 %
     // and 0.8 % at 2, 8 and 32. Not a bound, and not smooth in the step either: after 10 s of
     // bounces the error depends on where each touchdown falls between two midpoints, so one
-    // rounding's difference moves it (the same code with nalgebra's LU in the kick measured 71 %,
-    // 27 %, 7.5 %, 4.0 % and 0.24 % at 2, 4, 8, 16, 32: no halving from 8 to 16). What holds is
-    // the method's order: each quadrupling of the sub-steps cuts the error by at least four.
+    // rounding's difference moves it (the kick before its Newton step and block solve measured
+    // 71 %, 27 %, 7.5 %, 4.0 % and 0.24 % at 2, 4, 8, 16, 32: no halving from 8 to 16). What
+    // holds is the method's order: each quadrupling of the sub-steps cuts the error by four.
     let errors: Vec<f64> = [2, 8, 32]
         .iter()
         .map(|&n| bounce_energy_error(1e6, n))
