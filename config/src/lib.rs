@@ -394,6 +394,34 @@ mod tests {
     }
 
     #[test]
+    fn the_lift_and_the_landing_leave_the_swing_room_to_travel() {
+        // 0.3 s swings, 0.45 landing: the lift may take up to (0.8 - 0.45) * 0.3 = 0.105 s.
+        assert_eq!(
+            issue_keys("[controller.gait]\nlift_time_s = 0.1\n"),
+            Vec::<String>::new()
+        );
+        assert_eq!(
+            issue_keys("[controller.gait]\nlift_time_s = 0.11\n"),
+            ["controller.gait.lift_time_s"]
+        );
+        // A longer landing leaves less for the lift, and the message says why.
+        let e = Config::from_toml_str(
+            "[controller.gait]\nlanding_share = 0.7\nlift_time_s = 0.05\n",
+            "t",
+        )
+        .unwrap_err()
+        .to_string();
+        assert!(
+            e.contains("controller.gait.lift_time_s") && e.contains("travel"),
+            "{e}"
+        );
+        assert_eq!(
+            issue_keys("[controller.gait]\nlift_height_m = -0.001\n"),
+            ["controller.gait.lift_height_m"]
+        );
+    }
+
+    #[test]
     fn estimator_and_imu_keys_name_themselves() {
         assert_eq!(
             issue_keys("[controller.estimator]\nkinematic_velocity_noise_m_s = 0.0\n"),

@@ -250,6 +250,10 @@ pub struct Gait {
     pub landing_share: f64,
     /// Vertical touchdown speed, m/s.
     pub landing_speed_m_s: f64,
+    /// Duration of the vertical lift that starts each swing, s (0: none).
+    pub lift_time_s: f64,
+    /// Height of that lift above the stance command, m.
+    pub lift_height_m: f64,
 }
 
 /// Explicit Reference Governor (docs/model.md section 9).

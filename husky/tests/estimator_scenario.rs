@@ -95,53 +95,82 @@ fn the_cone_criterion_holds_on_other_imu_noise_draws() {
     }
 }
 
-/// At lift-off the swing starts where the foot is: the first swing command of a leg is its
-/// measured joint angles (to the one tick of swing motion), not the last stance command, which
-/// leads the measured leg by the drives' tracking error (the plant's joints are 40 Hz position
-/// loops, docs/model.md section 5). Starting from the command made the loops close that gap while the
-/// foot still carried its load: it was dragged over the ground and pushed the landing pair out
-/// of the cone (1.57 % against 0.81 % on the estimate with noise).
-#[test]
-fn lift_off_starts_the_swing_at_the_measured_foot() {
-    let mut config = Config::defaults();
-    config.controller.state_source = StateSource::Estimate;
-    config.sim.imu.noise = true;
+/// What each lift-off of a 3 s walk on the estimate (IMU noise) looks like in joint space, per
+/// lift-off and leg (rad, max over the leg's three joints): `start` is the first swing command's
+/// distance from the measured leg, `lag` the last stance command's, `kink` the second difference
+/// of the command through the lift-off tick (`q[n] - 2 q[n-1] + q[n-2]`): a smooth command has
+/// `|kink|` of its acceleration times a tick squared, a jump onto the measured leg the drives'
+/// tracking error less one tick of the command's motion.
+struct LiftOff {
+    start: f64,
+    lag: f64,
+    kink: f64,
+}
+
+fn lift_offs(config: &Config) -> Vec<LiftOff> {
     let scenario = Scenario {
         walk_s: 3.0,
         ..Scenario::default()
     };
     let mut prev_mask = 0u32;
-    let mut prev_cmd = [0.0; JOINTS];
-    let (mut lift_offs, mut worst_start) = (0, 0.0f64);
-    let mut lags = Vec::new();
-    run_with_plant_samples(&config, &scenario, |row, js, _| {
+    let mut prev_cmd = [[0.0; JOINTS]; 2];
+    let mut out = Vec::new();
+    run_with_plant_samples(config, &scenario, |row, js, _| {
         let t = &row.out.telemetry;
         let walking = t.mode == ControllerMode::Walking as u32;
         let mask = t.stance_mask;
+        let cmd = &row.out.joints.position;
         for i in 0..LEGS {
             if walking && prev_mask & (1 << i) != 0 && mask & (1 << i) == 0 {
-                lift_offs += 1;
-                let cmd = leg(&row.out.joints.position, i);
-                let meas = leg(&js.position, i);
-                let stance = leg(&prev_cmd, i);
-                let d = |a: [f64; 3], b: [f64; 3]| {
-                    (0..3).map(|j| (a[j] - b[j]).abs()).fold(0.0, f64::max)
-                };
-                worst_start = worst_start.max(d(cmd, meas));
-                lags.push(d(stance, meas));
+                let (c, m) = (leg(cmd, i), leg(&js.position, i));
+                let (c1, c2) = (leg(&prev_cmd[0], i), leg(&prev_cmd[1], i));
+                let max = |f: &dyn Fn(usize) -> f64| (0..3).map(f).fold(0.0, f64::max);
+                out.push(LiftOff {
+                    start: max(&|j| (c[j] - m[j]).abs()),
+                    lag: max(&|j| (c1[j] - m[j]).abs()),
+                    kink: max(&|j| (c[j] - 2.0 * c1[j] + c2[j]).abs()),
+                });
             }
         }
         prev_mask = mask;
-        prev_cmd = row.out.joints.position;
+        prev_cmd = [*cmd, prev_cmd[0]];
     })
     .expect("the configuration runs");
-    lags.sort_by(f64::total_cmp);
-    let median_lag = lags[lags.len() / 2];
+    assert!(out.len() >= 8, "{} lift-offs", out.len());
+    out
+}
+
+fn estimate_with_noise() -> Config {
+    let mut config = Config::defaults();
+    config.controller.state_source = StateSource::Estimate;
+    config.sim.imu.noise = true;
+    config
+}
+
+fn median(mut v: Vec<f64>) -> f64 {
+    v.sort_by(f64::total_cmp);
+    v[v.len() / 2]
+}
+
+/// Without the lift (`controller.gait.lift_time_s = 0`) the swing path starts at lift-off, and
+/// where the foot is: the first swing command of a leg is its measured joint angles (to the
+/// one tick of swing motion), not the last stance command, which leads the measured leg by the
+/// drives' tracking error (the plant's joints are 40 Hz position loops, docs/model.md section
+/// 5). Starting from the command made the loops close that gap while the foot still carried its
+/// load: it was dragged over the ground and pushed the landing pair out of the cone (1.57 %
+/// against 0.81 % on the estimate with noise, before the lift).
+#[test]
+fn lift_off_starts_the_swing_at_the_measured_foot() {
+    let mut config = estimate_with_noise();
+    config.controller.gait.lift_time_s = 0.0;
+    let lifts = lift_offs(&config);
+    let worst_start = lifts.iter().map(|l| l.start).fold(0.0, f64::max);
+    let median_lag = median(lifts.iter().map(|l| l.lag).collect());
     eprintln!(
-        "{lift_offs} lift-offs: first swing command within {worst_start:e} rad of the measured \
-         leg; the stance command was {median_lag:e} rad off it (median)"
+        "{} lift-offs: first swing command within {worst_start:e} rad of the measured leg; the \
+         stance command was {median_lag:e} rad off it (median)",
+        lifts.len()
     );
-    assert!(lift_offs >= 8, "{lift_offs} lift-offs");
     assert!(
         worst_start < 1e-5,
         "swing started {worst_start} rad off the measured leg"
@@ -149,6 +178,33 @@ fn lift_off_starts_the_swing_at_the_measured_foot() {
     // The tracking error the old start carried over is an order of magnitude larger than the
     // tolerance, so the check above can tell the two starts apart.
     assert!(median_lag > 1e-4, "tracking error {median_lag} rad");
+}
+
+/// With the lift (the default) a swing begins on its stance command, raised from rest: the
+/// command has no kink at lift-off, where the jump onto the measured leg of the test above has
+/// one of the tracking error. A loaded foot's stance command is the one that does not slide it
+/// (docs/model.md section 8.2); the path starts at the measured foot once the lift has unloaded
+/// it. Measured: kinks of at most 9.4e-7 rad with the lift, a median of 9.3e-6 rad without (a
+/// 3 um step of the foot, which the 40 Hz joint loops turn into mm/s of slip under load).
+#[test]
+fn the_lift_continues_the_stance_command_through_lift_off() {
+    let config = estimate_with_noise();
+    assert!(config.controller.gait.lift_time_s > 0.0);
+    let with = lift_offs(&config);
+    let worst = with.iter().map(|l| l.kink).fold(0.0, f64::max);
+    let mut without = config;
+    without.controller.gait.lift_time_s = 0.0;
+    let jump = median(lift_offs(&without).iter().map(|l| l.kink).collect());
+    eprintln!(
+        "{} lift-offs: kink at most {worst:e} rad with the lift, median {jump:e} without",
+        with.len()
+    );
+    assert!(worst < 3e-6, "the command kinks by {worst} rad at lift-off");
+    // The test tells the two apart: without the lift the typical kink is several times larger.
+    assert!(
+        jump > 4.0 * worst,
+        "without the lift the kink is only {jump} rad"
+    );
 }
 
 fn leg(q: &[f64; JOINTS], i: usize) -> [f64; 3] {

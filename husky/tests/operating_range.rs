@@ -166,15 +166,17 @@ fn judged(tag: &str, walk_s: f64, args: &[&str], mu: f64) -> csv_reader::Figures
 const WALK_S: f64 = 4.0;
 
 /// The bar's rows that the controller meets today (docs/operating-range.md): slip and Euclidean
-/// cone at most 1 % over every loaded foot, judged from the CSV. The paper's 10 s walk (over a
-/// 4 s walk the start weighs more: 1.02 % cone at 0.2 m/s): 3 runs of 11.5 s simulated, ~3 s
-/// each in the test profile.
+/// cone at most 1 % over every loaded foot, judged from the CSV, observer total z RMSE at most
+/// 1 % of m g and the constrained model at least 5x worse. The paper's 10 s walks (the start
+/// weighs more over a short one): 6 runs of 11.5 s simulated, ~3 s each in the test profile.
 #[test]
 fn the_rows_within_the_bar_over_every_loaded_foot() {
     let d = Scratch::new("belief");
     let belief = config_file(&d, "belief.toml", "[controller]\nmu = 0.15\n");
     for (tag, args, mu) in [
         ("vx0.2", vec!["--vx", "0.2"], 0.25),
+        ("vx0.3", vec!["--vx", "0.3"], 0.25),
+        ("vx0.4", vec!["--vx", "0.4"], 0.25),
         ("vy0.2", vec!["--vx", "0", "--vy", "0.2"], 0.25),
         // Ground 0.15 / 0.18, the controller believes 0.15: judged at the ground's 0.15.
         (
@@ -190,11 +192,47 @@ fn the_rows_within_the_bar_over_every_loaded_foot() {
             f.pyramid_pct <= f.cone_pct,
             "{tag}: the pyramid is inside the cone"
         );
-        // Observer total z RMSE at most 1 % of m g, the constrained model at least 5x worse.
         assert!(f.observer_rmse_z <= 0.01 * 8.0 * 9.81, "{tag}: {f:?}");
         assert!(
             f.constrained_rmse_z >= 5.0 * f.observer_rmse_z,
             "{tag}: {f:?}"
+        );
+    }
+}
+
+/// `husky sim`'s arguments for a run on the estimate with IMU noise, `config` laid over.
+fn on_the_estimate(config: &str) -> [&str; 5] {
+    [
+        "--state-source",
+        "estimate",
+        "--imu-noise",
+        "--config",
+        config,
+    ]
+}
+
+/// The estimate's rows (`--state-source estimate --imu-noise`, 0.2 m/s, seeds 1-3): slip at most
+/// 1 % and Euclidean cone at most 1.5 % over every loaded foot, the constrained model at least
+/// 5x worse than the observer. The observer's own bar on the estimate (1.5 % of m g) is not met
+/// yet (1.63-1.64 %; `the_rows_not_yet_within_the_bar`). 3 runs of 11.5 s simulated.
+#[test]
+fn the_estimate_rows_within_the_bar_over_every_loaded_foot() {
+    let d = Scratch::new("seeds");
+    for seed in 1..=3 {
+        let cfg = config_file(
+            &d,
+            &format!("seed{seed}.toml"),
+            &format!("[sim]\nseed = {seed}\n"),
+        );
+        let f = judged(&format!("seed{seed}"), 10.0, &on_the_estimate(&cfg), 0.25);
+        assert!(
+            f.walk_rows > 18_000 && f.loaded > 40_000,
+            "seed {seed}: {f:?}"
+        );
+        assert!(f.slip_pct <= 1.0 && f.cone_pct <= 1.5, "seed {seed}: {f:?}");
+        assert!(
+            f.constrained_rmse_z >= 5.0 * f.observer_rmse_z,
+            "seed {seed}: {f:?}"
         );
     }
 }
@@ -248,60 +286,34 @@ fn the_governed_reference_moves_only_on_a_non_negative_predicted_margin() {
 }
 
 /// The bar's rows the controller does not meet yet (issue 18; figures in
-/// docs/operating-range.md). `cargo nextest run --run-ignored only -E 'binary(operating_range)'`.
+/// docs/operating-range.md): 0.5 m/s and `--square 2` (cone), the observer on the estimate.
+/// `cargo nextest run --run-ignored only -E 'binary(operating_range)'`.
 #[test]
-#[ignore = "issue 18: the bar is not met yet at 0.3-0.5 m/s, --square 2 and on the estimate"]
+#[ignore = "issue 18: the bar is not met yet at 0.5 m/s, --square 2 and by the observer on the estimate"]
 fn the_rows_not_yet_within_the_bar() {
-    let d = Scratch::new("seeds");
+    let d = Scratch::new("seed1");
     let mut failed = Vec::new();
-    let mut rows: Vec<(String, Vec<String>, f64, f64)> = ["0.3", "0.4", "0.5"]
-        .iter()
-        .map(|v| {
-            (
-                format!("vx{v}"),
-                vec!["--vx".into(), v.to_string()],
-                1.0,
-                WALK_S,
-            )
-        })
-        .collect();
     // Two and a half periods of the square reference (one period is within the bar).
-    rows.push((
-        "square2".into(),
-        vec!["--square".into(), "2".into()],
-        1.0,
-        10.0,
-    ));
-    for seed in 1..=3 {
-        let cfg = config_file(
-            &d,
-            &format!("seed{seed}.toml"),
-            &format!("[sim]\nseed = {seed}\n"),
-        );
-        rows.push((
-            format!("estimate seed {seed}"),
-            [
-                "--state-source",
-                "estimate",
-                "--imu-noise",
-                "--config",
-                cfg.as_str(),
-            ]
-            .map(String::from)
-            .to_vec(),
-            1.5,
-            WALK_S,
-        ));
-    }
-    for (tag, args, cone_bar, walk_s) in &rows {
-        let a: Vec<&str> = args.iter().map(String::as_str).collect();
-        let f = judged(&tag.replace(' ', "_"), *walk_s, &a, 0.25);
-        if f.slip_pct > 1.0 || f.cone_pct > *cone_bar {
+    for (tag, args, walk_s) in [
+        ("vx0.5", vec!["--vx", "0.5"], WALK_S),
+        ("square2", vec!["--square", "2"], 10.0),
+    ] {
+        let f = judged(tag, walk_s, &args, 0.25);
+        if f.slip_pct > 1.0 || f.cone_pct > 1.0 {
             failed.push(format!(
                 "{tag}: slip {:.3} %, cone {:.3} %",
                 f.slip_pct, f.cone_pct
             ));
         }
+    }
+    let cfg = config_file(&d, "seed1.toml", "[sim]\nseed = 1\n");
+    let f = judged("estimate_seed1", 10.0, &on_the_estimate(&cfg), 0.25);
+    if f.observer_rmse_z > 0.015 * 8.0 * 9.81 {
+        failed.push(format!(
+            "estimate seed 1: observer z RMSE {:.3} N (bar {:.3} N)",
+            f.observer_rmse_z,
+            0.015 * 8.0 * 9.81
+        ));
     }
     assert!(failed.is_empty(), "{failed:#?}");
 }

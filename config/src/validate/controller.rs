@@ -63,6 +63,19 @@ fn gait(c: &Config, v: &mut V) {
         0.0,
         1.0,
     );
+    // The lift and the landing share the swing; at least a fifth of it travels.
+    let lift_max = (0.8 - g.landing_share).max(0.0) * g.step_time_s;
+    if !(g.lift_time_s.is_finite() && g.lift_time_s >= 0.0 && g.lift_time_s <= lift_max) {
+        v.add(
+            "controller.gait.lift_time_s",
+            format!(
+                "= {}: must be within [0, {lift_max}] s (with the landing's share of the swing, \
+                 {} of step_time_s = {} s, it leaves at least 0.2 of the swing to travel)",
+                g.lift_time_s, g.landing_share, g.step_time_s
+            ),
+        );
+    }
+    v.within("controller.gait.lift_height_m", g.lift_height_m, 0.0, 0.05);
 }
 
 /// `[controller.erg]`.

@@ -24,6 +24,9 @@ pub(crate) struct GaitParams {
     swing_height: f64,
     touchdown_depth: f64,
     landing: Landing,
+    /// The vertical lift at the start of each swing: its duration, s, and height, m.
+    lift_s: f64,
+    lift_h: f64,
 }
 
 impl GaitParams {
@@ -48,14 +51,19 @@ impl GaitParams {
                 share: g.landing_share,
                 speed: g.landing_speed_m_s,
             },
+            lift_s: g.lift_time_s,
+            lift_h: g.lift_height_m,
         }
     }
 }
 
 #[derive(Debug, Clone, Copy)]
 pub(crate) struct SwingLeg {
+    /// Where the swing path starts (world): the measured foot at the end of the lift.
     start: Vector3<f64>,
     pub target: Vector3<f64>,
+    /// Still in the lift: the foot follows its stance command, raised.
+    lifting: bool,
 }
 
 /// A swing foot's world position and velocity this tick.
@@ -151,17 +159,19 @@ impl GaitStage {
             let ph = self.p.timing.leg_phase(leg, self.t_walk);
             match (self.phase_prev[leg], ph) {
                 (LegPhase::Stance(_), LegPhase::Swing(_)) => {
-                    // The swing is planned in the world with the measured pose: start it
-                    // where the foot is (the measured leg), not where the stance command
-                    // put it. The command leads the measured leg by the drives' tracking
-                    // error (~0.2 mrad per joint); a swing from the command makes the joint
-                    // loops close that gap while the foot still carries ~mg/4, which drags
-                    // it over the ground and squeezes the landing pair (husky's test
-                    // `lift_off_starts_the_swing_at_the_measured_foot`).
+                    // The swing is planned in the world with the measured pose, from where
+                    // the foot is (the measured leg) at the end of its lift, not from where
+                    // the stance command put it. The command leads the measured leg by the
+                    // drives' tracking error (~0.2 mrad per joint); a swing from the command
+                    // makes the joint loops close that gap while the foot still carries
+                    // ~mg/4, which drags it over the ground and squeezes the landing pair
+                    // (husky's test `lift_off_starts_the_swing_at_the_measured_foot`). Until
+                    // then `start` is the measured foot at lift-off.
                     let start = m.p + m.q * m.r_body[leg];
                     self.swing[leg] = Some(SwingLeg {
                         start,
                         target: start,
+                        lifting: true,
                     });
                 }
                 (LegPhase::Swing(_), LegPhase::Stance(_)) => {
@@ -203,7 +213,14 @@ impl GaitStage {
                 LegPhase::Swing(s) => s,
                 LegPhase::Stance(_) => 1.0,
             };
-            if s < gait::TARGET_FREEZE * (1.0 - p.landing.share) {
+            // The lift takes the first `ls` of the swing; the path below runs over the rest.
+            let ls = p.lift_s / p.timing.swing_s;
+            let sp = ((s - ls) / (1.0 - ls)).max(0.0);
+            let landing = Landing {
+                share: p.landing.share / (1.0 - ls),
+                speed: p.landing.speed,
+            };
+            if sp < gait::TARGET_FREEZE * (1.0 - landing.share) {
                 let ttd = p.timing.time_to_touchdown(leg, self.t_walk);
                 let hip = reference.p_ref
                     + Vector3::new(v_w[0], v_w[1], 0.0) * ttd
@@ -214,18 +231,47 @@ impl GaitStage {
                     hip.y + off[1],
                     reference.ground_z - p.touchdown_depth,
                 );
-                self.swing[leg] = Some(sw);
             }
-            feet[leg] = Some(gait::swing_point(
-                &sw.start,
-                &sw.target,
-                s,
-                p.swing_height,
-                p.timing.swing_s,
-                &p.landing,
-            ));
+            if sw.lifting && s < ls {
+                feet[leg] = Some(self.lift_point(leg, s / ls, v_w, m, reference));
+            } else {
+                if sw.lifting {
+                    // Off the ground now: the path starts where the foot is.
+                    sw.lifting = false;
+                    sw.start = m.p + m.q * m.r_body[leg];
+                }
+                feet[leg] = Some(gait::swing_point(
+                    &sw.start,
+                    &sw.target,
+                    sp,
+                    p.swing_height,
+                    p.timing.swing_s - p.lift_s,
+                    &landing,
+                ));
+            }
+            self.swing[leg] = Some(sw);
         }
         feet
+    }
+
+    /// A lifting foot at progress `u` through its lift: the stance command (its anchor under
+    /// the reference, which moves at `v_w`) raised by `lift_h b(u)`, as a world position and
+    /// velocity through the measured pose, which [`super::legs::Legs::command`] maps back to
+    /// the same body-frame command.
+    fn lift_point(
+        &self,
+        leg: usize,
+        u: f64,
+        v_w: [f64; 2],
+        m: &Meas,
+        reference: &Reference,
+    ) -> (Vector3<f64>, Vector3<f64>) {
+        let (b, db) = gait::blend(u);
+        let q_ref_inv = reference.q_ref.inverse();
+        let up = Vector3::new(0.0, 0.0, self.p.lift_h * b);
+        let r = q_ref_inv * (self.anchor[leg] + up - reference.p_ref);
+        let rdot = q_ref_inv * Vector3::new(-v_w[0], -v_w[1], self.p.lift_h * db / self.p.lift_s);
+        (m.p + m.q * r, m.v + m.q * (rdot + m.w.cross(&r)))
     }
 
     /// Each foot in the ERG's prediction: where it bears load and from when until when.
