@@ -11,8 +11,13 @@
 //! target of a swing foot is the hip's predicted position at touchdown (reference pose advanced
 //! at v_w) plus `v T_stance / 2 + k_v (v - v_w)` per horizontal axis, plus `-k_roll * roll` in y
 //! (a body rolling to its right, roll > 0 about x forward, gets its feet placed further right to
-//! catch it), clamped to `max_step_m`. The target follows the measured velocity until 70 % of the
-//! swing and is then frozen, so the landing is not disturbed.
+//! catch it), clamped to `max_step_m`. The target follows the measured velocity until
+//! [`TARGET_FREEZE`] of the path's travelling part and is then frozen, so the landing is not
+//! disturbed.
+//!
+//! Lift: the first `lift_time_s` of a swing raise the foot's stance command by `lift_height_m`
+//! (the gait stage, `stages/gait.rs`), so a loaded foot unloads before it moves; the path below
+//! runs over the rest of the swing, from the measured foot.
 //!
 //! Swing path (world frame, so the foot lands with no horizontal velocity relative to the ground):
 //! the horizontal blend `b(s) = 10 s^3 - 15 s^4 + 6 s^5` (zero velocity and acceleration at both

@@ -1,8 +1,10 @@
 //! The gait stage: the trot's clock, each leg's phase, the stance anchors and the swing records
-//! ([`crate::gait`] for the timing, the placement and the swing paths). A swing starts at the
-//! measured foot (not at the last stance command, which the drives' tracking error puts off
-//! it); a foot's anchor at touchdown is taken in the reference frame from the swing command, so
-//! the command is continuous through touchdown.
+//! ([`crate::gait`] for the timing, the placement and the swing paths). A swing starts with a
+//! lift: for `lift_time_s` the foot keeps its stance command, raised by up to `lift_height_m`,
+//! so it unloads where it stands; its path then starts at the measured foot (not at the last
+//! command, which the drives' tracking error puts off it). A foot's anchor at touchdown is taken
+//! in the reference frame from the swing command, so the command is continuous through
+//! touchdown.
 
 use husky_config::Config;
 use ipc_types::LEGS;
