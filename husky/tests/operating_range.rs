@@ -168,7 +168,7 @@ const WALK_S: f64 = 4.0;
 /// The bar's rows that the controller meets today (docs/operating-range.md): slip and Euclidean
 /// cone at most 1 % over every loaded foot, judged from the CSV, observer total z RMSE at most
 /// 1 % of m g and the constrained model at least 5x worse. The paper's 10 s walks (the start
-/// weighs more over a short one): 7 runs of 11.5 s simulated, ~3 s each in the test profile.
+/// weighs more over a short one): 8 runs of 11.5 s simulated, ~3 s each in the test profile.
 #[test]
 fn the_rows_within_the_bar_over_every_loaded_foot() {
     let d = Scratch::new("belief");
@@ -178,6 +178,8 @@ fn the_rows_within_the_bar_over_every_loaded_foot() {
         ("vx0.3", vec!["--vx", "0.3"], 0.25),
         ("vx0.4", vec!["--vx", "0.4"], 0.25),
         ("vx0.5", vec!["--vx", "0.5"], 0.25),
+        // Two and a half periods of the square reference.
+        ("square2", vec!["--square", "2"], 0.25),
         ("vy0.2", vec!["--vx", "0", "--vy", "0.2"], 0.25),
         // Ground 0.15 / 0.18, the controller believes 0.15: judged at the ground's 0.15.
         (
@@ -286,30 +288,19 @@ fn the_governed_reference_moves_only_on_a_non_negative_predicted_margin() {
     );
 }
 
-/// The bar's rows the controller does not meet yet (issue 18; figures in
-/// docs/operating-range.md): `--square 2` (cone), the observer on the estimate.
+/// The bar's row the controller does not meet yet (issue 18; figures in
+/// docs/operating-range.md): the observer on the estimate.
 /// `cargo nextest run --run-ignored only -E 'binary(operating_range)'`.
 #[test]
-#[ignore = "issue 18: the bar is not met yet on --square 2 and by the observer on the estimate"]
+#[ignore = "issue 18: the bar is not met yet by the observer on the estimate"]
 fn the_rows_not_yet_within_the_bar() {
     let d = Scratch::new("seed1");
-    let mut failed = Vec::new();
-    // Two and a half periods of the square reference (one period is within the bar).
-    let f = judged("square2", 10.0, &["--square", "2"], 0.25);
-    if f.slip_pct > 1.0 || f.cone_pct > 1.0 {
-        failed.push(format!(
-            "--square 2: slip {:.3} %, cone {:.3} %",
-            f.slip_pct, f.cone_pct
-        ));
-    }
     let cfg = config_file(&d, "seed1.toml", "[sim]\nseed = 1\n");
     let f = judged("estimate_seed1", 10.0, &on_the_estimate(&cfg), 0.25);
-    if f.observer_rmse_z > 0.015 * 8.0 * 9.81 {
-        failed.push(format!(
-            "estimate seed 1: observer z RMSE {:.3} N (bar {:.3} N)",
-            f.observer_rmse_z,
-            0.015 * 8.0 * 9.81
-        ));
-    }
-    assert!(failed.is_empty(), "{failed:#?}");
+    let bar = 0.015 * 8.0 * 9.81;
+    assert!(
+        f.observer_rmse_z <= bar,
+        "estimate seed 1: observer z RMSE {:.3} N (bar {bar:.3} N)",
+        f.observer_rmse_z
+    );
 }

@@ -47,9 +47,9 @@ fn on_the_default_ground_it_matches_rk4_at_160_substeps_in_distance_slip_and_obs
         s.distance_m,
         r.distance_m
     );
-    // Within 0.1 percentage point, every figure (measured: slip 0 vs 0 %, cone 0.068 vs
-    // 0.070 %, scheduled cone 0.008 vs 0.005 %; before the swing's lift 0.196, 0.884 and
-    // 0.058 % in both). The observer's z RMSE: 0.5048 vs 0.5121 N (1.4 %).
+    // Within 0.1 percentage point, every figure (measured: slip 0 vs 0 %, cone 0.062 vs
+    // 0.066 %, scheduled cone 0 vs 0 %; before the swing's lift 0.196, 0.884 and 0.058 % in
+    // both). The observer's z RMSE: 0.5030 vs 0.5102 N (1.4 %).
     for (what, a, b) in [
         ("slip", s.slip_pct, r.slip_pct),
         ("cone (pyramid)", s.cone_pct, r.cone_pct),
@@ -85,8 +85,9 @@ fn on_stiff_ground_of_1e5_and_1e6_n_m_the_scenario_walks_without_slip() {
             (s.mean_speed_last_5s_m_s - 0.2).abs() < 0.02,
             "k {k}: {s:?}"
         );
-        // The criteria of `husky sim` over every loaded foot (measured: slip 0 / 0.003 %, cone
-        // 0.33 / 0.47 % pyramid, 0.42 / 0.60 % Euclidean at 1e5 / 1e6 N/m).
+        // The criteria of `husky sim` over every loaded foot (measured: slip 0 / 0 %, cone
+        // 0 / 0.22 % pyramid, 0 / 0.34 % Euclidean at 1e5 / 1e6 N/m; with the ERG's former 1 N
+        // margin 0.42 / 0.60 %, and 1.39 % at 1e6 with 2.5 N).
         for (what, v) in [
             ("slip", s.slip_pct),
             ("cone (pyramid)", s.cone_pct),
