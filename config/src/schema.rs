@@ -339,6 +339,13 @@ pub struct Estimator {
     pub gyro_bias_noise_rad_s_sqrt_hz: f64,
     /// Initial standard deviation of the gyroscope bias, rad/s.
     pub initial_gyro_bias_std_rad_s: f64,
+    /// The ground's normal stiffness the filter expects under a foot, N/m (a belief, like
+    /// `controller.mu`): a foot carrying `f_z` (from its joint torques) sinks towards `f_z / k`
+    /// below where it touched. 0: rigid ground, no sink.
+    pub ground_stiffness_n_m: f64,
+    /// The ground's normal damping the filter expects, N s/m: the sink follows `f_z / k` with
+    /// the time constant `d / k`, and its rate `(f_z - k sink) / d` is the foot's vertical velocity.
+    pub ground_damping_n_s_m: f64,
 }
 
 /// Input supervision (docs/architecture.md, "Safety and the hot swap").

@@ -23,12 +23,14 @@ struct Sample {
     f: Vector3<f64>,
     r: [Vector3<f64>; LEGS],
     rd: [Vector3<f64>; LEGS],
+    fz: [f64; LEGS],
     contact: u32,
 }
 
 /// Walking ticks of the paper's scenario, the estimator's inputs built from the plant's truth
-/// (orientation, rates, feet in the body frame; the specific force of standing): the bench
-/// measures cost, not accuracy, and the contact is the controller's stance mask.
+/// (orientation, rates, feet in the body frame, the feet's normal forces; the specific force of
+/// standing): the bench measures cost, not accuracy, and the contact is the controller's stance
+/// mask.
 fn samples(n: usize) -> (Estimator, Vec<Sample>) {
     let mut config = Config::defaults();
     config.sim.imu.noise = true;
@@ -59,6 +61,7 @@ fn samples(n: usize) -> (Estimator, Vec<Sample>) {
             f: q.inverse() * Vector3::new(0.0, 0.0, params.g()),
             r,
             rd,
+            fz: tr.foot_force.map(|f| f[2]),
             contact: row.out.telemetry.stance_mask,
         });
     })
@@ -74,6 +77,7 @@ fn input(s: &Sample) -> ImuLegs<'_> {
         r: &s.r,
         r_dot: &s.rd,
         contact: s.contact,
+        normal_force: Some(&s.fz),
     }
 }
 

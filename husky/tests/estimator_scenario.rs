@@ -8,7 +8,7 @@
 use husky::scenario::{Scenario, run, run_with_plant_samples};
 use husky::summary::Summary;
 use husky_config::{Config, StateSource};
-use husky_controller::estimator::{Estimator, EstimatorParams, ImuLegs};
+use husky_controller::estimator::{Estimator, EstimatorParams, ImuLegs, normal_forces};
 use husky_controller::{Controller, Inputs};
 use husky_model::{JOINTS, LEGS};
 use husky_plant_sim::Plant;
@@ -244,6 +244,7 @@ fn estimator_stays_bounded_through_a_hop_with_all_feet_in_the_air_and_recovers()
         let rd: [Vector3<f64>; LEGS] = core::array::from_fn(|i| {
             params.foot_velocity_in_body(i, leg(&js.position, i), leg(&js.velocity, i))
         });
+        let fz = normal_forces(&params, &q, &js);
         est.update(&ImuLegs {
             q: &q,
             w: &Vector3::from(bs.angular_velocity),
@@ -251,6 +252,7 @@ fn estimator_stays_bounded_through_a_hop_with_all_feet_in_the_air_and_recovers()
             r: &r,
             r_dot: &rd,
             contact: truth.contact_mask,
+            normal_force: fz.as_ref(),
         });
         let err = (est.velocity() - Vector3::from(truth.velocity)).norm();
         let d = est.covariance_diag();

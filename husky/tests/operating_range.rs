@@ -215,9 +215,8 @@ fn on_the_estimate(config: &str) -> [&str; 5] {
 }
 
 /// The estimate's rows (`--state-source estimate --imu-noise`, 0.2 m/s, seeds 1-3): slip at most
-/// 1 % and Euclidean cone at most 1.5 % over every loaded foot, the constrained model at least
-/// 5x worse than the observer. The observer's own bar on the estimate (1.5 % of m g) is not met
-/// yet (1.58-1.60 %; `the_rows_not_yet_within_the_bar`). 3 runs of 11.5 s simulated.
+/// 1 % and Euclidean cone at most 1.5 % over every loaded foot, the observer's total z RMSE at
+/// most 1.5 % of m g and the constrained model at least 5x worse. 3 runs of 11.5 s simulated.
 #[test]
 fn the_estimate_rows_within_the_bar_over_every_loaded_foot() {
     let d = Scratch::new("seeds");
@@ -233,6 +232,10 @@ fn the_estimate_rows_within_the_bar_over_every_loaded_foot() {
             "seed {seed}: {f:?}"
         );
         assert!(f.slip_pct <= 1.0 && f.cone_pct <= 1.5, "seed {seed}: {f:?}");
+        assert!(
+            f.observer_rmse_z <= 0.015 * 8.0 * 9.81,
+            "seed {seed}: {f:?}"
+        );
         assert!(
             f.constrained_rmse_z >= 5.0 * f.observer_rmse_z,
             "seed {seed}: {f:?}"
@@ -285,22 +288,5 @@ fn the_governed_reference_moves_only_on_a_non_negative_predicted_margin() {
     eprintln!(
         "{} moves, {negative} walking rows with a negative prediction",
         moves.len()
-    );
-}
-
-/// The bar's row the controller does not meet yet (issue 18; figures in
-/// docs/operating-range.md): the observer on the estimate.
-/// `cargo nextest run --run-ignored only -E 'binary(operating_range)'`.
-#[test]
-#[ignore = "issue 18: the bar is not met yet by the observer on the estimate"]
-fn the_rows_not_yet_within_the_bar() {
-    let d = Scratch::new("seed1");
-    let cfg = config_file(&d, "seed1.toml", "[sim]\nseed = 1\n");
-    let f = judged("estimate_seed1", 10.0, &on_the_estimate(&cfg), 0.25);
-    let bar = 0.015 * 8.0 * 9.81;
-    assert!(
-        f.observer_rmse_z <= bar,
-        "estimate seed 1: observer z RMSE {:.3} N (bar {bar:.3} N)",
-        f.observer_rmse_z
     );
 }

@@ -224,6 +224,14 @@ fn estimator(c: &Config, v: &mut V) {
         "controller.estimator.initial_gyro_bias_std_rad_s",
         e.initial_gyro_bias_std_rad_s,
     );
+    v.non_negative(
+        "controller.estimator.ground_stiffness_n_m",
+        e.ground_stiffness_n_m,
+    );
+    v.non_negative(
+        "controller.estimator.ground_damping_n_s_m",
+        e.ground_damping_n_s_m,
+    );
 }
 
 /// `[controller.safety]`.

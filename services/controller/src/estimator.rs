@@ -27,8 +27,8 @@
 //! leg kinematics (`husky_model`: `r_i = p_h,i + d_i(q)` and `rdot_i = J_i(q) qdot` in the body frame):
 //!
 //! ```text
-//!   position   R r_i                      = s_i - p   + n_r,   n_r ~ N(0, sigma_r^2 I3)
-//!   velocity  -R (w x r_i + rdot_i)       = v + R (r_i x b) + n_v,   n_v ~ N(0, diag(sv_h^2, sv_h^2, sv_z^2))
+//!   position   R r_i                      = s_i - sigma_i e_z - p   + n_r,   n_r ~ N(0, sigma_r^2 I3)
+//!   velocity  -R (w x r_i + rdot_i)       = v + sigma_i' e_z + R (r_i x b) + n_v,   n_v ~ N(0, diag(sv_h^2, sv_h^2, sv_z^2))
 //! ```
 //!
 //! The gyroscope reads `w + b`, and through the lever arm (`|r_i|` ~ 0.5 m) a bias of 1e-3 rad/s
@@ -39,21 +39,35 @@
 //! relative to the body reference). The feet's disagreement (different `r_i`) and the position
 //! measurements make `b` observable; it is linear in the measurement (`R skew(r_i)`).
 //!
-//! The vertical velocity noise `sv_z` is its own parameter: a stance foot on compliant ground
-//! is not still vertically. While the load passes from one diagonal pair to the other, the
-//! loading feet sink and the unloading ones rise by `f_z / k_gz` (4 mm at the default ground)
-//! within ~0.1 s, a few cm/s that a "foot still" measurement turns into body velocity error at
-//! every touchdown, where the swing legs need it least. Vertically the filter leans on the
-//! accelerometer, and the kinematic position keeps the height from drifting.
+//! The ground's sink. On compliant ground a loaded foot is not where it touched: it stands its
+//! sink `sigma_i` below that point, and while the load passes from one diagonal pair to the other
+//! the loading feet sink and the unloading ones rise (4 mm at the default ground, within ~0.1 s).
+//! A filter that took the feet as still would read the body high by the sink and turn its rate
+//! into velocity error at every load transfer. So each foot's state `s_i` is the point where it
+//! touched (the unloaded ground), and the sink follows the ground's spring and damper (the
+//! plant's ground, `docs/model.md` section 6; the filter's belief of `k_gz` and `d_gz` is
+//! `controller.estimator.ground_stiffness_n_m` and `ground_damping_n_s_m`) under the foot's
+//! normal force `f_z,i` from its joint torques ([`normal_forces`]):
 //!
-//! (the second says a stance foot does not move: `0 = v + R (w x r_i + rdot_i)`). The noises of
+//! ```text
+//!   d_gz sigma_i' + k_gz sigma_i = f_z,i        (per tick, exact for f_z,i held over it)
+//! ```
+//!
+//! for every foot, in contact or not (a foot in the air carries nothing, so its sink relaxes).
+//! The measurements below then read `s_i - sigma_i e_z - p` and `v + sigma_i' e_z` in place of
+//! `s_i - p` and `v`. With no stiffness, or a driver that reports no torques, the sinks are zero.
+//! The vertical velocity noise `sv_z` is its own parameter (by default equal to the horizontal
+//! one: with the sink modelled the foot is as still vertically as it is horizontally).
+//!
+//! (The velocity measurement says a stance foot moves only by its sink:
+//! `-sigma_i' e_z = v + R (w x r_i + rdot_i)`.) The noises of
 //! different feet and of the two kinds are taken as independent, so the update is done one
 //! 3-vector at a time (sequential updates are the batch update for independent noise), each with
 //! a 3x3 inverse: `K = P H^T (H P H^T + R_n)^-1`, `x += K (z - H x)`, `P -= K H P`, and `P` is
 //! symmetrised once per tick.
 //!
 //! A foot that is not in contact is not a state: after the updates it is put where the
-//! kinematics says (`s_i = p + R r_i`) with the covariance of `p` plus `sigma_r^2 I3` and the
+//! kinematics says (`s_i = p + R r_i + sigma_i e_z`) with the covariance of `p` plus `sigma_r^2 I3` and the
 //! cross-covariances of `p`. So a swing foot's covariance never grows on its own, and at
 //! touchdown the filter starts from the right prior. With all feet in the air (a hop on the
 //! thrusters) `p` and `v` run on the IMU alone, their covariance grows as `q_a^2 t` (`v`) and
@@ -63,16 +77,43 @@
 //! observer's per-foot normal force above `controller.observer.contact_threshold_n` once the
 //! observer has settled.
 //!
-//! Initialisation: the feet are taken to be on flat ground at `z = 0`: `p_z = -mean_i (R r_i)_z`,
+//! Initialisation: the feet are taken to have touched flat ground at `z = 0` and to stand at rest
+//! under their loads (`sigma_i = f_z,i / k_gz`): `p_z = -mean_i ((R r_i)_z + sigma_i)`,
 //! `v = 0`, `b = 0` (standard deviation `initial_gyro_bias_std_rad_s`), `p_x, p_y` kept from before (zero at start and after a plant swap). The horizontal
 //! position is unobservable (only relative to the feet): its variance grows with `q_s` while the
 //! robot walks, as it must.
 //!
 //! Fixed-size `nalgebra` matrices throughout: no allocation.
 
+use husky_model::Params;
+use ipc_types::JointState;
 use nalgebra::{Matrix3, SMatrix, SVector, UnitQuaternion, Vector3};
 
 use crate::LEGS;
+
+/// Each foot's ground normal force (world z), N, from its leg's joint torques: `f = R J^-T tau`
+/// (JointState's torque is what the ground force exerts about the joints; the model's legs are
+/// massless). 0 for a leg whose Jacobian is singular; `None` when every torque is zero (a driver
+/// that reports none).
+pub fn normal_forces(
+    params: &Params,
+    q: &UnitQuaternion<f64>,
+    js: &JointState,
+) -> Option<[f64; LEGS]> {
+    if js.torque.iter().all(|t| *t == 0.0) {
+        return None;
+    }
+    Some(core::array::from_fn(|leg| {
+        let j = 3 * leg;
+        let qi = [js.position[j], js.position[j + 1], js.position[j + 2]];
+        let tau = Vector3::new(js.torque[j], js.torque[j + 1], js.torque[j + 2]);
+        params
+            .leg_jacobian(leg, qi)
+            .transpose()
+            .try_inverse()
+            .map_or(0.0, |jt_inv| (q * (jt_inv * tau)).z)
+    }))
+}
 
 /// State dimension: p, v, gyroscope bias, four feet.
 pub const N: usize = 9 + 3 * LEGS;
@@ -199,6 +240,10 @@ pub struct EstimatorParams {
     pub gyro_bias_noise: f64,
     /// Initial gyroscope bias standard deviation, rad/s.
     pub initial_gyro_bias_std: f64,
+    /// The ground's normal stiffness under a foot, N/m (0: rigid, no sink).
+    pub ground_stiffness: f64,
+    /// The ground's normal damping, N s/m.
+    pub ground_damping: f64,
 }
 
 impl EstimatorParams {
@@ -218,6 +263,8 @@ impl EstimatorParams {
             initial_velocity_std: e.initial_velocity_std_m_s,
             gyro_bias_noise: e.gyro_bias_noise_rad_s_sqrt_hz,
             initial_gyro_bias_std: e.initial_gyro_bias_std_rad_s,
+            ground_stiffness: e.ground_stiffness_n_m,
+            ground_damping: e.ground_damping_n_s_m,
         }
     }
 }
@@ -237,6 +284,9 @@ pub struct ImuLegs<'a> {
     pub r_dot: &'a [Vector3<f64>; LEGS],
     /// Feet in contact, bit i = leg i.
     pub contact: u32,
+    /// Each foot's normal force, N, from its leg's joint torques; `None` when not measured
+    /// (then no foot sinks).
+    pub normal_force: Option<&'a [f64; LEGS]>,
 }
 
 /// The filter (module docs).
@@ -246,6 +296,9 @@ pub struct Estimator {
     x: SVector<f64, N>,
     p: SMatrix<f64, N, N>,
     initialised: bool,
+    /// Each foot's sink below the point where it touched, m, and its rate, m/s (module docs).
+    sink: [f64; LEGS],
+    sink_rate: [f64; LEGS],
 }
 
 impl Estimator {
@@ -256,6 +309,8 @@ impl Estimator {
             x: SVector::zeros(),
             p: SMatrix::zeros(),
             initialised: false,
+            sink: [0.0; LEGS],
+            sink_rate: [0.0; LEGS],
         }
     }
 
@@ -305,14 +360,21 @@ impl Estimator {
         core::array::from_fn(|k| self.p[(k, k)])
     }
 
+    /// Foot `i`'s sink below where it touched, m (module docs, "The ground's sink").
+    pub fn sink(&self, i: usize) -> f64 {
+        self.sink[i]
+    }
+
     /// One tick: predict with the IMU, correct with the stance feet (module docs).
     pub fn update(&mut self, s: &ImuLegs) {
         let rot = s.q.to_rotation_matrix();
         let rm = rot.matrix();
         if !self.initialised {
+            self.settle_sinks(s.normal_force);
             self.initialise(rm, s.r);
             return;
         }
+        self.advance_sinks(s.normal_force);
         self.predict(&(rm * s.specific_force + self.prm.gravity), s.contact);
         let live = Live::new(s.contact);
         let r_pos = Vector3::repeat(self.prm.kin_position_noise.powi(2));
@@ -339,11 +401,14 @@ impl Estimator {
                     hph[(a, b)] = pht[(foot(i) + a, b)] - pht[(P + a, b)];
                 }
             }
-            let y = rw - (self.foot(i) - self.position());
+            // The foot stands its sink below its state (where it touched).
+            let y = rw + Vector3::new(0.0, 0.0, self.sink[i]) - (self.foot(i) - self.position());
             self.correct(&pht, &hph, &r_pos, &y, &live);
             // Velocity: z = -R (w x r_i + rdot_i), h(x) = v + M b with M = R skew(r_i) (the
             // gyroscope reads w + b: -R ((w + b) x r) = -R (w x r) + R (r x b)).
-            let vz = -(rm * (s.w.cross(&s.r[i]) + s.r_dot[i]));
+            // The foot moves down at its sink's rate: v = -R (w x r_i + rdot_i) - sink' e_z.
+            let vz = -(rm * (s.w.cross(&s.r[i]) + s.r_dot[i]))
+                - Vector3::new(0.0, 0.0, self.sink_rate[i]);
             let m = rm * skew(&s.r[i]);
             let pht: SMatrix<f64, N, 3> =
                 self.p.fixed_columns::<3>(V) + self.p.fixed_columns::<3>(B) * m.transpose();
@@ -355,13 +420,58 @@ impl Estimator {
         symmetrise(&mut self.p, &live);
         for i in 0..LEGS {
             if s.contact & (1 << i) == 0 {
-                self.place_foot(i, &(rm * s.r[i]), r_pos.x);
+                let d = rm * s.r[i] + Vector3::new(0.0, 0.0, self.sink[i]);
+                self.place_foot(i, &d, r_pos.x);
             }
         }
     }
 
+    /// Each foot's sink at rest under its load, `f_z / k` (rate 0); none without forces.
+    fn settle_sinks(&mut self, normal_force: Option<&[f64; LEGS]>) {
+        let k = self.prm.ground_stiffness;
+        for i in 0..LEGS {
+            self.sink[i] = match normal_force {
+                Some(f) if k > 0.0 && f[i].is_finite() => f[i].max(0.0) / k,
+                _ => 0.0,
+            };
+            self.sink_rate[i] = 0.0;
+        }
+    }
+
+    /// One tick of each foot's sink `d sink' + k sink = f_z` (exact for `f_z` held over the
+    /// tick), its rate `(f_z - k sink) / d`; with no damping the sink is `f_z / k` and its
+    /// rate the difference over the tick. Without forces the sinks stay and their rates are 0.
+    fn advance_sinks(&mut self, normal_force: Option<&[f64; LEGS]>) {
+        let (k, d, ts) = (
+            self.prm.ground_stiffness,
+            self.prm.ground_damping,
+            self.prm.ts,
+        );
+        let Some(f) = normal_force.filter(|_| k > 0.0) else {
+            self.sink_rate = [0.0; LEGS];
+            return;
+        };
+        let alpha = if d > 0.0 {
+            -(-ts * k / d).exp_m1()
+        } else {
+            1.0
+        };
+        for i in 0..LEGS {
+            let fi = if f[i].is_finite() { f[i].max(0.0) } else { 0.0 };
+            let before = self.sink[i];
+            self.sink[i] += alpha * (fi / k - before);
+            self.sink_rate[i] = if d > 0.0 {
+                (fi - k * self.sink[i]) / d
+            } else {
+                (self.sink[i] - before) / ts
+            };
+        }
+    }
+
     fn initialise(&mut self, rm: &Matrix3<f64>, r: &[Vector3<f64>; LEGS]) {
-        let rw: [Vector3<f64>; LEGS] = core::array::from_fn(|i| rm * r[i]);
+        // Where each foot touched: its sink above the foot.
+        let rw: [Vector3<f64>; LEGS] =
+            core::array::from_fn(|i| rm * r[i] + Vector3::new(0.0, 0.0, self.sink[i]));
         let z = -rw.iter().map(|d| d.z).sum::<f64>() / LEGS as f64;
         let p = Vector3::new(self.x[P], self.x[P + 1], z);
         self.x = SVector::zeros();
@@ -455,259 +565,4 @@ impl Estimator {
 }
 
 #[cfg(test)]
-mod tests {
-    use super::*;
-    use approx::assert_relative_eq;
-
-    fn prm() -> EstimatorParams {
-        EstimatorParams::from_config(&husky_config::Config::defaults())
-    }
-
-    fn stance_feet() -> [Vector3<f64>; LEGS] {
-        [
-            Vector3::new(0.175, -0.12, -0.48),
-            Vector3::new(0.175, 0.12, -0.48),
-            Vector3::new(-0.175, -0.12, -0.48),
-            Vector3::new(-0.175, 0.12, -0.48),
-        ]
-    }
-
-    fn input<'a>(
-        q: &'a UnitQuaternion<f64>,
-        w: &'a Vector3<f64>,
-        f: &'a Vector3<f64>,
-        r: &'a [Vector3<f64>; LEGS],
-        rd: &'a [Vector3<f64>; LEGS],
-        contact: u32,
-    ) -> ImuLegs<'a> {
-        ImuLegs {
-            q,
-            w,
-            specific_force: f,
-            r,
-            r_dot: rd,
-            contact,
-        }
-    }
-
-    #[test]
-    fn standing_still_initialises_on_the_ground_and_stays() {
-        let mut e = Estimator::new(prm());
-        let q = UnitQuaternion::identity();
-        let (w, f) = (Vector3::zeros(), Vector3::new(0.0, 0.0, 9.81));
-        let r = stance_feet();
-        let rd = [Vector3::zeros(); LEGS];
-        for _ in 0..4000 {
-            e.update(&input(&q, &w, &f, &r, &rd, 0b1111));
-        }
-        assert_relative_eq!(e.position(), Vector3::new(0.0, 0.0, 0.48), epsilon = 1e-12);
-        assert_relative_eq!(e.velocity(), Vector3::zeros(), epsilon = 1e-12);
-        let d = e.covariance_diag();
-        // The height is observable through the kinematics; the horizontal velocity converges
-        // well below its initial 0.05 m/s, the vertical one (which trusts the kinematics less)
-        // below 0.02 m/s.
-        assert!(d[3].sqrt() < 0.01, "{d:?}");
-        assert!(d[5].sqrt() < 0.02, "{d:?}");
-        assert!(d[2].sqrt() < 0.02, "{d:?}");
-    }
-
-    #[test]
-    fn an_accelerometer_bias_while_standing_leaves_a_small_velocity_offset() {
-        let mut e = Estimator::new(prm());
-        let q = UnitQuaternion::identity();
-        let w = Vector3::zeros();
-        let f = Vector3::new(0.05, 0.0, 9.81);
-        let r = stance_feet();
-        let rd = [Vector3::zeros(); LEGS];
-        for _ in 0..20_000 {
-            e.update(&input(&q, &w, &f, &r, &rd, 0b1111));
-        }
-        // Steady state: the corrections cancel the bias; the offset is bias / bandwidth.
-        assert!(e.velocity().x.abs() < 5e-3, "{}", e.velocity());
-        let v0 = e.velocity();
-        e.update(&input(&q, &w, &f, &r, &rd, 0b1111));
-        assert!((e.velocity() - v0).norm() < 1e-7, "steady");
-    }
-
-    #[test]
-    fn a_gyroscope_bias_while_standing_is_estimated_and_does_not_drift_the_body() {
-        let mut e = Estimator::new(prm());
-        let q = UnitQuaternion::identity();
-        let b = Vector3::new(1e-3, -1e-3, 1e-3);
-        let f = Vector3::new(0.0, 0.0, 9.81);
-        let r = stance_feet();
-        let rd = [Vector3::zeros(); LEGS];
-        for _ in 0..20_000 {
-            e.update(&input(&q, &b, &f, &r, &rd, 0b1111));
-        }
-        // The yaw component shows in the feet's different velocities and converges; the roll
-        // and pitch ones share the lever of every foot (r_z) with the body velocity and the
-        // feet's random walk, and converge more slowly.
-        let eb = e.gyro_bias();
-        assert!((eb.z - b.z).abs() < 1e-4, "{eb}");
-        assert!(eb.x > 0.3 * b.x && eb.y < 0.3 * b.y, "{eb}");
-        // Without the bias state the velocity would settle on |b_xy| r_z = 0.68 mm/s.
-        assert!(e.velocity().norm() < 4e-4, "{}", e.velocity());
-    }
-
-    #[test]
-    fn constant_velocity_walk_over_fixed_feet_is_tracked() {
-        // The body moves at v over feet fixed in the world: the feet in the body frame move back
-        // at -v, the IMU reads 1 g. Feet fixed at the initial stance; the state follows exactly.
-        let mut e = Estimator::new(prm());
-        let q = UnitQuaternion::from_euler_angles(0.0, 0.0, 0.3);
-        let w = Vector3::zeros();
-        let f = Vector3::new(0.0, 0.0, 9.81);
-        let v = Vector3::new(0.2, -0.05, 0.0);
-        let feet_w: [Vector3<f64>; LEGS] =
-            core::array::from_fn(|i| q * stance_feet()[i] + Vector3::new(0.0, 0.0, 0.48));
-        let ts = prm().ts;
-        let mut p = Vector3::new(0.0, 0.0, 0.48);
-        let rd: [Vector3<f64>; LEGS] = core::array::from_fn(|_| q.inverse() * -v);
-        for k in 0..2000 {
-            let r: [Vector3<f64>; LEGS] = core::array::from_fn(|i| q.inverse() * (feet_w[i] - p));
-            e.update(&input(&q, &w, &f, &r, &rd, 0b1111));
-            if k > 400 {
-                assert!((e.velocity() - v).norm() < 2e-3, "{k}: {}", e.velocity());
-            }
-            p += v * ts;
-        }
-        // Position relative to the feet is observable: it follows the true track.
-        let p_est = e.position();
-        assert!((p_est - (p - v * ts)).norm() < 2e-3, "{p_est} vs {p}");
-    }
-
-    #[test]
-    fn one_step_matches_the_batch_kalman_update() {
-        // The sequential 3-vector updates equal the textbook batch update with H stacked.
-        let mut e = Estimator::new(prm());
-        let q = UnitQuaternion::from_euler_angles(0.05, -0.03, 0.2);
-        let w = Vector3::new(0.1, -0.2, 0.05);
-        let f = Vector3::new(0.3, -0.1, 9.7);
-        let r = stance_feet();
-        let rd: [Vector3<f64>; LEGS] =
-            core::array::from_fn(|i| Vector3::new(0.01 * i as f64, -0.02, 0.005));
-        for _ in 0..50 {
-            e.update(&input(&q, &w, &f, &r, &rd, 0b1111));
-        }
-        let mask = 0b1001;
-        // Batch reference: predict, then one update with the 12 rows of feet 0 and 3.
-        let prm = prm();
-        let mut x = e.x;
-        let mut pm = e.p;
-        let rm = *q.to_rotation_matrix().matrix();
-        let a = rm * f + prm.gravity;
-        let mut fm = SMatrix::<f64, N, N>::identity();
-        for c in 0..3 {
-            fm[(P + c, V + c)] = prm.ts;
-        }
-        let v = x.fixed_rows::<3>(V).into_owned();
-        let pp = x.fixed_rows::<3>(P).into_owned() + v * prm.ts + a * (0.5 * prm.ts * prm.ts);
-        x.fixed_rows_mut::<3>(P).copy_from(&pp);
-        x.fixed_rows_mut::<3>(V).copy_from(&(v + a * prm.ts));
-        pm = fm * pm * fm.transpose();
-        for c in 0..3 {
-            pm[(P + c, P + c)] += prm.position_noise.powi(2) * prm.ts;
-            pm[(V + c, V + c)] += prm.accel_noise.powi(2) * prm.ts;
-            pm[(B + c, B + c)] += prm.gyro_bias_noise.powi(2) * prm.ts;
-            for i in [0, 3] {
-                pm[(foot(i) + c, foot(i) + c)] += prm.foot_noise.powi(2) * prm.ts;
-            }
-        }
-        let mut h = SMatrix::<f64, 12, N>::zeros();
-        let mut z = SVector::<f64, 12>::zeros();
-        let mut rn = SMatrix::<f64, 12, 12>::zeros();
-        for (row, i) in [0usize, 3].iter().enumerate() {
-            let b = 6 * row;
-            let m = rm * skew(&r[*i]);
-            for c in 0..3 {
-                for d in 0..3 {
-                    h[(b + 3 + c, B + d)] = m[(c, d)];
-                }
-            }
-            for c in 0..3 {
-                h[(b + c, P + c)] = -1.0;
-                h[(b + c, foot(*i) + c)] = 1.0;
-                h[(b + 3 + c, V + c)] = 1.0;
-                rn[(b + c, b + c)] = prm.kin_position_noise.powi(2);
-                rn[(b + 3 + c, b + 3 + c)] = if c == 2 {
-                    prm.kin_vertical_velocity_noise.powi(2)
-                } else {
-                    prm.kin_velocity_noise.powi(2)
-                };
-            }
-            z.fixed_rows_mut::<3>(b).copy_from(&(rm * r[*i]));
-            z.fixed_rows_mut::<3>(b + 3)
-                .copy_from(&-(rm * (w.cross(&r[*i]) + rd[*i])));
-        }
-        let s = h * pm * h.transpose() + rn;
-        let k = pm * h.transpose() * s.try_inverse().unwrap();
-        let x_ref = x + k * (z - h * x);
-        let p_ref = (SMatrix::<f64, N, N>::identity() - k * h) * pm;
-        e.update(&input(&q, &w, &f, &r, &rd, mask));
-        // Feet 1 and 2 are re-placed from the kinematics: compare p, v, b and feet 0, 3.
-        for idx in (0..12).chain(18..21) {
-            assert_relative_eq!(e.x[idx], x_ref[idx], epsilon = 1e-10);
-        }
-        for a in (0..12).chain(18..21) {
-            for b in (0..12).chain(18..21) {
-                assert_relative_eq!(e.p[(a, b)], p_ref[(a, b)], epsilon = 1e-10);
-            }
-        }
-        // The feet in the air (left out of the corrections' N x N work) are placed under the
-        // corrected body: at p + R r_i, with p's covariance and its correlations, plus sigma_r^2.
-        let var = prm.kin_position_noise.powi(2);
-        for i in [1usize, 2] {
-            let placed = x_ref.fixed_rows::<3>(P) + rm * r[i];
-            for a in 0..3 {
-                assert_relative_eq!(e.x[foot(i) + a], placed[a], epsilon = 1e-10);
-                for k in (0..12).chain(18..21) {
-                    assert_relative_eq!(e.p[(k, foot(i) + a)], p_ref[(k, P + a)], epsilon = 1e-10);
-                    assert_relative_eq!(e.p[(foot(i) + a, k)], p_ref[(k, P + a)], epsilon = 1e-10);
-                }
-                for j in [1usize, 2] {
-                    for b in 0..3 {
-                        let diag = if i == j && a == b { var } else { 0.0 };
-                        assert_relative_eq!(
-                            e.p[(foot(i) + a, foot(j) + b)],
-                            p_ref[(P + a, P + b)] + diag,
-                            epsilon = 1e-10
-                        );
-                    }
-                }
-            }
-        }
-    }
-
-    #[test]
-    fn with_no_foot_in_contact_the_imu_alone_carries_p_and_v() {
-        let mut e = Estimator::new(prm());
-        let q = UnitQuaternion::identity();
-        let w = Vector3::zeros();
-        let r = stance_feet();
-        let rd = [Vector3::zeros(); LEGS];
-        let g = Vector3::new(0.0, 0.0, 9.81);
-        for _ in 0..2000 {
-            e.update(&input(&q, &w, &g, &r, &rd, 0b1111));
-        }
-        let (p0, v0) = (e.position(), e.velocity());
-        let pv0 = e.covariance_diag()[3];
-        // Free fall for 0.25 s: the specific force is zero.
-        let n = 500;
-        let zero = Vector3::zeros();
-        for _ in 0..n {
-            e.update(&input(&q, &w, &zero, &r, &rd, 0));
-        }
-        let t = n as f64 * prm().ts;
-        assert_relative_eq!(e.velocity(), v0 + prm().gravity * t, epsilon = 1e-9);
-        assert_relative_eq!(
-            e.position(),
-            p0 + v0 * t + prm().gravity * (0.5 * t * t),
-            epsilon = 1e-9
-        );
-        // Velocity variance grows by q_a^2 t; the feet follow the body.
-        let d = e.covariance_diag();
-        assert_relative_eq!(d[3], pv0 + prm().accel_noise.powi(2) * t, epsilon = 1e-9);
-        assert_relative_eq!(e.foot(0), e.position() + r[0], epsilon = 1e-12);
-    }
-}
+mod tests;

@@ -252,6 +252,7 @@ impl Controller {
             r: &m.r_body,
             r_dot: &m.r_dot,
             contact: self.observer.contacts(self.gait.stance_mask),
+            normal_force: m.normal_force.as_ref(),
         });
         if m.estimated {
             m.p = self.estimator.position();

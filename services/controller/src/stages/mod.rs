@@ -31,6 +31,9 @@ pub(crate) struct Meas {
     pub r_body: [Vector3<f64>; LEGS],
     pub r_dot: [Vector3<f64>; LEGS],
     pub specific_force: Vector3<f64>,
+    /// Each foot's ground normal force from its joint torques, N
+    /// ([`crate::estimator::normal_forces`]).
+    pub normal_force: Option<[f64; LEGS]>,
     /// `p` and `v` are the estimator's (filled in by `Controller::estimate`).
     pub estimated: bool,
 }
@@ -51,6 +54,7 @@ impl Meas {
             r_body[leg] = params.foot_in_body(leg, qi);
             r_dot[leg] = params.foot_velocity_in_body(leg, qi, qdi);
         }
+        let normal_force = crate::estimator::normal_forces(params, &q, js);
         // Position and velocity: the plant's only for `truth`; `estimate` fills them in.
         let (p, v) = if estimated {
             (Vector3::zeros(), Vector3::zeros())
@@ -69,6 +73,7 @@ impl Meas {
             r_body,
             r_dot,
             specific_force: Vector3::from(bs.specific_force),
+            normal_force,
             estimated,
         }
     }
