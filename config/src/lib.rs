@@ -432,6 +432,28 @@ mod tests {
             ["sim.imu.accel_bias_m_s2"]
         );
         assert_eq!(
+            issue_keys("[controller.estimator]\nground_stiffness_n_m = -1.0\n"),
+            ["controller.estimator.ground_stiffness_n_m"]
+        );
+        assert_eq!(
+            issue_keys(
+                "[controller.estimator]\nground_stiffness_n_m = 0.0\nground_damping_n_s_m = 0.0\n"
+            ),
+            Vec::<String>::new()
+        );
+        // The contact hysteresis: the release below the threshold.
+        assert_eq!(
+            issue_keys("[controller.observer]\nload_on_n = 3.0\nload_off_n = 3.0\n"),
+            ["controller.observer.load_off_n"]
+        );
+        assert_eq!(
+            issue_keys("[controller.observer]\nload_on_n = 0.0\nload_off_n = 0.0\n"),
+            [
+                "controller.observer.load_on_n",
+                "controller.observer.load_off_n"
+            ]
+        );
+        assert_eq!(
             issue_keys("[sim.imu]\nnoise = true\n"),
             Vec::<String>::new()
         );

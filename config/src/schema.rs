@@ -312,6 +312,11 @@ pub struct Observer {
     pub gain: f64,
     /// Estimated f_z above which a foot counts as in contact, N.
     pub contact_threshold_n: f64,
+    /// A foot joins the observer's split when its normal force from the joint torques reaches
+    /// this, N (`husky_controller::contact`).
+    pub load_on_n: f64,
+    /// A foot in the split leaves it when that force falls to this or below, N.
+    pub load_off_n: f64,
 }
 
 /// Body position and velocity estimator (linear Kalman filter on body position, velocity and

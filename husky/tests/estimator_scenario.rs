@@ -140,6 +140,93 @@ fn lift_offs(config: &Config) -> Vec<LiftOff> {
     out
 }
 
+/// Issue 18's contact logic, on the plant: every landing foot that takes load before its stance
+/// bit rises is in the observer's split (`GrfEstimate::contact_mask`) within one tick of its true
+/// load reaching `controller.observer.load_on_n`, and leaves it within one tick of the load
+/// falling to `load_off_n`; those landings come well before the stance bit (so the schedule
+/// alone would miss them). On the estimate with IMU noise, a 4 s walk (5.5 s simulated).
+#[test]
+fn a_landing_foot_is_seen_loaded_within_a_tick_of_its_touchdown() {
+    let config = estimate_with_noise();
+    let (on, off) = (
+        config.controller.observer.load_on_n,
+        config.controller.observer.load_off_n,
+    );
+    let dt = 1.0 / config.controller.rate_hz;
+    let scenario = Scenario {
+        walk_s: 4.0,
+        ..Scenario::default()
+    };
+    let mut tick = 0i64;
+    let mut prev_fz = [0.0f64; LEGS];
+    // Per foot: the tick an unscheduled touchdown crossed `on` and is not yet seen; the tick a
+    // release crossed `off`.
+    let mut pending_on: [Option<i64>; LEGS] = [None; LEGS];
+    let mut pending_off: [Option<i64>; LEGS] = [None; LEGS];
+    let mut crossed_at: [Option<i64>; LEGS] = [None; LEGS];
+    let (mut seen_lag, mut released_lag, mut lead) = (Vec::new(), Vec::new(), Vec::new());
+    run(&config, &scenario, |row| {
+        let t = &row.out.telemetry;
+        let walking = t.mode == ControllerMode::Walking as u32;
+        let mask = row.out.grf.contact_mask;
+        for i in 0..LEGS {
+            let fz = row.truth.foot_force[i][2];
+            let bit = 1 << i;
+            if walking && prev_fz[i] < on && fz >= on && t.stance_mask & bit == 0 {
+                pending_on[i] = Some(tick);
+                crossed_at[i] = Some(tick);
+            }
+            if walking && prev_fz[i] > off && fz <= off {
+                pending_off[i] = Some(tick);
+            }
+            if let Some(k0) = pending_on[i]
+                && mask & bit != 0
+            {
+                seen_lag.push(tick - k0);
+                pending_on[i] = None;
+            }
+            if let Some(k0) = pending_off[i]
+                && mask & bit == 0
+            {
+                released_lag.push(tick - k0);
+                pending_off[i] = None;
+            }
+            if let Some(k0) = crossed_at[i]
+                && t.stance_mask & bit != 0
+            {
+                lead.push((tick - k0) as f64 * dt);
+                crossed_at[i] = None;
+            }
+            prev_fz[i] = fz;
+        }
+        tick += 1;
+    })
+    .expect("the configuration runs");
+    assert!(seen_lag.len() >= 10, "{} early touchdowns", seen_lag.len());
+    assert!(released_lag.len() >= 10, "{} releases", released_lag.len());
+    let worst = |v: &[i64]| v.iter().copied().max().unwrap_or(i64::MAX);
+    assert!(
+        worst(&seen_lag) <= 1,
+        "touchdowns seen after {seen_lag:?} ticks"
+    );
+    assert!(
+        worst(&released_lag) <= 1,
+        "releases seen after {released_lag:?} ticks"
+    );
+    let lead_median = median(lead.clone());
+    eprintln!(
+        "{} early touchdowns, seen within {} tick(s); {} releases within {} tick(s); the stance bit came {lead_median:.3} s later (median)",
+        seen_lag.len(),
+        worst(&seen_lag),
+        released_lag.len(),
+        worst(&released_lag)
+    );
+    assert!(
+        lead_median > 0.01,
+        "the landings are not early: median {lead_median} s before the stance bit"
+    );
+}
+
 fn estimate_with_noise() -> Config {
     let mut config = Config::defaults();
     config.controller.state_source = StateSource::Estimate;

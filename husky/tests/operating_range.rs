@@ -290,3 +290,44 @@ fn the_governed_reference_moves_only_on_a_non_negative_predicted_margin() {
         moves.len()
     );
 }
+
+/// The 5th, 50th and 95th percentiles of the ERG's predicted margin less the measured one over
+/// the rows of steady walking (t >= 4 s) in which both are finite, N.
+fn prediction_error(run: &Run, mu: f64) -> [f64; 3] {
+    let mut d: Vec<f64> = (0..run.len())
+        .filter(|&k| run.get(k, "t") >= 4.0)
+        .map(|k| run.get(k, "erg_margin") - run.measured_margin(k, mu))
+        .filter(|x| x.is_finite())
+        .collect();
+    assert!(d.len() > 1000, "{} rows of steady walking", d.len());
+    d.sort_by(f64::total_cmp);
+    let q = |p: f64| d[(p * (d.len() - 1) as f64).round() as usize];
+    [q(0.05), q(0.5), q(0.95)]
+}
+
+/// The ERG's prediction against the measurement, its stated error (docs/operating-range.md):
+/// with the ERG on, at 0.2-0.5 m/s, the predicted margin (`erg_margin`, a minimum over the 0.3 s
+/// horizon) less the measured one (min over the loaded feet of mu f_z - max(|f_x|, |f_y|), the
+/// truth) lies within -3.5 .. +4.5 N in 90 % of the rows of steady walking, and the prediction is
+/// pessimistic by median (0 .. 2.5 N below). The band tells: the raw reference at 0.4 m/s
+/// (`--no-erg`) leaves it. 5 runs of 11.5 s simulated.
+#[test]
+fn the_ergs_prediction_agrees_with_the_measured_margin_to_its_stated_error() {
+    for vx in ["0.2", "0.3", "0.4", "0.5"] {
+        let s = husky_sim(&format!("pred{vx}"), &["--duration", "10", "--vx", vx]);
+        let [lo, med, hi] = prediction_error(&s.run, 0.25);
+        eprintln!("--vx {vx}: predicted - measured 5 / 50 / 95 %: {lo:.2} / {med:.2} / {hi:.2} N");
+        assert!(
+            lo >= -3.5 && hi <= 4.5,
+            "--vx {vx}: 5..95 % {lo:.2} .. {hi:.2} N"
+        );
+        assert!((-2.5..=0.0).contains(&med), "--vx {vx}: median {med:.2} N");
+    }
+    let s = husky_sim("pred_off", &["--duration", "10", "--vx", "0.4", "--no-erg"]);
+    let [lo, med, hi] = prediction_error(&s.run, 0.25);
+    eprintln!("--vx 0.4 --no-erg: 5 / 50 / 95 %: {lo:.2} / {med:.2} / {hi:.2} N");
+    assert!(
+        lo < -3.5 || hi > 4.5,
+        "without the ERG the band holds too: {lo:.2} .. {hi:.2} N"
+    );
+}

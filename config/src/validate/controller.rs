@@ -178,6 +178,17 @@ fn observer(c: &Config, v: &mut V) {
         "controller.observer.contact_threshold_n",
         k.observer.contact_threshold_n,
     );
+    v.positive("controller.observer.load_on_n", k.observer.load_on_n);
+    v.non_negative("controller.observer.load_off_n", k.observer.load_off_n);
+    if k.observer.load_off_n >= k.observer.load_on_n {
+        v.add(
+            "controller.observer.load_off_n",
+            format!(
+                "= {}: must be below controller.observer.load_on_n = {} (the hysteresis)",
+                k.observer.load_off_n, k.observer.load_on_n
+            ),
+        );
+    }
 }
 
 /// `[controller.estimator]`.

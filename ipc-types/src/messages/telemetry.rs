@@ -17,11 +17,13 @@ pub struct GrfEstimate {
     pub header: Header,
     /// Momentum-observer residual r: the generalised ground wrench (force world, moment body).
     pub observer_wrench: [f64; 6],
-    /// Per-foot world-frame forces from the observer (pseudo-inverse over the stance feet), N.
+    /// Per-foot world-frame forces from the observer (pseudo-inverse over the feet of
+    /// `contact_mask`), N.
     pub observer_force: [[f64; 3]; LEGS],
     /// Per-foot world-frame forces of the constrained-model baseline, N.
     pub constrained_force: [[f64; 3]; LEGS],
-    /// Bit i set when leg i is taken as in contact.
+    /// Bit i set when leg i is taken as in contact: loaded by its joint torques
+    /// (`husky_controller::contact`), or in the gait's stance when no torques are reported.
     pub contact_mask: u32,
     /// Padding, always 0.
     pub reserved: u32,

@@ -32,12 +32,15 @@
 //!    advances at v_w and is kept within `max_ref_error_m` of the measured body.
 //! 8. Legs: Raibert placement and swing paths in the world frame, stance feet from their
 //!    anchors, inverse kinematics.
-//! 9. The momentum observer ([`observer`]) and the constrained-model baseline ([`constrained`]).
+//! 9. The momentum observer ([`observer`]), its force split over the feet that carry load
+//!    ([`contact`]: from the joint torques, with hysteresis), and the constrained-model baseline
+//!    ([`constrained`]) on the gait's stance feet.
 //!
 //! Body position and velocity: the estimator ([`estimator`]) runs every tick that has valid
-//! inputs, before the control law, from the IMU part of BodyState and the leg kinematics of
-//! the feet in contact (last tick's stance mask and-ed with the observer's per-foot normal force
-//! above `controller.observer.contact_threshold_n`). With `state_source = "estimate"` the
+//! inputs, before the control law, from the IMU part of BodyState, the leg kinematics of the
+//! feet in contact (last tick's stance mask and-ed with the observer's per-foot normal force
+//! above `controller.observer.contact_threshold_n`) and each foot's sink into the ground under
+//! its joint-torque load. With `state_source = "estimate"` the
 //! controller uses its output and never reads BodyState's position or velocity; with `"truth"`
 //! (simulation only: on a Hardware source the controller holds with
 //! [`hold_reason::ESTIMATOR`]) it uses the plant's and the estimator runs beside it, so the
@@ -53,6 +56,7 @@
 
 pub mod attitude;
 pub mod constrained;
+pub mod contact;
 pub mod erg;
 pub mod estimator;
 pub mod gait;

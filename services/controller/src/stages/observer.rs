@@ -1,6 +1,7 @@
-//! The observer stage: the momentum observer ([`crate::observer`]) and the constrained-model
-//! baseline ([`crate::constrained`]) on the feet the gait takes to be on the ground, and the
-//! contacts the estimator gets from them.
+//! The observer stage: the momentum observer ([`crate::observer`]) with its force split over
+//! the feet that carry load ([`crate::contact`]; the gait's stance when no joint torques are
+//! reported), the constrained-model baseline ([`crate::constrained`]) on the feet the gait takes
+//! to be on the ground (the paper's), and the contacts the estimator gets from them.
 
 use husky_config::Config;
 use husky_model::Params;
@@ -9,6 +10,7 @@ use nalgebra::{Vector3, Vector6};
 
 use super::Meas;
 use crate::constrained::ConstrainedModel;
+use crate::contact::{ContactDetector, ContactParams};
 use crate::observer::{MomentumObserver, thrust_wrench};
 
 /// The observer's forces are trusted once it has settled (its error halves every tick).
@@ -19,6 +21,7 @@ const OBSERVER_SETTLE_TICKS: u32 = 10;
 pub(crate) struct ObserverStage {
     observer: MomentumObserver,
     constrained: ConstrainedModel,
+    loaded: ContactDetector,
     contact_threshold: f64,
     /// Observer updates since its last reset, and its last per-foot normal forces.
     ticks: u32,
@@ -43,6 +46,7 @@ impl ObserverStage {
                 params.mass,
                 &Vector3::from(config.robot.inertia_kg_m2),
             ),
+            loaded: ContactDetector::new(ContactParams::from_config(config)),
             contact_threshold: c.observer.contact_threshold_n,
             ticks: 0,
             fz: [0.0; LEGS],
@@ -53,6 +57,7 @@ impl ObserverStage {
     /// Re-initialise the observer (a new plant, a stand-up).
     pub fn reset(&mut self) {
         self.observer.reset();
+        self.loaded.reset();
         self.ticks = 0;
     }
 
@@ -71,7 +76,8 @@ impl ObserverStage {
     }
 
     /// One tick: with this tick's measurement (`None`: not controlling, re-initialise) the
-    /// estimates on the feet of `mask` into `grf`; `thrust` is commanded from now on
+    /// estimates into `grf`, the observer's split over the loaded feet, the constrained model
+    /// on the gait's stance `mask`; `thrust` is commanded from now on
     /// (`thruster`: body positions of the EDFs).
     pub fn step(
         &mut self,
@@ -89,7 +95,8 @@ impl ObserverStage {
         // The thrust applied since the last tick, the velocities now.
         let u_t = thrust_wrench(&m.q, thruster, &self.thrust_prev);
         let r = self.observer.update(&m.v, &m.w, &u_t);
-        let f_obs = self.observer.foot_forces(&m.q, &m.r_body, mask);
+        let loaded = self.loaded.update(m.normal_force.as_ref(), mask);
+        let f_obs = self.observer.foot_forces(&m.q, &m.r_body, loaded);
         let h = self.observer.bias(&m.w);
         let v6 = Vector6::new(m.v.x, m.v.y, m.v.z, m.w.x, m.w.y, m.w.z);
         let f_con = self
@@ -100,7 +107,7 @@ impl ObserverStage {
             grf.observer_force[i] = [f_obs[i].x, f_obs[i].y, f_obs[i].z];
             grf.constrained_force[i] = [f_con[i].x, f_con[i].y, f_con[i].z];
         }
-        grf.contact_mask = mask;
+        grf.contact_mask = loaded;
         self.thrust_prev = *thrust;
         self.ticks = self.ticks.saturating_add(1);
         self.fz = f_obs.map(|f| f.z);
