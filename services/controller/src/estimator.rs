@@ -55,7 +55,8 @@
 //!
 //! for every foot, in contact or not (a foot in the air carries nothing, so its sink relaxes).
 //! The measurements below then read `s_i - sigma_i e_z - p` and `v + sigma_i' e_z` in place of
-//! `s_i - p` and `v`. With no stiffness, or a driver that reports no torques, the sinks are zero.
+//! `s_i - p` and `v`. With no stiffness the sinks are zero; a driver that reports no torques
+//! leaves them where they were (zero from the start) with no rate.
 //! The vertical velocity noise `sv_z` is its own parameter (by default equal to the horizontal
 //! one: with the sink modelled the foot is as still vertically as it is horizontally).
 //!
@@ -358,11 +359,6 @@ impl Estimator {
     /// Diagonal of the covariance of position and velocity.
     pub fn covariance_diag(&self) -> [f64; 6] {
         core::array::from_fn(|k| self.p[(k, k)])
-    }
-
-    /// Foot `i`'s sink below where it touched, m (module docs, "The ground's sink").
-    pub fn sink(&self, i: usize) -> f64 {
-        self.sink[i]
     }
 
     /// One tick: predict with the IMU, correct with the stance feet (module docs).

@@ -48,9 +48,13 @@ fn standing_still_initialises_on_the_ground_and_stays() {
     assert_relative_eq!(e.position(), Vector3::new(0.0, 0.0, 0.48), epsilon = 1e-12);
     assert_relative_eq!(e.velocity(), Vector3::zeros(), epsilon = 1e-12);
     let d = e.covariance_diag();
-    // The height is observable through the kinematics; the horizontal velocity converges
-    // well below its initial 0.05 m/s, the vertical one (which trusts the kinematics less)
-    // below 0.02 m/s.
+    // The height is observable through the kinematics; the velocity converges well below its
+    // initial 0.05 m/s (the vertical one within 0.02 m/s whatever its kinematic noise).
+    eprintln!(
+        "standing: velocity std x {:.2e}, z {:.2e} m/s",
+        d[3].sqrt(),
+        d[5].sqrt()
+    );
     assert!(d[3].sqrt() < 0.01, "{d:?}");
     assert!(d[5].sqrt() < 0.02, "{d:?}");
     assert!(d[2].sqrt() < 0.02, "{d:?}");
