@@ -99,6 +99,32 @@ fn lockstep_run_recording_has_every_channel_with_schemas_and_every_tick() {
             "summary.json lacks summary.{field}: {summary}"
         );
     }
+    // `scripts/stalls` reads the recording independently of the summary: in lockstep every
+    // loop steps 0.5 ms of simulated time (no stall), and it counts the summary's loaded feet
+    // of the walk (the recording may hold a few ticks beyond the summary's end).
+    let out = Command::new(peer::python())
+        .arg(concat!(env!("CARGO_MANIFEST_DIR"), "/../scripts/stalls"))
+        .arg(&run_dir)
+        .arg("--json")
+        .output()
+        .expect("python runs scripts/stalls");
+    assert!(
+        out.status.success(),
+        "scripts/stalls: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let st: Value = serde_json::from_slice(&out.stdout).expect("scripts/stalls --json");
+    assert_eq!(st["stalls_controller"], 0, "{st}");
+    assert_eq!(st["stalls_plant"], 0, "{st}");
+    assert_eq!(st["loops"]["controller"]["max_ms"], 0.5, "{st}");
+    let (loaded, counted) = (
+        st["loaded_samples"].as_f64().unwrap(),
+        summary["summary"]["cone_samples"].as_f64().unwrap(),
+    );
+    assert!(
+        counted > 1000.0 && (loaded - counted).abs() <= 0.01 * counted,
+        "scripts/stalls counts {loaded} loaded samples, the summary {counted}"
+    );
     // And the figures of `husky plot` (their pixels are checked in tests/plot.rs).
     for fig in common::FIGURES {
         let p = run_dir.join("plots").join(fig);
