@@ -300,12 +300,22 @@ pub struct Estimator {
     /// Each foot's sink below the point where it touched, m, and its rate, m/s (module docs).
     sink: [f64; LEGS],
     sink_rate: [f64; LEGS],
+    /// The share of the way to `f_z / k` a sink goes in one tick, `1 - exp(-Ts k / d)` (1 with
+    /// no damping): fixed by the parameters, computed once.
+    sink_step: f64,
 }
 
 impl Estimator {
     /// A filter that initialises on its first update.
     pub fn new(prm: EstimatorParams) -> Self {
+        let (k, d) = (prm.ground_stiffness, prm.ground_damping);
+        let sink_step = if k > 0.0 && d > 0.0 {
+            -(-prm.ts * k / d).exp_m1()
+        } else {
+            1.0
+        };
         Self {
+            sink_step,
             prm,
             x: SVector::zeros(),
             p: SMatrix::zeros(),
@@ -447,11 +457,7 @@ impl Estimator {
             self.sink_rate = [0.0; LEGS];
             return;
         };
-        let alpha = if d > 0.0 {
-            -(-ts * k / d).exp_m1()
-        } else {
-            1.0
-        };
+        let alpha = self.sink_step;
         for i in 0..LEGS {
             let fi = if f[i].is_finite() { f[i].max(0.0) } else { 0.0 };
             let before = self.sink[i];
