@@ -174,7 +174,12 @@ impl HardwarePath {
         for cfg in &cfgs {
             buses.push(LockstepBus {
                 master: BusMaster::new(cfg).map_err(|e| hw(e.to_string()))?,
-                drives: runner::sim_drives_with(cfg, &q0, Motion::External),
+                drives: runner::sim_drives_with(
+                    cfg,
+                    &q0,
+                    Motion::External,
+                    crate::robot_sim::drive_sync_phase_ns(config),
+                ),
                 joints: cfg
                     .drives
                     .iter()

@@ -69,6 +69,15 @@ const MAX_CATCH_UP_TICKS: u64 = 8;
 /// The EMCY code of the fault SIGUSR1 injects (CiA 301 Table 21: continuous over-current).
 pub const INJECTED_FAULT_EMCY: u16 = 0x2310;
 
+/// The simulated drives' sync phase ([`husky_can_driver::sim::SimDriveParams::sync_phase_ns`]):
+/// one physics tick. The simulated robot sees every frame at its next tick, so a SYNC's
+/// set-points can reach a drive up to a tick after the SYNC; taken a tick after the drive's
+/// locked SYNC instant they are always there (docs/hil.md, "The drives' SYNC lock"). The
+/// lockstep hardware path (`husky sim --hil`) uses the same drives.
+pub fn drive_sync_phase_ns(config: &Config) -> u64 {
+    (1e9 / config.sim.rate_hz).round() as u64
+}
+
 /// The simulated autopilot as the robot sees it: the one place the Pixhawk side plugs in.
 pub trait Autopilot {
     /// At `now_ns`, after the plant's tick: `body` is what its IMU and attitude estimate
@@ -570,7 +579,12 @@ pub fn run(
                     .map_err(|e| ProcessError::FrontEnd(e.to_string()))?;
                 buses.push(SimBus {
                     transport,
-                    drives: runner::sim_drives_with(cfg, &q0, Motion::External),
+                    drives: runner::sim_drives_with(
+                        cfg,
+                        &q0,
+                        Motion::External,
+                        drive_sync_phase_ns(config),
+                    ),
                     joints: cfg
                         .drives
                         .iter()

@@ -456,15 +456,16 @@ pub fn sim_drives(cfg: &BusConfig) -> Vec<SimDrive> {
 /// Simulated drives for the nodes of `cfg`, each at rest at `initial_rad[joint]` (its absolute
 /// encoder reads it from power-on), reporting the configured rated torque.
 pub fn sim_drives_at(cfg: &BusConfig, initial_rad: &[f64; JOINTS]) -> Vec<SimDrive> {
-    sim_drives_with(cfg, initial_rad, Motion::Lag)
+    sim_drives_with(cfg, initial_rad, Motion::Lag, 0)
 }
 
 /// [`sim_drives_at`] with the given motion model ([`Motion::External`]: the simulated robot's
-/// physics moves the joints).
+/// physics moves the joints) and sync phase ([`SimDriveParams::sync_phase_ns`]).
 pub fn sim_drives_with(
     cfg: &BusConfig,
     initial_rad: &[f64; JOINTS],
     motion: Motion,
+    sync_phase_ns: u64,
 ) -> Vec<SimDrive> {
     cfg.drives
         .iter()
@@ -476,6 +477,7 @@ pub fn sim_drives_with(
                     initial_position_counts: d.scaling.rad_to_counts(rad).unwrap_or(0),
                     rated_torque_mnm: d.rated_torque_mnm,
                     motion,
+                    sync_phase_ns,
                     ..SimDriveParams::default()
                 },
             )

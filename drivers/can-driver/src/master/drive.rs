@@ -488,7 +488,7 @@ impl Drive {
             && !booting
             && !watchdog_stop
             && stop == StopMode::No;
-        self.update_target(free, wd);
+        self.update_target(free, wd, now, p.period_ns);
         self.controlword = cw;
         let t = self.target.to_le_bytes();
         let w = cw.to_le_bytes();
@@ -518,21 +518,29 @@ impl Drive {
         self.reset_after_boot = false;
     }
 
-    /// The target and velocity offset of this cycle's RPDOs (in [`Drive::cycle`]): the actual
-    /// position unless the drive is `free` to move; then the command while `wd` finds it fresh,
-    /// or the hold target.
-    fn update_target(&mut self, free: bool, wd: Watchdog) {
+    /// The target and velocity offset of this cycle's RPDOs (in [`Drive::cycle`], at `now`):
+    /// the actual position unless the drive is `free` to move; then the command while `wd`
+    /// finds it fresh, brought forward to `now` along its velocity (by its age, at most one
+    /// cycle `period_ns`: module docs, "Targets at the SYNC"), or the hold target.
+    fn update_target(&mut self, free: bool, wd: Watchdog, now: u64, period_ns: u64) {
         // The velocity offset is the command's only while its target is followed.
         self.velocity_offset = 0;
         if !free {
             self.target = self.position;
         } else {
             match self.command {
-                Target::Track(t, v) if wd == Watchdog::Fresh => {
-                    self.target = t;
-                    self.velocity_offset = v;
+                Target::Track {
+                    counts,
+                    offset,
+                    rate,
+                    stamp_ns,
+                } if wd == Watchdog::Fresh => {
+                    let age = now.saturating_sub(stamp_ns).min(period_ns);
+                    let t = f64::from(counts) + rate * age as f64 * 1e-9;
+                    self.target = t.round().clamp(f64::from(i32::MIN), f64::from(i32::MAX)) as i32;
+                    self.velocity_offset = offset;
                 }
-                Target::Track(..) => {}
+                Target::Track { .. } => {}
                 Target::None | Target::Hold => {
                     if self.hold_target.is_none() && self.enabled_tpdo {
                         self.hold_target = Some(self.position);

@@ -23,6 +23,15 @@
 //! - Targets: the actual position until the drive reports Operation Enabled; a hold target
 //!   (JointMode::Hold, or no command since enable) is latched from the first TPDO1 that reports
 //!   Operation Enabled, never from a position read before it.
+//! - Targets at the SYNC: a tracked command's position is brought to the cycle's instant along
+//!   the command's own velocity, `q + qd (t_sync - stamp)`, the age `t_sync - stamp` (from the
+//!   command's header stamp, CLOCK_MONOTONIC like the master's clock) taken between 0 and one
+//!   cycle. The controller commands at 2 kHz and the bus cycles at 500 Hz on clocks of their
+//!   own: a SYNC that falls near a controller tick takes the newest command in one cycle and
+//!   the one before in the next, so the targets sent without this step 3 or 5 ticks apart
+//!   instead of 4, a zigzag of 25 % in the rate of every stance joint (docs/hil.md, "Targets at
+//!   the SYNC"). A command with no stamp (0), or one from ahead of this clock, counts as made
+//!   at its arrival.
 //! - A drive in CiA 402 Fault is reported (drive_status::FAULT) and counted; it is reset (rising
 //!   edge of controlword bit 7) only on [`BusMaster::request_fault_reset`] (the operator's
 //!   SafetyAction::ResetFaults), never on its own, not even at boot. A fault that is still there
@@ -166,14 +175,24 @@ struct Drive {
 }
 
 /// What a drive's target follows once it is enabled.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[derive(Debug, Clone, Copy, PartialEq)]
 enum Target {
     /// No command since enable, or an e-stop cleared them: hold (latched after enable).
     None,
     /// JointMode::Hold: hold (latched after enable, or when Hold starts).
     Hold,
-    /// JointMode::Track: this target, counts, and this velocity offset, counts/s.
-    Track(i32, i32),
+    /// JointMode::Track: the command's position and velocity offset, and what the cycle needs
+    /// to bring its position to the SYNC's instant (module docs, "Targets at the SYNC").
+    Track {
+        /// The commanded position, counts.
+        counts: i32,
+        /// The velocity offset 0x60B1 sent with it, counts/s (0 when not mapped).
+        offset: i32,
+        /// The commanded velocity, counts/s.
+        rate: f64,
+        /// When the command was made (its header stamp), CLOCK_MONOTONIC ns.
+        stamp_ns: u64,
+    },
 }
 
 /// Timing and policy the drives share.
@@ -442,6 +461,13 @@ impl BusMaster {
         // command reaches here; should it come first, it holds.
         let hold = matches!(cmd.mode(), Some(JointMode::Hold | JointMode::EStop));
         let p_vo = self.p.velocity_offset;
+        // A stamp of 0 (unset) or from ahead of this clock: the command is as of its arrival.
+        let stamp = cmd.header.stamp_ns;
+        let stamp_ns = if stamp == 0 || stamp > now_ns {
+            now_ns
+        } else {
+            stamp
+        };
         if !hold {
             for d in &self.drives {
                 if d.cfg
@@ -466,14 +492,18 @@ impl BusMaster {
                     d.hold_target = None;
                 }
             } else if let Some(t) = d.cfg.scaling.rad_to_counts(cmd.position[d.cfg.joint.get()]) {
-                let w = d
+                let rate = d
                     .cfg
                     .scaling
-                    .rad_per_s_to_counts_per_s(cmd.velocity[d.cfg.joint.get()])
-                    .round();
+                    .rad_per_s_to_counts_per_s(cmd.velocity[d.cfg.joint.get()]);
                 // Finite (validated); saturated into the object's i32.
-                let v = w.clamp(f64::from(i32::MIN), f64::from(i32::MAX)) as i32;
-                d.command = Target::Track(t, if p_vo { v } else { 0 });
+                let v = rate.round().clamp(f64::from(i32::MIN), f64::from(i32::MAX)) as i32;
+                d.command = Target::Track {
+                    counts: t,
+                    offset: if p_vo { v } else { 0 },
+                    rate,
+                    stamp_ns,
+                };
             }
         }
         self.last_mode_hold = hold;

@@ -28,9 +28,15 @@
 //! - The CiA 402 state machine (Figure 13, Table 28 commands, Table 30 statusword), quick-stop
 //!   option code 6 (stay in Quick Stop Active, transition 16 allowed), fault reset on the rising
 //!   edge of controlword bit 7.
+//! - SYNC: the drive's cycle is locked to the SYNC as a servo drive's PLL locks it
+//!   (`sim/sync.rs`: 1/16 of each arrival's error, at most 2 us a cycle), and the set-points
+//!   that a SYNC actuates take effect `SimDriveParams::sync_phase_ns` after the locked instant,
+//!   not at the instant the frame happened to be seen: a SYNC seen late or early by the host's
+//!   jitter, or by the simulated robot's tick, starts its segment on the drive's own cycle.
 //! - Motion: in CSP the drive interpolates linearly from the previous target to the new one over
-//!   the interpolation period 0x60C2 (CiA 402 section 9.3.2, linear interpolation). Two models of
-//!   what follows that target ([`Motion`]):
+//!   the interpolation period 0x60C2 (CiA 402 section 9.3.2, linear interpolation), each segment
+//!   from the drive's cycle (above; a target written by SDO or an asynchronous RPDO at once).
+//!   Two models of what follows that target ([`Motion`]):
 //!   - [`Motion::Lag`] (the default, for the protocol tests): in Operation Enabled the position
 //!     follows the interpolated target with a first-order lag of time constant `lag_s` (exact
 //!     discretisation `1 - exp(-dt / lag)`); torque is proportional to the following error.
@@ -56,8 +62,10 @@ use crate::cia402::{DriveState, STATUS_WARNING, controlword};
 use crate::frame::{CanFrame, CobId, NodeId, ObjectIndex, Outbox};
 
 mod od;
+mod sync;
 
 use od::{Entry, default_od};
+use sync::SyncLock;
 
 /// ELMO Motion Control's CANopen vendor id (0x1018:01).
 pub const ELMO_VENDOR_ID: u32 = 0x0000_009A;
@@ -109,6 +117,10 @@ pub struct SimDriveParams {
     pub rated_torque_mnm: u32,
     /// What moves the position.
     pub motion: Motion,
+    /// The sync phase: how long after its locked SYNC instant the drive takes the set-points
+    /// that came with the SYNC, ns (module docs, "SYNC"). The simulated robot sets it to its
+    /// tick, which rounds every frame's arrival up to a tick; 0 takes them at the instant.
+    pub sync_phase_ns: u64,
 }
 
 impl Default for SimDriveParams {
@@ -120,6 +132,7 @@ impl Default for SimDriveParams {
             torque_permille_per_count: 0.05,
             rated_torque_mnm: 1000,
             motion: Motion::Lag,
+            sync_phase_ns: 0,
         }
     }
 }
@@ -143,6 +156,13 @@ pub struct SimDrive {
     /// Interpolation: from this target, starting at `interp_start_ns`, to `target`.
     interp_from: f64,
     interp_start_ns: u64,
+    /// The segment before it: (from, to, start). It still holds before `interp_start_ns`,
+    /// which can lie ahead of now by the sync phase.
+    interp_prev: (f64, f64, u64),
+    /// The drive's cycle locked to the SYNC.
+    sync_lock: SyncLock,
+    /// While a SYNC actuates its RPDOs: the instant their set-points take effect.
+    actuate_at_ns: Option<u64>,
     last_ns: Option<u64>,
     next_heartbeat_ns: u64,
     heartbeat_on: bool,
@@ -181,6 +201,13 @@ impl SimDrive {
             target: params.initial_position_counts,
             interp_from: f64::from(params.initial_position_counts),
             interp_start_ns: 0,
+            interp_prev: (
+                f64::from(params.initial_position_counts),
+                f64::from(params.initial_position_counts),
+                0,
+            ),
+            sync_lock: SyncLock::default(),
+            actuate_at_ns: None,
             last_ns: None,
             next_heartbeat_ns: 0,
             heartbeat_on: true,
@@ -386,6 +413,7 @@ impl SimDrive {
         self.nmt = None;
         self.pending_rpdo = [None; 4];
         self.sync_count = 0;
+        self.sync_lock.reset();
         self.boot_at_ns = Some(now + self.params.boot_delay_ns);
         // 0x1016 is back to its default (off): nothing is guarded, a lost heartbeat is no
         // longer a cause.
@@ -447,19 +475,39 @@ impl SimDrive {
         if period <= 0.0 {
             return to;
         }
-        let k = (now.saturating_sub(self.interp_start_ns) as f64 / period).min(1.0);
-        self.interp_from + (to - self.interp_from) * k
+        let (from, to, start) = if now < self.interp_start_ns {
+            self.interp_prev
+        } else {
+            (self.interp_from, to, self.interp_start_ns)
+        };
+        let k = (now.saturating_sub(start) as f64 / period).min(1.0);
+        from + (to - from) * k
     }
 
-    fn set_target(&mut self, t: i32, now: u64) {
-        self.interp_from = self.interpolated_target(now);
-        self.interp_start_ns = now;
+    /// A new target whose segment starts at `start` (now, or the locked SYNC instant plus the
+    /// sync phase), from where the current path is then.
+    fn set_target(&mut self, t: i32, start: u64) {
+        let from = self.interpolated_target(start);
+        self.interp_prev = (
+            self.interp_from,
+            f64::from(self.target),
+            self.interp_start_ns,
+        );
+        self.interp_from = from;
+        self.interp_start_ns = start;
         self.target = t;
     }
 
     fn hold_position(&mut self) {
         self.target = self.position_counts();
         self.interp_from = f64::from(self.target);
+        self.interp_prev = (self.interp_from, self.interp_from, 0);
+        self.interp_start_ns = 0;
+    }
+
+    /// Restarts of the drive's SYNC lock (a phase jump of the master's schedule).
+    pub fn sync_relocks(&self) -> u64 {
+        self.sync_lock.relocks()
     }
 
     /// CiA 402 Figure 13 transitions for controlword `cw` (commands per Table 28).
@@ -535,11 +583,15 @@ impl SimDrive {
 
     fn on_sync(&mut self, now: u64, out: &mut Outbox) {
         self.integrate(now);
+        let period = self.interpolation_ns().round() as u64;
+        let locked = self.sync_lock.on_sync(now, period);
+        self.actuate_at_ns = Some(locked + self.params.sync_phase_ns);
         for k in 0..4 {
             if let Some(f) = self.pending_rpdo[k].take() {
                 self.actuate_rpdo(k, &f, out);
             }
         }
+        self.actuate_at_ns = None;
         self.sync_count = self.sync_count.wrapping_add(1);
         self.refresh_od();
         for k in 0..4u16 {

@@ -198,8 +198,9 @@ impl SimDrive {
         match (idx, obj.sub) {
             (0x6040, 0) => self.apply_controlword(v as u16),
             (0x607A, 0) if self.state == DriveState::OperationEnabled => {
-                let now = self.last_ns.unwrap_or(0);
-                self.set_target(v as i32, now);
+                // A SYNC's set-points at the drive's cycle; any other write at once.
+                let start = self.actuate_at_ns.unwrap_or(self.last_ns.unwrap_or(0));
+                self.set_target(v as i32, start);
             }
             // CSP, CSV and CST are the cyclic modes an ELMO drive offers over CANopen.
             (0x6060, 0) if !matches!(v as u8 as i8, 8..=10) => {
