@@ -3,11 +3,21 @@
 //!
 //! Three paths, each from a stamp to the moment the simulated robot acts on the value:
 //!
-//! 1. **JointCommand -> drive target**: the command's header stamp (the controller tick's
-//!    `CLOCK_MONOTONIC` wake time) to the SYNC at which a simulated drive actuates the RPDO
-//!    carrying its target (CiA 402 CSP: a synchronous RPDO takes effect at the next SYNC). Per
-//!    bus: the targets of the bus's drives, in counts, are matched to the commands' positions
-//!    converted with each drive's scaling (as the CAN driver converts them).
+//! 1. **JointCommand -> drive target**: from the instant a target stands for to the SYNC at
+//!    which a simulated drive actuates the RPDO carrying it (CiA 402 CSP: a synchronous RPDO
+//!    takes effect at the next SYNC). The CAN driver sends a moving joint's command brought
+//!    forward to its cycle's instant along the command's velocity (`q + qd age`, the age at
+//!    most a cycle; can-driver master docs, "Targets at the SYNC"), so a target stands for the
+//!    commanded trajectory at `stamp + age`. Per bus, the targets of the bus's drives, in
+//!    counts, are matched to the commands' positions and velocities converted with each
+//!    drive's scaling (as the CAN driver converts them): a command matches when one age in
+//!    `0..=`[`MAX_AGE_NS`] brings every joint of the bus to its target within
+//!    [`FIT_COUNTS`]; the age comes from the bus's fastest joint. On a steady ramp several
+//!    consecutive commands match, each with its own age, and all name the same instant (to
+//!    within [`INSTANT_TOL_NS`], else `ambiguous`); the newest command's is taken. A bus whose
+//!    joints all stand still (none moves [`FIT_COUNTS`] in [`MAX_AGE_NS`]) has no age to find:
+//!    its targets are matched to the commands' positions exactly, and the latency counts from
+//!    the stamp of the run's first command, as paths 3's values do.
 //! 2. **Attitude -> tick**: the simulated Pixhawk's ATTITUDE_QUATERNION (the time it went to
 //!    the socket) to the end of the first controller tick that stepped on a BodyState carrying
 //!    that attitude (the tick's stamp plus its `compute_ns`; the tick names its BodyState by
@@ -53,6 +63,15 @@ pub const ATTITUDE_RING: usize = 256;
 pub const THRUST_TOL_N: f64 = 1e-4;
 /// Two quaternion components are the same within this (the attitude crosses MAVLink as f32).
 pub const QUAT_TOL: f64 = 1e-6;
+/// The longest a command is brought forward, as path 1 searches it: two cycles of the shipped
+/// 500 Hz bus (the CAN driver stops at one).
+pub const MAX_AGE_NS: u64 = 4_000_000;
+/// A command's extrapolation and a target agree within this, counts (the command's and the
+/// target's rounding, and the age's from the fastest joint: 1 count at most).
+pub const FIT_COUNTS: f64 = 1.5;
+/// The instants the matching commands name agree within this, ns, or within the time the
+/// bus's fastest joint takes to move 2 [`FIT_COUNTS`] (the counts' rounding, in time).
+pub const INSTANT_TOL_NS: u64 = 50_000;
 
 /// A fixed-bin latency histogram (module docs).
 #[derive(Debug, Clone)]
@@ -272,10 +291,44 @@ fn unique<'a, T: 'a>(
 
 #[derive(Debug, Clone, Copy)]
 struct JointEntry {
-    seq: u64,
     stamp_ns: u64,
     /// Per joint: the target in counts as the CAN driver converts it (i32::MIN: no drive).
     counts: [i32; JOINTS],
+    /// Per joint: the commanded velocity, counts/s (0: no drive).
+    rate: [f64; JOINTS],
+}
+
+impl JointEntry {
+    /// The age that brings this command to `targets` along its velocities, and the fastest
+    /// joint's rate (module docs, path 1): `Some(None)` when no joint of the bus moves enough
+    /// to tell an age (a match of the positions alone), `None` when no age in range fits every
+    /// joint.
+    fn age_to(
+        &self,
+        targets: impl Iterator<Item = (usize, i32)> + Clone,
+    ) -> Option<Option<(f64, f64)>> {
+        let max_age = MAX_AGE_NS as f64 * 1e-9;
+        let fastest = targets
+            .clone()
+            .map(|(j, _)| j)
+            .max_by(|a, b| self.rate[*a].abs().total_cmp(&self.rate[*b].abs()))?;
+        let r = self.rate[fastest];
+        if r.abs() * max_age < FIT_COUNTS {
+            let still = targets.clone().all(|(j, t)| self.counts[j] == t);
+            return still.then_some(None);
+        }
+        let t_fast = targets.clone().find(|(j, _)| *j == fastest)?.1;
+        let age = (f64::from(t_fast) - f64::from(self.counts[fastest])) / r;
+        let tol = FIT_COUNTS / r.abs();
+        if !(-tol..=max_age + tol).contains(&age) {
+            return None;
+        }
+        let age = age.clamp(0.0, max_age);
+        let fits = targets.clone().all(|(j, t)| {
+            (f64::from(t) - f64::from(self.counts[j]) - self.rate[j] * age).abs() <= FIT_COUNTS
+        });
+        fits.then_some(Some((age, r.abs())))
+    }
 }
 
 #[derive(Debug, Clone, Copy)]
@@ -323,8 +376,8 @@ impl Path {
 pub struct Probe {
     scaling: [Option<JointScaling>; JOINTS],
     joint_ring: Ring<JointEntry>,
-    /// Per bus: the newest command counted.
-    joint_last: Vec<u64>,
+    /// Per bus: the instant the newest counted target stood for.
+    joint_last_at: Vec<Option<u64>>,
     joint: Path,
     thrust_ring: Ring<ThrustEntry>,
     thrust_last: u64,
@@ -345,12 +398,12 @@ impl Probe {
             joint_ring: Ring::new(
                 COMMAND_RING,
                 JointEntry {
-                    seq: 0,
                     stamp_ns: 0,
                     counts: [i32::MIN; JOINTS],
+                    rate: [0.0; JOINTS],
                 },
             ),
-            joint_last: vec![0; buses],
+            joint_last_at: vec![None; buses],
             joint: Path::default(),
             thrust_ring: Ring::new(
                 COMMAND_RING,
@@ -391,15 +444,17 @@ impl Probe {
             return;
         }
         let mut counts = [i32::MIN; JOINTS];
+        let mut rate = [0.0; JOINTS];
         for (j, s) in self.scaling.iter().enumerate() {
             if let Some(s) = s {
                 counts[j] = s.rad_to_counts(c.position[j]).unwrap_or(i32::MIN);
+                rate[j] = s.rad_per_s_to_counts_per_s(c.velocity[j]);
             }
         }
         self.joint_ring.push(JointEntry {
-            seq: c.header.seq,
             stamp_ns: c.header.stamp_ns,
             counts,
+            rate,
         });
     }
 
@@ -411,17 +466,47 @@ impl Probe {
         targets: impl Iterator<Item = (usize, i32)> + Clone,
         now_ns: u64,
     ) {
-        let m = first_of_run(&self.joint_ring, |e| {
-            e.stamp_ns <= now_ns && targets.clone().all(|(j, t)| e.counts[j] == t)
-        });
-        let last = &mut self.joint_last[bus];
+        // The newest command that fits names the instant; every other that fits must agree.
+        let mut newest: Option<(u64, bool)> = None;
+        let (mut lo, mut hi) = (u64::MAX, 0u64);
+        let mut tol = INSTANT_TOL_NS;
+        let mut at_oldest = false;
+        for (i, e) in self.joint_ring.newest_first().enumerate() {
+            if e.stamp_ns > now_ns {
+                continue;
+            }
+            let Some(age) = e.age_to(targets.clone()) else {
+                continue;
+            };
+            let Some((age, rate)) = age else {
+                // Standing still: the positions alone, from the run's first command.
+                newest.get_or_insert((e.stamp_ns, true));
+                continue;
+            };
+            let at = e.stamp_ns + (age * 1e9).round() as u64;
+            tol = tol.max((2.0 * FIT_COUNTS / rate * 1e9) as u64);
+            newest.get_or_insert((at, false));
+            lo = lo.min(at);
+            hi = hi.max(at);
+            at_oldest |= i + 1 == self.joint_ring.buf.len();
+        }
+        let m = match newest {
+            None => Ok(None),
+            Some((_, true)) => first_of_run(&self.joint_ring, |e| {
+                e.stamp_ns <= now_ns && targets.clone().all(|(j, t)| e.counts[j] == t)
+            })
+            .map(|m| m.map(|e| e.stamp_ns)),
+            Some((at, false)) if hi - lo <= tol && !at_oldest => Ok(Some(at)),
+            Some(_) => Err(()),
+        };
         match m {
             Err(()) => self.joint.ambiguous += 1,
             Ok(None) => self.joint.unmatched += 1,
-            Ok(Some(e)) if e.seq <= *last => self.joint.repeated += 1,
-            Ok(Some(e)) => {
-                *last = e.seq;
-                self.joint.hist.record(now_ns - e.stamp_ns);
+            // The same instant again: the driver resent a target (a joint standing still).
+            Ok(Some(at)) if self.joint_last_at[bus] == Some(at) => self.joint.repeated += 1,
+            Ok(Some(at)) => {
+                self.joint_last_at[bus] = Some(at);
+                self.joint.hist.record(now_ns.saturating_sub(at));
             }
         }
     }
@@ -596,6 +681,66 @@ mod tests {
         assert_eq!(r.latency.max_us, 4500.0);
         assert_eq!(r.latency.p50_us, 1010.0); // 1 ms lies in the bin [1000, 1010) us
         assert_eq!((r.repeated, r.unmatched, r.ambiguous), (1, 1, 1));
+    }
+
+    /// Commands on a ramp at 2 kHz, and targets the way the CAN driver makes them: a command
+    /// brought forward to the cycle's instant along its velocity. The latency counts from that
+    /// instant, whichever of the ramp's commands the driver happened to take; a target off the
+    /// ramp matches nothing.
+    #[test]
+    fn moving_targets_count_from_the_instant_they_stand_for() {
+        // The shipped drives' units: 2^17 counts a turn, 9:1.
+        let s = JointScaling::new(131_072, 9.0, 1, 0, 0);
+        let mut scaling = [None; JOINTS];
+        scaling[0] = Some(s);
+        scaling[1] = Some(s);
+        let mut p = Probe::new(scaling, 1);
+        let mut c = JointCommand::zeroed();
+        c.header = ipc_types::Header::new(ipc_types::Source::Software, 7, 0, 0);
+        c.mode = JointMode::Track as u32;
+        let (w0, w1) = (2.0, -0.5);
+        c.velocity[0] = w0;
+        c.velocity[1] = w1;
+        let at = |t: f64| (0.3 + w0 * t, -0.2 + w1 * t);
+        for k in 1..=40u64 {
+            let t = k as f64 * 0.5e-3;
+            c.header.seq = k;
+            c.header.stamp_ns = k * 500_000;
+            (c.position[0], c.position[1]) = at(t);
+            c.validate().expect("a valid command");
+            p.joint_command(&c);
+        }
+        // The driver's cycle at 10.3 ms took command 20 (10.0 ms) and brought it 0.3 ms on;
+        // the drives actuate it at 12.3 ms: 2.0 ms after the instant it stands for.
+        let target = |k: u64, age_s: f64| {
+            let (a, b) = at(k as f64 * 0.5e-3);
+            // As the CAN driver: the command's counts, brought forward, rounded.
+            let f = |q: f64, w: f64| {
+                let c = f64::from(s.rad_to_counts(q).expect("in range"));
+                (c + s.rad_per_s_to_counts_per_s(w) * age_s).round() as i32
+            };
+            [(0usize, f(a, w0)), (1usize, f(b, w1))]
+        };
+        p.drive_targets(0, target(20, 0.3e-3).into_iter(), 12_300_000);
+        // The next cycle, at 12.3 ms, took command 23 (11.5 ms) and brought it 0.8 ms on; the
+        // drives actuate it at 14.3 ms.
+        p.drive_targets(0, target(23, 0.8e-3).into_iter(), 14_300_000);
+        // Resent unchanged: not counted again.
+        p.drive_targets(0, target(23, 0.8e-3).into_iter(), 16_300_000);
+        // Off the ramp by 50 counts on one joint: no command fits.
+        let mut off = target(30, 0.2e-3);
+        off[1].1 += 50;
+        p.drive_targets(0, off.into_iter(), 17_300_000);
+        let r = p.report().joint_command_to_drive;
+        assert_eq!((r.repeated, r.unmatched, r.ambiguous), (1, 1, 0));
+        assert_eq!(r.latency.count, 2);
+        // Both 2.0 ms, to within a count of the fastest joint in time (at 2 rad/s: 3 us).
+        assert!(
+            (r.latency.max_us - 2000.0).abs() < 5.0,
+            "{}",
+            r.latency.max_us
+        );
+        assert!((1990.0..=2010.0).contains(&r.latency.p50_us));
     }
 
     #[test]
