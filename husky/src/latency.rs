@@ -17,7 +17,7 @@
 //!    within [`INSTANT_TOL_NS`], else `ambiguous`); the newest command's is taken. A bus whose
 //!    joints all stand still (none moves [`FIT_COUNTS`] in [`MAX_AGE_NS`]) has no age to find:
 //!    its targets are matched to the commands' positions exactly, and the latency counts from
-//!    the stamp of the run's first command, as paths 3's values do.
+//!    the stamp of the run's first command, as path 3's values do.
 //! 2. **Attitude -> tick**: the simulated Pixhawk's ATTITUDE_QUATERNION (the time it went to
 //!    the socket) to the end of the first controller tick that stepped on a BodyState carrying
 //!    that attitude (the tick's stamp plus its `compute_ns`; the tick names its BodyState by
@@ -27,8 +27,8 @@
 //!    decoding of the thrust message that carries it (its commanded thrust, before the fan lag),
 //!    matched by value.
 //!
-//! Paths 1 and 3 measure the latency of a commanded value: from the first command that
-//! carries it to the robot's acting on it. The controller holds values over several ticks (its
+//! Path 3 (and path 1 on a bus standing still) measures the latency of a commanded value: from
+//! the first command that carries it to the robot's acting on it. The controller holds values over several ticks (its
 //! thrust changes with each new BodyState, at 250 Hz, so about every 8th command), and the CAN
 //! driver (500 Hz) and the bridge (100 Hz) forward the newest command when they run: a value is
 //! matched to the one run of consecutive commands that carries it, and the latency counts from
@@ -38,8 +38,8 @@
 //! have begun before the ring's oldest entry, is `ambiguous` and left out. Path 2 matches each
 //! BodyState to the one sent quaternion of its value (several: `ambiguous`). An arrival that
 //! matches nothing is `unmatched` (Hold targets, the drives' own hold, a value older than the
-//! ring), a later arrival of a value already counted (the CAN driver resends its newest target
-//! every cycle, the bridge its newest thrust) `repeated`. Only the first arrival is a latency.
+//! ring), a later arrival of a value already counted (the CAN driver resends a standing
+//! joint's target every cycle, the bridge its newest thrust) `repeated`. Only the first arrival is a latency.
 //!
 //! Everything is preallocated at start: the rings of recent commands and the histograms (fixed
 //! [`BIN_NS`] bins up to [`BINS`] x [`BIN_NS`] = 100 ms, and an overflow bin). Recording and
