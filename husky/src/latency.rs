@@ -27,19 +27,20 @@
 //!    decoding of the thrust message that carries it (its commanded thrust, before the fan lag),
 //!    matched by value.
 //!
-//! Path 3 (and path 1 on a bus standing still) measures the latency of a commanded value: from
-//! the first command that carries it to the robot's acting on it. The controller holds values over several ticks (its
-//! thrust changes with each new BodyState, at 250 Hz, so about every 8th command), and the CAN
-//! driver (500 Hz) and the bridge (100 Hz) forward the newest command when they run: a value is
-//! matched to the one run of consecutive commands that carries it, and the latency counts from
-//! the run's first command. It includes the wait for the driver's or the bridge's next cycle
-//! where the value lived long enough to wait (a value replaced before the next cycle is never
-//! sent: it has no latency). A value that two separate runs in the ring share, or a run that may
-//! have begun before the ring's oldest entry, is `ambiguous` and left out. Path 2 matches each
-//! BodyState to the one sent quaternion of its value (several: `ambiguous`). An arrival that
-//! matches nothing is `unmatched` (Hold targets, the drives' own hold, a value older than the
-//! ring), a later arrival of a value already counted (the CAN driver resends a standing
-//! joint's target every cycle, the bridge its newest thrust) `repeated`. Only the first arrival is a latency.
+//! Path 3 (and path 1 on a bus standing still) measures the latency of a commanded value: from the
+//! first command that carries it to the robot's acting on it. The controller holds values over
+//! several ticks (its thrust changes with each new BodyState, at 250 Hz, so about every 8th
+//! command), and the CAN driver (500 Hz) and the bridge (100 Hz) forward the newest command when
+//! they run: a value is matched to the one run of consecutive commands that carries it, and the
+//! latency counts from the run's first command. It includes the wait for the driver's or the
+//! bridge's next cycle where the value lived long enough to wait (a value replaced before the next
+//! cycle is never sent: it has no latency). A value that two separate runs in the ring share, or a
+//! run that may have begun before the ring's oldest entry, is `ambiguous` and left out. Path 2
+//! matches each BodyState to the one sent quaternion of its value (several: `ambiguous`). An
+//! arrival that matches nothing is `unmatched` (Hold targets, the drives' own hold, a value older
+//! than the ring), a later arrival of a value already counted (the CAN driver resends a standing
+//! joint's target every cycle, the bridge its newest thrust) `repeated`. Only the first arrival is
+//! a latency.
 //!
 //! Everything is preallocated at start: the rings of recent commands and the histograms (fixed
 //! [`BIN_NS`] bins up to [`BINS`] x [`BIN_NS`] = 100 ms, and an overflow bin). Recording and
