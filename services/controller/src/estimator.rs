@@ -131,14 +131,11 @@ fn skew(a: &Vector3<f64>) -> Matrix3<f64> {
     Matrix3::new(0.0, -a.z, a.y, a.z, 0.0, -a.x, -a.y, a.x, 0.0)
 }
 
-/// The states the corrections keep: p, v, the bias and the feet in contact, as index ranges.
-/// A foot in the air is re-placed under the body at the end of every update (its state and its
-/// rows and columns of `P`, from the body's), so updating it in between would be thrown away: the
-/// live block's values never read it, and it is left out of the N x N work.
+/// The states the end-of-tick symmetrisation keeps: p, v, the bias and the feet in contact. A
+/// foot in the air is re-placed under the body at the end of every update (its state and its
+/// rows and columns of `P`, from the body's), so its block is left out of that work.
 #[derive(Debug, Clone, Copy)]
 struct Live {
-    ranges: [(usize, usize); 1 + LEGS],
-    n_ranges: usize,
     index: [usize; N],
     n: usize,
 }
@@ -146,15 +143,11 @@ struct Live {
 impl Live {
     fn new(contact: u32) -> Self {
         let mut live = Self {
-            ranges: [(0, 0); 1 + LEGS],
-            n_ranges: 0,
             index: [0; N],
             n: 0,
         };
         let feet = (0..LEGS).filter(|i| contact & (1 << i) != 0);
         for (lo, hi) in core::iter::once((0, foot(0))).chain(feet.map(|i| (foot(i), foot(i) + 3))) {
-            live.ranges[live.n_ranges] = (lo, hi);
-            live.n_ranges += 1;
             for k in lo..hi {
                 live.index[live.n] = k;
                 live.n += 1;
@@ -163,42 +156,78 @@ impl Live {
         live
     }
 
-    fn ranges(&self) -> &[(usize, usize)] {
-        &self.ranges[..self.n_ranges]
-    }
-
     fn indices(&self) -> &[usize] {
         &self.index[..self.n]
     }
 }
 
-/// `P -= K B^T` on the live block, for N x 3 `K = B S^-1` and `B = P H^T`, in place, with no
-/// temporary: the 2 kHz tick's largest product. `K B^T = B S^-1 B^T` is symmetric (`S` is), so
-/// only the upper triangle is computed and each element is mirrored: half the multiply-adds,
-/// and the block stays exactly symmetric. Each element sums its three products in the order
-/// `K * B^T` does in nalgebra (first, second, third).
+/// `P -= K B^T`, for N x 3 `K = B S^-1` and `B = P H^T`, in place, with no temporary: the
+/// 2 kHz tick's largest product. `K B^T = B S^-1 B^T` is symmetric (`S` is), so only the upper
+/// triangle is computed and each element is mirrored: half the multiply-adds, and the matrix
+/// stays exactly symmetric. Each element sums its three products in the order `K * B^T` does in
+/// nalgebra (first, second, third).
+///
+/// The whole triangle, not only the live block: a foot in the air is re-placed at the end of the
+/// update (its rows and columns of `P` overwritten from the body's), and no live element reads
+/// it, so what it gets here is thrown away; in exchange every column's upper part is one
+/// contiguous run (it vectorises: two lanes, four with AVX2) and the loops have no ranges to
+/// walk (the per-range version spent more on its loops than on its products). With `avx2`
+/// (detected on this CPU by the caller) the same code is compiled for AVX2, without FMA, so it
+/// rounds exactly as the portable build.
 fn rank3_downdate(
     p: &mut SMatrix<f64, N, N>,
     k: &SMatrix<f64, N, 3>,
     b: &SMatrix<f64, N, 3>,
-    live: &Live,
+    avx2: bool,
+) {
+    #[cfg(target_arch = "x86_64")]
+    if avx2 {
+        // SAFETY: the caller detected AVX2 on this CPU.
+        unsafe { rank3_downdate_avx2(p, k, b) };
+        return;
+    }
+    let _ = avx2;
+    rank3_downdate_portable(p, k, b);
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+fn rank3_downdate_avx2(p: &mut SMatrix<f64, N, N>, k: &SMatrix<f64, N, 3>, b: &SMatrix<f64, N, 3>) {
+    rank3_downdate_portable(p, k, b);
+}
+
+#[inline(always)]
+fn rank3_downdate_portable(
+    p: &mut SMatrix<f64, N, N>,
+    k: &SMatrix<f64, N, 3>,
+    b: &SMatrix<f64, N, 3>,
 ) {
     let (k0, rest) = k.as_slice().split_at(N);
     let (k1, k2) = rest.split_at(N);
     let pm = p.as_mut_slice();
-    for &j in live.indices() {
+    for j in 0..N {
         let (b0, b1, b2) = (b[(j, 0)], b[(j, 1)], b[(j, 2)]);
-        for &(lo, hi) in live.ranges() {
-            if lo > j {
-                break;
-            }
-            // Rows lo..=j of column j (the ranges ascend), then the same values into row j.
-            for i in lo..hi.min(j + 1) {
-                let v = pm[j * N + i] - (k0[i] * b0 + k1[i] * b1 + k2[i] * b2);
-                pm[j * N + i] = v;
-                pm[i * N + j] = v;
-            }
+        // Column j's rows 0..=j; the columns 0..j before it hold row j's mirror.
+        let (before, after) = pm.split_at_mut(j * N);
+        let n = j + 1;
+        let (c, a0, a1, a2) = (&mut after[..n], &k0[..n], &k1[..n], &k2[..n]);
+        for t in 0..n {
+            c[t] -= a0[t] * b0 + a1[t] * b1 + a2[t] * b2;
         }
+        for (column, &v) in before.chunks_exact_mut(N).zip(&c[..j]) {
+            column[j] = v;
+        }
+    }
+}
+
+fn avx2_available() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        std::arch::is_x86_feature_detected!("avx2")
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        false
     }
 }
 
@@ -303,6 +332,8 @@ pub struct Estimator {
     /// The share of the way to `f_z / k` a sink goes in one tick, `1 - exp(-Ts k / d)` (1 with
     /// no damping): fixed by the parameters, computed once.
     sink_step: f64,
+    /// AVX2 on this CPU (the covariance downdate's four-lane build, [`rank3_downdate`]).
+    avx2: bool,
 }
 
 impl Estimator {
@@ -316,6 +347,7 @@ impl Estimator {
         };
         Self {
             sink_step,
+            avx2: avx2_available(),
             prm,
             x: SVector::zeros(),
             p: SMatrix::zeros(),
@@ -409,7 +441,7 @@ impl Estimator {
             }
             // The foot stands its sink below its state (where it touched).
             let y = rw + Vector3::new(0.0, 0.0, self.sink[i]) - (self.foot(i) - self.position());
-            self.correct(&pht, &hph, &r_pos, &y, &live);
+            self.correct(&pht, &hph, &r_pos, &y);
             // Velocity: z = -R (w x r_i + rdot_i), h(x) = v + M b with M = R skew(r_i) (the
             // gyroscope reads w + b: -R ((w + b) x r) = -R (w x r) + R (r x b)).
             // The foot moves down at its sink's rate: v = -R (w x r_i + rdot_i) - sink' e_z.
@@ -421,7 +453,7 @@ impl Estimator {
             let hph: Matrix3<f64> =
                 pht.fixed_rows::<3>(V).into_owned() + m * pht.fixed_rows::<3>(B);
             let y = vz - (self.velocity() + m * self.gyro_bias());
-            self.correct(&pht, &hph, &r_vel, &y, &live);
+            self.correct(&pht, &hph, &r_vel, &y);
         }
         symmetrise(&mut self.p, &live);
         for i in 0..LEGS {
@@ -554,7 +586,6 @@ impl Estimator {
         hph: &Matrix3<f64>,
         var: &Vector3<f64>,
         y: &Vector3<f64>,
-        live: &Live,
     ) {
         let s = hph + Matrix3::from_diagonal(var);
         let Some(s_inv) = s.try_inverse() else {
@@ -562,7 +593,7 @@ impl Estimator {
         };
         let k = pht * s_inv;
         self.x += k * y;
-        rank3_downdate(&mut self.p, &k, pht, live);
+        rank3_downdate(&mut self.p, &k, pht, self.avx2);
     }
 }
 
