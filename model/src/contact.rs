@@ -383,7 +383,7 @@ impl ContactSolver {
             if due && !polished {
                 polished = true;
                 let exact = if shear {
-                    self.direct_compliant(&rows, &mut lam)
+                    self.direct_compliant(&rows, &mut lam, (dv, dw))
                 } else {
                     self.direct(&rows, &mut lam)
                 };

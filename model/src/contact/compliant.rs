@@ -31,7 +31,6 @@ use nalgebra::{Matrix3, Vector3};
 use super::block6::{self, Blocks};
 use super::{ContactSolver, DIRECT_ITERATIONS, KickRows, Mode};
 use crate::LEGS;
-use crate::dynamics::skew;
 
 /// What the stick row's linearised damper may miss, relative to that axis's friction bound
 /// `s L_n`, before the solve is repeated about its own solution.
@@ -39,12 +38,13 @@ const LINEARISATION_SETTLED: f64 = 1e-7;
 
 impl ContactSolver {
     /// The exact solution of the compliant kick `rows` for the modes the impulses `lam` show
-    /// (the module docs); writes the impulses to `lam`. `None` if it does not settle in a few
-    /// iterations.
+    /// (the module docs), with `(dv0, dw0)` the body's velocity change of `lam`; writes the
+    /// impulses to `lam`. `None` if it does not settle in a few iterations.
     pub(super) fn direct_compliant(
         &self,
         rows: &KickRows,
         lam: &mut [[f64; 3]; LEGS],
+        (dv0, dw0): (Vector3<f64>, Vector3<f64>),
     ) -> Option<(Vector3<f64>, Vector3<f64>)> {
         let KickRows {
             h,
@@ -63,12 +63,6 @@ impl ContactSolver {
         // The stick rows' product `L_n u_a` is linearised (Newton) about the last iterate:
         // `scale` is its normal impulse, `lin_u` its tangential foot velocity.
         let mut lin_u = [[0.0; 2]; LEGS];
-        let (mut dv0, mut dw0) = (Vector3::zeros(), Vector3::zeros());
-        for i in 0..LEGS {
-            let l = Vector3::from(lam[i]);
-            dv0 += l * self.inv_mass;
-            dw0 += iw * Vector3::from(feet[i].rho).cross(&l);
-        }
         for i in 0..LEGS {
             if !active[i] {
                 continue;
@@ -136,12 +130,7 @@ impl ContactSolver {
                 // `J = [I, -X]` with `X = [rho]x`: `M dnu = sum J^T L` leaves the blocks
                 // `m I - K`, `K X`, `-X K`, `I_w + X K X` and the right-hand side `(alpha, X alpha)`.
                 let rho = Vector3::from(feet[i].rho);
-                let x = skew(&rho);
-                let xk = x * kf;
-                a.p -= kf;
-                a.q += kf * x;
-                a.r -= xk;
-                a.t += xk * x;
+                add_foot_blocks(&mut a, &kf, &rho);
                 a.b1 += alpha;
                 a.b2 += rho.cross(&alpha);
             }
@@ -215,5 +204,106 @@ impl ContactSolver {
             }
         }
         None
+    }
+}
+
+/// One foot's share of the kick's blocks, `P -= K`, `Q += K X`, `R -= X K`, `T += X K X` with
+/// `X = [rho]x`, for its impulse rows `K` (rows x, y, n; columns the velocity components), which
+/// has only five entries that can be non-zero: the diagonal and the tangential rows' pull on the
+/// normal velocity, `K[0][2]` and `K[1][2]`. Written out over those and the skew matrix's six,
+/// instead of three general 3 x 3 products (81 multiplications; 36 here).
+#[inline(always)]
+fn add_foot_blocks(a: &mut Blocks, kf: &Matrix3<f64>, rho: &Vector3<f64>) {
+    let (kx, ky, kn) = (kf[(0, 0)], kf[(1, 1)], kf[(2, 2)]);
+    let (kxn, kyn) = (kf[(0, 2)], kf[(1, 2)]);
+    debug_assert!(
+        kf[(1, 0)] == 0.0 && kf[(2, 0)] == 0.0 && kf[(0, 1)] == 0.0 && kf[(2, 1)] == 0.0,
+        "a foot's impulse rows couple only to their own axis and the normal: {kf}"
+    );
+    let (rx, ry, rz) = (rho.x, rho.y, rho.z);
+    // X = [[0, -rz, ry], [rz, 0, -rx], [-ry, rx, 0]].
+    // K X: row 0 = kx X[0] + kxn X[2], row 1 = ky X[1] + kyn X[2], row 2 = kn X[2].
+    let kxm = Matrix3::new(
+        -kxn * ry,
+        -kx * rz + kxn * rx,
+        kx * ry,
+        ky * rz - kyn * ry,
+        kyn * rx,
+        -ky * rx,
+        -kn * ry,
+        kn * rx,
+        0.0,
+    );
+    // X K: column 0 = kx X[:,0], column 1 = ky X[:,1], column 2 = kxn X[:,0] + kyn X[:,1] + kn X[:,2].
+    let xk = Matrix3::new(
+        0.0,
+        -ky * rz,
+        -kyn * rz + kn * ry,
+        kx * rz,
+        0.0,
+        kxn * rz - kn * rx,
+        -kx * ry,
+        ky * rx,
+        -kxn * ry + kyn * rx,
+    );
+    // (X K) X, with X's zero diagonal.
+    let xkx = Matrix3::new(
+        xk[(0, 1)] * rz - xk[(0, 2)] * ry,
+        -xk[(0, 0)] * rz + xk[(0, 2)] * rx,
+        xk[(0, 0)] * ry - xk[(0, 1)] * rx,
+        xk[(1, 1)] * rz - xk[(1, 2)] * ry,
+        -xk[(1, 0)] * rz + xk[(1, 2)] * rx,
+        xk[(1, 0)] * ry - xk[(1, 1)] * rx,
+        xk[(2, 1)] * rz - xk[(2, 2)] * ry,
+        -xk[(2, 0)] * rz + xk[(2, 2)] * rx,
+        xk[(2, 0)] * ry - xk[(2, 1)] * rx,
+    );
+    a.p -= kf;
+    a.q += kxm;
+    a.r -= xk;
+    a.t += xkx;
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::dynamics::skew;
+
+    #[test]
+    fn foot_blocks_are_the_general_products() {
+        for k in 0..50 {
+            let t = f64::from(k);
+            let rho = Vector3::new(
+                (0.7 * t).sin() * 0.4,
+                (1.3 * t).cos() * 0.3,
+                -0.45 + 0.01 * t,
+            );
+            let mut kf = Matrix3::zeros();
+            kf[(0, 0)] = -0.3 - (0.2 * t).sin().abs();
+            kf[(1, 1)] = -0.25 * (1.0 + (0.9 * t).cos().abs());
+            kf[(2, 2)] = if k % 3 == 0 { 0.0 } else { -2.0 - t };
+            kf[(0, 2)] = (0.5 * t).cos() * 0.2;
+            kf[(1, 2)] = -(0.4 * t).sin() * 0.3;
+            let start = Blocks {
+                p: Matrix3::identity() * 35.0,
+                q: Matrix3::from_fn(|r, c| 0.1 * (r as f64) - 0.05 * (c as f64)),
+                r: Matrix3::from_fn(|r, c| 0.02 * (r * c) as f64),
+                t: Matrix3::identity() * 1.5,
+                b1: Vector3::zeros(),
+                b2: Vector3::zeros(),
+            };
+            let mut a = start;
+            add_foot_blocks(&mut a, &kf, &rho);
+            let x = skew(&rho);
+            let want = [
+                start.p - kf,
+                start.q + kf * x,
+                start.r - x * kf,
+                start.t + x * kf * x,
+            ];
+            for (got, want) in [a.p, a.q, a.r, a.t].iter().zip(&want) {
+                assert!((got - want).amax() < 1e-13, "{k}: {got} vs {want}");
+            }
+        }
     }
 }

@@ -138,8 +138,13 @@ impl Plant {
         self.solver = solver;
         self.sweeps = stats.0;
         self.unconverged += stats.1;
-        // Exact trig again at the tick boundary: the increments' rounding never outlives a tick.
-        self.legs = LegSample::exact(&self.params, bufs[cur].joints);
+        // Exact trig again every `trig::REFRESH_TICKS` ticks: the increments' rounding
+        // never outlives that many; in between the last sub-step's legs carry over as they are.
+        self.legs = if (self.tick + 1).is_multiple_of(trig::REFRESH_TICKS) {
+            LegSample::exact(&self.params, bufs[cur].joints)
+        } else {
+            bufs[cur]
+        };
         self.tick += 1;
         for i in 0..LEGS {
             let imp = Vector3::new(sums.impulse[0][i], sums.impulse[1][i], sums.impulse[2][i]);
@@ -233,7 +238,9 @@ impl Plant {
             }
             if l[2] > 0.0 {
                 let (u0, u1) = (feet[i].u_prev, k.u_end[i]);
-                let slip = 0.5 * (u0[0].hypot(u0[1]) + u1[0].hypot(u1[1]));
+                // `sqrt`, not `hypot`: speeds of m/s neither overflow nor underflow here.
+                let speed = |u: [f64; 2]| (u[0] * u[0] + u[1] * u[1]).sqrt();
+                let slip = 0.5 * (speed(u0) + speed([u1[0], u1[1]]));
                 sums.slip[i] += h * slip;
             }
         }

@@ -6,11 +6,18 @@
 //! by at most `max_joint_rate h` (7.5e-4 rad at the defaults), so the plant rotates the previous
 //! `(sin, cos)` pair by the increment instead, with `sin`/`cos` of the increment from their
 //! Taylor series (truncation below 1e-17 for |delta| <= [`MAX_INCREMENT`]). A larger jump
-//! (a `set_joints`, a limit clamp) falls back to `sin_cos`, and every tick restarts from exact
-//! values, so the rounding of the recurrence (~1e-16 per rotation) never accumulates beyond one tick.
+//! (a `set_joints`, a limit clamp) falls back to `sin_cos`, and every [`REFRESH_TICKS`] ticks
+//! the plant restarts from exact values, so the rounding of the recurrence (~1e-16 per rotation,
+//! one rotation a sub-step along the chain of sub-step ends) never accumulates beyond that many
+//! ticks: at 20 sub-steps 1280 rotations, whose error stays below 1e-13 (tested; measured: a few
+//! 1e-15). Refreshing every tick cost the stick-slip plant 12 `sin_cos` calls a tick, about 5 %
+//! of its step.
 
 use husky_model::kinematics::LegTrig;
 use husky_model::{JOINTS_PER_LEG, LEGS};
+
+/// Ticks between two exact refreshes of the plant's leg trig (a power of two).
+pub(crate) const REFRESH_TICKS: u64 = 64;
 
 /// Largest increment rotated by the series; beyond it `sin_cos` is called.
 /// At 0.05 rad the first omitted terms are `d^9/9! < 6e-18` and `d^10/10! < 3e-19`.
@@ -75,6 +82,32 @@ mod tests {
                 "{k}: {sc:?} vs {s} {c}"
             );
         }
+    }
+
+    #[test]
+    fn a_refresh_period_of_rotations_stays_within_1e_13() {
+        // One rotation per sub-step at 20 sub-steps for REFRESH_TICKS ticks, each up to the
+        // defaults' largest joint increment (7.5e-4 rad) and now and then the series limit.
+        let mut x = 0.4_f64;
+        let mut sc = x.sin_cos();
+        let mut worst = 0.0f64;
+        for k in 0..20 * REFRESH_TICKS {
+            let kf = k as f64;
+            let d = if k % 97 == 0 {
+                MAX_INCREMENT * (kf * 0.31).cos()
+            } else {
+                7.5e-4 * (kf * 0.013).sin()
+            };
+            sc = advance(sc, x, x + d);
+            x += d;
+            let (s, c) = x.sin_cos();
+            worst = worst.max((sc.0 - s).abs()).max((sc.1 - c).abs());
+        }
+        assert!(
+            worst < 1e-13,
+            "error {worst:e} after {} rotations",
+            20 * REFRESH_TICKS
+        );
     }
 
     #[test]
