@@ -64,8 +64,9 @@
 //! `-sigma_i' e_z = v + R (w x r_i + rdot_i)`.) The noises of
 //! different feet and of the two kinds are taken as independent, so the update is done one
 //! 3-vector at a time (sequential updates are the batch update for independent noise), each with
-//! a 3x3 inverse: `K = P H^T (H P H^T + R_n)^-1`, `x += K (z - H x)`, `P -= K H P`, and `P` is
-//! symmetrised once per tick.
+//! a 3x3 inverse: `K = P H^T (H P H^T + R_n)^-1`, `x += K (z - H x)`, `P -= K H P`. `P` is
+//! symmetrised once per tick, after the prediction; the corrections then keep only its upper
+//! triangle (symmetric, so that is all of it) and the lower one is mirrored from it at the end.
 //!
 //! A foot that is not in contact is not a state: after the updates it is put where the
 //! kinematics says (`s_i = p + R r_i + sigma_i e_z`) with the covariance of `p` plus `sigma_r^2 I3` and the
@@ -131,8 +132,8 @@ fn skew(a: &Vector3<f64>) -> Matrix3<f64> {
     Matrix3::new(0.0, -a.z, a.y, a.z, 0.0, -a.x, -a.y, a.x, 0.0)
 }
 
-/// The states the end-of-tick symmetrisation keeps: p, v, the bias and the feet in contact. A
-/// foot in the air is re-placed under the body at the end of every update (its state and its
+/// The states the symmetrisation after the prediction keeps: p, v, the bias and the feet in
+/// contact. A foot in the air is re-placed under the body at the end of every update (its state and its
 /// rows and columns of `P`, from the body's), so its block is left out of that work.
 #[derive(Debug, Clone, Copy)]
 struct Live {
@@ -161,11 +162,13 @@ impl Live {
     }
 }
 
-/// `P -= K B^T`, for N x 3 `K = B S^-1` and `B = P H^T`, in place, with no temporary: the
-/// 2 kHz tick's largest product. `K B^T = B S^-1 B^T` is symmetric (`S` is), so only the upper
-/// triangle is computed and each element is mirrored: half the multiply-adds, and the matrix
-/// stays exactly symmetric. Each element sums its three products in the order `K * B^T` does in
-/// nalgebra (first, second, third).
+/// `P -= K B^T` on the upper triangle of `P`, for N x 3 `K = B S^-1` and `B = P H^T`, in place,
+/// with no temporary: the 2 kHz tick's largest product. `K B^T = B S^-1 B^T` is symmetric (`S`
+/// is), so the upper triangle is all of it: half the multiply-adds. The lower triangle is left
+/// as it is; the corrections read `P` through its upper one ([`upper_columns`]) and the update
+/// mirrors it once at the end ([`mirror_upper`]), instead of after each correction (the mirror's
+/// strided stores cost more than the products). Each element sums its three products in the
+/// order `K * B^T` does in nalgebra (first, second, third).
 ///
 /// The whole triangle, not only the live block: a foot in the air is re-placed at the end of the
 /// update (its rows and columns of `P` overwritten from the body's), and no live element reads
@@ -207,14 +210,37 @@ fn rank3_downdate_portable(
     let pm = p.as_mut_slice();
     for j in 0..N {
         let (b0, b1, b2) = (b[(j, 0)], b[(j, 1)], b[(j, 2)]);
-        // Column j's rows 0..=j; the columns 0..j before it hold row j's mirror.
-        let (before, after) = pm.split_at_mut(j * N);
+        // Column j's rows 0..=j.
         let n = j + 1;
-        let (c, a0, a1, a2) = (&mut after[..n], &k0[..n], &k1[..n], &k2[..n]);
+        let (c, a0, a1, a2) = (&mut pm[j * N..j * N + n], &k0[..n], &k1[..n], &k2[..n]);
         for t in 0..n {
             c[t] -= a0[t] * b0 + a1[t] * b1 + a2[t] * b2;
         }
-        for (column, &v) in before.chunks_exact_mut(N).zip(&c[..j]) {
+    }
+}
+
+/// Column `c` of the symmetric `P` from its upper triangle: rows `0..=c` from the column, the
+/// rest from row `c`.
+fn upper_column(p: &SMatrix<f64, N, N>, c: usize) -> SVector<f64, N> {
+    let pm = p.as_slice();
+    SVector::from_fn(|k, _| if k <= c { pm[c * N + k] } else { pm[k * N + c] })
+}
+
+/// Three consecutive columns `c..c + 3` of the symmetric `P` from its upper triangle.
+fn upper_columns(p: &SMatrix<f64, N, N>, c: usize) -> SMatrix<f64, N, 3> {
+    SMatrix::from_columns(&[
+        upper_column(p, c),
+        upper_column(p, c + 1),
+        upper_column(p, c + 2),
+    ])
+}
+
+/// The lower triangle from the upper one: `P` exactly symmetric again.
+fn mirror_upper(p: &mut SMatrix<f64, N, N>) {
+    let pm = p.as_mut_slice();
+    for j in 1..N {
+        let (before, after) = pm.split_at_mut(j * N);
+        for (column, &v) in before.chunks_exact_mut(N).zip(&after[..j]) {
             column[j] = v;
         }
     }
@@ -414,7 +440,10 @@ impl Estimator {
         }
         self.advance_sinks(s.normal_force);
         self.predict(&(rm * s.specific_force + self.prm.gravity), s.contact);
-        let live = Live::new(s.contact);
+        // The prediction leaves `P` symmetric only to rounding: averaged here, the corrections
+        // keep its upper triangle alone (they read columns through it, `upper_columns`), and
+        // the lower one is mirrored from it once they are done.
+        symmetrise(&mut self.p, &Live::new(s.contact));
         let r_pos = Vector3::repeat(self.prm.kin_position_noise.powi(2));
         let (h, z) = (
             self.prm.kin_velocity_noise.powi(2),
@@ -427,12 +456,7 @@ impl Estimator {
             }
             let rw = rm * s.r[i];
             // Position: z = R r_i, h(x) = s_i - p.
-            let mut pht = SMatrix::<f64, N, 3>::zeros();
-            for k in 0..N {
-                for a in 0..3 {
-                    pht[(k, a)] = self.p[(k, foot(i) + a)] - self.p[(k, P + a)];
-                }
-            }
+            let pht = upper_columns(&self.p, foot(i)) - upper_columns(&self.p, P);
             let mut hph = Matrix3::zeros();
             for a in 0..3 {
                 for b in 0..3 {
@@ -449,13 +473,13 @@ impl Estimator {
                 - Vector3::new(0.0, 0.0, self.sink_rate[i]);
             let m = rm * skew(&s.r[i]);
             let pht: SMatrix<f64, N, 3> =
-                self.p.fixed_columns::<3>(V) + self.p.fixed_columns::<3>(B) * m.transpose();
+                upper_columns(&self.p, V) + upper_columns(&self.p, B) * m.transpose();
             let hph: Matrix3<f64> =
                 pht.fixed_rows::<3>(V).into_owned() + m * pht.fixed_rows::<3>(B);
             let y = vz - (self.velocity() + m * self.gyro_bias());
             self.correct(&pht, &hph, &r_vel, &y);
         }
-        symmetrise(&mut self.p, &live);
+        mirror_upper(&mut self.p);
         for i in 0..LEGS {
             if s.contact & (1 << i) == 0 {
                 let d = rm * s.r[i] + Vector3::new(0.0, 0.0, self.sink[i]);
