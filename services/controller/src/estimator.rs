@@ -133,8 +133,8 @@ fn skew(a: &Vector3<f64>) -> Matrix3<f64> {
 }
 
 /// The states the symmetrisation after the prediction keeps: p, v, the bias and the feet in
-/// contact. A foot in the air is re-placed under the body at the end of every update (its state and its
-/// rows and columns of `P`, from the body's), so its block is left out of that work.
+/// contact. A foot in the air is re-placed under the body at the end of every update (its state
+/// and its rows and columns of `P`, from the body's), so its block is left out of that work.
 #[derive(Debug, Clone, Copy)]
 struct Live {
     index: [usize; N],
