@@ -16,6 +16,23 @@
 //!   friction at any load this robot sees; for `|x| > 0.5` it is within a few ulp.
 //!
 //! No FMA is used (no target features), so the results are the same on every IEEE-754 target.
+//!
+//! [`avx2_available`] is the one CPU check the plant and the estimator use to pick their AVX2
+//! builds (wider vectors, still no FMA, so the same bits).
+
+/// Whether this CPU runs AVX2 code (always `false` off x86-64). The plant's tick and the
+/// estimator's covariance downdate have AVX2 builds of the same arithmetic, chosen by this once
+/// at construction.
+pub fn avx2_available() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        std::arch::is_x86_feature_detected!("avx2")
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        false
+    }
+}
 
 /// `1.5 * 2^52`: adding and subtracting it rounds a double of magnitude below 2^51 to an integer
 /// (ties to even, in the default rounding mode), and leaves that integer in the low mantissa bits.

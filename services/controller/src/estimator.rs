@@ -246,17 +246,6 @@ fn mirror_upper(p: &mut SMatrix<f64, N, N>) {
     }
 }
 
-fn avx2_available() -> bool {
-    #[cfg(target_arch = "x86_64")]
-    {
-        std::arch::is_x86_feature_detected!("avx2")
-    }
-    #[cfg(not(target_arch = "x86_64"))]
-    {
-        false
-    }
-}
-
 /// `P = (P + P^T) / 2` on the live block, in place.
 fn symmetrise(p: &mut SMatrix<f64, N, N>, live: &Live) {
     let idx = live.indices();
@@ -373,7 +362,7 @@ impl Estimator {
         };
         Self {
             sink_step,
-            avx2: avx2_available(),
+            avx2: husky_model::fmath::avx2_available(),
             prm,
             x: SVector::zeros(),
             p: SMatrix::zeros(),

@@ -98,9 +98,9 @@ use ipc_types::{BodyState, JointCommand, JointMode, JointState, SimTruth, Thrust
 use nalgebra::Vector3;
 
 use drive::{Drives, JointSample, Reference};
+use husky_model::fmath::avx2_available;
 use imu::ImuNoise;
 use kin::LegSample;
-use tick::avx2_available;
 
 pub use husky_model::BodyState as RigidBodyState;
 
