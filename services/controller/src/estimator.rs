@@ -105,12 +105,29 @@ pub fn normal_forces(
     if js.torque.iter().all(|t| *t == 0.0) {
         return None;
     }
+    let jacobians = core::array::from_fn(|leg| {
+        let j = 3 * leg;
+        params.leg_jacobian(
+            leg,
+            [js.position[j], js.position[j + 1], js.position[j + 2]],
+        )
+    });
+    normal_forces_with(q, js, &jacobians)
+}
+
+/// [`normal_forces`] with each leg's Jacobian `d r_i / d q` at `js.position` already at hand.
+pub(crate) fn normal_forces_with(
+    q: &UnitQuaternion<f64>,
+    js: &JointState,
+    jacobians: &[Matrix3<f64>; LEGS],
+) -> Option<[f64; LEGS]> {
+    if js.torque.iter().all(|t| *t == 0.0) {
+        return None;
+    }
     Some(core::array::from_fn(|leg| {
         let j = 3 * leg;
-        let qi = [js.position[j], js.position[j + 1], js.position[j + 2]];
         let tau = Vector3::new(js.torque[j], js.torque[j + 1], js.torque[j + 2]);
-        params
-            .leg_jacobian(leg, qi)
+        jacobians[leg]
             .transpose()
             .try_inverse()
             .map_or(0.0, |jt_inv| (q * (jt_inv * tau)).z)
@@ -233,6 +250,22 @@ fn upper_columns(p: &SMatrix<f64, N, N>, c: usize) -> SMatrix<f64, N, 3> {
         upper_column(p, c + 1),
         upper_column(p, c + 2),
     ])
+}
+
+/// `a b` (`N x 3` by `3 x 3`) over the columns' arrays, which the compiler unrolls and
+/// vectorises; nalgebra's product walks each column by strides, element by element, at about
+/// four times the cost. The same bits: both sum `a_0 b_0j + a_1 b_1j + a_2 b_2j` in that order.
+#[inline(always)]
+fn mul_n3(a: &SMatrix<f64, N, 3>, b: &Matrix3<f64>) -> SMatrix<f64, N, 3> {
+    let [a0, a1, a2] = &a.data.0;
+    let mut out = [[0.0; N]; 3];
+    for (j, o) in out.iter_mut().enumerate() {
+        let (b0, b1, b2) = (b[(0, j)], b[(1, j)], b[(2, j)]);
+        for i in 0..N {
+            o[i] = a0[i] * b0 + a1[i] * b1 + a2[i] * b2;
+        }
+    }
+    SMatrix::from_data(nalgebra::ArrayStorage(out))
 }
 
 /// The lower triangle from the upper one: `P` exactly symmetric again.
@@ -462,7 +495,7 @@ impl Estimator {
                 - Vector3::new(0.0, 0.0, self.sink_rate[i]);
             let m = rm * skew(&s.r[i]);
             let pht: SMatrix<f64, N, 3> =
-                upper_columns(&self.p, V) + upper_columns(&self.p, B) * m.transpose();
+                upper_columns(&self.p, V) + mul_n3(&upper_columns(&self.p, B), &m.transpose());
             let hph: Matrix3<f64> =
                 pht.fixed_rows::<3>(V).into_owned() + m * pht.fixed_rows::<3>(B);
             let y = vz - (self.velocity() + m * self.gyro_bias());
@@ -604,8 +637,12 @@ impl Estimator {
         let Some(s_inv) = s.try_inverse() else {
             return;
         };
-        let k = pht * s_inv;
-        self.x += k * y;
+        let k = mul_n3(pht, &s_inv);
+        let [k0, k1, k2] = &k.data.0;
+        let [x] = &mut self.x.data.0;
+        for i in 0..N {
+            x[i] += k0[i] * y.x + k1[i] * y.y + k2[i] * y.z;
+        }
         rank3_downdate(&mut self.p, &k, pht, self.avx2);
     }
 }

@@ -341,3 +341,27 @@ fn on_compliant_ground_the_height_follows_the_sinking_feet() {
         f_max / k
     );
 }
+
+/// The written-out `N x 3` by `3 x 3` product is nalgebra's, bit for bit (the same order of
+/// sums), on entries of mixed signs and magnitudes.
+#[test]
+fn the_column_product_is_nalgebras_to_the_bit() {
+    let a = SMatrix::<f64, N, 3>::from_fn(|i, j| {
+        let x = (i * 7 + j * 13) as f64;
+        (x * 0.37).sin() * 10f64.powi((i % 5) as i32 - 2)
+    });
+    let b = Matrix3::from_fn(|i, j| ((i * 3 + j) as f64 * 1.1).cos() - 0.3);
+    let ours = mul_n3(&a, &b);
+    let theirs = a * b;
+    for (x, y) in ours.iter().zip(theirs.iter()) {
+        assert_eq!(x.to_bits(), y.to_bits(), "{x} vs {y}");
+    }
+    // And the product by a vector that the correction writes out the same way.
+    let y = Vector3::new(0.3, -1.7, 2.9);
+    let [k0, k1, k2] = &a.data.0;
+    let theirs = a * y;
+    for i in 0..N {
+        let ours = k0[i] * y.x + k1[i] * y.y + k2[i] * y.z;
+        assert_eq!(ours.to_bits(), theirs[i].to_bits());
+    }
+}

@@ -14,8 +14,9 @@ pub(crate) mod supervision;
 pub(crate) mod thrust;
 
 use husky_model::Params;
+use husky_model::kinematics::{LegTrig, leg_offset_jacobian};
 use ipc_types::{BodyState, JOINTS, JointState, LEGS};
-use nalgebra::{UnitQuaternion, Vector3};
+use nalgebra::{Matrix3, UnitQuaternion, Vector3};
 
 /// Measured quantities of one tick.
 #[derive(Debug, Clone, Copy)]
@@ -47,14 +48,20 @@ impl Meas {
         let (roll, pitch, yaw) = q.euler_angles();
         let mut r_body = [Vector3::zeros(); LEGS];
         let mut r_dot = [Vector3::zeros(); LEGS];
+        // One `sin_cos` per joint: the foot, its velocity and the normal forces share the
+        // leg's offset and Jacobian (the same bits as `foot_in_body`, `foot_velocity_in_body`
+        // and `leg_jacobian`, which would each take the sines again).
+        let mut jacobians = [Matrix3::zeros(); LEGS];
         for leg in 0..LEGS {
             let j = 3 * leg;
             let qi = [js.position[j], js.position[j + 1], js.position[j + 2]];
-            let qdi = [js.velocity[j], js.velocity[j + 1], js.velocity[j + 2]];
-            r_body[leg] = params.foot_in_body(leg, qi);
-            r_dot[leg] = params.foot_velocity_in_body(leg, qi, qdi);
+            let qdi = Vector3::new(js.velocity[j], js.velocity[j + 1], js.velocity[j + 2]);
+            let (d, jac) = leg_offset_jacobian(params.l1, params.l2, &LegTrig::new(qi));
+            r_body[leg] = params.hip[leg] + d;
+            r_dot[leg] = jac * qdi;
+            jacobians[leg] = jac;
         }
-        let normal_force = crate::estimator::normal_forces(params, &q, js);
+        let normal_force = crate::estimator::normal_forces_with(&q, js, &jacobians);
         // Position and velocity: the plant's only for `truth`; `estimate` fills them in.
         let (p, v) = if estimated {
             (Vector3::zeros(), Vector3::zeros())
