@@ -52,7 +52,9 @@
 //! forces distributed evenly") and drops the moment about the support line (the tipping moment left
 //! to the thrusters). This captures (b), the vertical split set by where the CoM projects on the
 //! support line, including the pitching moment of the acceleration at CoM height, and (c), the
-//! thrust that unloads the feet.
+//! thrust that unloads the feet. Over a run of samples with the same feet the split is factored
+//! once ([`crate::split::SetSplit`], [`crate::split::PairSplit`]) and each sample's CoM enters
+//! through the moment about that run's first CoM.
 //!
 //! *Constraints* (paper's h_r) per stance foot: `mu u_z - |u_x| >= 0`, `mu u_z - |u_y| >= 0`,
 //! `u_z - u_z,min >= 0`, in N, friction pyramid along the world axes (the ground model is per axis).
@@ -68,7 +70,7 @@
 
 use nalgebra::Vector3;
 
-use crate::split::{PairSplit, split_wrench};
+use crate::split::{PairSplit, SetSplit};
 
 /// Early prediction samples, s, covering the leg-tracking transient (1/omega ~ 4 ms at 40 Hz).
 const EARLY_SAMPLES_S: [f64; 5] = [0.0, 0.001, 0.002, 0.004, 0.007];
@@ -351,6 +353,7 @@ impl Erg {
         let moment = -s.thrust_moment;
         let start = [0, 1].map(|ax| ModeStart::new(p.omega, p.zeta_t, s.e[ax], edot0[ax]));
         let mut pair: Option<(u32, PairSplit)> = None;
+        let mut set: Option<(u32, SetSplit, Vector3<f64>)> = None;
         for basis in &self.samples[..self.n_samples] {
             let tau = basis.tau;
             let mut mask = 0u32;
@@ -392,12 +395,18 @@ impl Erg {
                 min_h = min_h.min(margin(&f1)).min(margin(&f2));
                 continue;
             }
-            // Feet outside the mask are ignored by the split.
-            let rho = s.feet.map(|f| f.pos - pos);
-            let u = split_wrench(&rho, mask, &force, &moment);
-            for (i, ui) in u.iter().enumerate() {
-                if mask & (1 << i) != 0 {
-                    min_h = min_h.min(margin(ui));
+            // Feet outside the mask are ignored by the split. One factorisation per run of
+            // samples with the same feet, the moment taken about that run's first CoM.
+            if !matches!(&set, Some((m, ..)) if *m == mask) {
+                let rho = s.feet.map(|f| f.pos - pos);
+                set = Some((mask, SetSplit::new(&rho, mask), pos));
+            }
+            if let Some((_, split, pos0)) = &set {
+                let u = split.split(&force, &(moment + (pos - pos0).cross(&force)));
+                for (i, ui) in u.iter().enumerate() {
+                    if mask & (1 << i) != 0 {
+                        min_h = min_h.min(margin(ui));
+                    }
                 }
             }
         }

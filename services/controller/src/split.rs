@@ -24,7 +24,7 @@
 //!
 //! No allocation: fixed-size nalgebra types only.
 
-use nalgebra::{Matrix3, Matrix6, Vector3, Vector6};
+use nalgebra::{Cholesky, Matrix3, Matrix6, U6, Vector3, Vector6};
 
 /// Smallest support-line length, m, below which two feet are treated as one point.
 const MIN_SPAN_M: f64 = 1e-6;
@@ -41,67 +41,118 @@ pub fn split_wrench(
     force: &Vector3<f64>,
     moment: &Vector3<f64>,
 ) -> [Vector3<f64>; 4] {
-    let mut out = [Vector3::zeros(); 4];
-    let mut idx = [0usize; 4];
-    let mut n = 0;
-    for (i, slot) in (0..4).filter(|i| mask & (1 << i) != 0).zip(0..) {
-        idx[slot] = i;
-        n += 1;
-    }
-    match n {
-        0 => {}
-        1 => out[idx[0]] = *force,
-        2 => {
-            let (f1, f2) = split_two(&rho[idx[0]], &rho[idx[1]], force, moment);
-            out[idx[0]] = f1;
-            out[idx[1]] = f2;
+    SetSplit::new(rho, mask).split(force, moment)
+}
+
+/// [`split_wrench`] over one set of feet at fixed places, factored once (the ERG splits a
+/// wrench over the same feet at every sample of its horizon, where the CoM moves).
+///
+/// The minimum-norm split depends only on where the feet are and on the wrench about a fixed
+/// point: with the CoM moved by `delta` (the feet at `rho_i - delta` from it), `sum (rho_i -
+/// delta) x f_i = M` is `sum rho_i x f_i = M + delta x F`. So [`SetSplit::split`] at the
+/// factored `rho` with the moment `M + delta x F` is the split from the moved CoM.
+#[derive(Debug, Clone, Copy)]
+pub struct SetSplit {
+    rho: [Vector3<f64>; 4],
+    idx: [usize; 4],
+    n: usize,
+    kind: SetKind,
+}
+
+// On the stack of the ERG's tick, where nothing may allocate: no box for the large variant.
+#[allow(clippy::large_enum_variant)]
+#[derive(Debug, Clone, Copy)]
+enum SetKind {
+    /// No foot, or one (which carries F and drops M).
+    Trivial,
+    /// Two feet, or three or four on one line (the two farthest apart): the closed form.
+    Pair(usize, usize, PairSplit),
+    /// Three or four feet: `B B^T` factored.
+    Full(Cholesky<f64, U6>),
+}
+
+impl SetSplit {
+    /// The feet of `mask` at `rho` (CoM to foot, world).
+    pub fn new(rho: &[Vector3<f64>; 4], mask: u32) -> Self {
+        let mut idx = [0usize; 4];
+        let mut n = 0;
+        for (i, slot) in (0..4).filter(|i| mask & (1 << i) != 0).zip(0..) {
+            idx[slot] = i;
+            n += 1;
         }
-        _ => {
-            // B = [I ... I; [rho_1]x ... [rho_n]x] (6 x 3n); B B^T = [[n I, S^T], [S, sum [rho]x [rho]x^T]].
-            let mut bbt = Matrix6::zeros();
-            for &i in &idx[..n] {
-                let s = skew(&rho[i]);
-                let mut blk = Matrix6::zeros();
-                blk.fixed_view_mut::<3, 3>(0, 0)
-                    .copy_from(&Matrix3::identity());
-                blk.fixed_view_mut::<3, 3>(0, 3).copy_from(&s.transpose());
-                blk.fixed_view_mut::<3, 3>(3, 0).copy_from(&s);
-                blk.fixed_view_mut::<3, 3>(3, 3)
-                    .copy_from(&(s * s.transpose()));
-                bbt += blk;
-            }
-            let w = Vector6::new(force.x, force.y, force.z, moment.x, moment.y, moment.z);
-            match bbt.cholesky() {
-                Some(ch) => {
-                    let y = ch.solve(&w);
-                    let yf = Vector3::new(y[0], y[1], y[2]);
-                    let ym = Vector3::new(y[3], y[4], y[5]);
-                    for &i in &idx[..n] {
-                        // B_i^T y = yf + [rho_i]x^T ym = yf - rho_i x ym
-                        out[i] = yf - rho[i].cross(&ym);
-                    }
+        let pair = |a: usize, b: usize| SetKind::Pair(a, b, PairSplit::new(&(rho[b] - rho[a])));
+        let kind = match n {
+            0 | 1 => SetKind::Trivial,
+            2 => pair(idx[0], idx[1]),
+            _ => {
+                // B = [I ... I; [rho_1]x ... [rho_n]x] (6 x 3n); B B^T = [[n I, S^T], [S, sum [rho]x [rho]x^T]].
+                let mut bbt = Matrix6::zeros();
+                for &i in &idx[..n] {
+                    let s = skew(&rho[i]);
+                    let mut blk = Matrix6::zeros();
+                    blk.fixed_view_mut::<3, 3>(0, 0)
+                        .copy_from(&Matrix3::identity());
+                    blk.fixed_view_mut::<3, 3>(0, 3).copy_from(&s.transpose());
+                    blk.fixed_view_mut::<3, 3>(3, 0).copy_from(&s);
+                    blk.fixed_view_mut::<3, 3>(3, 3)
+                        .copy_from(&(s * s.transpose()));
+                    bbt += blk;
                 }
-                None => {
-                    // Collinear feet: fall back to the two farthest apart.
-                    let (mut a, mut b, mut best) = (idx[0], idx[1], -1.0);
-                    for p in 0..n {
-                        for q in p + 1..n {
-                            let d = (rho[idx[p]] - rho[idx[q]]).norm_squared();
-                            if d > best {
-                                best = d;
-                                a = idx[p];
-                                b = idx[q];
+                match bbt.cholesky() {
+                    Some(ch) => SetKind::Full(ch),
+                    None => {
+                        // Collinear feet: fall back to the two farthest apart.
+                        let (mut a, mut b, mut best) = (idx[0], idx[1], -1.0);
+                        for p in 0..n {
+                            for q in p + 1..n {
+                                let d = (rho[idx[p]] - rho[idx[q]]).norm_squared();
+                                if d > best {
+                                    best = d;
+                                    a = idx[p];
+                                    b = idx[q];
+                                }
                             }
                         }
+                        pair(a, b)
                     }
-                    let (f1, f2) = split_two(&rho[a], &rho[b], force, moment);
-                    out[a] = f1;
-                    out[b] = f2;
+                }
+            }
+        };
+        Self {
+            rho: *rho,
+            idx,
+            n,
+            kind,
+        }
+    }
+
+    /// The split of (F, M), M about the point the feet's `rho` were measured from.
+    pub fn split(&self, force: &Vector3<f64>, moment: &Vector3<f64>) -> [Vector3<f64>; 4] {
+        let mut out = [Vector3::zeros(); 4];
+        match &self.kind {
+            SetKind::Trivial => {
+                if self.n == 1 {
+                    out[self.idx[0]] = *force;
+                }
+            }
+            SetKind::Pair(a, b, split) => {
+                let (f1, f2) = split.split(&self.rho[*a], force, moment);
+                out[*a] = f1;
+                out[*b] = f2;
+            }
+            SetKind::Full(ch) => {
+                let w = Vector6::new(force.x, force.y, force.z, moment.x, moment.y, moment.z);
+                let y = ch.solve(&w);
+                let yf = Vector3::new(y[0], y[1], y[2]);
+                let ym = Vector3::new(y[3], y[4], y[5]);
+                for &i in &self.idx[..self.n] {
+                    // B_i^T y = yf + [rho_i]x^T ym = yf - rho_i x ym
+                    out[i] = yf - self.rho[i].cross(&ym);
                 }
             }
         }
+        out
     }
-    out
 }
 
 /// The two-foot closed form (module docs).
@@ -228,6 +279,40 @@ mod tests {
         for s in [-1.0, -0.1, 0.1, 1.0] {
             let n = (f[1] + e * s).norm_squared() + (f[2] - e * s).norm_squared();
             assert!(n >= base);
+        }
+    }
+
+    /// The ERG's use of [`SetSplit`]: factored at one CoM, it splits the wrench of a CoM moved by
+    /// `delta` through the moment `M + delta x F`, as [`split_wrench`] at the moved CoM does,
+    /// for every set of feet (three and four, the pairs, one foot) and for collinear feet.
+    #[test]
+    fn a_factored_split_follows_the_com_through_the_moment() {
+        let force = Vector3::new(3.0, -1.5, 78.0);
+        let moment = Vector3::new(0.4, -0.6, 0.15);
+        // Dyadic, like the line's feet, so that the moved line stays exactly one and its
+        // `B B^T` exactly singular (the fallback, at both CoMs).
+        let delta = Vector3::new(0.03125, -0.015625, 0.0);
+        let line = [
+            Vector3::new(0.25, -0.125, -0.5),
+            Vector3::new(0.125, -0.0625, -0.5),
+            Vector3::new(-0.125, 0.0625, -0.5),
+            Vector3::new(-0.25, 0.125, -0.5),
+        ];
+        // Four feet on one line are left out: rounding leaves the unmoved line's `B B^T` a
+        // pivot of 5e-9 instead of 0, so one of the two takes the fallback and the other not
+        // (four collinear feet do not occur on this robot: they stand at a rectangle's corners).
+        for (rho, sets) in [(feet(), 1..16u32), (line, 1..15u32)] {
+            for mask in sets {
+                let moved = rho.map(|r| r - delta);
+                let want = split_wrench(&moved, mask, &force, &moment);
+                let got = SetSplit::new(&rho, mask).split(&force, &(moment + delta.cross(&force)));
+                for i in 0..4 {
+                    assert_relative_eq!(got[i], want[i], epsilon = 1e-9);
+                    if mask & (1 << i) == 0 {
+                        assert_eq!(got[i], Vector3::zeros());
+                    }
+                }
+            }
         }
     }
 }
