@@ -181,17 +181,20 @@ impl Live {
 
 /// `P -= K B^T` on the upper triangle of `P`, for N x 3 `K = B S^-1` and `B = P H^T`, in place,
 /// with no temporary: the 2 kHz tick's largest product. `K B^T = B S^-1 B^T` is symmetric (`S`
-/// is), so the upper triangle is all of it: half the multiply-adds. The lower triangle is left
-/// as it is; the corrections read `P` through its upper one ([`upper_columns`]) and the update
-/// mirrors it once at the end ([`mirror_upper`]), instead of after each correction (the mirror's
-/// strided stores cost more than the products). Each element sums its three products in the
-/// order `K * B^T` does in nalgebra (first, second, third).
+/// is), so the upper triangle is all of it: about half the multiply-adds. The lower triangle is
+/// not read until the update mirrors the upper one into it at its end ([`mirror_upper`]; the
+/// corrections read `P` through its upper triangle, [`upper_columns`]), so what lands there is
+/// thrown away: each column's rows `0..=j` are downdated by whole blocks of four (up to three
+/// rows below the diagonal with them), one vector operation a block with AVX2 and no remainder
+/// loop, which cost more than those extra rows (a column's 1-3 scalar rows and loop set-up were
+/// 46 % of this function's instructions). Each element sums its three products in the order
+/// `K * B^T` does in nalgebra (first, second, third), so the upper triangle has the same bits.
 ///
 /// The whole triangle, not only the live block: a foot in the air is re-placed at the end of the
 /// update (its rows and columns of `P` overwritten from the body's), and no live element reads
 /// it, so what it gets here is thrown away; in exchange every column's upper part is one
-/// contiguous run (it vectorises: two lanes, four with AVX2) and the loops have no ranges to
-/// walk (the per-range version spent more on its loops than on its products). With `avx2`
+/// contiguous run and the loops have no ranges to walk (the per-range version spent more on
+/// its loops than on its products). With `avx2`
 /// (detected on this CPU by the caller) the same code is compiled for AVX2, without FMA, so it
 /// rounds exactly as the portable build.
 fn rank3_downdate(
@@ -222,16 +225,31 @@ fn rank3_downdate_portable(
     k: &SMatrix<f64, N, 3>,
     b: &SMatrix<f64, N, 3>,
 ) {
-    let (k0, rest) = k.as_slice().split_at(N);
-    let (k1, k2) = rest.split_at(N);
-    let pm = p.as_mut_slice();
-    for j in 0..N {
-        let (b0, b1, b2) = (b[(j, 0)], b[(j, 1)], b[(j, 2)]);
-        // Column j's rows 0..=j.
-        let n = j + 1;
-        let (c, a0, a1, a2) = (&mut pm[j * N..j * N + n], &k0[..n], &k1[..n], &k2[..n]);
-        for t in 0..n {
-            c[t] -= a0[t] * b0 + a1[t] * b1 + a2[t] * b2;
+    let [k0, k1, k2] = &k.data.0;
+    let [b0, b1, b2] = &b.data.0;
+    // Rows 0..=j of column j, by whole blocks of four rows (one AVX2 operation each, no
+    // remainder loop): up to three rows below the diagonal are downdated as well, which the
+    // mirror at the end of the update overwrites. The last row, 20, on its own.
+    const BLOCK: usize = 4;
+    const BLOCKED: usize = N / BLOCK * BLOCK;
+    fn kb(a: &[f64; N]) -> core::slice::ChunksExact<'_, f64> {
+        a[..BLOCKED].chunks_exact(BLOCK)
+    }
+    for (j, c) in p.data.0.iter_mut().enumerate() {
+        let (x0, x1, x2) = (b0[j], b1[j], b2[j]);
+        let blocks = (j / BLOCK + 1).min(BLOCKED / BLOCK);
+        let rows = c[..BLOCKED]
+            .chunks_exact_mut(BLOCK)
+            .zip(kb(k0).zip(kb(k1).zip(kb(k2))));
+        for (c, (a0, (a1, a2))) in rows.take(blocks) {
+            for t in 0..BLOCK {
+                c[t] -= a0[t] * x0 + a1[t] * x1 + a2[t] * x2;
+            }
+        }
+        if j >= BLOCKED {
+            for t in BLOCKED..=j {
+                c[t] -= k0[t] * x0 + k1[t] * x1 + k2[t] * x2;
+            }
         }
     }
 }
