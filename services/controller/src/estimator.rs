@@ -65,8 +65,9 @@
 //! different feet and of the two kinds are taken as independent, so the update is done one
 //! 3-vector at a time (sequential updates are the batch update for independent noise), each with
 //! a 3x3 inverse: `K = P H^T (H P H^T + R_n)^-1`, `x += K (z - H x)`, `P -= K H P`. `P` is
-//! symmetrised once per tick, after the prediction; the corrections then keep only its upper
-//! triangle (symmetric, so that is all of it) and the lower one is mirrored from it at the end.
+//! symmetrised once per tick, after the prediction (its position block is the only part that
+//! rounding leaves asymmetric there); the corrections then keep only its upper triangle
+//! (symmetric, so that is all of it) and the lower one is mirrored from it at the end.
 //!
 //! A foot that is not in contact is not a state: after the updates it is put where the
 //! kinematics says (`s_i = p + R r_i + sigma_i e_z`) with the covariance of `p` plus `sigma_r^2 I3` and the
@@ -149,36 +150,6 @@ fn skew(a: &Vector3<f64>) -> Matrix3<f64> {
     Matrix3::new(0.0, -a.z, a.y, a.z, 0.0, -a.x, -a.y, a.x, 0.0)
 }
 
-/// The states the symmetrisation after the prediction keeps: p, v, the bias and the feet in
-/// contact. A foot in the air is re-placed under the body at the end of every update (its state
-/// and its rows and columns of `P`, from the body's), so its block is left out of that work.
-#[derive(Debug, Clone, Copy)]
-struct Live {
-    index: [usize; N],
-    n: usize,
-}
-
-impl Live {
-    fn new(contact: u32) -> Self {
-        let mut live = Self {
-            index: [0; N],
-            n: 0,
-        };
-        let feet = (0..LEGS).filter(|i| contact & (1 << i) != 0);
-        for (lo, hi) in core::iter::once((0, foot(0))).chain(feet.map(|i| (foot(i), foot(i) + 3))) {
-            for k in lo..hi {
-                live.index[live.n] = k;
-                live.n += 1;
-            }
-        }
-        live
-    }
-
-    fn indices(&self) -> &[usize] {
-        &self.index[..self.n]
-    }
-}
-
 /// `P -= K B^T` on the upper triangle of `P`, for N x 3 `K = B S^-1` and `B = P H^T`, in place,
 /// with no temporary: the 2 kHz tick's largest product. `K B^T = B S^-1 B^T` is symmetric (`S`
 /// is), so the upper triangle is all of it: about half the multiply-adds. The lower triangle is
@@ -190,8 +161,9 @@ impl Live {
 /// 46 % of this function's instructions). Each element sums its three products in the order
 /// `K * B^T` does in nalgebra (first, second, third), so the upper triangle has the same bits.
 ///
-/// The whole triangle, not only the live block: a foot in the air is re-placed at the end of the
-/// update (its rows and columns of `P` overwritten from the body's), and no live element reads
+/// The whole triangle, not only the block of the states in use (p, v, the bias, the feet in
+/// contact): a foot in the air is re-placed at the end of the
+/// update (its rows and columns of `P` overwritten from the body's), and no other element reads
 /// it, so what it gets here is thrown away; in exchange every column's upper part is one
 /// contiguous run and the loops have no ranges to walk (the per-range version spent more on
 /// its loops than on its products). With `avx2`
@@ -297,11 +269,21 @@ fn mirror_upper(p: &mut SMatrix<f64, N, N>) {
     }
 }
 
-/// `P = (P + P^T) / 2` on the live block, in place.
-fn symmetrise(p: &mut SMatrix<f64, N, N>, live: &Live) {
-    let idx = live.indices();
-    for (c, &j) in idx.iter().enumerate() {
-        for &i in &idx[c + 1..] {
+/// `P = (P + P^T) / 2` after the prediction, which is needed on the position block alone.
+///
+/// `P` comes into the prediction exactly symmetric (the update mirrors it, [`mirror_upper`], and
+/// re-placing a foot writes its row and column alike), and the prediction `F P F^T` keeps every
+/// pair `(i, j)`, `(j, i)` equal but those of the position block: there rows p gain `Ts` rows v
+/// and then columns p gain `Ts` columns v, so `P_pa,pb` sums `Ts P_va,pb` first and `P_pb,pa`
+/// sums `Ts P_pa,vb` first (equal terms, added in another order). Averaging any other pair gives
+/// it back to the bit; the debug build checks that it has nothing to average.
+fn symmetrise(p: &mut SMatrix<f64, N, N>) {
+    debug_assert!(
+        (0..N).all(|j| (0..N).all(|i| (i < 3 && j < 3) || p[(i, j)] == p[(j, i)])),
+        "P is symmetric outside its position block after the prediction"
+    );
+    for j in P..P + 3 {
+        for i in j + 1..P + 3 {
             let m = (p[(i, j)] + p[(j, i)]) * 0.5;
             p[(i, j)] = m;
             p[(j, i)] = m;
@@ -480,10 +462,10 @@ impl Estimator {
         }
         self.advance_sinks(s.normal_force);
         self.predict(&(rm * s.specific_force + self.prm.gravity), s.contact);
-        // The prediction leaves `P` symmetric only to rounding: averaged here, the corrections
-        // keep its upper triangle alone (they read columns through it, `upper_columns`), and
-        // the lower one is mirrored from it once they are done.
-        symmetrise(&mut self.p, &Live::new(s.contact));
+        // The prediction leaves `P`'s position block symmetric only to rounding: averaged
+        // here, the corrections keep its upper triangle alone (they read columns through it,
+        // `upper_columns`), and the lower one is mirrored from it once they are done.
+        symmetrise(&mut self.p);
         let r_pos = Vector3::repeat(self.prm.kin_position_noise.powi(2));
         let (h, z) = (
             self.prm.kin_velocity_noise.powi(2),
