@@ -377,7 +377,10 @@ impl Erg {
                 let cap = p.mu * u.z;
                 (cap - u.x.abs()).min(cap - u.y.abs()).min(u.z - p.uz_min)
             };
-            if mask.count_ones() == 2 {
+            // Exactly two bits: clearing the lowest leaves one (no `count_ones`, which without
+            // the `popcnt` feature is a dozen instructions a sample).
+            let rest = mask & (mask - 1);
+            if rest != 0 && rest & (rest - 1) == 0 {
                 // Two feet (the trot): the pair's support line is the same over the samples.
                 let (i, j) = (
                     mask.trailing_zeros() as usize,
