@@ -106,8 +106,11 @@ pub fn d_to_virtual(d: &Vector3<f64>) -> (f64, f64, f64) {
 
 /// Jacobian of [`virtual_to_d`] with respect to `(gamma, phi, l)`.
 pub fn virtual_jacobian(gamma: f64, phi: f64, l: f64) -> Matrix3<f64> {
-    let (sg, cg) = gamma.sin_cos();
-    let (sp, cp) = phi.sin_cos();
+    virtual_jacobian_trig(gamma.sin_cos(), phi.sin_cos(), l)
+}
+
+/// [`virtual_jacobian`] from `(sin, cos)` of gamma and of phi.
+fn virtual_jacobian_trig((sg, cg): (f64, f64), (sp, cp): (f64, f64), l: f64) -> Matrix3<f64> {
     Matrix3::new(
         l * sg * sp,
         -l * cg * cp,
@@ -132,16 +135,25 @@ pub fn motor_to_virtual(l1: f64, l2: f64, q: [f64; 3]) -> [f64; 3] {
 /// Virtual-leg coordinates `[gamma, phi, l]` to motor angles `[HF, HS, K]`, knee bent forward
 /// (K >= 0). `l` outside `[|l1 - l2|, l1 + l2]` is taken at the nearest end of that range.
 pub fn virtual_to_motor(l1: f64, l2: f64, v: [f64; 3]) -> [f64; 3] {
+    virtual_to_motor_trig(l1, l2, v).0
+}
+
+/// [`virtual_to_motor`] with `(sin K, cos K)` of its knee angle, as computed on the way.
+fn virtual_to_motor_trig(l1: f64, l2: f64, v: [f64; 3]) -> ([f64; 3], (f64, f64)) {
     let [gamma, phi, l] = v;
     let ck = ((l * l - l1 * l1 - l2 * l2) / (2.0 * l1 * l2)).clamp(-1.0, 1.0);
     let k = ck.acos();
     let sk = k.sin();
-    [gamma, phi - (l2 * sk).atan2(l1 + l2 * ck), k]
+    ([gamma, phi - (l2 * sk).atan2(l1 + l2 * ck), k], (sk, ck))
 }
 
 /// Jacobian of [`motor_to_virtual`]: `d[gamma, phi, l] / d[HF, HS, K]`.
 pub fn motor_to_virtual_jacobian(l1: f64, l2: f64, q: [f64; 3]) -> Matrix3<f64> {
-    let (sk, ck) = q[2].sin_cos();
+    motor_to_virtual_jacobian_trig(l1, l2, q[2].sin_cos())
+}
+
+/// [`motor_to_virtual_jacobian`] from `(sin K, cos K)`.
+fn motor_to_virtual_jacobian_trig(l1: f64, l2: f64, (sk, ck): (f64, f64)) -> Matrix3<f64> {
     let l2sq = l1 * l1 + l2 * l2 + 2.0 * l1 * l2 * ck;
     let l = l2sq.sqrt();
     // alpha = atan2(l2 sin K, l1 + l2 cos K): d alpha / dK = l2 (l1 cos K + l2) / l^2.
@@ -285,6 +297,37 @@ impl Params {
             Err(KinematicsError::LegLength { clamped, .. }) => Some((clamped, true)),
             Err(KinematicsError::Degenerate { .. }) => None,
         }
+    }
+
+    /// [`Params::leg_ik_clamped`] with the leg Jacobian `d r_i / d q_motor` at its solution: what
+    /// [`Params::leg_jacobian`] gives there, to rounding, without its three `sin_cos` calls. The
+    /// chain `d d / d[gamma, phi, l] * d[gamma, phi, l] / d q` is taken from the target's
+    /// direction (`sin gamma = d_y / |d|`, `cos gamma = r / |d|`, `sin phi = -d_x / r`, `cos phi
+    /// = -d_z / r` with `r = |(d_x, d_z)|`) and the knee's `(sin K, cos K)` that the inverse
+    /// kinematics computes anyway. The controller's tick takes this for every leg.
+    pub fn leg_ik_jacobian(
+        &self,
+        leg: usize,
+        r_body: &Vector3<f64>,
+    ) -> Option<([f64; 3], bool, Matrix3<f64>)> {
+        let d = r_body - self.hip[leg];
+        let l = d.norm();
+        if !(l.is_finite() && l > 0.0) {
+            return None;
+        }
+        let (gamma, phi, _) = d_to_virtual(&d);
+        let lc = l.clamp(self.leg_min, self.leg_max);
+        let (q, knee) = virtual_to_motor_trig(self.l1, self.l2, [gamma, phi, lc]);
+        let sg = (d.y / l).clamp(-1.0, 1.0);
+        let r = (d.x * d.x + d.z * d.z).sqrt();
+        let (cg, sp_cp) = if r > 0.0 {
+            (r / l, (-d.x / r, -d.z / r))
+        } else {
+            (0.0, phi.sin_cos())
+        };
+        let jv = virtual_jacobian_trig((sg, cg), sp_cp, lc);
+        let jm = motor_to_virtual_jacobian_trig(self.l1, self.l2, knee);
+        Some((q, lc != l, jv * jm))
     }
 
     /// Motor angles of a leg hanging straight down from its hip with virtual length `l`.

@@ -224,3 +224,41 @@ proptest! {
         }
     }
 }
+
+/// The inverse kinematics with its Jacobian: the same motor angles and clamp flag as
+/// `leg_ik_clamped` (to the bit), and the Jacobian of `leg_jacobian` at them to 1e-12, over
+/// the feet of the joint grid, targets beyond both length limits (clamped), a foot straight
+/// out to the side (`d_x = d_z = 0`), and `None` where `leg_ik_clamped` has no answer.
+#[test]
+fn the_ik_jacobian_is_the_leg_jacobian_at_the_solution() {
+    let p = params();
+    let mut targets = Vec::new();
+    for leg in 0..LEGS {
+        for q in joint_grid(&p, 7) {
+            let r = p.foot_in_body(leg, q);
+            let d = r - p.hip[leg];
+            targets.push((leg, r));
+            targets.push((leg, p.hip[leg] + d * 0.2)); // shorter than leg_min
+            targets.push((leg, p.hip[leg] + d * 3.0)); // longer than leg_max
+        }
+        targets.push((leg, p.hip[leg] + Vector3::new(0.0, 0.3, 0.0)));
+    }
+    let mut clamped = 0;
+    for (leg, r) in targets {
+        let want = p.leg_ik_clamped(leg, &r).expect("a direction exists");
+        let (q, was_clamped, j) = p.leg_ik_jacobian(leg, &r).expect("a direction exists");
+        assert_eq!(
+            q.map(f64::to_bits),
+            want.0.map(f64::to_bits),
+            "leg {leg} at {r:?}"
+        );
+        assert_eq!(was_clamped, want.1);
+        clamped += usize::from(was_clamped);
+        assert_abs_diff_eq!(j, p.leg_jacobian(leg, q), epsilon = 1e-12);
+    }
+    assert!(clamped > 0, "the clamped targets were clamped");
+    for bad in [p.hip[1], Vector3::new(f64::NAN, 0.0, -0.4)] {
+        assert!(p.leg_ik_clamped(1, &bad).is_none());
+        assert!(p.leg_ik_jacobian(1, &bad).is_none());
+    }
+}

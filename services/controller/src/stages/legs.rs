@@ -85,20 +85,22 @@ impl Legs {
                 self.q_cmd[3 * leg + 1],
                 self.q_cmd[3 * leg + 2],
             ];
-            let q_leg = params
-                .leg_ik_clamped(leg, &r_cmd)
-                .map(|(q, _)| q)
-                .unwrap_or(if self.have_cmd {
-                    prev
-                } else {
-                    [
-                        m.joints[3 * leg],
-                        m.joints[3 * leg + 1],
-                        m.joints[3 * leg + 2],
-                    ]
-                });
-            let qd = params
-                .leg_jacobian(leg, q_leg)
+            let (q_leg, jacobian) = match params.leg_ik_jacobian(leg, &r_cmd) {
+                Some((q, _, j)) => (q, j),
+                None => {
+                    let q = if self.have_cmd {
+                        prev
+                    } else {
+                        [
+                            m.joints[3 * leg],
+                            m.joints[3 * leg + 1],
+                            m.joints[3 * leg + 2],
+                        ]
+                    };
+                    (q, params.leg_jacobian(leg, q))
+                }
+            };
+            let qd = jacobian
                 .try_inverse()
                 .map(|ji| ji * rdot_cmd)
                 .unwrap_or_else(Vector3::zeros);
