@@ -201,7 +201,7 @@ fn rank3_downdate_portable(
     let [b0, b1, b2] = &b.data.0;
     // Rows 0..=j of column j, by whole blocks of four rows (one AVX2 operation each, no
     // remainder loop): up to three rows below the diagonal are downdated as well, which the
-    // mirror at the end of the update overwrites. The last row, 20, on its own.
+    // mirror at the end of the update overwrites. The rows from `BLOCKED` on (row 20) one by one.
     const BLOCK: usize = 4;
     const BLOCKED: usize = N / BLOCK * BLOCK;
     fn kb(a: &[f64; N]) -> core::slice::ChunksExact<'_, f64> {
@@ -243,8 +243,8 @@ fn upper_columns(p: &SMatrix<f64, N, N>, c: usize) -> SMatrix<f64, N, 3> {
 }
 
 /// `a b` (`N x 3` by `3 x 3`) over the columns' arrays, which the compiler unrolls and
-/// vectorises; nalgebra's product walks each column by strides, element by element, at about
-/// four times the cost. The same bits: both sum `a_0 b_0j + a_1 b_1j + a_2 b_2j` in that order.
+/// vectorises; nalgebra's product walks each column by strides, element by element (about 400
+/// instructions a product, 160 000 products in the paper's scenario). The same bits: both sum `a_0 b_0j + a_1 b_1j + a_2 b_2j` in that order.
 #[inline(always)]
 fn mul_n3(a: &SMatrix<f64, N, 3>, b: &Matrix3<f64>) -> SMatrix<f64, N, 3> {
     let [a0, a1, a2] = &a.data.0;
