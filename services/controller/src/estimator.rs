@@ -258,6 +258,17 @@ fn mul_n3(a: &SMatrix<f64, N, 3>, b: &Matrix3<f64>) -> SMatrix<f64, N, 3> {
     SMatrix::from_data(nalgebra::ArrayStorage(out))
 }
 
+/// `x += k y` over the columns' arrays, the sums in nalgebra's order (the same bits as
+/// `x += k * y`).
+#[inline(always)]
+fn add_n3_times(x: &mut SVector<f64, N>, k: &SMatrix<f64, N, 3>, y: &Vector3<f64>) {
+    let [k0, k1, k2] = &k.data.0;
+    let [x] = &mut x.data.0;
+    for i in 0..N {
+        x[i] += k0[i] * y.x + k1[i] * y.y + k2[i] * y.z;
+    }
+}
+
 /// The lower triangle from the upper one: `P` exactly symmetric again.
 fn mirror_upper(p: &mut SMatrix<f64, N, N>) {
     let pm = p.as_mut_slice();
@@ -638,11 +649,7 @@ impl Estimator {
             return;
         };
         let k = mul_n3(pht, &s_inv);
-        let [k0, k1, k2] = &k.data.0;
-        let [x] = &mut self.x.data.0;
-        for i in 0..N {
-            x[i] += k0[i] * y.x + k1[i] * y.y + k2[i] * y.z;
-        }
+        add_n3_times(&mut self.x, &k, y);
         rank3_downdate(&mut self.p, &k, pht, self.avx2);
     }
 }

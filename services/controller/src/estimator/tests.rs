@@ -356,12 +356,36 @@ fn the_column_product_is_nalgebras_to_the_bit() {
     for (x, y) in ours.iter().zip(theirs.iter()) {
         assert_eq!(x.to_bits(), y.to_bits(), "{x} vs {y}");
     }
-    // And the product by a vector that the correction writes out the same way.
+    // And the correction's `x += K y`.
     let y = Vector3::new(0.3, -1.7, 2.9);
-    let [k0, k1, k2] = &a.data.0;
-    let theirs = a * y;
-    for i in 0..N {
-        let ours = k0[i] * y.x + k1[i] * y.y + k2[i] * y.z;
-        assert_eq!(ours.to_bits(), theirs[i].to_bits());
+    let x0 = SVector::<f64, N>::from_fn(|i, _| (i as f64 * 0.61).cos());
+    let mut ours = x0;
+    add_n3_times(&mut ours, &a, &y);
+    let theirs = x0 + a * y;
+    for (x, y) in ours.iter().zip(theirs.iter()) {
+        assert_eq!(x.to_bits(), y.to_bits(), "{x} vs {y}");
+    }
+}
+
+/// The blocked downdate is `P - K B^T` to the bit on the upper triangle (the lower one is
+/// overwritten by the mirror), in the portable and, where the CPU has it, the AVX2 build.
+#[test]
+fn the_blocked_downdate_is_p_minus_k_b_transposed_on_the_upper_triangle() {
+    let p0 = SMatrix::<f64, N, N>::from_fn(|i, j| ((i * N + j) as f64 * 0.173).sin() + 2.0);
+    let k = SMatrix::<f64, N, 3>::from_fn(|i, j| ((i + 5 * j) as f64 * 0.29).cos() * 1e-2);
+    let b = SMatrix::<f64, N, 3>::from_fn(|i, j| ((3 * i + j) as f64 * 0.41).sin());
+    let want = p0 - k * b.transpose();
+    for avx2 in [false, husky_model::fmath::avx2_available()] {
+        let mut p = p0;
+        rank3_downdate(&mut p, &k, &b, avx2);
+        for j in 0..N {
+            for i in 0..=j {
+                assert_eq!(
+                    p[(i, j)].to_bits(),
+                    want[(i, j)].to_bits(),
+                    "({i}, {j}) avx2 {avx2}"
+                );
+            }
+        }
     }
 }
