@@ -54,6 +54,9 @@
 //!    `nu_m+ = nu_m + M^-1 sum_i J_i^T L_i`.
 //! 3. Drift: the smooth flow over `h/2` from `nu_m+`.
 //!
+//! Consecutive sub-steps join step 3 of one and step 1 of the next into one drift of `h`
+//! ([`step`], [`drift`]).
+//!
 //! The kick is where the contact is discretised. The laws are imposed on the foot's velocity at
 //! the *end* of the sub-step, predicted to first order from the midpoint:
 //!
@@ -722,18 +725,34 @@ const STICK_ROWS: usize = 2 * LEGS;
 /// One sub-step of length `h`: drift `h/2` under `smooth` (RK4), `kick` at the midpoint, drift
 /// `h/2` (module docs). `smooth(s)` is the state's derivative without contact forces;
 /// `kick(mid, smooth(mid))` returns the velocity change of the kick, `(dv world, dw body)`.
+///
+/// Several sub-steps in a row join their half drifts: the second half drift of one and the
+/// first of the next are one [`drift`] of `h` (for the exact smooth flow `D(h/2) D(h/2) =
+/// D(h)`; with RK4 the two differ by its `O(h^5)` error), so `n` sub-steps take `n + 1` drifts
+/// instead of `2 n`. The state between two sub-steps is then never formed: what a kick reads of
+/// its sub-step's start (the feet's slip for the lagged Stribeck coefficient) comes from the
+/// previous kick's prediction of its end (the plant's tick, `services/plant-sim/src/tick.rs`).
 #[inline(always)]
 pub fn step<F, K>(s: &BodyState, h: f64, mut smooth: F, mut kick: K) -> BodyState
 where
     F: FnMut(&BodyState) -> BodyRate,
     K: FnMut(&BodyState, &BodyRate) -> (Vector3<f64>, Vector3<f64>),
 {
-    let mut mid = rk4_step(s, 0.5 * h, |_, x| smooth(x));
+    let mut mid = drift(s, 0.5 * h, &mut smooth);
     let a = smooth(&mid);
     let (dv, dw) = kick(&mid, &a);
     mid.v += dv;
     mid.w += dw;
-    rk4_step(&mid, 0.5 * h, |_, x| smooth(x))
+    drift(&mid, 0.5 * h, smooth)
+}
+
+/// The smooth flow over `h` under `smooth` (one RK4 step): a drift of [`step`].
+#[inline(always)]
+pub fn drift<F>(s: &BodyState, h: f64, mut smooth: F) -> BodyState
+where
+    F: FnMut(&BodyState) -> BodyRate,
+{
+    rk4_step(s, h, |_, x| smooth(x))
 }
 
 /// The highest natural frequency (rad/s) of the ground springs under feet at `feet` (body frame,

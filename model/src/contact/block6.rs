@@ -7,8 +7,8 @@
 //! ```
 //!
 //! solved as `dw = S^-1 (b2 - R P^-1 b1)`, `dv = P^-1 b1 - P^-1 Q dw` with two closed-form
-//! 3 x 3 inverses (nalgebra's adjugate over the determinant): about 150 multiply-adds, no pivot
-//! search. In a loop of a million solves on this machine: 80-90 ns, against 180-210 ns for
+//! 3 x 3 inverses (`P`'s by back substitution, as it is upper triangular; `S`'s the adjugate
+//! times the determinant's reciprocal): about 150 multiply-adds, no pivot search. In a loop of a million solves on this machine: 80-90 ns, against 180-210 ns for
 //! nalgebra's pivoted 6 x 6 LU (and 155-170 ns for the same LU written out on a plain array).
 //!
 //! Without pivoting the blocks need `P` and `S` well conditioned, and `P` is: the body's mass
@@ -90,13 +90,58 @@ fn amax(parts: &[&[f64]]) -> f64 {
 /// The block elimination; `None` if a block is singular or the result is not finite.
 #[inline(always)]
 fn by_blocks(a: &Blocks) -> Option<(Vector3<f64>, Vector3<f64>)> {
-    let pi = a.p.try_inverse()?;
+    let pi = if a.p[(1, 0)] == 0.0 && a.p[(2, 0)] == 0.0 && a.p[(2, 1)] == 0.0 {
+        upper_inverse(&a.p)?
+    } else {
+        inverse(&a.p)?
+    };
     let piq = pi * a.q;
-    let si = (a.t - a.r * piq).try_inverse()?;
+    let si = inverse(&(a.t - a.r * piq))?;
     let y1 = pi * a.b1;
     let dw = si * (a.b2 - a.r * y1);
     let dv = y1 - piq * dw;
     (dv.iter().chain(dw.iter()).all(|v| v.is_finite())).then_some((dv, dw))
+}
+
+/// The inverse of a 3 x 3 matrix, the adjugate over the determinant (nalgebra's
+/// `try_inverse`) with one division for the determinant's reciprocal instead of nine (a
+/// division's throughput is a few multiplications'); `None` if the determinant is 0.
+#[inline(always)]
+pub(super) fn inverse(m: &Matrix3<f64>) -> Option<Matrix3<f64>> {
+    let c00 = m[(1, 1)] * m[(2, 2)] - m[(2, 1)] * m[(1, 2)];
+    let c10 = m[(1, 0)] * m[(2, 2)] - m[(2, 0)] * m[(1, 2)];
+    let c20 = m[(1, 0)] * m[(2, 1)] - m[(2, 0)] * m[(1, 1)];
+    let det = m[(0, 0)] * c00 - m[(0, 1)] * c10 + m[(0, 2)] * c20;
+    if det == 0.0 {
+        return None;
+    }
+    let r = 1.0 / det;
+    Some(Matrix3::new(
+        c00 * r,
+        (m[(0, 2)] * m[(2, 1)] - m[(2, 2)] * m[(0, 1)]) * r,
+        (m[(0, 1)] * m[(1, 2)] - m[(1, 1)] * m[(0, 2)]) * r,
+        -c10 * r,
+        (m[(0, 0)] * m[(2, 2)] - m[(2, 0)] * m[(0, 2)]) * r,
+        (m[(1, 0)] * m[(0, 2)] - m[(1, 2)] * m[(0, 0)]) * r,
+        c20 * r,
+        (m[(2, 0)] * m[(0, 1)] - m[(2, 1)] * m[(0, 0)]) * r,
+        (m[(0, 0)] * m[(1, 1)] - m[(1, 0)] * m[(0, 1)]) * r,
+    ))
+}
+
+/// The inverse of an upper triangular 3 x 3 matrix (the kick's `P`: module docs), by back
+/// substitution; `None` if a diagonal entry is 0.
+#[inline(always)]
+fn upper_inverse(m: &Matrix3<f64>) -> Option<Matrix3<f64>> {
+    let (d0, d1, d2) = (m[(0, 0)], m[(1, 1)], m[(2, 2)]);
+    if d0 == 0.0 || d1 == 0.0 || d2 == 0.0 {
+        return None;
+    }
+    let (i0, i1, i2) = (1.0 / d0, 1.0 / d1, 1.0 / d2);
+    let i01 = -m[(0, 1)] * i0 * i1;
+    let i12 = -m[(1, 2)] * i1 * i2;
+    let i02 = -(m[(0, 1)] * i12 + m[(0, 2)] * i2) * i0;
+    Some(Matrix3::new(i0, i01, i02, 0.0, i1, i12, 0.0, 0.0, i2))
 }
 
 #[cfg(test)]
@@ -174,6 +219,40 @@ mod tests {
             let res = (m * x - b).amax() / (m.amax() * x.amax() + b.amax());
             prop_assert!(res < RESIDUAL, "residual {:e}", res);
         }
+    }
+
+    proptest! {
+        #[test]
+        fn the_3_by_3_inverses_are_nalgebras(
+            e in proptest::array::uniform9(-3.0f64..3.0),
+            d in proptest::array::uniform3(0.2f64..40.0),
+        ) {
+            let mut m = Matrix3::from_row_slice(&e);
+            for i in 0..3 {
+                m[(i, i)] += d[i];
+            }
+            let rel = |a: &Matrix3<f64>, b: &Matrix3<f64>| (a - b).amax() / b.amax();
+            if let Some(want) = m.try_inverse() {
+                let got = inverse(&m).expect("regular");
+                prop_assert!(rel(&got, &want) < 1e-13 * m.amax() * want.amax(), "{} vs {}", got, want);
+                prop_assert!((m * got - Matrix3::identity()).amax() < 1e-13 * m.amax() * got.amax());
+            }
+            let mut u = m;
+            u[(1, 0)] = 0.0;
+            u[(2, 0)] = 0.0;
+            u[(2, 1)] = 0.0;
+            let want = u.try_inverse().expect("a non-zero diagonal");
+            let got = upper_inverse(&u).expect("a non-zero diagonal");
+            prop_assert!(rel(&got, &want) < 1e-12 * u.amax() * want.amax(), "{} vs {}", got, want);
+        }
+    }
+
+    #[test]
+    fn singular_3_by_3_blocks_have_no_inverse() {
+        let mut m = Matrix3::new(1.0, 2.0, 3.0, 2.0, 4.0, 6.0, 0.5, 1.0, -1.0);
+        assert_eq!(inverse(&m), None);
+        m = Matrix3::new(2.0, 1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 3.0);
+        assert_eq!(upper_inverse(&m), None);
     }
 
     #[test]

@@ -56,7 +56,7 @@ impl ContactSolver {
         } = *rows;
         let (k, d, mu_v) = (self.k, self.d, self.mu_v);
         let mass = 1.0 / self.inv_mass;
-        let inertia_w = iw.try_inverse()?;
+        let inertia_w = block6::inverse(iw)?;
         let mut normal = [false; LEGS];
         let mut mode = [[Mode::Stick; 2]; LEGS];
         let mut scale = [0.0; LEGS];

@@ -14,7 +14,9 @@
 //!   `sim.stick_slip_substeps` sub-steps of [`husky_model::contact::step`]: RK4 drifts of the
 //!   smooth dynamics over `h/2`, a contact kick at the midpoint with the legs sampled at the
 //!   midpoint (foot heights) and the end (foot offsets and velocities), and the Stribeck
-//!   coefficient lagged at the foot velocities of the sub-step's start. Tick truth: the force is
+//!   coefficient lagged at the foot velocities of the sub-step's start. Adjacent sub-steps join
+//!   their half drifts into one drift of `h` (so that start is the tick's start for the first
+//!   sub-step and the previous kick's predicted end for the others). Tick truth: the force is
 //!   the sum of the kicks' impulses over the tick divided by `Ts` (exactly what was applied),
 //!   the slip the trapezoid of the tangential foot speed at each sub-step's start and end while in
 //!   contact. The start state is the step's own equilibrium (`g h^2 / 8` above RK4's, the sag of

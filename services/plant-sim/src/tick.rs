@@ -82,6 +82,8 @@ impl Plant {
         let mut body = self.body;
         let mut solver = self.solver;
         let mut stats = (0u32, 0u64);
+        // The stick-slip kick's feet tangential velocities at its sub-step's start.
+        let mut u_prev = [[0.0; 2]; LEGS];
         for k in 0..self.substeps {
             let t = f64::from(k) * h;
             let (a, b) = bufs.split_at_mut(1);
@@ -117,18 +119,30 @@ impl Plant {
                 Integrator::StickSlip => {
                     // The kick reads the midpoint's feet only (their heights).
                     mid.kin.fill_feet(&self.params, &mid.trig);
-                    let start = body;
-                    body = contact::step(
-                        &start,
-                        h,
-                        #[inline(always)]
-                        |s| self.smooth_rate(s, &inputs),
-                        #[inline(always)]
-                        |m, a| {
-                            let legs = [&now.kin, &mid.kin, &end.kin];
-                            self.kick(&mut solver, &start, legs, m, a, &mut sums, &mut stats)
-                        },
+                    // Adjacent sub-steps' half drifts joined (`contact::steps` docs): the first
+                    // drifts h/2 from the tick's start, the last ends h/2 after its kick, and
+                    // between them one drift of h. So the state at a sub-step's start is known
+                    // only for the first; the others take their feet's starting velocity from
+                    // the previous kick's end-of-sub-step prediction.
+                    if k == 0 {
+                        u_prev = self.feet_velocity(&body, &now.kin);
+                        body = contact::drift(&body, 0.5 * h, |s| self.smooth_rate(s, &inputs));
+                    }
+                    let a = self.smooth_rate(&body, &inputs);
+                    let legs = [&mid.kin, &end.kin];
+                    let (dv, dw) = self.kick(
+                        &mut solver,
+                        &mut u_prev,
+                        legs,
+                        &body,
+                        &a,
+                        &mut sums,
+                        &mut stats,
                     );
+                    body.v += dv;
+                    body.w += dw;
+                    let span = if k + 1 == self.substeps { 0.5 * h } else { h };
+                    body = contact::drift(&body, span, |s| self.smooth_rate(s, &inputs));
                 }
             }
             cur = 1 - cur;
@@ -189,16 +203,30 @@ impl Plant {
         }
     }
 
-    /// The stick-slip kick at the midpoint state `m` (smooth rate `a` there) of the sub-step that
-    /// started at `start`, with the legs `[start, mid, end]` of that sub-step: sets up each foot
-    /// ([`FootContact`]), solves, accumulates impulses and slip, and returns `(dv world, dw body)`.
+    /// The feet's tangential (world x, y) velocities in state `s` with the legs at `kin`.
+    #[inline(always)]
+    fn feet_velocity(&self, s: &husky_model::BodyState, kin: &Kin) -> [[f64; 2]; LEGS] {
+        let rs = s.q.to_rotation_matrix().into_inner();
+        let mut out = [[0.0; 2]; LEGS];
+        for (i, o) in out.iter_mut().enumerate() {
+            let u = s.v + rs * (s.w.cross(&kin.foot(i)) + kin.foot_rate(i));
+            *o = [u.x, u.y];
+        }
+        out
+    }
+
+    /// The stick-slip kick at the midpoint state `m` (smooth rate `a` there) of a sub-step, with
+    /// the legs `[mid, end]` of that sub-step and `u_prev` the feet's tangential velocities at
+    /// its start: sets up each foot ([`FootContact`]), solves, accumulates impulses and slip,
+    /// leaves the feet's predicted end-of-sub-step velocities in `u_prev` (the next sub-step's
+    /// start) and returns `(dv world, dw body)`.
     #[allow(clippy::too_many_arguments)]
     #[inline(always)]
     fn kick(
         &self,
         solver: &mut ContactSolver,
-        start: &husky_model::BodyState,
-        legs: [&Kin; 3],
+        u_prev: &mut [[f64; 2]; LEGS],
+        legs: [&Kin; 2],
         m: &husky_model::BodyState,
         a: &BodyRate,
         sums: &mut TickSums,
@@ -208,23 +236,21 @@ impl Plant {
             return (Vector3::zeros(), Vector3::zeros());
         }
         let h = self.h;
-        let [now, mid, end] = legs;
+        let [mid, end] = legs;
         let mut feet = [FootContact::default(); LEGS];
-        let rs = start.q.to_rotation_matrix().into_inner();
         let rm = m.q.to_rotation_matrix().into_inner();
         let v_end = m.v + a.v * (0.5 * h);
         let w_end = rm * (m.w + a.w * (0.5 * h));
         for i in 0..LEGS {
             let rho = rm * end.foot(i);
             let u = v_end + w_end.cross(&rho) + rm * end.foot_rate(i);
-            let u0 = start.v + rs * (start.w.cross(&now.foot(i)) + now.foot_rate(i));
             let p_mid = m.p + rm * mid.foot(i);
             feet[i] = FootContact {
                 rho: rho.into(),
                 z: p_mid.z,
                 xy: [p_mid.x, p_mid.y],
                 u_free: u.into(),
-                u_prev: [u0.x, u0.y],
+                u_prev: u_prev[i],
             };
         }
         let iw = rm * self.params.inertia_inv * rm.transpose();
@@ -243,6 +269,7 @@ impl Plant {
                 let slip = 0.5 * (speed(u0) + speed([u1[0], u1[1]]));
                 sums.slip[i] += h * slip;
             }
+            u_prev[i] = [k.u_end[i][0], k.u_end[i][1]];
         }
         (Vector3::from(k.dv), rm.transpose() * Vector3::from(k.dw))
     }

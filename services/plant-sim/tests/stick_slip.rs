@@ -284,8 +284,10 @@ fn a_trotting_second_converges_at_first_order_in_the_substep() {
         .collect();
     eprintln!("trot errors {err:?}");
     // Every halving helps, and over the range (2 -> 64 sub-steps) the observed order is at least
-    // the claimed first (measured 1.27: 1.6e-4 to 2.0e-6 m; touchdowns found at midpoints make
-    // single halvings irregular).
+    // about the claimed first (measured 0.91: 4.6e-5 to 2.0e-6 m; 1.26 over 2 -> 16; touchdowns
+    // found at midpoints make single halvings irregular, and from 32 sub-steps on the errors sit
+    // at 2-3e-6 m). Before the plant joined its sub-steps' half drifts: 1.27, 1.6e-4 to 2.0e-6 m
+    // (the coarse steps got closer to the reference, the floor stayed).
     for w in err.windows(2) {
         assert!(w[1] < w[0], "{err:?}");
     }
