@@ -214,11 +214,7 @@ fn pulled_plant_holds_within_10_ms_and_a_new_plant_stands_without_walking() {
     let probe = Probe::new(&p);
     let mut ctrl = start(&p, &["controller"]);
     let mut plant = start(&p, &["plant-sim"]);
-    let standing = probe.stand();
-    // Past the stand-up ramp, then walk.
-    probe.telemetry_until(|t| t.header.stamp_ns > standing.header.stamp_ns + 1_500_000_000);
-    probe.send(OperatorMode::Walk, 0.2);
-    let walking = probe.telemetry_until(|t| t.mode() == Some(ControllerMode::Walking));
+    let walking = walk(&probe);
     let old_epoch = walking.plant_epoch;
     probe.telemetry_until(|t| t.header.stamp_ns > walking.header.stamp_ns + 200_000_000);
     plant.signal(libc::SIGKILL);
@@ -504,12 +500,37 @@ fn a_hold_during_husky_run_is_reported_with_its_reason() {
     assert_released(&p);
 }
 
-/// Standing past the ramp, then walking (real time).
+/// Stands before a walk when the machine stalls the controller into Hold first.
+const WALK_ATTEMPTS: u32 = 5;
+
+/// Standing past the ramp, then walking (real time); the first Walking telemetry.
+///
+/// The two 2 kHz loops share 2 cores with the other tests, and a stall of more than the
+/// staleness limit (5 ms) puts the controller in Hold, as it must (JOINT_STATE_STALE, STALLED);
+/// it then waits for a Stand. When that happens before the walk has started, this stands again
+/// (and says so on stderr), up to [`WALK_ATTEMPTS`] times: the tests that walk are about what
+/// follows the walk, and before this a stall there failed them after a minute's wait for a
+/// Walking that could not come.
 fn walk(probe: &Probe) -> ControllerTelemetry {
-    let standing = probe.stand();
-    probe.telemetry_until(|t| t.header.stamp_ns > standing.header.stamp_ns + 1_200_000_000);
-    probe.send(OperatorMode::Walk, 0.2);
-    probe.telemetry_until(|t| t.mode() == Some(ControllerMode::Walking))
+    let held = |t: &ControllerTelemetry| t.mode() == Some(ControllerMode::Hold);
+    for attempt in 1..=WALK_ATTEMPTS {
+        let standing = probe.stand();
+        let ramp_end = standing.header.stamp_ns + 1_200_000_000;
+        let mut t = probe.telemetry_until(|t| held(t) || t.header.stamp_ns > ramp_end);
+        if !held(&t) {
+            probe.send(OperatorMode::Walk, 0.2);
+            t = probe.telemetry_until(|t| held(t) || t.mode() == Some(ControllerMode::Walking));
+            if !held(&t) {
+                return t;
+            }
+        }
+        eprintln!(
+            "walk attempt {attempt}: Hold before the walk began (hold_reason {:#x}): the \
+             machine stalled the loops; standing again",
+            t.hold_reason
+        );
+    }
+    panic!("no walk in {WALK_ATTEMPTS} attempts: the controller held before each")
 }
 
 /// Issue 15 item 8: the controller stopped for 200 ms (SIGSTOP, as a stalled core would) while
