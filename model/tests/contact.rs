@@ -297,9 +297,11 @@ fn four_feet_kicks(c: &Config, rigid: bool) {
                     stuck += 1;
                 } else if coulomb.abs() < beta * (1.0 - tolerance) {
                     // Stuck (where it stuck: no deflection): the shear damper carries it.
+                    // To the exact solve's acceptance of its linearised damper (1e-5 of the
+                    // bound, `contact/compliant.rs`) at least.
                     let held = l[2] * (-g.d_shear * u[a]) - h * g.mu_v * u[a];
                     assert!(
-                        (l[a] - held).abs() < tolerance * beta,
+                        (l[a] - held).abs() < tolerance.max(1.5e-5) * beta,
                         "kick {kick} foot {i} axis {a}: {} vs {held}",
                         l[a]
                     );

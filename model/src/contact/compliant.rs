@@ -16,15 +16,17 @@
 //! is one 6 x 6 linear system (solved by blocks, `block6.rs`). Its solution is checked against
 //! every condition (a normal impulse of at least 0; a stuck axis's spring and damper within
 //! `s L_n`; a sliding one's beyond it, pulling its way) and against the linearisation: what it
-//! missed, `beta (L_n - L_n0) (u_a - u_a0)`, may be at most 1e-7 of the axis's friction bound
-//! `s L_n`. A violated mode switches, a missed product moves the linearisation point, and it
-//! repeats. It follows the first Gauss-Seidel sweep (the modes it shows, the iterate it starts
+//! missed, `beta (L_n - L_n0) (u_a - u_a0)`, may be at most 1e-5 of the axis's friction bound
+//! `s L_n` (a 30 N foot's friction off by 1e-4 N at most, and a stuck foot's velocity by
+//! `1e-5 s / beta`, 1.5e-8 m/s). A violated mode switches, a missed product moves the
+//! linearisation point, and it repeats. It follows the first Gauss-Seidel sweep (the modes it shows, the iterate it starts
 //! from) and replaces the rest when it settles (one or two solves in a gait); the sweeps go on
 //! when it does not.
 //!
 //! (The first version lagged only the damper's scale, `beta L_n0 u_a`, and repeated until the
 //! normal impulse stopped changing by 1e-6 of itself: 2.03 solves a kick in the plant bench's
-//! trot, against 1.64 with the Newton step.)
+//! trot, against 1.64 with the Newton step accepted at 1e-7 of the bound, and 1.26 at 1e-5;
+//! the paper's scenario moved by 1e-10 relative between the last two.)
 
 use nalgebra::{Matrix3, Vector3};
 
@@ -34,7 +36,7 @@ use crate::LEGS;
 
 /// What the stick row's linearised damper may miss, relative to that axis's friction bound
 /// `s L_n`, before the solve is repeated about its own solution.
-const LINEARISATION_SETTLED: f64 = 1e-7;
+const LINEARISATION_SETTLED: f64 = 1e-5;
 
 impl ContactSolver {
     /// The exact solution of the compliant kick `rows` for the modes the impulses `lam` show

@@ -122,7 +122,8 @@ fn bounce_energy_error(k: f64, substeps: u32) -> f64 {
 #[test]
 fn frictionless_undamped_bouncing_keeps_its_energy_within_2_percent_over_10_s() {
     // On the default ground: within 2 % of the bouncing energy at the default sub-step, and the
-    // error shrinks faster than the step (measured 1.5 %, 0.42 %, 0.12 %).
+    // error shrinks faster than the step (measured 1.2 %, 0.45 %, 0.12 %; before the plant joined
+    // its sub-steps' half drifts 1.5 %, 0.42 %, 0.12 %).
     let errors: Vec<f64> = [2, 4, 8]
         .iter()
         .map(|&n| bounce_energy_error(1e4, n))
@@ -134,8 +135,8 @@ fn frictionless_undamped_bouncing_keeps_its_energy_within_2_percent_over_10_s() 
         "{errors:?}"
     );
     // On undamped ground of 1e6 N/m the explicit contact set (a touchdown is found at the next
-    // midpoint, up to v h deep) does not keep the energy at few sub-steps: measured 87 %, 11 %
-    // and 0.8 % at 2, 8 and 32. Not a bound, and not smooth in the step either: after 10 s of
+    // midpoint, up to v h deep) does not keep the energy at few sub-steps: measured 176 %, 5.6 %
+    // and 0.29 % at 2, 8 and 32 (87 %, 11 % and 0.8 % before the joined half drifts). Not a bound, and not smooth in the step either: after 10 s of
     // bounces the error depends on where each touchdown falls between two midpoints, so one
     // rounding's difference moves it (the kick before its Newton step and block solve measured
     // 71 %, 27 %, 7.5 %, 4.0 % and 0.24 % at 2, 4, 8, 16, 32: no halving from 8 to 16). What
