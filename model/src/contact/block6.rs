@@ -8,7 +8,8 @@
 //!
 //! solved as `dw = S^-1 (b2 - R P^-1 b1)`, `dv = P^-1 b1 - P^-1 Q dw` with two closed-form
 //! 3 x 3 inverses (`P`'s by back substitution, as it is upper triangular; `S`'s the adjugate
-//! times the determinant's reciprocal): about 150 multiply-adds, no pivot search. In a loop of a million solves on this machine: 80-90 ns, against 180-210 ns for
+//! times the determinant's reciprocal): about 150 multiply-adds, no pivot search. In a loop of
+//! a million solves on the earlier machine (nalgebra's inverses): 80-90 ns, against 180-210 ns for
 //! nalgebra's pivoted 6 x 6 LU (and 155-170 ns for the same LU written out on a plain array).
 //!
 //! Without pivoting the blocks need `P` and `S` well conditioned, and `P` is: the body's mass

@@ -19,9 +19,9 @@
 //! missed, `beta (L_n - L_n0) (u_a - u_a0)`, may be at most 1e-5 of the axis's friction bound
 //! `s L_n` (a 30 N foot's friction off by 1e-4 N at most, and a stuck foot's velocity by
 //! `1e-5 s / beta`, 1.5e-8 m/s). A violated mode switches, a missed product moves the
-//! linearisation point, and it repeats. It follows the first Gauss-Seidel sweep (the modes it shows, the iterate it starts
-//! from) and replaces the rest when it settles (one or two solves in a gait); the sweeps go on
-//! when it does not.
+//! linearisation point, and it repeats. It follows the first Gauss-Seidel sweep (the modes it
+//! shows, the iterate it starts from) and replaces the rest when it settles (one or two solves
+//! in a gait); the sweeps go on when it does not.
 //!
 //! (The first version lagged only the damper's scale, `beta L_n0 u_a`, and repeated until the
 //! normal impulse stopped changing by 1e-6 of itself: 2.03 solves a kick in the plant bench's

@@ -119,7 +119,7 @@ impl Plant {
                 Integrator::StickSlip => {
                     // The kick reads the midpoint's feet only (their heights).
                     mid.kin.fill_feet(&self.params, &mid.trig);
-                    // Adjacent sub-steps' half drifts joined (`contact::steps` docs): the first
+                    // Adjacent sub-steps' half drifts joined (`contact::step` docs): the first
                     // drifts h/2 from the tick's start, the last ends h/2 after its kick, and
                     // between them one drift of h. So the state at a sub-step's start is known
                     // only for the first; the others take their feet's starting velocity from
