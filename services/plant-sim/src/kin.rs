@@ -1,7 +1,7 @@
 //! The legs' kinematics at one time, as the body's rate function reads them: feet and their
 //! velocities relative to the body, structure of arrays so that the four feet vectorise.
 
-use husky_model::kinematics::{LegTrig, leg_offset_jacobian, leg_offset_trig};
+use husky_model::kinematics::{LegTrig, leg_offset_jacobian};
 use husky_model::{JOINTS, LEGS, Params};
 use nalgebra::Vector3;
 
@@ -29,15 +29,12 @@ impl Kin {
         }
     }
 
-    /// The feet alone (`r`); `rd` keeps what it held. For the stick-slip step's midpoint, whose
-    /// kick reads only the feet's heights there.
+    /// The feet alone (`r`) as the mean of `a`'s and `b`'s; `rd` keeps what it held. For the
+    /// stick-slip step's midpoint, whose kick reads only the feet there.
     #[inline(always)]
-    pub(crate) fn fill_feet(&mut self, params: &Params, trig: &[LegTrig; LEGS]) {
-        for i in 0..LEGS {
-            let d = leg_offset_trig(params.l1, params.l2, &trig[i]);
-            for a in 0..3 {
-                self.r[a][i] = params.hip[i][a] + d[a];
-            }
+    pub(crate) fn mean_feet(&mut self, a: &Kin, b: &Kin) {
+        for ax in 0..3 {
+            self.r[ax] = core::array::from_fn(|i| 0.5 * (a.r[ax][i] + b.r[ax][i]));
         }
     }
 
@@ -91,9 +88,6 @@ mod tests {
             qd[j] = 1.5 - 0.3 * j as f64;
         }
         let kin = Kin::new(&params, &trig::exact(&q), &qd);
-        let mut feet = Kin::default();
-        feet.fill_feet(&params, &trig::exact(&q));
-        assert_eq!(feet.r, kin.r, "the feet alone are the same bits");
         for i in 0..LEGS {
             let ql = [q[3 * i], q[3 * i + 1], q[3 * i + 2]];
             let qdl = [qd[3 * i], qd[3 * i + 1], qd[3 * i + 2]];
@@ -102,5 +96,41 @@ mod tests {
             assert!((kin.foot(i) - r).norm() < 1e-15, "{i}");
             assert!((kin.foot_rate(i) - rd).norm() < 1e-14, "{i}");
         }
+    }
+
+    #[test]
+    fn the_mean_of_a_substeps_feet_is_its_midpoints_to_second_order() {
+        // A stick-slip sub-step (0.25 ms) of joints moving at up to 1.8 rad/s: the feet's mean
+        // is the midpoint's feet to `|r''| h^2 / 8` (2e-8 m), while either end is ~1e-5 m
+        // away, and halving the sub-step quarters the error.
+        let params = Params::from_config(&Config::defaults());
+        let qd = [0.0; JOINTS];
+        let kin = |q: &[f64; JOINTS]| Kin::new(&params, &trig::exact(q), &qd);
+        let errors = |h: f64| {
+            let (mut q0, mut q1, mut qm) = ([0.0; JOINTS], [0.0; JOINTS], [0.0; JOINTS]);
+            for j in 0..JOINTS {
+                qm[j] = [0.3, -0.6, 1.2][j % 3] + 0.05 * j as f64;
+                let rate = 1.5 - 0.3 * j as f64;
+                q0[j] = qm[j] - 0.5 * h * rate;
+                q1[j] = qm[j] + 0.5 * h * rate;
+            }
+            let (a, b, m) = (kin(&q0), kin(&q1), kin(&qm));
+            let mut mean = Kin::default();
+            mean.mean_feet(&a, &b);
+            let (mut err, mut end) = (0.0f64, f64::INFINITY);
+            for i in 0..LEGS {
+                err = err.max((mean.foot(i) - m.foot(i)).norm());
+                end = end.min((a.foot(i) - m.foot(i)).norm());
+            }
+            (err, end)
+        };
+        let (err, end) = errors(2.5e-4);
+        let (half, _) = errors(1.25e-4);
+        assert!(err < 3e-8 && end > 5e-6, "{err:e} m, the ends {end:e} m");
+        let ratio = err / half;
+        assert!(
+            (3.5..4.5).contains(&ratio),
+            "order: {err:e} / {half:e} = {ratio}"
+        );
     }
 }

@@ -12,8 +12,9 @@
 //!   is about this one.
 //! - `"stick-slip"`: the set-valued Coulomb law with the static peak, in
 //!   `sim.stick_slip_substeps` sub-steps of [`husky_model::contact::step`]: RK4 drifts of the
-//!   smooth dynamics over `h/2`, a contact kick at the midpoint with the legs sampled at the
-//!   midpoint (foot heights) and the end (foot offsets and velocities), and the Stribeck
+//!   smooth dynamics over `h/2`, a contact kick at the midpoint with the feet there (heights
+//!   and places: the mean of the sub-step's first and last feet, second order in `h`) and the
+//!   legs at the end (foot offsets and velocities), and the Stribeck
 //!   coefficient lagged at the foot velocities of the sub-step's start. Adjacent sub-steps join
 //!   their half drifts into one drift of `h` (so that start is the tick's start for the first
 //!   sub-step and the previous kick's predicted end for the others). Tick truth: the force is

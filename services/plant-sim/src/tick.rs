@@ -100,11 +100,11 @@ impl Plant {
                 &mut mid.joints,
                 &mut end.joints,
             );
-            trig::advance_all(&now.trig, &now.joints.q, &mid.joints.q, &mut mid.trig);
             trig::advance_all(&now.trig, &now.joints.q, &end.joints.q, &mut end.trig);
             end.kin.fill(&self.params, &end.trig, &end.joints.qd);
             match self.integrator {
                 Integrator::Rk4 => {
+                    trig::advance_all(&now.trig, &now.joints.q, &mid.joints.q, &mut mid.trig);
                     mid.kin.fill(&self.params, &mid.trig, &mid.joints.qd);
                     let stages = [&now.kin, &mid.kin, &mid.kin, &end.kin];
                     body = rk4_step(
@@ -117,8 +117,11 @@ impl Plant {
                     );
                 }
                 Integrator::StickSlip => {
-                    // The kick reads the midpoint's feet only (their heights).
-                    mid.kin.fill_feet(&self.params, &mid.trig);
+                    // The kick reads the midpoint's feet only (their heights and places): the
+                    // mean of the sub-step's first and last, to second order in h (a foot's
+                    // path bends by `|r''| h^2 / 8`, 2e-8 m at joint rates of 2 rad/s), without
+                    // the midpoint's trig.
+                    mid.kin.mean_feet(&now.kin, &end.kin);
                     // Adjacent sub-steps' half drifts joined (`contact::step` docs): the first
                     // drifts h/2 from the tick's start, the last ends h/2 after its kick, and
                     // between them one drift of h. So the state at a sub-step's start is known
