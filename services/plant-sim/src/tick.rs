@@ -22,6 +22,16 @@ struct TickSums {
     slip: [f64; LEGS],
 }
 
+/// What the stick-slip kicks of a tick carry from one to the next: the solver (its warm start
+/// and anchors), the feet's tangential velocities at the next sub-step's start, the truth sums
+/// and the solver's counts (sweeps, unconverged kicks).
+type Kicks<'a> = (
+    &'a mut ContactSolver,
+    &'a mut [[f64; 2]; LEGS],
+    &'a mut TickSums,
+    &'a mut (u32, u64),
+);
+
 /// Per-tick constants of the rate function.
 #[derive(Debug, Clone, Copy)]
 struct TickInputs {
@@ -122,30 +132,9 @@ impl Plant {
                     // path bends by `|r''| h^2 / 8`, 2e-8 m at joint rates of 2 rad/s), without
                     // the midpoint's trig.
                     mid.kin.mean_feet(&now.kin, &end.kin);
-                    // Adjacent sub-steps' half drifts joined (`contact::step` docs): the first
-                    // drifts h/2 from the tick's start, the last ends h/2 after its kick, and
-                    // between them one drift of h. So the state at a sub-step's start is known
-                    // only for the first; the others take their feet's starting velocity from
-                    // the previous kick's end-of-sub-step prediction.
-                    if k == 0 {
-                        u_prev = self.feet_velocity(&body, &now.kin);
-                        body = contact::drift(&body, 0.5 * h, |s| self.smooth_rate(s, &inputs));
-                    }
-                    let a = self.smooth_rate(&body, &inputs);
-                    let legs = [&mid.kin, &end.kin];
-                    let (dv, dw) = self.kick(
-                        &mut solver,
-                        &mut u_prev,
-                        legs,
-                        &body,
-                        &a,
-                        &mut sums,
-                        &mut stats,
-                    );
-                    body.v += dv;
-                    body.w += dw;
-                    let span = if k + 1 == self.substeps { 0.5 * h } else { h };
-                    body = contact::drift(&body, span, |s| self.smooth_rate(s, &inputs));
+                    let legs = [&now.kin, &mid.kin, &end.kin];
+                    let kicks = (&mut solver, &mut u_prev, &mut sums, &mut stats);
+                    body = self.stick_slip_substep(k, &body, legs, &inputs, kicks);
                 }
             }
             cur = 1 - cur;
@@ -204,6 +193,35 @@ impl Plant {
             q: quaternion_rate(&s.q, &s.w),
             w: p.inertia_inv * tau,
         }
+    }
+
+    /// Stick-slip sub-step `k` of the tick from `body`, with the legs `[start, mid, end]` of
+    /// the sub-step. Adjacent sub-steps' half drifts are joined (`contact::step` docs): the
+    /// first drifts h/2 from the tick's start, the last ends h/2 after its kick, and between
+    /// them one drift of h. So the state at a sub-step's start is known only for the first; the
+    /// others take their feet's starting velocity (`u_prev`) from the previous kick's
+    /// end-of-sub-step prediction.
+    #[inline(always)]
+    fn stick_slip_substep(
+        &self,
+        k: u32,
+        body: &husky_model::BodyState,
+        [now, mid, end]: [&Kin; 3],
+        inputs: &TickInputs,
+        (solver, u_prev, sums, stats): Kicks<'_>,
+    ) -> husky_model::BodyState {
+        let h = self.h;
+        let mut body = *body;
+        if k == 0 {
+            *u_prev = self.feet_velocity(&body, now);
+            body = contact::drift(&body, 0.5 * h, |s| self.smooth_rate(s, inputs));
+        }
+        let a = self.smooth_rate(&body, inputs);
+        let (dv, dw) = self.kick(solver, u_prev, [mid, end], &body, &a, sums, stats);
+        body.v += dv;
+        body.w += dw;
+        let span = if k + 1 == self.substeps { 0.5 * h } else { h };
+        contact::drift(&body, span, |s| self.smooth_rate(s, inputs))
     }
 
     /// The feet's tangential (world x, y) velocities in state `s` with the legs at `kin`.
