@@ -212,15 +212,6 @@ pub fn leg_offset_jacobian(l1: f64, l2: f64, t: &LegTrig) -> (Vector3<f64>, Matr
     (d, j)
 }
 
-/// The foot offset of [`leg_offset_jacobian`] alone (the same bits), for a caller that needs no
-/// velocity.
-#[inline(always)]
-pub fn leg_offset_trig(l1: f64, l2: f64, t: &LegTrig) -> Vector3<f64> {
-    let (sg, cg) = t.hf;
-    let (a, b, l) = leg_plane(l1, l2, t);
-    Vector3::new(-cg * a, l * sg, -cg * b)
-}
-
 /// The foot in the leg's plane: `a = l1 sin HS + l2 sin(HS + K)`, `b` the same with cosines,
 /// and the hip-to-foot length `l = |(a, b)|`.
 #[inline(always)]
