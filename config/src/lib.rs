@@ -9,12 +9,14 @@
 #![warn(missing_docs)]
 
 pub mod fsio;
+mod integrator;
 mod schema;
 mod validate;
 
 use std::fmt;
 use std::path::Path;
 
+pub use integrator::Integrator;
 pub use schema::*;
 
 /// The shipped defaults, `config/husky.toml`, compiled in.

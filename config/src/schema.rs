@@ -3,6 +3,8 @@
 
 use serde::{Deserialize, Serialize};
 
+use crate::Integrator;
+
 /// The whole configuration.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -105,6 +107,9 @@ pub struct Sim {
     pub integrator: Integrator,
     /// Sub-steps per tick of the stick-slip contact step (`integrator = "stick-slip"`).
     pub stick_slip_substeps: u32,
+    /// Sub-steps of a stick-slip tick in which a foot touches down (`integrator = "stick-slip"`):
+    /// the plant refines those ticks when this is more than `stick_slip_substeps`.
+    pub stick_slip_touchdown_substeps: u32,
     /// Joint drive loop bandwidth, Hz.
     pub drive_bandwidth_hz: f64,
     /// Joint drive loop damping ratio.
@@ -118,36 +123,6 @@ pub struct Sim {
     pub seed: u64,
     /// The simulated IMU's errors on BodyState (SimTruth stays truth).
     pub imu: SimImu,
-}
-
-/// The simulated plant's integrator (`sim.integrator`).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "kebab-case")]
-pub enum Integrator {
-    /// Classical RK4 on the smoothed (`tanh`) Stribeck law: the reference.
-    Rk4,
-    /// The semi-implicit contact step with set-valued (true) Coulomb friction and a static peak.
-    StickSlip,
-}
-
-impl Integrator {
-    /// The name as written in the configuration.
-    pub fn name(self) -> &'static str {
-        match self {
-            Integrator::Rk4 => "rk4",
-            Integrator::StickSlip => "stick-slip",
-        }
-    }
-}
-
-impl Sim {
-    /// Sub-steps per tick of the configured integrator.
-    pub fn integrator_substeps(&self) -> u32 {
-        match self.integrator {
-            Integrator::Rk4 => self.substeps,
-            Integrator::StickSlip => self.stick_slip_substeps,
-        }
-    }
 }
 
 /// Errors the simulated plant adds to the IMU part of BodyState: orientation, body rates and

@@ -348,7 +348,11 @@ pub fn lockstep_parts(config: &Config) -> Result<(Plant, Controller, SummaryBuil
     let ctrl = Controller::new(config).map_err(|e| RunError::Controller(e.to_string()))?;
     let dt = 1.0 / config.controller.rate_hz;
     let mut summary = SummaryBuilder::new(config.ground.mu_coulomb, plant.params().weight(), dt);
-    summary.set_integrator(plant.integrator().name(), plant.substeps());
+    summary.set_integrator(
+        plant.integrator().name(),
+        plant.substeps(),
+        plant.touchdown_substeps(),
+    );
     summary.set_ground(
         config.ground.mu_coulomb,
         config.ground.mu_static,

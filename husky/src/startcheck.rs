@@ -8,7 +8,9 @@
 //! [`husky_config::Config::validate`] holds the rules that need nothing but the values. This
 //! module adds the ones whose code lives in the process crates, by calling that code itself
 //! (nothing is re-implemented here, so the two cannot drift apart):
-//! - `sim.substeps`: the plant's RK4 stability bound ([`husky_plant_sim::Plant::new`]).
+//! - `sim.substeps`, `sim.stick_slip_substeps`: the plant's bounds on its sub-step, RK4's
+//!   stability on the smoothed friction and the stick-slip step's on the ground springs
+//!   ([`husky_plant_sim::Plant::new`]), for the integrator that runs.
 //! - `mavlink.url`: the bridge's parser ([`husky_mavlink_bridge::LinkAddress::parse`]): a serial
 //!   URL without its baud rate, a port that is not a number.
 //! - `mavlink.signing_key_file`: the bridge's key loader
@@ -35,15 +37,22 @@ pub fn start_issues(c: &Config) -> Vec<ConfigIssue> {
     let mut out = Vec::new();
     let mut add = |key: String, message: String| out.push(ConfigIssue { key, message });
 
-    if let Err(e @ husky_plant_sim::PlantError::SubstepTooLong { .. }) =
-        husky_plant_sim::Plant::new(c)
-    {
+    let substeps = match husky_plant_sim::Plant::new(c) {
+        Err(e @ husky_plant_sim::PlantError::SubstepTooLong { .. }) => {
+            Some(("sim.substeps", c.sim.substeps, e))
+        }
+        Err(e @ husky_plant_sim::PlantError::ContactSubstepTooLong { .. }) => {
+            Some(("sim.stick_slip_substeps", c.sim.stick_slip_substeps, e))
+        }
+        _ => None,
+    };
+    if let Some((key, n, e)) = substeps {
         let text = e.to_string();
         let message = text
-            .strip_prefix(&format!("sim.substeps = {}: ", c.sim.substeps))
-            .map(|rest| format!("= {}: {rest}", c.sim.substeps))
+            .strip_prefix(&format!("{key} = {n}: "))
+            .map(|rest| format!("= {n}: {rest}"))
             .unwrap_or(text);
-        add("sim.substeps".into(), message);
+        add(key.into(), message);
     }
 
     if let Err(e) = husky_mavlink_bridge::LinkAddress::parse(&c.mavlink.url) {

@@ -77,6 +77,9 @@ pub struct Summary {
     pub integrator: &'static str,
     /// Its sub-steps per plant tick.
     pub substeps: u32,
+    /// Its sub-steps in the ticks in which a foot touches down, 0 when it does not refine them
+    /// (`sim.stick_slip_touchdown_substeps`).
+    pub touchdown_substeps: u32,
     /// Ticks seen.
     pub ticks: u64,
     /// Ticks in the walk window.
@@ -191,10 +194,12 @@ impl SummaryBuilder {
         }
     }
 
-    /// Records which plant integrator ran, with its sub-steps per tick.
-    pub fn set_integrator(&mut self, name: &'static str, substeps: u32) {
+    /// Records which plant integrator ran, with its sub-steps per tick and those of its
+    /// touchdown ticks (none: it does not refine them).
+    pub fn set_integrator(&mut self, name: &'static str, substeps: u32, touchdown: Option<u32>) {
         self.s.integrator = name;
         self.s.substeps = substeps;
+        self.s.touchdown_substeps = touchdown.unwrap_or(0);
     }
 
     /// Records the ground that ran (sliding and static mu) and the controller's belief of mu.
@@ -332,9 +337,15 @@ impl Summary {
             o.push_str(&format!("  {k:<44} {v}\n"));
         };
         if !self.integrator.is_empty() {
+            let per_tick = match (self.substeps, self.touchdown_substeps) {
+                (1, 0) => "1 sub-step per tick".to_string(),
+                (n, 0) => format!("{n} sub-steps per tick"),
+                (1, t) => format!("1 sub-step per tick, {t} in touchdown ticks"),
+                (n, t) => format!("{n} sub-steps per tick, {t} in touchdown ticks"),
+            };
             row(
                 "plant integrator",
-                format!("{}, {} sub-steps per tick", self.integrator, self.substeps),
+                format!("{}, {per_tick}", self.integrator),
             );
         }
         row("distance walked (x)", format!("{:.3} m", self.distance_m));

@@ -473,9 +473,16 @@ fn check_config_refuses_what_a_process_would_refuse_at_start() {
     let cases = [
         (
             "substeps.toml",
-            "[sim]\nsubsteps = 1\n",
+            "[sim]\nintegrator = \"rk4\"\nsubsteps = 1\n",
             "sim.substeps",
             "RK4",
+        ),
+        (
+            // The default stick-slip step's one sub-step of 500 us on ground of 1e8 N/m.
+            "stiff.toml",
+            "[ground]\nstiffness_n_m = 1.0e8\n",
+            "sim.stick_slip_substeps",
+            "omega_n",
         ),
         (
             "serial.toml",

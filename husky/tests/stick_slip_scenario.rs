@@ -1,5 +1,6 @@
-//! The paper's scenario on the stick-slip contact step (issue 19): agreement with the RK4
-//! reference at 160 sub-steps on the default ground, and the walk on stiff ground.
+//! The paper's scenario on the stick-slip contact step (issue 19), the plant's default
+//! integrator at its default sub-steps: agreement with the RK4 reference at 160 sub-steps on the
+//! default ground, and the walk on stiff ground.
 //!
 //! Slip and cone are judged over every loaded foot (the summary's `slip_pct`, `cone_pct`,
 //! `cone_euclid_pct`) and over the scheduled stance feet (`scheduled_*`). Runtime: about 8 s
@@ -37,8 +38,11 @@ fn on_the_default_ground_it_matches_rk4_at_160_substeps_in_distance_slip_and_obs
     reference.sim.integrator = Integrator::Rk4;
     reference.sim.substeps = 160;
     let r = sim(&reference);
+    // The shipped default is what is judged.
+    assert_eq!(Config::defaults().sim.integrator, Integrator::StickSlip);
     let s = sim(&stick_slip(1e4));
     assert_eq!(s.integrator, "stick-slip");
+    assert_eq!((s.substeps, s.touchdown_substeps), (1, 2));
     assert_eq!(r.integrator, "rk4");
     let rel = |a: f64, b: f64| (a - b).abs() / b.abs();
     assert!(
@@ -47,9 +51,10 @@ fn on_the_default_ground_it_matches_rk4_at_160_substeps_in_distance_slip_and_obs
         s.distance_m,
         r.distance_m
     );
-    // Within 0.1 percentage point, every figure (measured: slip 0 vs 0 %, cone 0.062 vs
-    // 0.066 %, scheduled cone 0 vs 0 %; before the swing's lift 0.196, 0.884 and 0.058 % in
-    // both). The observer's z RMSE: 0.5030 vs 0.5102 N (1.4 %).
+    // Within 0.1 percentage point, every figure (measured on the default, one sub-step a tick
+    // and two at touchdowns: slip 0 vs 0 %, cone 0.062 vs 0.066 %, scheduled cone 0 vs 0 %;
+    // before the swing's lift, at two sub-steps, 0.196, 0.884 and 0.058 % in both). The
+    // observer's z RMSE: 0.640 vs 0.650 % of m g (1.5 %; 1.4 % at two sub-steps everywhere).
     for (what, a, b) in [
         ("slip", s.slip_pct, r.slip_pct),
         ("cone (pyramid)", s.cone_pct, r.cone_pct),

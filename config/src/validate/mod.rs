@@ -215,6 +215,15 @@ fn sim(c: &Config, v: &mut V) {
             format!("= {}: must be within [1, 1000]", s.stick_slip_substeps),
         );
     }
+    if s.stick_slip_touchdown_substeps > 1000 {
+        v.add(
+            "sim.stick_slip_touchdown_substeps",
+            format!(
+                "= {}: must be within [0, 1000]",
+                s.stick_slip_touchdown_substeps
+            ),
+        );
+    }
     v.positive("sim.drive_bandwidth_hz", s.drive_bandwidth_hz);
     v.positive("sim.drive_damping_ratio", s.drive_damping_ratio);
     v.positive("sim.command_timeout_ms", s.command_timeout_ms);

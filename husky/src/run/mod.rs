@@ -216,6 +216,7 @@ fn summary_builder(config: &husky_config::Config) -> anyhow::Result<SummaryBuild
     summary.set_integrator(
         config.sim.integrator.name(),
         config.sim.integrator_substeps(),
+        config.sim.integrator_touchdown_substeps(),
     );
     summary.set_ground(
         config.ground.mu_coulomb,

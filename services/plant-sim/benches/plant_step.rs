@@ -1,6 +1,6 @@
-//! `Plant::step` on both integrators: the stick-slip step (`sim.stick_slip_substeps`, 2 per
-//! 0.5 ms tick; goal of issue 19: median under 3 us) and the RK4 reference (`sim.substeps`, 20;
-//! goal of issue 2: under 10 us).
+//! `Plant::step` on both integrators: the stick-slip step, the default (`sim.stick_slip_substeps`,
+//! 1 per 0.5 ms tick, `sim.stick_slip_touchdown_substeps`, 2, in a touchdown's; goal of issue 19:
+//! median under 3 us) and the RK4 reference (`sim.substeps`, 20; goal of issue 2: under 10 us).
 //!
 //! Two cases: standing still on four feet (every foot in contact, every friction term live) and
 //! a trot-like leg motion (feet lifting and touching down), both from the settled start.

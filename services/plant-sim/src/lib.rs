@@ -10,8 +10,11 @@
 //! - `"rk4"`, the reference: the smoothed law (`tanh(v / eps)`) in `sim.substeps` RK4 sub-steps.
 //!   Everything below about the sub-step bound, [`Plant::stiffness_ratio`] and the RK4 stages
 //!   is about this one.
-//! - `"stick-slip"`: the set-valued Coulomb law with the static peak, in
-//!   `sim.stick_slip_substeps` sub-steps of [`husky_model::contact::step`]: RK4 drifts of the
+//! - `"stick-slip"`, the default: the set-valued Coulomb law with the static peak, in
+//!   `sim.stick_slip_substeps` (1) sub-steps of [`husky_model::contact::step`], or
+//!   `sim.stick_slip_touchdown_substeps` (2) in a tick in which a foot is about to touch down
+//!   and in the three after a foot's first loaded tick (the ground damper's loading transient,
+//!   which one kick a tick misplaces: docs/contact.md, "One sub-step a tick"): RK4 drifts of the
 //!   smooth dynamics over `h/2`, a contact kick at the midpoint with the feet there (heights
 //!   and places: the mean of the sub-step's first and last feet, second order in `h`) and the
 //!   legs at the end (foot offsets and velocities), and the Stribeck
@@ -188,6 +191,29 @@ pub enum PlantError {
     },
 }
 
+/// A stick-slip tick's finer sub-steps for the ticks in which a foot touches down.
+#[derive(Debug, Clone)]
+struct Refined {
+    substeps: u32,
+    h: f64,
+    drives: Drives,
+}
+
+impl Refined {
+    /// The refinement `config` asks for (`sim.stick_slip_touchdown_substeps`), or none.
+    fn new(config: &Config, params: &Params, ts: f64) -> Option<Refined> {
+        let substeps = config.sim.integrator_touchdown_substeps()?;
+        let h = ts / f64::from(substeps);
+        let s = &config.sim;
+        let drives = Drives::new(params, s.drive_bandwidth_hz, s.drive_damping_ratio, h);
+        Some(Refined {
+            substeps,
+            h,
+            drives,
+        })
+    }
+}
+
 /// The simulated plant. See the crate docs.
 #[derive(Debug, Clone)]
 pub struct Plant {
@@ -207,6 +233,13 @@ pub struct Plant {
     stiffness_ratio: f64,
     stiff_ticks: u64,
     drives: Drives,
+    /// The stick-slip ticks in which a foot touches down, in more sub-steps
+    /// (`sim.stick_slip_touchdown_substeps`), or none.
+    touchdown: Option<Refined>,
+    /// Ticks advanced in the touchdown's sub-steps.
+    refined_ticks: u64,
+    /// Consecutive ticks each foot has been loaded (saturating).
+    loaded_ticks: [u32; LEGS],
     body: husky_model::BodyState,
     /// The joints now, with exact trig and kinematics.
     legs: LegSample,
@@ -294,6 +327,7 @@ impl Plant {
             config.sim.drive_damping_ratio,
             h,
         );
+        let touchdown = Refined::new(config, &params, ts);
         let leg = params.vertical_leg(stand);
         let mut q = [0.0; JOINTS];
         for i in 0..LEGS {
@@ -326,6 +360,9 @@ impl Plant {
             stiffness_ratio: 0.0,
             stiff_ticks: 0,
             drives,
+            touchdown,
+            refined_ticks: 0,
+            loaded_ticks: [0; LEGS],
             body: husky_model::BodyState::at_rest(Vector3::zeros()),
             legs,
             holding: true,
@@ -552,6 +589,18 @@ impl Plant {
     /// `sim.stick_slip_substeps` for the stick-slip step).
     pub fn substeps(&self) -> u32 {
         self.substeps
+    }
+
+    /// Sub-steps of the ticks in which a foot touches down, when the plant refines them
+    /// (`sim.stick_slip_touchdown_substeps`).
+    pub fn touchdown_substeps(&self) -> Option<u32> {
+        self.touchdown.as_ref().map(|t| t.substeps)
+    }
+
+    /// Ticks since start advanced in the touchdown's finer sub-steps
+    /// (`sim.stick_slip_touchdown_substeps`; 0 when it does not refine).
+    pub fn refined_ticks(&self) -> u64 {
+        self.refined_ticks
     }
 
     /// The integrator that runs (`sim.integrator`).

@@ -15,6 +15,11 @@ use crate::drive::Reference;
 use crate::kin::{Kin, Lanes, LegSample};
 use crate::trig;
 
+/// Ticks after a foot's first loaded one that stay refined (`sim.stick_slip_touchdown_substeps`):
+/// the ground damper's loading transient, which the momentum observer reads through the tick-end
+/// momenta (docs/contact.md, "One sub-step a tick, refined at touchdowns").
+const LOADING_TICKS: u32 = 3;
+
 /// What one tick accumulates for the truth channel: impulses (`[axis][leg]`) and slip.
 #[derive(Debug, Clone, Copy, Default)]
 struct TickSums {
@@ -84,7 +89,11 @@ impl Plant {
 
         let v_start = self.body.v;
         let mut sums = TickSums::default();
-        let h = self.h;
+        let (substeps, h, drives) = match &self.touchdown {
+            Some(fine) if self.touchdown_ahead() => (fine.substeps, fine.h, &fine.drives),
+            _ => (self.substeps, self.h, &self.drives),
+        };
+        let refined = substeps != self.substeps;
         // Double buffer: `bufs[cur]` is the legs at the sub-step's start, `bufs[1 - cur]` its end.
         let mut bufs = [self.legs, self.legs];
         let mut mid = self.legs;
@@ -94,7 +103,7 @@ impl Plant {
         let mut stats = (0u32, 0u64);
         // The stick-slip kick's feet tangential velocities at its sub-step's start.
         let mut u_prev = [[0.0; 2]; LEGS];
-        for k in 0..self.substeps {
+        for k in 0..substeps {
             let t = f64::from(k) * h;
             let (a, b) = bufs.split_at_mut(1);
             let (now, end) = if cur == 0 {
@@ -102,7 +111,7 @@ impl Plant {
             } else {
                 (&b[0], &mut a[0])
             };
-            self.drives.advance(
+            drives.advance(
                 &now.joints,
                 &reference,
                 t,
@@ -134,7 +143,8 @@ impl Plant {
                     mid.kin.mean_feet(&now.kin, &end.kin);
                     let legs = [&now.kin, &mid.kin, &end.kin];
                     let kicks = (&mut solver, &mut u_prev, &mut sums, &mut stats);
-                    body = self.stick_slip_substep(k, &body, legs, &inputs, kicks);
+                    let at = (k, substeps, h);
+                    body = self.stick_slip_substep(at, &body, legs, &inputs, kicks);
                 }
             }
             cur = 1 - cur;
@@ -144,6 +154,7 @@ impl Plant {
         self.solver = solver;
         self.sweeps = stats.0;
         self.unconverged += stats.1;
+        self.refined_ticks += u64::from(refined);
         // Exact trig again every `trig::REFRESH_TICKS` ticks: the increments' rounding
         // never outlives that many; in between the last sub-step's legs carry over as they are.
         self.legs = if (self.tick + 1).is_multiple_of(trig::REFRESH_TICKS) {
@@ -156,6 +167,11 @@ impl Plant {
             let imp = Vector3::new(sums.impulse[0][i], sums.impulse[1][i], sums.impulse[2][i]);
             self.foot_force[i] = imp / self.ts;
             self.slip[i] = sums.slip[i] / self.ts;
+            self.loaded_ticks[i] = if imp.z > 0.0 {
+                self.loaded_ticks[i].saturating_add(1)
+            } else {
+                0
+            };
         }
         let accel = (self.body.v - v_start) / self.ts;
         self.specific_force = self
@@ -204,24 +220,47 @@ impl Plant {
     #[inline(always)]
     fn stick_slip_substep(
         &self,
-        k: u32,
+        (k, substeps, h): (u32, u32, f64),
         body: &husky_model::BodyState,
         [now, mid, end]: [&Kin; 3],
         inputs: &TickInputs,
         (solver, u_prev, sums, stats): Kicks<'_>,
     ) -> husky_model::BodyState {
-        let h = self.h;
         let mut body = *body;
         if k == 0 {
             *u_prev = self.feet_velocity(&body, now);
             body = contact::drift(&body, 0.5 * h, |s| self.smooth_rate(s, inputs));
         }
         let a = self.smooth_rate(&body, inputs);
-        let (dv, dw) = self.kick(solver, u_prev, [mid, end], &body, &a, sums, stats);
+        let (dv, dw) = self.kick(h, solver, u_prev, [mid, end], &body, &a, sums, stats);
         body.v += dv;
         body.w += dw;
-        let span = if k + 1 == self.substeps { 0.5 * h } else { h };
+        let span = if k + 1 == substeps { 0.5 * h } else { h };
         contact::drift(&body, span, |s| self.smooth_rate(s, inputs))
+    }
+
+    /// Whether the coming tick is a touchdown's (refined when `sim.stick_slip_touchdown_substeps`
+    /// asks): a foot above the ground that reaches it within the tick at its present vertical
+    /// velocity, one that reached it after the last tick's last kick (below the ground, not
+    /// loaded yet, moving down), or one in its first `LOADING_TICKS` ticks after its first
+    /// loaded one.
+    fn touchdown_ahead(&self) -> bool {
+        let s = &self.body;
+        let kin = &self.legs.kin;
+        let rs = s.q.to_rotation_matrix().into_inner();
+        (0..LEGS).any(|i| {
+            if (1..=LOADING_TICKS).contains(&self.loaded_ticks[i]) {
+                return true;
+            }
+            let r = kin.foot(i);
+            let z = s.p.z + (rs * r).z;
+            let vz = s.v.z + (rs * (s.w.cross(&r) + kin.foot_rate(i))).z;
+            if z > 0.0 {
+                z + vz * self.ts <= 0.0
+            } else {
+                vz < 0.0 && self.foot_force[i].z == 0.0
+            }
+        })
     }
 
     /// The feet's tangential (world x, y) velocities in state `s` with the legs at `kin`.
@@ -245,6 +284,7 @@ impl Plant {
     #[inline(always)]
     fn kick(
         &self,
+        h: f64,
         solver: &mut ContactSolver,
         u_prev: &mut [[f64; 2]; LEGS],
         legs: [&Kin; 2],
@@ -256,7 +296,6 @@ impl Plant {
         if !self.options.contact {
             return (Vector3::zeros(), Vector3::zeros());
         }
-        let h = self.h;
         let [mid, end] = legs;
         let mut feet = [FootContact::default(); LEGS];
         let rm = m.q.to_rotation_matrix().into_inner();

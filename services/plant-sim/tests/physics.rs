@@ -97,8 +97,13 @@ fn standing_10s_on_four_feet_carries_the_weight_without_drift_or_energy_growth()
 
 #[test]
 fn dropped_on_four_feet_settles_losing_energy_every_tick() {
-    // The non-trivial version of standing: start 5 mm high with a small roll rate.
-    let mut plant = plant();
+    // The non-trivial version of standing: start 5 mm high with a small roll rate. On the RK4
+    // reference, whose ground is a spring, a damper and friction; the stick-slip step's shear
+    // springs store energy that depends on the load, so its version of this test bounds each
+    // tick's rise by them (`tests/stick_slip.rs`).
+    let mut c = config();
+    c.sim.integrator = husky_config::Integrator::Rk4;
+    let mut plant = plant_with(&c, PlantOptions::default());
     let mg = plant.params().weight();
     let mut s = *plant.state();
     s.p.z += 0.005;

@@ -199,6 +199,50 @@ fn with_damping_the_energy_never_rises() {
 }
 
 #[test]
+fn settling_on_four_feet_its_energy_rises_only_by_what_the_shear_springs_allow() {
+    // Physics.rs's drop on the RK4 reference (5 mm high, rolling), here at the default sub-steps.
+    // A shear spring per newton of load stores `f_n kappa d^2 / 2` at deflection `d <= mu_s /
+    // kappa`, so a load change of `df` under a deflected foot can add up to `df mu_s^2 / (2
+    // kappa)` (docs/contact.md, "Known limits"): every tick's rise must stay within that, summed
+    // over the feet (measured: at most 0.24 of it, the largest rise 1.1e-8 J).
+    let c = stick_slip_config();
+    let mut plant = stick_slip_plant(&c);
+    let mu_s = plant.params().ground.mu_s;
+    let per_newton = mu_s * mu_s / (2.0 * c.ground.shear_stiffness_1_m);
+    let mg = plant.params().weight();
+    let mut s = *plant.state();
+    s.p.z += 0.005;
+    s.w = Vector3::new(0.2, -0.1, 0.0);
+    plant.set_state(s);
+    let e0 = plant.energy();
+    let mut e_prev = e0;
+    let mut f_prev = plant.sample().2.foot_force.map(|f| f[2]);
+    let (mut rises, mut worst) = (0u32, 0.0f64);
+    for k in 0..6000 {
+        let (_, _, t) = plant.step(&hold(), &no_thrust());
+        let f = t.foot_force.map(|f| f[2]);
+        let df: f64 = (0..LEGS).map(|i| (f[i] - f_prev[i]).abs()).sum();
+        let rise = t.energy - e_prev;
+        if rise > 1e-12 * e0.abs() {
+            rises += 1;
+            worst = worst.max(rise / (df * per_newton));
+            assert!(
+                rise <= df * per_newton,
+                "tick {k}: energy rose {rise:e} J, the shear springs allow {:e} J",
+                df * per_newton
+            );
+        }
+        e_prev = t.energy;
+        f_prev = f;
+    }
+    eprintln!("{rises} ticks rose, the largest by {worst} of what the shear springs allow");
+    assert!(e_prev < e0, "{e0} -> {e_prev}");
+    let fz: f64 = f_prev.iter().sum();
+    assert!((fz - mg).abs() < 0.005 * mg, "settled: sum f_z {fz}");
+    assert!(plant.state().v.norm() < 1e-3 && plant.state().w.norm() < 1e-3);
+}
+
+#[test]
 fn with_friction_on_an_undamped_ground_the_energy_ends_below_its_start() {
     // Without the damper the normal springs ring and Verlet's bounded energy error shows tick by
     // tick (the frictionless test's bound); friction only takes energy away over the run.
@@ -317,4 +361,77 @@ fn refuses_a_substep_too_long_for_the_ground_spring() {
     c.sim.stick_slip_substeps = 1;
     c.sim.substeps = 12;
     assert!(Plant::new(&c).is_ok());
+}
+
+#[test]
+fn the_ticks_in_which_a_foot_touches_down_are_refined_and_few_others() {
+    // The default: one sub-step a tick, two in the ticks a foot touches down in and the three
+    // after its first loaded one (`sim.stick_slip_touchdown_substeps`, docs/contact.md).
+    let c = stick_slip_config();
+    assert_eq!(c.sim.stick_slip_substeps, 1);
+    assert_eq!(c.sim.stick_slip_touchdown_substeps, 2);
+    let trot = Trot::new(&c);
+    let mut plant = stick_slip_plant(&c);
+    assert_eq!(plant.touchdown_substeps(), Some(2));
+    let ticks = 8000;
+    let mut loaded = [true; LEGS];
+    let (mut touchdowns, mut missed, mut after, mut reloads) = (0u64, 0u64, 0u64, 0u64);
+    let mut since: [Option<u64>; LEGS] = [None; LEGS];
+    // Above the ground at the start of the last tick (a touchdown after that tick's kick is
+    // only loaded in this one).
+    let mut above_before = [false; LEGS];
+    for k in 0..ticks {
+        let before = plant.refined_ticks();
+        let z0 = plant.foot_positions().map(|p| p.z);
+        let (_, _, t) = plant.step(&trot.command(k as f64 * 5e-4), &no_thrust());
+        let refined = plant.refined_ticks() > before;
+        for i in 0..LEGS {
+            let now = t.foot_force[i][2] > 0.0;
+            let from_above = z0[i] > 0.0 || above_before[i];
+            above_before[i] = z0[i] > 0.0;
+            if now && !loaded[i] && !from_above {
+                // A lifting foot still in the ground whose damper let go of it for a tick and
+                // takes a fraction of a newton again: not a touchdown, not refined.
+                reloads += 1;
+            } else if now && !loaded[i] {
+                touchdowns += 1;
+                missed += u64::from(!refined);
+                since[i] = Some(0);
+            } else if let Some(n) = since[i] {
+                // The three ticks after the first loaded one, while the foot stays loaded.
+                if now && n < 3 {
+                    after += u64::from(!refined);
+                    since[i] = Some(n + 1);
+                } else {
+                    since[i] = None;
+                }
+            }
+            loaded[i] = now;
+        }
+    }
+    let refined = plant.refined_ticks();
+    eprintln!(
+        "{touchdowns} touchdowns in {ticks} ticks, {refined} ticks refined; \
+         touchdown ticks not refined {missed}, of the three after {after}; {reloads} reloads"
+    );
+    assert!(touchdowns >= 20, "{touchdowns} touchdowns");
+    assert_eq!(missed, 0, "touchdown ticks advanced in one sub-step");
+    assert_eq!(after, 0, "loading ticks advanced in one sub-step");
+    // Each touchdown refines its tick and the three after, and one predicted to land a tick
+    // before it does (it touched after the refined tick's last kick) one more; a reload's
+    // first loaded ticks count as a touchdown's three (measured: 147 ticks for 28 touchdowns
+    // and 10 reloads).
+    assert!(
+        refined <= 5 * touchdowns + 3 * reloads,
+        "{refined} refined ticks for {touchdowns} touchdowns and {reloads} reloads"
+    );
+    // Without the key nothing is refined.
+    let mut plain = c.clone();
+    plain.sim.stick_slip_touchdown_substeps = 0;
+    let mut plant = stick_slip_plant(&plain);
+    assert_eq!(plant.touchdown_substeps(), None);
+    for k in 0..2000 {
+        plant.step(&trot.command(k as f64 * 5e-4), &no_thrust());
+    }
+    assert_eq!(plant.refined_ticks(), 0);
 }
