@@ -238,7 +238,8 @@ pub struct Plant {
     touchdown: Option<Refined>,
     /// Ticks advanced in the touchdown's sub-steps.
     refined_ticks: u64,
-    /// Consecutive ticks each foot has been loaded (saturating).
+    /// Consecutive ticks each foot has been loaded (saturating; `u32::MAX` for a foot loaded in
+    /// the start state or one that was set).
     loaded_ticks: [u32; LEGS],
     body: husky_model::BodyState,
     /// The joints now, with exact trig and kinematics.
@@ -427,6 +428,12 @@ impl Plant {
                 vf.xy().norm()
             } else {
                 0.0
+            };
+            // A foot loaded in a state that was set is not touching down: no refinement for it.
+            self.loaded_ticks[i] = if self.foot_force[i].z > 0.0 {
+                u32::MAX
+            } else {
+                0
             };
         }
         let total: Vector3<f64> = self.foot_force.iter().sum::<Vector3<f64>>() + self.ext_force;

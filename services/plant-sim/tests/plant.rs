@@ -55,11 +55,20 @@ fn starts_settled(c: &husky_config::Config) {
     joints.validate().unwrap();
     body.validate().unwrap();
     truth.validate().unwrap();
-    // Nothing moves after a tick of holding (to the contact solver's tolerance).
+    // Nothing moves over ticks of holding (to the contact solver's tolerance), and no tick is
+    // refined: feet that start loaded are not touching down (the finer sub-step's sag is not
+    // the equilibrium's).
     let mut plant = plant;
-    plant.step(&hold(), &no_thrust());
     let tolerance = husky_model::contact::DEFAULT_TOLERANCE_M_S;
-    assert!(plant.state().v.norm() < tolerance, "{}", plant.state().v);
+    for k in 0..10 {
+        plant.step(&hold(), &no_thrust());
+        assert!(
+            plant.state().v.norm() < tolerance,
+            "tick {k}: {}",
+            plant.state().v
+        );
+    }
+    assert_eq!(plant.refined_ticks(), 0);
 }
 
 #[test]

@@ -419,7 +419,7 @@ fn the_ticks_in_which_a_foot_touches_down_are_refined_and_few_others() {
     assert_eq!(after, 0, "loading ticks advanced in one sub-step");
     // Each touchdown refines its tick and the three after, and one predicted to land a tick
     // before it does (it touched after the refined tick's last kick) one more; a reload's
-    // first loaded ticks count as a touchdown's three (measured: 147 ticks for 28 touchdowns
+    // first loaded ticks count as a touchdown's three (measured: 144 ticks for 28 touchdowns
     // and 10 reloads).
     assert!(
         refined <= 5 * touchdowns + 3 * reloads,
