@@ -121,9 +121,9 @@ fn bounce_energy_error(k: f64, substeps: u32) -> f64 {
 
 #[test]
 fn frictionless_undamped_bouncing_keeps_its_energy_within_2_percent_over_10_s() {
-    // On the default ground: within 2 % of the bouncing energy at the default sub-step, and the
-    // error shrinks faster than the step (measured 1.2 %, 0.45 %, 0.12 %; before the plant joined
-    // its sub-steps' half drifts 1.5 %, 0.42 %, 0.12 %).
+    // On the default ground: within 2 % of the bouncing energy at two sub-steps a tick (the
+    // default before 2026-12-25), and the error shrinks faster than the step (measured 1.2 %,
+    // 0.45 %, 0.12 %; before the plant joined its sub-steps' half drifts 1.5 %, 0.42 %, 0.12 %).
     let errors: Vec<f64> = [2, 4, 8]
         .iter()
         .map(|&n| bounce_energy_error(1e4, n))
@@ -134,6 +134,14 @@ fn frictionless_undamped_bouncing_keeps_its_energy_within_2_percent_over_10_s() 
         errors[1] < 0.5 * errors[0] && errors[2] < 0.5 * errors[1],
         "{errors:?}"
     );
+    // At the default, one sub-step a tick and two in a touchdown's and the three ticks after,
+    // the sub-step changes while the springs are compressed, which a leapfrog's energy does not
+    // come through exactly: within 25 % (measured 16.8 %; one sub-step everywhere 4.5 %, two
+    // sub-steps with four at touchdowns 2.1 %). On damped ground the default loses energy every
+    // tick (`with_damping_the_energy_never_rises`); docs/contact.md, "Known limits".
+    let default = bounce_energy_error(1e4, 1);
+    eprintln!("k 1e4: relative energy error at the default sub-steps {default}");
+    assert!(default < 0.25, "{default}");
     // On undamped ground of 1e6 N/m the explicit contact set (a touchdown is found at the next
     // midpoint, up to v h deep) does not keep the energy at few sub-steps: measured 176 %, 5.6 %
     // and 0.29 % at 2, 8 and 32 (87 %, 11 % and 0.8 % before the joined half drifts). Not a bound, and not smooth in the step either: after 10 s of
