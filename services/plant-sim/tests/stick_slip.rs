@@ -185,7 +185,8 @@ fn with_damping_the_energy_never_rises() {
     }
     // On stiffer ground a touchdown between two midpoints is found one sub-step late (the contact
     // set is explicit), which can show as a rise of O(k (v h)^2) in that tick (measured 7e-7 J
-    // at 1e5, 7e-5 J at 1e6 N/m); never more than 1e-4 of what the run loses.
+    // at 1e5, 7e-5 J at 1e6 N/m at two sub-steps; 5.4e-7 and 2.4e-5 J at the default); never
+    // more than 1e-4 of what the run loses.
     for k in [1e5, 1e6] {
         let mut plant = stick_slip_plant(&stiff(base.clone(), k));
         drop(&mut plant);
