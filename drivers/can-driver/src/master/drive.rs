@@ -409,6 +409,7 @@ impl Drive {
     pub(super) fn cycle(
         &mut self,
         now: u64,
+        sync_ns: u64,
         wd: Watchdog,
         stop: StopMode,
         p: &Params,
@@ -488,7 +489,7 @@ impl Drive {
             && !booting
             && !watchdog_stop
             && stop == StopMode::No;
-        self.update_target(free, wd, now, p.period_ns);
+        self.update_target(free, wd, sync_ns, p.period_ns);
         self.controlword = cw;
         let t = self.target.to_le_bytes();
         let w = cw.to_le_bytes();
@@ -518,11 +519,13 @@ impl Drive {
         self.reset_after_boot = false;
     }
 
-    /// The target and velocity offset of this cycle's RPDOs (in [`Drive::cycle`], at `now`):
-    /// the actual position unless the drive is `free` to move; then the command while `wd`
-    /// finds it fresh, brought forward to `now` along its velocity (by its age, at most one
-    /// cycle `period_ns`: module docs, "Targets at the SYNC"), or the hold target.
-    fn update_target(&mut self, free: bool, wd: Watchdog, now: u64, period_ns: u64) {
+    /// The target and velocity offset of this cycle's RPDOs (in [`Drive::cycle`], for the
+    /// cycle's scheduled instant `sync_ns`): the actual position unless the drive is `free` to
+    /// move; then the command while `wd` finds it fresh, brought to `sync_ns` along its
+    /// velocity (by its age, within one cycle `period_ns` either way: a command made after the
+    /// scheduled instant is taken back to it; module docs, "Targets at the SYNC"), or the hold
+    /// target.
+    fn update_target(&mut self, free: bool, wd: Watchdog, sync_ns: u64, period_ns: u64) {
         // The velocity offset is the command's only while its target is followed.
         self.velocity_offset = 0;
         if !free {
@@ -535,8 +538,10 @@ impl Drive {
                     rate,
                     stamp_ns,
                 } if wd == Watchdog::Fresh => {
-                    let age = now.saturating_sub(stamp_ns).min(period_ns);
-                    let t = f64::from(counts) + rate * age as f64 * 1e-9;
+                    let period = period_ns as f64;
+                    let age = stamp_ns
+                        .map_or(0.0, |s| (sync_ns as f64 - s as f64).clamp(-period, period));
+                    let t = f64::from(counts) + rate * age * 1e-9;
                     self.target = t.round().clamp(f64::from(i32::MIN), f64::from(i32::MAX)) as i32;
                     self.velocity_offset = offset;
                 }

@@ -23,15 +23,20 @@
 //! - Targets: the actual position until the drive reports Operation Enabled; a hold target
 //!   (JointMode::Hold, or no command since enable) is latched from the first TPDO1 that reports
 //!   Operation Enabled, never from a position read before it.
-//! - Targets at the SYNC: a tracked command's position is brought to the cycle's instant along
-//!   the command's own velocity, `q + qd (t_sync - stamp)`, the age `t_sync - stamp` (from the
-//!   command's header stamp, CLOCK_MONOTONIC like the master's clock) taken between 0 and one
-//!   cycle. The controller commands at 2 kHz and the bus cycles at 500 Hz on clocks of their
-//!   own: a SYNC that falls near a controller tick takes the newest command in one cycle and
-//!   the one before in the next, so the targets sent without this step 3 or 5 ticks apart
-//!   instead of 4, a zigzag of 25 % in the rate of every stance joint (docs/hil.md, "Targets at
-//!   the SYNC"). A command with no stamp (0), or one from ahead of this clock, counts as made
-//!   at its arrival.
+//! - Targets at the SYNC: a tracked command's position is brought to the cycle's scheduled
+//!   instant along the command's own velocity, `q + qd (t_sync - stamp)`, the age
+//!   `t_sync - stamp` (from the command's header stamp, CLOCK_MONOTONIC like the master's clock)
+//!   taken within one cycle either way. The controller commands at 2 kHz and the bus cycles at
+//!   500 Hz on clocks of their own: a SYNC that falls near a controller tick takes the newest
+//!   command in one cycle and the one before in the next, so the targets sent without this step
+//!   3 or 5 ticks apart instead of 4, a zigzag of 25 % in the rate of every stance joint
+//!   (docs/hil.md, "Targets at the SYNC"). `t_sync` is the cycle's place on the master's grid,
+//!   not the poll that sent it: the drives' cycles lock onto the grid (their PLLs average the
+//!   SYNCs' jitter out), so a target for the poll's instant, late by the worker's wake-up, put
+//!   the joint's rate times that latency into every segment (docs/hil.md, "Wake-up jitter").
+//!   After a re-base (a poll late by a whole period) the poll's instant is the grid's. A
+//!   command with no stamp (0) is sent as it is; one from ahead of this clock counts as made at
+//!   its arrival.
 //! - A drive in CiA 402 Fault is reported (drive_status::FAULT) and counted; it is reset (rising
 //!   edge of controlword bit 7) only on [`BusMaster::request_fault_reset`] (the operator's
 //!   SafetyAction::ResetFaults), never on its own, not even at boot. A fault that is still there
@@ -190,8 +195,9 @@ enum Target {
         offset: i32,
         /// The commanded velocity, counts/s.
         rate: f64,
-        /// When the command was made (its header stamp), CLOCK_MONOTONIC ns.
-        stamp_ns: u64,
+        /// When the command was made (its header stamp), CLOCK_MONOTONIC ns; `None` for a
+        /// command with no stamp, which is sent as it is.
+        stamp_ns: Option<u64>,
     },
 }
 
@@ -461,12 +467,11 @@ impl BusMaster {
         // command reaches here; should it come first, it holds.
         let hold = matches!(cmd.mode(), Some(JointMode::Hold | JointMode::EStop));
         let p_vo = self.p.velocity_offset;
-        // A stamp of 0 (unset) or from ahead of this clock: the command is as of its arrival.
-        let stamp = cmd.header.stamp_ns;
-        let stamp_ns = if stamp == 0 || stamp > now_ns {
-            now_ns
-        } else {
-            stamp
+        // A stamp of 0 (unset): no instant to bring it from; from ahead of this clock: as of
+        // its arrival.
+        let stamp_ns = match cmd.header.stamp_ns {
+            0 => None,
+            s => Some(s.min(now_ns)),
         };
         if !hold {
             for d in &self.drives {
@@ -594,7 +599,14 @@ impl BusMaster {
         }
         let next = *self.next_sync_ns.get_or_insert(now_ns);
         if now_ns >= next {
-            self.cycle(now_ns, started, out);
+            // The targets stand for the scheduled instant, on which the drives' cycles lock
+            // (their PLLs average the SYNCs' jitter out); after a re-base, for now.
+            let sync_ns = if now_ns - next < p.period_ns {
+                next
+            } else {
+                now_ns
+            };
+            self.cycle(now_ns, sync_ns, started, out);
             let mut n = next + p.period_ns;
             if n <= now_ns {
                 // Late by a whole period: re-base instead of bursting SYNCs.
@@ -646,7 +658,7 @@ impl BusMaster {
         }
     }
 
-    fn cycle(&mut self, now_ns: u64, started_ns: u64, out: &mut Outbox) {
+    fn cycle(&mut self, now_ns: u64, sync_ns: u64, started_ns: u64, out: &mut Outbox) {
         self.counters.cycles += 1;
         let since = self.last_command_ns.unwrap_or(started_ns);
         out.push(sync_frame());
@@ -665,7 +677,7 @@ impl BusMaster {
             if d.phase == DrivePhase::Running {
                 wd = wd.max(dwd);
             }
-            d.cycle(now_ns, dwd, stop, &p, &mut self.counters, out);
+            d.cycle(now_ns, sync_ns, dwd, stop, &p, &mut self.counters, out);
         }
         if wd != self.watchdog {
             match wd {
