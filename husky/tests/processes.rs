@@ -216,7 +216,32 @@ fn pulled_plant_holds_within_10_ms_and_a_new_plant_stands_without_walking() {
     let mut plant = start(&p, &["plant-sim"]);
     let walking = walk(&probe);
     let old_epoch = walking.plant_epoch;
-    probe.telemetry_until(|t| t.header.stamp_ns > walking.header.stamp_ns + 200_000_000);
+    // Every output is stamped with its tick's deadline (a grid of the 0.5 ms period), not with
+    // the wake-up after it: the CAN driver brings each command from its stamp to its cycle.
+    let mut on_grid = 0;
+    probe.telemetry_until(|t| {
+        let d = t.header.stamp_ns.abs_diff(walking.header.stamp_ns);
+        assert_eq!(
+            d % 500_000,
+            0,
+            "a stamp {d} ns from another, off the tick grid"
+        );
+        on_grid += 1;
+        t.header.stamp_ns > walking.header.stamp_ns + 200_000_000
+    });
+    assert!(on_grid >= 100, "{on_grid} telemetry samples");
+    while let Ok(Some(s)) = probe.jc.receive() {
+        let d = s
+            .payload()
+            .header
+            .stamp_ns
+            .abs_diff(walking.header.stamp_ns);
+        assert_eq!(
+            d % 500_000,
+            0,
+            "a JointCommand {d} ns from the telemetry, off the grid"
+        );
+    }
     plant.signal(libc::SIGKILL);
     plant.wait();
     let mut last_js = 0u64;

@@ -3,10 +3,15 @@
 //!
 //! Real-time mode (default): an absolute-deadline [`Cycle`](husky_runtime::Cycle); every tick takes the newest valid
 //! sample of each plant input ([`ipc_types::drain_newest`], rejected samples counted and passed
-//! to the controller, which holds on them), steps with `now = CLOCK_MONOTONIC` (the tick's wake
-//! time: after a stall the controller sees its clock jump and holds, `hold_reason` STALLED),
-//! and publishes JointCommand, ThrustCommand, GrfEstimate and ControllerTelemetry (with
-//! `compute_ns`).
+//! to the controller, which holds on them), steps with `now` = the tick's deadline on
+//! `CLOCK_MONOTONIC` (after a stall the cycle skips the deadlines gone, the controller sees its
+//! clock jump and holds, `hold_reason` STALLED), and publishes JointCommand, ThrustCommand,
+//! GrfEstimate and ControllerTelemetry (with `compute_ns`). Every output is stamped with that
+//! deadline, not with the wake-up after it: a tick's trajectory point stands for its deadline
+//! (the controller's clock advances one period a tick), and the CAN driver brings each command
+//! from its stamp to the instant of its bus cycle along the command's velocity, so a stamp off
+//! by the wake-up's latency (tens of microseconds, varying) moved every target by the joint's
+//! rate times that latency (docs/hil.md, "Wake-up jitter").
 //!
 //! The safety channel (`husky/cmd/safety`) is drained every tick, every sample in order, into
 //! an [`EStopLatch`] ([`ipc_types::drain_safety`]) before the step; the controller gets the
@@ -345,7 +350,7 @@ impl CycleTask for RealTime<'_> {
         let rejected = self.lp.drain(self.ports);
         let out = self
             .lp
-            .step(self.ports, tick.wake_ns, rejected, tick.wake_ns);
+            .step(self.ports, tick.deadline_ns, rejected, tick.wake_ns);
         *self.last = Some(out);
         Ok(())
     }
