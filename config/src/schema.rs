@@ -269,6 +269,11 @@ pub struct Attitude {
     pub kp_n_m_per_rad: [f64; 2],
     /// Damping gains, roll and pitch, N m s/rad.
     pub kd_n_m_s_per_rad: [f64; 2],
+    /// The EDFs' first-order thrust lag the controller compensates, ms (0: none; docs/model.md
+    /// section 8.5).
+    pub fan_lag_ms: f64,
+    /// The compensator's own filter, ms: the lead `(lag s + 1) / (filter s + 1)`.
+    pub fan_lead_filter_ms: f64,
 }
 
 /// Thrust allocation (docs/model.md section 8.6).

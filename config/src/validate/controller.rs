@@ -142,6 +142,14 @@ fn attitude(c: &Config, v: &mut V) {
     for (i, x) in k.attitude.kd_n_m_s_per_rad.iter().enumerate() {
         v.non_negative(&format!("controller.attitude.kd_n_m_s_per_rad[{i}]"), *x);
     }
+    let a = &k.attitude;
+    v.within("controller.attitude.fan_lag_ms", a.fan_lag_ms, 0.0, 1000.0);
+    v.within(
+        "controller.attitude.fan_lead_filter_ms",
+        a.fan_lead_filter_ms,
+        0.1,
+        1000.0,
+    );
     let b = k.allocation.bias_thrust_n;
     if r.max_thrust_n > 0.0 && !(b.is_finite() && b >= 0.0 && b <= r.max_thrust_n) {
         v.add(

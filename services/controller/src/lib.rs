@@ -219,7 +219,7 @@ impl Controller {
             active.as_ref(),
             &self.params.thruster,
             self.gait.stance_mask,
-            &self.thrust.thrust,
+            &self.thrust.applied,
             &mut grf,
         );
         self.outputs(inp, active.as_ref(), grf)
