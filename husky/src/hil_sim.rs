@@ -38,6 +38,16 @@
 //! thrust; at `t_k+1` the drives take the plant's joints as their actual position, the
 //! Pixhawk samples the plant's IMU and its answers go to the bridge, which makes a BodyState
 //! when new telemetry came.
+//!
+//! Wake-up jitter (`husky sim --hil --jitter-us J`, [`Jitter`]): the scheduler's part of a
+//! real-time run, reproducibly. Each tick the controller wakes `d_c` after the tick's instant
+//! and each bus's worker `d_b` after it, every delay drawn from an exponential distribution of
+//! mean `J` (cut at the tick's end, seeded from `sim.seed`): the controller's commands are
+//! stamped with the tick's instant, as `husky controller` stamps them with its deadline, and
+//! reach the buses at its wake-up; a bus polls its master at its own wake-up and, woken before
+//! the controller, cycles on the command of the tick before; its frames reach the drives when
+//! sent (a CAN drive sees a SYNC on the wire, not at a tick). The plant, the bridge and the
+//! Pixhawk stay on the grid.
 
 use husky_can_driver::cia402::DriveState;
 use husky_can_driver::master::{BusMaster, DriveProblem};
@@ -97,6 +107,30 @@ struct LockstepBus {
     to_drives: Outbox,
     to_master: Outbox,
     cycles_seen: u64,
+}
+
+/// Wake-up jitter (module docs).
+#[derive(Debug, Clone)]
+pub struct Jitter {
+    mean_ns: f64,
+    max_ns: f64,
+    rng: husky_plant_sim::Rng,
+}
+
+impl Jitter {
+    /// Delays of mean `mean_us` (> 0), each under one tick of `tick_ns`, from `seed`.
+    pub fn new(mean_us: f64, tick_ns: u64, seed: u64) -> Self {
+        Self {
+            mean_ns: mean_us * 1e3,
+            max_ns: tick_ns.saturating_sub(1_000) as f64,
+            rng: husky_plant_sim::Rng::new(seed ^ 0x4A49_5454_4552),
+        }
+    }
+
+    /// One wake-up delay, ns.
+    fn draw(&mut self) -> u64 {
+        (-self.mean_ns * self.rng.uniform().ln()).min(self.max_ns) as u64
+    }
 }
 
 impl LockstepBus {
@@ -226,15 +260,31 @@ impl HardwarePath {
         self.signing_base + now_ns / 10_000
     }
 
-    /// The controller's commands at `now_ns` into the drivers, and the drivers' cycles.
-    fn command(&mut self, out: &husky_controller::Outputs, now_ns: u64) {
+    /// The controller's commands, made at `now_ns + woke_ns`, into the drivers, and the
+    /// drivers' cycles (each bus woken by `jitter` after `now_ns`, or at it).
+    fn command(
+        &mut self,
+        out: &husky_controller::Outputs,
+        now_ns: u64,
+        woke_ns: u64,
+        jitter: Option<&mut Jitter>,
+    ) {
         // As the CAN driver's loop: an EStop command latches the buses' e-stop first.
         let estop = out.joints.mode() == Some(JointMode::EStop);
+        let made = now_ns + woke_ns;
+        let mut jitter = jitter;
         for b in &mut self.buses {
+            let bus_ns = now_ns + jitter.as_mut().map_or(woke_ns, |j| j.draw());
             b.master.set_estop(estop);
+            if bus_ns < made {
+                // Woken before the controller: this cycle has the command of the tick before.
+                b.run(bus_ns);
+            }
             // A refused command is counted by the master; the previous one stays in force.
-            let _ = b.master.set_command(&out.joints, now_ns);
-            b.run(now_ns);
+            let _ = b.master.set_command(&out.joints, made.max(bus_ns));
+            if bus_ns >= made {
+                b.run(bus_ns);
+            }
         }
         // Invalid commands are counted by the bridge.
         let _ = self.bridge.on_thrust_command(&out.thrust, now_ns);
@@ -346,6 +396,7 @@ fn decode_errors(c: &DecodeCounters) -> u64 {
 pub fn run(
     config: &Config,
     scenario: &Scenario,
+    mut jitter: Option<Jitter>,
     mut sink: impl FnMut(&Row),
 ) -> Result<(Summary, HilCounts), RunError> {
     let (mut plant, mut ctrl, mut summary) = lockstep_parts(config)?;
@@ -373,6 +424,9 @@ pub fn run(
         // the drivers are up), as `husky run` does.
         let op = operator.at(scenario, t.unwrap_or(0.0), now_ns);
         path.inputs(now_ns);
+        // The controller steps on its tick's instant (as `husky controller` does) and its
+        // commands reach the buses when it has woken and computed them.
+        let woke_ns = jitter.as_mut().map_or(0, Jitter::draw);
         let out = ctrl.step(&Inputs {
             now_ns,
             joint_state: (path.joint_state.header.seq > 0).then_some(&path.joint_state),
@@ -390,7 +444,7 @@ pub fn run(
             summary.push(&row.record());
             sink(&row);
         }
-        path.command(&out, now_ns);
+        path.command(&out, now_ns, woke_ns, jitter.as_mut());
         truth = path.step_plant(&mut plant, now_ns);
     }
     Ok((summary.summary(), path.finish()))

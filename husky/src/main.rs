@@ -263,6 +263,11 @@ struct SimArgs {
     /// no IPC, no sockets (docs/hil.md, "Lockstep").
     #[arg(long)]
     hil: bool,
+    /// With --hil: the scheduler's wake-up jitter, reproducibly: the controller and each bus's
+    /// worker wake an exponentially distributed delay of this mean after each tick's instant
+    /// (seeded from `sim.seed`; docs/hil.md, "Lockstep").
+    #[arg(long, value_name = "US", requires = "hil")]
+    jitter_us: Option<f64>,
 }
 
 fn main() -> ExitCode {
@@ -479,7 +484,16 @@ fn sim(a: SimArgs) -> anyhow::Result<ExitCode> {
         }
     };
     let (summary, hil) = if a.hil {
-        let (s, c) = husky::hil_sim::run(&config, &sc, sink)?;
+        let jitter = match a.jitter_us {
+            Some(j) if j.is_finite() && j > 0.0 && j <= 400.0 => Some(husky::hil_sim::Jitter::new(
+                j,
+                (1e9 / config.controller.rate_hz).round() as u64,
+                config.sim.seed,
+            )),
+            Some(j) => anyhow::bail!("--jitter-us must be within (0, 400], got {j}"),
+            None => None,
+        };
+        let (s, c) = husky::hil_sim::run(&config, &sc, jitter, sink)?;
         (s, Some(c))
     } else {
         (scenario::run(&config, &sc, sink)?, None)

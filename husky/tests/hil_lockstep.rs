@@ -23,7 +23,7 @@ fn the_hardware_path_in_lockstep_stands_and_walks_on_hardware_inputs() {
     let mut last_x = 0.0;
     let mut max_tilt = 0.0f64;
     let mut est_err_max = 0.0f64;
-    let (summary, counts) = hil_sim::run(&config, &sc, |row| {
+    let (summary, counts) = hil_sim::run(&config, &sc, None, |row| {
         rows += 1;
         let tel = &row.out.telemetry;
         if tel.mode().is_none_or(ControllerMode::is_passive) {
@@ -91,5 +91,59 @@ fn the_hardware_path_in_lockstep_stands_and_walks_on_hardware_inputs() {
         "{} vs {} m",
         summary.distance_m,
         direct.distance_m
+    );
+}
+
+/// The Euclidean cone share, %, of the loaded feet (true normal force >= 2 N) from the rows
+/// once the gait steps (a foot out of stance after the stand), read from the truth alone.
+fn cone_share(config: &Config, sc: &Scenario, jitter: Option<hil_sim::Jitter>) -> f64 {
+    let mu = config.controller.mu;
+    let (mut loaded, mut outside) = (0u64, 0u64);
+    let mut stepping = false;
+    hil_sim::run(config, sc, jitter, |row| {
+        stepping |= row.t > sc.stand_s && row.out.telemetry.stance_mask != 0b1111;
+        if !stepping {
+            return;
+        }
+        for f in &row.truth.foot_force {
+            if f[2] >= 2.0 {
+                loaded += 1;
+                outside += u64::from(f[0].hypot(f[1]) > mu * f[2]);
+            }
+        }
+    })
+    .expect("the shipped configuration runs through the hardware path");
+    assert!(loaded > 10_000, "{loaded} loaded samples");
+    100.0 * outside as f64 / loaded as f64
+}
+
+/// The scheduler's part of a real-time run, in lockstep (`husky sim --hil --jitter-us`): the
+/// controller and each bus's worker wake 100 us (mean, exponential) after each tick's instant,
+/// so a bus cycles on this tick's command or the one before, and its SYNC goes out late by a
+/// varying wake-up. The walk on the stick-slip ground does not notice: the loaded feet's cone
+/// share moves by under half a point. It was 60 % when the master sent each target for its
+/// poll's instant instead of the cycle's place on its grid (the drives' PLLs lock on the grid),
+/// and 18 % when the controller stamped its commands with its wake-up instead of its tick's
+/// instant (docs/hil.md, "Wake-up jitter"). ~4 s.
+#[test]
+fn wake_up_jitter_of_the_controller_and_the_buses_costs_the_walk_nothing() {
+    let config = Config::defaults();
+    let sc = Scenario {
+        walk_s: 3.0,
+        ..Scenario::default()
+    };
+    let tick_ns = (1e9 / config.controller.rate_hz).round() as u64;
+    let on_time = cone_share(&config, &sc, None);
+    let jittered = cone_share(
+        &config,
+        &sc,
+        Some(hil_sim::Jitter::new(100.0, tick_ns, config.sim.seed)),
+    );
+    eprintln!("cone share: on time {on_time:.3} %, with 100 us jitter {jittered:.3} %");
+    // The first steps included (the walk's first 3 s): a few % on time.
+    assert!(on_time < 5.0, "on time: {on_time} %");
+    assert!(
+        jittered <= on_time + 0.5,
+        "with wake-up jitter {jittered} % against {on_time} % on time"
     );
 }

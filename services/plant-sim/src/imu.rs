@@ -19,13 +19,14 @@ use nalgebra::{UnitQuaternion, Vector3};
 
 /// xoshiro256++ (Blackman & Vigna 2019), seeded by SplitMix64.
 #[derive(Debug, Clone)]
-pub(crate) struct Rng {
+pub struct Rng {
     s: [u64; 4],
     spare: Option<f64>,
 }
 
 impl Rng {
-    pub(crate) fn new(seed: u64) -> Self {
+    /// The generator for `seed`: the same seed, the same sequence.
+    pub fn new(seed: u64) -> Self {
         let mut x = seed;
         let mut split = || {
             x = x.wrapping_add(0x9E37_79B9_7F4A_7C15);
@@ -54,7 +55,7 @@ impl Rng {
     }
 
     /// Uniform in (0, 1].
-    fn uniform(&mut self) -> f64 {
+    pub fn uniform(&mut self) -> f64 {
         ((self.next_u64() >> 11) + 1) as f64 * (1.0 / (1u64 << 53) as f64)
     }
 

@@ -109,6 +109,7 @@ use imu::ImuNoise;
 use kin::LegSample;
 
 pub use husky_model::BodyState as RigidBodyState;
+pub use imu::Rng;
 
 /// The joint references of CSP drives for one tick ([`Plant::step_csp`]), joint units.
 #[derive(Debug, Clone, Copy, PartialEq)]
