@@ -50,7 +50,7 @@ use husky_can_driver::{Outbox, bus_configs, runner};
 use husky_config::Config;
 use husky_mavlink_bridge::sim_pixhawk::{PlantImu, SimPixhawkLink};
 use husky_plant_sim::{CspTargets, Plant};
-use husky_runtime::{StatusUpdate, monotonic_ns};
+use husky_runtime::{StatusUpdate, Tick, monotonic_ns};
 use ipc_types::{
     BodyState, ControllerTelemetry, Counter, Health, JOINTS, JointCommand, JointState, Message,
     Pub, SUBSCRIBER_MAX_BUFFER, SimTruth, Source, Sub, THRUSTERS, ThrustCommand,
@@ -394,7 +394,8 @@ impl FrontEnd for Robot {
         self.feed_back(&js);
     }
 
-    fn tick(&mut self, plant: &mut Plant, now_ns: u64) {
+    fn tick(&mut self, plant: &mut Plant, tick: &Tick) {
+        let now_ns = tick.wake_ns;
         if FAULT_REQUEST.swap(false, Ordering::AcqRel) {
             let fj = self.fault_joint;
             for b in &mut self.buses {

@@ -13,8 +13,9 @@
 //!   zero and disarm, whatever the controller commands. Only an explicit clear releases it
 //!   (`estop` in NodeStatus).
 //! - Real-time mode (default): an absolute-deadline [`Cycle`] at `sim.rate_hz`; each tick takes
-//!   the newest commands, steps, and publishes with `stamp_ns = CLOCK_MONOTONIC` (the plant's own
-//!   stamps are simulated time).
+//!   the newest commands, brings a tracking JointCommand from its stamp to the tick's deadline
+//!   along its velocity ([`at_instant`]), steps, and publishes with `stamp_ns = CLOCK_MONOTONIC`
+//!   (the plant's own stamps are simulated time).
 //! - Lockstep (`--lockstep`): publish state k (stamped with simulated time), notify
 //!   [`LOCKSTEP_STATE_EVENT`], wait for a new JointCommand and ThrustCommand (woken by
 //!   [`LOCKSTEP_COMMAND_EVENT`]), step. A controller that does not answer within
@@ -281,9 +282,9 @@ fn update<'a>(c: &Commands, counters: &'a [Counter]) -> StatusUpdate<'a> {
 pub trait FrontEnd {
     /// Before the first tick (real time), at `now_ns`.
     fn start(&mut self, plant: &Plant, now_ns: u64);
-    /// One real-time tick at `now_ns` (the cycle's wake time): take the inputs, step the plant
-    /// once, hand its outputs on. Must not allocate, log or block.
-    fn tick(&mut self, plant: &mut Plant, now_ns: u64);
+    /// One real-time tick of the cycle (its deadline and its wake time): take the inputs, step
+    /// the plant once, hand its outputs on. Must not allocate, log or block.
+    fn tick(&mut self, plant: &mut Plant, tick: &Tick);
     /// The NodeStatus to publish now.
     fn status(&mut self, ticks: u64, epoch: u64) -> StatusUpdate<'_>;
     /// Every way out of the loop (a stop request, an error): leave nothing moving.
@@ -300,6 +301,25 @@ struct IpcFrontEnd {
     out: Outputs,
     cmd: Commands,
     counters: [Counter; 6],
+    /// The tick, ns: the most a command is brought along its velocity ([`at_instant`]).
+    period_ns: u64,
+}
+
+/// A tracking command brought from its stamp to `instant_ns` along its own velocity, by at
+/// most one tick `period_ns` either way: the plant's tick stands for its deadline, and the
+/// newest command is this tick's or, when the controller's tick fell just after the plant's,
+/// the one before; taken as they come, the joints' references would be a tick apart in some
+/// ticks and none in others (as the CAN driver's targets were, docs/hil.md "Targets at the
+/// SYNC"). A Hold, an unstamped command and the watchdog's are left as they are.
+fn at_instant(cmd: &mut JointCommand, instant_ns: u64, period_ns: u64) {
+    if cmd.mode() != Some(JointMode::Track) || cmd.header.stamp_ns == 0 {
+        return;
+    }
+    let p = period_ns as f64;
+    let age = ((instant_ns as f64 - cmd.header.stamp_ns as f64).clamp(-p, p)) * 1e-9;
+    for (q, qd) in cmd.position.iter_mut().zip(&cmd.velocity) {
+        *q += qd * age;
+    }
 }
 
 impl IpcFrontEnd {
@@ -333,7 +353,12 @@ impl IpcFrontEnd {
             rejected: 0,
         };
         let counters = cmd.counters(0, 0);
-        Ok(Self { out, cmd, counters })
+        Ok(Self {
+            out,
+            cmd,
+            counters,
+            period_ns: (1e9 / config.sim.rate_hz).round() as u64,
+        })
     }
 }
 
@@ -343,10 +368,12 @@ impl FrontEnd for IpcFrontEnd {
         self.out.publish(&plant.sample(), Some(now_ns));
     }
 
-    fn tick(&mut self, plant: &mut Plant, now_ns: u64) {
+    fn tick(&mut self, plant: &mut Plant, tick: &Tick) {
+        let now_ns = tick.wake_ns;
         self.cmd.drain(now_ns);
         let (j, t) = self.cmd.current(now_ns);
-        let (j, t) = (*j, *t);
+        let (mut j, t) = (*j, *t);
+        at_instant(&mut j, tick.deadline_ns, self.period_ns);
         let sample = plant.step(&j, &t);
         self.out.publish(&sample, Some(monotonic_ns()));
     }
@@ -502,11 +529,46 @@ impl<F: FrontEnd> CycleTask for RealTime<'_, F> {
     }
 
     fn tick(&mut self, tick: &Tick) -> Result<(), ProcessError> {
-        self.front.tick(self.plant, tick.wake_ns);
+        self.front.tick(self.plant, tick);
         Ok(())
     }
 
     fn status(&mut self) -> StatusUpdate<'_> {
         self.front.status(self.plant.tick(), self.epoch)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn track(stamp_ns: u64) -> JointCommand {
+        let mut c = JointCommand::zeroed();
+        c.mode = JointMode::Track as u32;
+        c.header.stamp_ns = stamp_ns;
+        c.position = [0.5; ipc_types::JOINTS];
+        c.velocity = [2.0; ipc_types::JOINTS];
+        c
+    }
+
+    /// A command from 0.3 ms before the plant's tick moves on by 2 rad/s x 0.3 ms; one made
+    /// 0.2 ms after it is taken back; an old one by one tick at most; a Hold and an unstamped
+    /// command are left alone.
+    #[test]
+    fn a_command_is_brought_to_the_plants_tick_along_its_velocity() {
+        const T: u64 = 500_000;
+        let at = |stamp: u64| {
+            let mut c = track(stamp);
+            at_instant(&mut c, 10_000_000, T);
+            c.position[0]
+        };
+        assert!((at(9_700_000) - (0.5 + 2.0 * 0.3e-3)).abs() < 1e-12);
+        assert!((at(10_200_000) - (0.5 - 2.0 * 0.2e-3)).abs() < 1e-12);
+        assert!((at(1_000_000) - (0.5 + 2.0 * 0.5e-3)).abs() < 1e-12);
+        assert_eq!(at(0), 0.5);
+        let mut hold = track(9_700_000);
+        hold.mode = JointMode::Hold as u32;
+        at_instant(&mut hold, 10_000_000, T);
+        assert_eq!(hold.position, [0.5; ipc_types::JOINTS]);
     }
 }
