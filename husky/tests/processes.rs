@@ -230,6 +230,7 @@ fn pulled_plant_holds_within_10_ms_and_a_new_plant_stands_without_walking() {
         t.header.stamp_ns > walking.header.stamp_ns + 200_000_000
     });
     assert!(on_grid >= 100, "{on_grid} telemetry samples");
+    let mut commands = 0;
     while let Ok(Some(s)) = probe.jc.receive() {
         let d = s
             .payload()
@@ -241,7 +242,9 @@ fn pulled_plant_holds_within_10_ms_and_a_new_plant_stands_without_walking() {
             0,
             "a JointCommand {d} ns from the telemetry, off the grid"
         );
+        commands += 1;
     }
+    assert!(commands >= 100, "{commands} JointCommands");
     plant.signal(libc::SIGKILL);
     plant.wait();
     let mut last_js = 0u64;
