@@ -89,6 +89,13 @@ impl Probe {
             .unwrap_or_else(|_| panic!("telemetry never satisfied the condition"))
     }
 
+    /// A counter of the controller's first status published after this call.
+    fn ctrl_counter(&self, name: &str) -> u64 {
+        let now = husky_runtime::monotonic_ns();
+        let next = Self::status_until(&self.ctrl_status, |s| s.header.stamp_ns > now);
+        expect_counter(&next, name)
+    }
+
     fn status_until(sub: &Sub<NodeStatus>, pred: impl FnMut(&NodeStatus) -> bool) -> NodeStatus {
         receive_until(sub, PATIENCE, Duration::from_millis(5), pred)
             .unwrap_or_else(|_| panic!("status never satisfied the condition"))
@@ -605,6 +612,10 @@ fn a_stalled_controller_sees_its_missed_deadlines_and_holds_until_a_stand() {
         assert_eq!(t.mode(), Some(ControllerMode::Hold), "left Hold on its own");
         t.header.stamp_ns > fresh.header.stamp_ns + 500_000_000
     });
+    // Telemetry's reason reads AWAITING_STAND now; the status keeps the cause, and the count.
+    let cause = probe.ctrl_counter("last_hold_reason") as u32;
+    assert_eq!(cause, first.hold_reason, "{}", hold_reason::describe(cause));
+    assert!(probe.ctrl_counter("holds") >= 1);
     probe.stand();
     drop(probe);
     assert!(plant.terminate().success());
@@ -620,27 +631,56 @@ fn malformed_operator_commands_are_counted_and_the_walk_goes_on() {
     let probe = Probe::new(&p);
     let mut ctrl = start(&p, &["controller"]);
     let mut plant = start(&p, &["plant-sim"]);
-    let walking = walk(&probe);
-    let mut bad = operator(OperatorMode::Walk, 0.2, husky_runtime::monotonic_ns());
-    bad.mode = 99;
-    ipc_types::send(&probe.op, &bad).unwrap();
-    let mut bad = operator(OperatorMode::Stop, f64::NAN, husky_runtime::monotonic_ns());
-    bad.velocity[1] = 0.1;
-    ipc_types::send(&probe.op, &bad).unwrap();
-    let st = Probe::status_until(&probe.ctrl_status, |s| {
-        expect_counter(s, "operator_rejected") >= 2
-    });
-    assert_eq!(expect_counter(&st, "operator_rejected"), 2);
-    assert_eq!(
-        expect_counter(&st, "rejected"),
-        0,
-        "counted as a plant input"
-    );
-    // Still walking, at the last valid command's velocity, half a second later.
-    let later = probe.telemetry_until(|t| t.header.stamp_ns > st.header.stamp_ns + 500_000_000);
-    assert_eq!(later.mode(), Some(ControllerMode::Walking), "{later:?}");
-    assert_eq!(later.r, [0.2, 0.0]);
-    assert!(later.tick > walking.tick);
+    let mut attempt = 1;
+    loop {
+        let walking = walk(&probe);
+        let rejected_before = probe.ctrl_counter("operator_rejected");
+        let mut bad = operator(OperatorMode::Walk, 0.2, husky_runtime::monotonic_ns());
+        bad.mode = 99;
+        ipc_types::send(&probe.op, &bad).unwrap();
+        let mut bad = operator(OperatorMode::Stop, f64::NAN, husky_runtime::monotonic_ns());
+        bad.velocity[1] = 0.1;
+        ipc_types::send(&probe.op, &bad).unwrap();
+        let st = Probe::status_until(&probe.ctrl_status, |s| {
+            expect_counter(s, "operator_rejected") >= rejected_before + 2
+        });
+        assert_eq!(
+            expect_counter(&st, "operator_rejected"),
+            rejected_before + 2
+        );
+        assert_eq!(
+            expect_counter(&st, "rejected"),
+            0,
+            "counted as a plant input"
+        );
+        // Still walking, at the last valid command's velocity, every tick of the next half
+        // second.
+        let end = st.header.stamp_ns + 500_000_000;
+        let later = probe.telemetry_until(|t| {
+            t.mode() != Some(ControllerMode::Walking) || t.header.stamp_ns > end
+        });
+        if later.mode() == Some(ControllerMode::Walking) {
+            assert_eq!(later.r, [0.2, 0.0]);
+            assert!(later.tick > walking.tick);
+            break;
+        }
+        // A hold: its cause at the tick it was entered, from the controller's status.
+        let reason = probe.ctrl_counter("last_hold_reason") as u32;
+        let machine =
+            hold_reason::STALLED | hold_reason::JOINT_STATE_STALE | hold_reason::BODY_STATE_STALE;
+        assert!(
+            later.mode() == Some(ControllerMode::Hold) && reason != 0 && reason & !machine == 0,
+            "the walk did not go on: {later:?}, last hold {}",
+            hold_reason::describe(reason)
+        );
+        // The machine stalled a loop (see `walk`): nothing to do with the commands.
+        eprintln!(
+            "attempt {attempt}: Hold ({}) during the check: the machine stalled the loops; again",
+            hold_reason::describe(reason)
+        );
+        attempt += 1;
+        assert!(attempt <= WALK_ATTEMPTS, "held in {WALK_ATTEMPTS} attempts");
+    }
     drop(probe);
     assert!(plant.terminate().success());
     assert!(ctrl.terminate().success());

@@ -39,6 +39,11 @@
 //! tick (the earliest received of those due), so two commands that arrive together are two
 //! events, 0.5 ms apart.
 //!
+//! Every entry into Hold is counted (`holds` in NodeStatus) and its reason at the tick it
+//! was entered kept (`last_hold_reason`): telemetry's `hold_reason` turns to RECOVERING and
+//! AWAITING_STAND once the inputs are fresh again, and a stall's cause is gone by then. After
+//! that tick's outputs are out the hold is logged once, a warning with its reason's names.
+//!
 //! Inside the loop nothing allocates (other than the small `Arc` iceoryx2 0.10 allocates per
 //! published sample, documented by husky-runtime's tests), logs or blocks other than the
 //! cycle's sleep or the lockstep wait. Loop statistics are logged at 1 Hz by husky-runtime's
@@ -144,6 +149,9 @@ struct Ports {
     tel: ipc_types::Pub<ipc_types::ControllerTelemetry>,
 }
 
+/// The controller's status counters (see [`Loop::counters`]).
+const COUNTERS: usize = 11;
+
 /// The newest inputs and the counters of the loop.
 struct Loop {
     ctrl: Controller,
@@ -167,6 +175,14 @@ struct Loop {
     last_rejection: Option<ipc_types::ValidationError>,
     /// When that warning was last given (at most one a second), and the refusals counted then.
     rejection_logged: Option<(u64, u64)>,
+    /// The holds entered (from any other mode than Hold).
+    holds: u64,
+    /// The reason of the newest hold at the tick it was entered (telemetry's `hold_reason`
+    /// reads AWAITING_STAND once the inputs are fresh again, and the cause is gone).
+    last_hold_reason: u32,
+    /// The mode of the tick before, and a hold entered but not yet logged (its previous mode).
+    prev_mode: Option<ControllerMode>,
+    hold_to_log: Option<Option<ControllerMode>>,
 }
 
 impl Loop {
@@ -217,7 +233,27 @@ impl Loop {
             ipc_types::send(&p.tel, &out.telemetry),
         ];
         self.send_failures += sent.iter().filter(|r| r.is_err()).count() as u64;
+        let mode = out.telemetry.mode();
+        if mode == Some(ControllerMode::Hold) && self.prev_mode != mode {
+            self.holds += 1;
+            self.last_hold_reason = out.telemetry.hold_reason;
+            self.hold_to_log = Some(self.prev_mode);
+        }
+        self.prev_mode = mode;
         out
+    }
+
+    /// After the tick's outputs are out: a warning for a hold entered in it, with its reason.
+    fn log_hold(&mut self) {
+        let Some(from) = self.hold_to_log.take() else {
+            return;
+        };
+        let from = from.map_or("-", |m| m.name());
+        tracing::warn!(
+            holds = self.holds,
+            "hold (from {from}): {}",
+            hold_reason::describe(self.last_hold_reason)
+        );
     }
 
     /// Says once, after the tick, why the controller holds when its state source cannot work,
@@ -289,7 +325,7 @@ impl Loop {
         }
     }
 
-    fn counters(&self, out: Option<&Outputs>) -> [Counter; 9] {
+    fn counters(&self, out: Option<&Outputs>) -> [Counter; COUNTERS] {
         let (hold, plant) = out.map_or((0, 0), |o| {
             (o.telemetry.hold_reason, o.telemetry.plant_epoch)
         });
@@ -303,6 +339,8 @@ impl Loop {
             Counter::new("operator_dropped", self.op_queue.dropped()),
             Counter::new("operator_stale", self.operator_stale),
             Counter::new("estops", self.latch.estops()),
+            Counter::new("holds", self.holds),
+            Counter::new("last_hold_reason", u64::from(self.last_hold_reason)),
         ]
     }
 }
@@ -340,7 +378,7 @@ struct RealTime<'a> {
     lp: &'a mut Loop,
     ports: &'a Ports,
     last: &'a mut Option<Outputs>,
-    counters: [Counter; 9],
+    counters: [Counter; COUNTERS],
 }
 
 impl CycleTask for RealTime<'_> {
@@ -359,6 +397,7 @@ impl CycleTask for RealTime<'_> {
         if let Some(out) = self.last.as_ref() {
             self.lp.log_state_source(out);
         }
+        self.lp.log_hold();
         self.lp.log_rejection(tick.wake_ns);
     }
 
@@ -370,7 +409,7 @@ impl CycleTask for RealTime<'_> {
 fn status_update<'c>(
     lp: &Loop,
     last: Option<&Outputs>,
-    counters: &'c mut [Counter; 9],
+    counters: &'c mut [Counter; COUNTERS],
 ) -> StatusUpdate<'c> {
     let (health, detail, mode) = health(last);
     *counters = lp.counters(last);
@@ -422,6 +461,7 @@ fn lockstep(
                 *last = Some(lp.step(ports, monotonic_ns(), rejected, now_mono));
             }
             stepped_estop = lp.latch.latched();
+            lp.log_hold();
             lp.log_rejection(now_mono);
             ls.publish_status(now_mono, &status_update(lp, last.as_ref(), &mut counters));
             Ok(())
@@ -472,6 +512,10 @@ pub fn run(config: &Config, opts: Options) -> Result<(), ProcessError> {
         logged_plant: None,
         last_rejection: None,
         rejection_logged: None,
+        holds: 0,
+        last_hold_reason: 0,
+        prev_mode: None,
+        hold_to_log: None,
     };
     let mut last: Option<Outputs> = None;
     let result = if opts.lockstep {
