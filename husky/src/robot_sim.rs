@@ -32,6 +32,9 @@
 //! missed deadlines steps every tick it owes (up to 8, 4 ms at 2 kHz; `ticks_caught_up`), and
 //! only a longer stall lets simulated time slip (`ticks_slipped`). Without it a loop that
 //! overruns runs the world in slow motion under a controller and drives that keep real time.
+//! The world's clock is the tick's deadline, not the wake-up: the frames are seen, the drives
+//! polled and their references taken at it (each caught-up tick at its own deadline), so a
+//! late wake does not sample the drives' trajectories off their instants (`physics_ticks`).
 //!
 //! Way out (SIGTERM, SIGINT, an error): every drive disables (Switch On Disabled, holding where
 //! it is), the autopilot disarms and its fans stop, and one last tick runs with the joints held
@@ -335,6 +338,24 @@ pub(crate) fn feed_back_drives<'a>(
     }
 }
 
+/// The physics ticks a wake steps, and the ticks of wall time it gives up, from the previous
+/// tick's deadline and this one's (`period_ns` apart when on time; the cycle skips the
+/// deadlines a late wake has passed). The ticks stand for the deadlines, not the wake-up: the
+/// drives' CSP references are taken at them (`t = deadline - k period`, k from `steps - 1`
+/// down to 0), since a tick's physics step covers one period of the grid whatever its
+/// wake-up's latency. A reference taken at the wake-up is the drive's trajectory sampled tens
+/// of microseconds off its instant, differently each tick: at 100 us of mean wake-up latency
+/// that took the hardware path's cone from 1.05 to 5.35 % in lockstep (docs/hil.md,
+/// "Wake-up jitter"). The drives see their frames at the deadline too, so their SYNC lock is
+/// on the same grid.
+fn physics_ticks(last_deadline_ns: Option<u64>, deadline_ns: u64, period_ns: u64) -> (u64, u64) {
+    let due = last_deadline_ns.map_or(1, |last| {
+        (deadline_ns.saturating_sub(last) + period_ns / 2) / period_ns.max(1)
+    });
+    let steps = due.clamp(1, MAX_CATCH_UP_TICKS);
+    (steps, due.saturating_sub(steps))
+}
+
 /// The simulated robot's front end (module docs).
 struct Robot {
     latency: Option<Latency>,
@@ -351,8 +372,8 @@ struct Robot {
     fault_joint: usize,
     faults_injected: u64,
     send_failures: u64,
-    /// The previous wake, ns (None before the first tick).
-    last_wake_ns: Option<u64>,
+    /// The previous tick's deadline, ns (None before the first tick).
+    last_deadline_ns: Option<u64>,
     /// Physics ticks stepped beyond one per wake, to keep up with the wall clock.
     ticks_caught_up: u64,
     /// Physics ticks of wall time never stepped (stalls longer than [`MAX_CATCH_UP_TICKS`]).
@@ -395,7 +416,10 @@ impl FrontEnd for Robot {
     }
 
     fn tick(&mut self, plant: &mut Plant, tick: &Tick) {
-        let now_ns = tick.wake_ns;
+        // The simulated robot lives on its tick's grid, not on the host's wake-ups: the frames
+        // that came since the last tick are seen, and the physics steps, at the deadline
+        // (`physics_ticks`).
+        let now_ns = tick.deadline_ns;
         if FAULT_REQUEST.swap(false, Ordering::AcqRel) {
             let fj = self.fault_joint;
             for b in &mut self.buses {
@@ -416,15 +440,12 @@ impl FrontEnd for Robot {
         }
         // The physics keeps the wall clock: the robot's world does not pause when this loop is
         // late. A wake after missed deadlines steps every tick it owes (at most
-        // MAX_CATCH_UP_TICKS), the earlier ones at the times they stand for; the drives'
-        // interpolation and the controller's gait run on the same clock.
-        let due = self.last_wake_ns.map_or(1, |last| {
-            (now_ns.saturating_sub(last) + self.period_ns / 2) / self.period_ns.max(1)
-        });
-        self.last_wake_ns = Some(now_ns);
-        let steps = due.clamp(1, MAX_CATCH_UP_TICKS);
+        // MAX_CATCH_UP_TICKS), each at the deadline it stands for; the drives' interpolation
+        // and the controller's gait run on the same clock.
+        let (steps, slipped) = physics_ticks(self.last_deadline_ns, now_ns, self.period_ns);
+        self.last_deadline_ns = Some(now_ns);
         self.ticks_caught_up += steps - 1;
-        self.ticks_slipped += due.saturating_sub(steps);
+        self.ticks_slipped += slipped;
         let mut body = None;
         for k in (0..steps).rev() {
             let t = now_ns.saturating_sub(k * self.period_ns);
@@ -649,7 +670,7 @@ pub fn run(
                 fault_joint: opts.fault_joint,
                 faults_injected: 0,
                 send_failures: 0,
-                last_wake_ns: None,
+                last_deadline_ns: None,
                 ticks_caught_up: 0,
                 ticks_slipped: 0,
                 counters: [Counter::new("epoch", 0); 12],
@@ -657,4 +678,27 @@ pub fn run(
         },
         on_ready,
     )
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const P: u64 = 500_000;
+
+    #[test]
+    fn the_physics_steps_the_deadlines_a_wake_owes_and_gives_up_the_rest() {
+        // The first tick, and a tick on time: one step.
+        assert_eq!(physics_ticks(None, 7 * P, P), (1, 0));
+        assert_eq!(physics_ticks(Some(7 * P), 8 * P, P), (1, 0));
+        // A wake after the cycle skipped two deadlines steps all three.
+        assert_eq!(physics_ticks(Some(7 * P), 10 * P, P), (3, 0));
+        // A stall of 20 ticks: MAX_CATCH_UP_TICKS stepped, the rest slipped.
+        assert_eq!(
+            physics_ticks(Some(7 * P), 27 * P, P),
+            (MAX_CATCH_UP_TICKS, 20 - MAX_CATCH_UP_TICKS)
+        );
+        // A deadline that did not move (never from the cycle; kept safe): one step.
+        assert_eq!(physics_ticks(Some(7 * P), 7 * P, P), (1, 0));
+    }
 }
