@@ -341,6 +341,8 @@ fn the_stack_walks_through_can_and_mavlink_and_no_target_jumps() {
     // Before the walk's checks: the figures do not depend on how well it walked.
     check_latency(&v, &log);
 
+    check_loops(&v, &log);
+
     // It walked: the whole 4 s after the stand, no hold.
     let sum = &v["summary"];
     let distance = sum["distance_m"].as_f64().expect("distance");
@@ -499,6 +501,35 @@ fn target_steps(config: &Config, wire: &Wire, walk_from_ns: u64) -> Steps {
 /// paths is there with hundreds of measured arrivals, positive figures and p50 <= p99 <= max.
 /// The upper bound is a sanity bound (a latency of seconds is a matching error), not a
 /// performance bound: the figures themselves are in docs/hil.md and the notes.
+/// The run's `loops`: the controller's and robot-sim's loops as their statuses gave them, and
+/// the warning under the summary exactly when one of them did not keep its rate.
+fn check_loops(v: &serde_json::Value, log: &str) {
+    let loops = v["loops"].as_array().expect("loops");
+    let names: Vec<&str> = loops
+        .iter()
+        .map(|l| l["node"].as_str().expect("node"))
+        .collect();
+    assert_eq!(names, ["controller", "robot-sim"], "{v}");
+    let mut trouble = false;
+    for l in loops {
+        let ticks = l["ticks"].as_u64().expect("ticks");
+        let overruns = l["overruns"].as_u64().expect("overruns");
+        assert!(ticks > 4000 && l["windows"].as_u64() > Some(10), "{l}");
+        assert!(l["compute_p50_us_median"].as_f64() > Some(0.0), "{l}");
+        trouble |= overruns as f64 > 0.001 * ticks as f64;
+    }
+    let robot = &loops[1];
+    let caught_up = robot["ticks_caught_up"].as_u64().expect("ticks_caught_up");
+    let sim_ticks = robot["sim_ticks"].as_u64().expect("sim_ticks");
+    assert!(sim_ticks > 4000, "{robot}");
+    trouble |= caught_up as f64 > 0.01 * sim_ticks as f64;
+    assert_eq!(
+        log.contains("the machine did not keep the loops' rate"),
+        trouble,
+        "{loops:?}\n{log}"
+    );
+}
+
 fn check_latency(v: &serde_json::Value, log: &str) {
     const SANITY_US: f64 = 5e6;
     let l = &v["latency"];

@@ -159,6 +159,8 @@ pub(super) struct Follow {
     done: bool,
     ctrl_st: Option<NodeStatus>,
     plant_st: Option<NodeStatus>,
+    /// The controller's and the plant's loops over the run.
+    pub(super) loops: [super::loops::LoopStats; 2],
     tty: bool,
     next_line: Instant,
     last_row: Option<(f64, ControllerTelemetry, SimTruth)>,
@@ -180,6 +182,7 @@ impl Follow {
             done: false,
             ctrl_st: None,
             plant_st: None,
+            loops: Default::default(),
             tty: std::io::stderr().is_terminal(),
             next_line: Instant::now(),
             last_row: None,
@@ -215,6 +218,11 @@ impl Follow {
             self.take_telemetry(a, taps)?;
             ipc_types::drain_newest(&taps.ctrl_status, &mut self.ctrl_st);
             ipc_types::drain_newest(&taps.plant_status, &mut self.plant_st);
+            for (l, s) in self.loops.iter_mut().zip([&self.ctrl_st, &self.plant_st]) {
+                if let Some(s) = s {
+                    l.take(s);
+                }
+            }
             self.live_line();
             if self.tel_buf.is_empty() {
                 std::thread::sleep(Duration::from_millis(1));

@@ -53,6 +53,7 @@ use crate::summary::{Summary, SummaryBuilder};
 
 mod child;
 mod follow;
+pub mod loops;
 
 use child::{Proc, operator, wait_for_status};
 pub use follow::TelemetryHash;
@@ -175,7 +176,13 @@ pub fn run(a: &RunArgs) -> anyhow::Result<std::process::ExitCode> {
         wall.elapsed().as_secs_f64(),
         if a.lockstep { " (lockstep)" } else { "" }
     );
+    for l in &mut follow.loops {
+        l.finish();
+    }
     warn_gaps(&follow);
+    if !a.lockstep {
+        warn_loops(&follow.loops);
+    }
     report(
         a,
         &config,
@@ -358,6 +365,20 @@ fn warn_gaps(follow: &Follow) {
     }
 }
 
+/// A real-time run whose loops did not keep their rate says so (see [`loops`]).
+fn warn_loops(loops: &[loops::LoopStats]) {
+    let trouble: Vec<String> = loops.iter().filter_map(loops::LoopStats::trouble).collect();
+    if !trouble.is_empty() {
+        crate::errln!(
+            "husky run: warning: the machine did not keep the loops' rate ({}). In real time \
+             the figures above are the machine's as much as the controller's (docs/hil.md, \
+             \"Stalls in the recording\"); `husky sim` (or `husky sim --hil`) runs the same \
+             code without it.",
+            trouble.join("; ")
+        );
+    }
+}
+
 /// `summary.json` and the figures in the run directory; the table (or `--json`) on stdout.
 fn report(
     a: &RunArgs,
@@ -390,6 +411,7 @@ fn report(
             "telemetry_hash": hash,
             "missed": follow.pairing.missed,
             "holds": holds_json,
+            "loops": follow.loops,
             "recording": crate::record::MCAP_FILE,
             "recording_encoding": a.encoding.name(),
             "recording_decimated": decimated,
@@ -414,6 +436,7 @@ fn report(
             "telemetry_hash": hash,
             "missed": follow.pairing.missed,
             "holds": holds_json,
+            "loops": follow.loops,
             "latency": latency,
         });
         crate::outln!("{}", serde_json::to_string_pretty(&v)?);
