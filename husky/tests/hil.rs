@@ -497,12 +497,9 @@ fn target_steps(config: &Config, wire: &Wire, walk_from_ns: u64) -> Steps {
     }
 }
 
-/// The latency figures of `husky run --hil --json` (docs/hil.md, "Latency"): each of the three
-/// paths is there with hundreds of measured arrivals, positive figures and p50 <= p99 <= max.
-/// The upper bound is a sanity bound (a latency of seconds is a matching error), not a
-/// performance bound: the figures themselves are in docs/hil.md and the notes.
 /// The run's `loops`: the controller's and robot-sim's loops as their statuses gave them, and
-/// the warning under the summary exactly when one of them did not keep its rate.
+/// the warning under the summary exactly when one of them did not keep its rate. Whether one
+/// did is the machine's doing; what is checked is that the figures and the warning agree.
 fn check_loops(v: &serde_json::Value, log: &str) {
     let loops = v["loops"].as_array().expect("loops");
     let names: Vec<&str> = loops
@@ -530,6 +527,10 @@ fn check_loops(v: &serde_json::Value, log: &str) {
     );
 }
 
+/// The latency figures of `husky run --hil --json` (docs/hil.md, "Latency"): each of the three
+/// paths is there with hundreds of measured arrivals, positive figures and p50 <= p99 <= max.
+/// The upper bound is a sanity bound (a latency of seconds is a matching error), not a
+/// performance bound: the figures themselves are in docs/hil.md and the notes.
 fn check_latency(v: &serde_json::Value, log: &str) {
     const SANITY_US: f64 = 5e6;
     let l = &v["latency"];

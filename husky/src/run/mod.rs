@@ -371,7 +371,7 @@ fn warn_loops(loops: &[loops::LoopStats]) {
     if !trouble.is_empty() {
         crate::errln!(
             "husky run: warning: the machine did not keep the loops' rate ({}). In real time \
-             the figures above are the machine's as much as the controller's (docs/hil.md, \
+             this run's figures are the machine's as much as the controller's (docs/hil.md, \
              \"Stalls in the recording\"); `husky sim` (or `husky sim --hil`) runs the same \
              code without it.",
             trouble.join("; ")
