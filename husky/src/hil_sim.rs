@@ -46,8 +46,14 @@
 //! stamped with the tick's instant, as `husky controller` stamps them with its deadline, and
 //! reach the buses at its wake-up; a bus polls its master at its own wake-up and, woken before
 //! the controller, cycles on the command of the tick before; its frames reach the drives when
-//! sent (a CAN drive sees a SYNC on the wire, not at a tick). The plant, the bridge and the
-//! Pixhawk stay on the grid.
+//! sent. With `--robot-race` ([`Jitter::with_robot`]) the simulated robot wakes too,
+//! `d_r` after the tick's instant, as `husky robot-sim` does: its drives take every frame sent
+//! before that at once, at the tick's instant (robot-sim's clock is its tick's deadline), a
+//! frame sent after it at the next tick, and the master's answers to their frames wait for the
+//! next tick too (robot-sim takes its frames once a tick); the drives' SYNC lock absorbs a SYNC
+//! seen a tick late. The plant, the bridge and the Pixhawk stay on the grid; robot-sim's
+//! catch-up ticks (a wake more than a tick late) are not emulated (the delays are cut at a
+//! tick).
 
 use husky_can_driver::cia402::DriveState;
 use husky_can_driver::master::{BusMaster, DriveProblem};
@@ -115,6 +121,10 @@ pub struct Jitter {
     mean_ns: f64,
     max_ns: f64,
     rng: husky_plant_sim::Rng,
+    /// The simulated robot's wake-ups too, and the race of its drives' frames with the buses'
+    /// (module docs; off by default): their own stream, so the others' delays stay the same.
+    robot: Option<husky_plant_sim::Rng>,
+    seed: u64,
 }
 
 impl Jitter {
@@ -124,13 +134,33 @@ impl Jitter {
             mean_ns: mean_us * 1e3,
             max_ns: tick_ns.saturating_sub(1_000) as f64,
             rng: husky_plant_sim::Rng::new(seed ^ 0x4A49_5454_4552),
+            robot: None,
+            seed,
         }
+    }
+
+    /// The simulated robot wakes with jitter too, and its drives take the frames sent before
+    /// its wake-up at the tick, those after it at the next (module docs).
+    pub fn with_robot(mut self) -> Self {
+        self.robot = Some(husky_plant_sim::Rng::new(self.seed ^ 0x0052_4F42_4F54));
+        self
+    }
+
+    /// The simulated robot's wake-up delay this tick, ns, if it is emulated.
+    fn draw_robot(&mut self) -> Option<u64> {
+        let (mean, max) = (self.mean_ns, self.max_ns);
+        self.robot.as_mut().map(|r| exponential(r, mean, max))
     }
 
     /// One wake-up delay, ns.
     fn draw(&mut self) -> u64 {
-        (-self.mean_ns * self.rng.uniform().ln()).min(self.max_ns) as u64
+        exponential(&mut self.rng, self.mean_ns, self.max_ns)
     }
+}
+
+/// An exponentially distributed delay of mean `mean_ns`, cut at `max_ns`, ns.
+fn exponential(rng: &mut husky_plant_sim::Rng, mean_ns: f64, max_ns: f64) -> u64 {
+    (-mean_ns * rng.uniform().ln()).min(max_ns) as u64
 }
 
 impl LockstepBus {
@@ -144,6 +174,35 @@ impl LockstepBus {
             d.poll(now_ns, &mut self.to_master);
         }
         self.exchange(now_ns);
+    }
+
+    /// [`LockstepBus::run`] as the real-time processes race (with jitter): the master polls at
+    /// its worker's wake-up `bus_ns`; the simulated robot, woken at `robot_ns`, takes every
+    /// frame sent before that at once and its drives see them at the tick's instant `grid_ns`
+    /// (robot-sim's clock is its tick's deadline), a frame sent after it at the next tick; the
+    /// drives' answers reach the master when sent, and what the master sends back waits for
+    /// the robot's next tick too (robot-sim takes its frames once a tick).
+    fn run_raced(&mut self, grid_ns: u64, bus_ns: u64, robot_ns: u64) {
+        let due = |m: &BusMaster| m.next_deadline_ns().is_none_or(|d| bus_ns >= d);
+        if bus_ns <= robot_ns && due(&self.master) {
+            self.master.poll(bus_ns, &mut self.to_drives);
+        }
+        for f in self.to_drives.frames() {
+            for d in &mut self.drives {
+                d.handle_frame(f, grid_ns, &mut self.to_master);
+            }
+        }
+        self.to_drives.clear();
+        for d in &mut self.drives {
+            d.poll(grid_ns, &mut self.to_master);
+        }
+        for f in self.to_master.frames() {
+            self.master.handle_frame(f, robot_ns, &mut self.to_drives);
+        }
+        self.to_master.clear();
+        if bus_ns > robot_ns && due(&self.master) {
+            self.master.poll(bus_ns, &mut self.to_drives);
+        }
     }
 
     fn exchange(&mut self, now_ns: u64) {
@@ -273,17 +332,27 @@ impl HardwarePath {
         let estop = out.joints.mode() == Some(JointMode::EStop);
         let made = now_ns + woke_ns;
         let mut jitter = jitter;
+        // The simulated robot's wake-up this tick (with jitter): its drives see the frames sent
+        // before it.
+        let robot_ns = jitter
+            .as_mut()
+            .and_then(|j| j.draw_robot())
+            .map(|d| now_ns + d);
         for b in &mut self.buses {
             let bus_ns = now_ns + jitter.as_mut().map_or(woke_ns, |j| j.draw());
             b.master.set_estop(estop);
+            let cycle = |b: &mut LockstepBus| match robot_ns {
+                Some(r) => b.run_raced(now_ns, bus_ns, r),
+                None => b.run(bus_ns),
+            };
             if bus_ns < made {
                 // Woken before the controller: this cycle has the command of the tick before.
-                b.run(bus_ns);
+                cycle(b);
             }
             // A refused command is counted by the master; the previous one stays in force.
             let _ = b.master.set_command(&out.joints, made.max(bus_ns));
             if bus_ns >= made {
-                b.run(bus_ns);
+                cycle(b);
             }
         }
         // Invalid commands are counted by the bridge.

@@ -268,6 +268,11 @@ struct SimArgs {
     /// (seeded from `sim.seed`; docs/hil.md, "Lockstep").
     #[arg(long, value_name = "US", requires = "hil")]
     jitter_us: Option<f64>,
+    /// With --jitter-us: the simulated robot wakes with the same jitter, and its drives see the
+    /// frames sent before its wake-up at the tick, those after it at the next, as robot-sim's
+    /// tick takes them (docs/hil.md, "The race with the simulated robot").
+    #[arg(long, requires = "jitter_us")]
+    robot_race: bool,
 }
 
 fn main() -> ExitCode {
@@ -485,11 +490,18 @@ fn sim(a: SimArgs) -> anyhow::Result<ExitCode> {
     };
     let (summary, hil) = if a.hil {
         let jitter = match a.jitter_us {
-            Some(j) if j.is_finite() && j > 0.0 && j <= 400.0 => Some(husky::hil_sim::Jitter::new(
-                j,
-                (1e9 / config.controller.rate_hz).round() as u64,
-                config.sim.seed,
-            )),
+            Some(j) if j.is_finite() && j > 0.0 && j <= 400.0 => {
+                let jitter = husky::hil_sim::Jitter::new(
+                    j,
+                    (1e9 / config.controller.rate_hz).round() as u64,
+                    config.sim.seed,
+                );
+                Some(if a.robot_race {
+                    jitter.with_robot()
+                } else {
+                    jitter
+                })
+            }
             Some(j) => anyhow::bail!("--jitter-us must be within (0, 400], got {j}"),
             None => None,
         };

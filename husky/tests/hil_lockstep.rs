@@ -147,3 +147,55 @@ fn wake_up_jitter_of_the_controller_and_the_buses_costs_the_walk_nothing() {
         "with wake-up jitter {jittered} % against {on_time} % on time"
     );
 }
+
+/// The race between the buses' wake-ups and the simulated robot's (`husky sim --hil
+/// --jitter-us J --robot-race`): robot-sim's drives see a frame sent after its wake-up at its
+/// next tick, and the master's answers to their frames wait a tick too, as robot-sim's tick
+/// takes them. The path still boots (one exchange a tick), stands and walks, never passive
+/// after the stand, with no protocol error on either side; what the race costs the cone is in
+/// docs/hil.md ("The race with the simulated robot"). ~2 s.
+#[test]
+fn the_race_with_the_simulated_robot_boots_stands_and_walks_without_errors() {
+    let config = Config::defaults();
+    let sc = Scenario {
+        walk_s: 2.0,
+        ..Scenario::default()
+    };
+    let tick_ns = (1e9 / config.controller.rate_hz).round() as u64;
+    let jitter = hil_sim::Jitter::new(100.0, tick_ns, config.sim.seed).with_robot();
+    let mut passive_after_start = 0u64;
+    let (mut first_x, mut last_x) = (None, 0.0);
+    let (summary, counts) = hil_sim::run(&config, &sc, Some(jitter), |row| {
+        if row
+            .out
+            .telemetry
+            .mode()
+            .is_none_or(ControllerMode::is_passive)
+        {
+            passive_after_start += 1;
+        }
+        first_x.get_or_insert(row.truth.position[0]);
+        last_x = row.truth.position[0];
+    })
+    .expect("the hardware path comes up with the race");
+    eprintln!("{}\n{counts:?}", summary.table());
+    assert_eq!(passive_after_start, 0, "a Hold after the stand-up");
+    assert!(counts.bring_up_s < hil_sim::BRING_UP_MAX_S, "{counts:?}");
+    assert_eq!(counts.can_errors, 0, "{counts:?}");
+    assert_eq!(counts.mavlink_errors, 0, "{counts:?}");
+    let walked = last_x - first_x.expect("rows");
+    assert!(walked > 0.25, "walked {walked} m in 2 s at 0.2 m/s");
+    // The race is emulated: the same delays without it give another walk.
+    let (without, _) = hil_sim::run(
+        &config,
+        &sc,
+        Some(hil_sim::Jitter::new(100.0, tick_ns, config.sim.seed)),
+        |_| {},
+    )
+    .expect("the hardware path comes up");
+    assert_ne!(
+        summary.distance_m.to_bits(),
+        without.distance_m.to_bits(),
+        "the race changed nothing"
+    );
+}
