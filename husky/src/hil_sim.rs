@@ -50,8 +50,9 @@
 //! `d_r` after the tick's instant, as `husky robot-sim` does: its drives take every frame sent
 //! before that at once, at the tick's instant (robot-sim's clock is its tick's deadline), a
 //! frame sent after it at the next tick, and the master's answers to their frames wait for the
-//! next tick too (robot-sim takes its frames once a tick); the drives' SYNC lock absorbs a SYNC
-//! seen a tick late. The plant, the bridge and the Pixhawk stay on the grid; robot-sim's
+//! next tick too (robot-sim takes its frames once a tick). The drives' SYNC lock is meant to
+//! absorb a SYNC seen a tick late; what the race costs all the same is in docs/hil.md ("The
+//! race with the simulated robot"). The plant, the bridge and the Pixhawk stay on the grid; robot-sim's
 //! catch-up ticks (a wake more than a tick late) are not emulated (the delays are cut at a
 //! tick).
 
