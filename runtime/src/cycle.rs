@@ -37,18 +37,6 @@ pub struct Tick {
     pub overruns: u64,
 }
 
-/// The first instant at or after `from_ns` that is `phase_ns` (taken modulo the period) past a
-/// whole number of periods `period_ns` (> 0).
-pub fn grid_deadline(from_ns: u64, period_ns: u64, phase_ns: u64) -> u64 {
-    let phase = phase_ns % period_ns;
-    let base = from_ns - from_ns % period_ns + phase;
-    if base >= from_ns {
-        base
-    } else {
-        base + period_ns
-    }
-}
-
 /// The deadline to sleep to, given the next deadline on the grid and the time now:
 /// `(deadline, missed)`. When `now` is past `next`, the deadlines already gone are skipped.
 ///
@@ -83,18 +71,6 @@ impl Cycle {
         let now = monotonic_ns();
         let p = Self::check_period(period)?;
         Self::starting_at(period, now + p)
-    }
-
-    /// A cycle of `period` on the common grid: every deadline is a whole number of periods
-    /// plus `phase` after `CLOCK_MONOTONIC`'s zero, the first one at least a period from now.
-    /// Processes started at different times tick in a fixed phase to each other, the one their
-    /// phases set, instead of the one their starts happened to set.
-    pub fn on_grid(period: Duration, phase: Duration) -> Result<Self, RuntimeError> {
-        let p = Self::check_period(period)?;
-        Self::starting_at(
-            period,
-            grid_deadline(monotonic_ns() + p, p, phase.as_nanos() as u64),
-        )
     }
 
     /// A cycle of `period` whose first deadline is `first_deadline_ns` (`CLOCK_MONOTONIC`):
@@ -172,27 +148,6 @@ fn sleep_until(deadline_ns: u64) {
 
 #[cfg(test)]
 mod tests {
-
-    #[test]
-    fn grid_deadlines_keep_their_phase_whenever_the_cycle_starts() {
-        let p = 500_000;
-        assert_eq!(grid_deadline(1_000_000, p, 250_000), 1_250_000);
-        assert_eq!(grid_deadline(1_250_000, p, 250_000), 1_250_000);
-        assert_eq!(grid_deadline(1_250_001, p, 250_000), 1_750_000);
-        assert_eq!(grid_deadline(1_499_999, p, 0), 1_500_000);
-        // A phase beyond the period is taken modulo it.
-        assert_eq!(grid_deadline(1_000_000, p, 750_000), 1_250_000);
-        // Two processes started at any instants tick a fixed phase apart.
-        for start in [3_000_017u64, 7_123_456, 9_999_999] {
-            let a = grid_deadline(start, p, 0);
-            let b = grid_deadline(start + 1_234, p, 250_000);
-            assert_eq!(a % p, 0);
-            assert_eq!(b % p, 250_000);
-            assert!(a >= start && a < start + p && b >= start + 1_234 && b < start + 1_234 + p);
-        }
-        let c = Cycle::on_grid(Duration::from_micros(500), Duration::from_micros(250)).unwrap();
-        assert_eq!(c.next_deadline_ns() % p, 250_000);
-    }
     use super::*;
 
     #[test]

@@ -62,7 +62,7 @@ mod shutdown;
 mod stats;
 mod status;
 
-pub use cycle::{Cycle, Tick, grid_deadline, monotonic_ns, next_deadline};
+pub use cycle::{Cycle, Tick, monotonic_ns, next_deadline};
 pub use error::RuntimeError;
 pub use lifecycle::{CycleTask, Lockstep, NodeShell, NodeSpec};
 pub use logging::{LogOutput, choose_log_output, init_tracing, no_color};

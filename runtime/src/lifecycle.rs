@@ -91,8 +91,6 @@ pub struct NodeShell {
     lock_memory: bool,
     realtime: Option<RtProcess>,
     rt_report: Option<RtReport>,
-    /// The loop's phase on the common grid ([`NodeShell::set_phase`]); `None`: from its start.
-    phase: Option<Duration>,
     /// Sends this process's log lines on `husky/log` (`None` without `init_tracing`).
     _log: Option<LogForwarder>,
 }
@@ -139,7 +137,6 @@ impl NodeShell {
             lock_memory: config.realtime.lock_memory,
             realtime: spec.realtime.cloned(),
             rt_report: None,
-            phase: None,
             _log: log,
         })
     }
@@ -226,23 +223,12 @@ impl NodeShell {
         self.notify.ready()
     }
 
-    /// Puts [`NodeShell::run_cycle`]'s deadlines on the common grid at `phase` past each whole
-    /// period of `CLOCK_MONOTONIC` ([`Cycle::on_grid`]), so that processes that read each
-    /// other's newest samples do so a fixed time after they were made, not at a phase their
-    /// starts happened to set (docs/hil.md, "The start phases").
-    pub fn set_phase(&mut self, phase: Duration) {
-        self.phase = Some(phase);
-    }
-
     /// Steps 3 and 4 on the absolute-deadline cycle of the spec's period: `task` every tick
     /// until a stop is requested or a tick fails. Returns the tick's error, if any.
     pub fn run_cycle<T: CycleTask>(&mut self, task: &mut T) -> Result<(), T::Error> {
         let period = self.period.ok_or(RuntimeError::Period { period_ns: 0 })?;
         self.ready(&format!("real-time, {period:?}"))?;
-        let mut cycle = match self.phase {
-            Some(phase) => Cycle::on_grid(period, phase)?,
-            None => Cycle::new(period)?,
-        };
+        let mut cycle = Cycle::new(period)?;
         task.start(monotonic_ns())?;
         while !self.shutdown.requested() {
             let tick = cycle.wait();

@@ -522,9 +522,6 @@ pub fn run(config: &Config, opts: Options) -> Result<(), ProcessError> {
         lockstep(&mut shell, &mut lp, &ports, &mut last)
     } else {
         let counters = lp.counters(None);
-        // The controller's ticks on the common grid at phase 0, the plant's half a period later
-        // (husky/src/node/plant_sim.rs; docs/hil.md, "The start phases").
-        shell.set_phase(Duration::ZERO);
         shell.run_cycle(&mut RealTime {
             lp: &mut lp,
             ports: &ports,

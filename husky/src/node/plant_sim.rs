@@ -501,11 +501,6 @@ pub fn run_front_end<F: FrontEnd>(
     let result = if opts.lockstep {
         front.lockstep(&mut shell, &mut plant)
     } else {
-        // Half a period after the controller's ticks (which sit on the grid at phase 0): each
-        // takes the other's sample a quarter to half a period after it was made, never near
-        // the boundary where it would be this tick's or the one before at random (docs/hil.md,
-        // "The start phases").
-        shell.set_phase(Duration::from_secs_f64(0.5 / config.sim.rate_hz));
         shell.run_cycle(&mut RealTime {
             front: &mut front,
             plant: &mut plant,
