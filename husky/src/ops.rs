@@ -432,8 +432,8 @@ pub fn safety(config: &husky_config::Config, action: SafetyAction) -> anyhow::Re
                 if st.header.stamp_ns < now {
                     continue;
                 }
-                if let Some(c) = st.counters.iter().find(|c| c.name() == "estop") {
-                    *state = Some((c.value != 0) == latched);
+                if let Some(v) = st.counter("estop") {
+                    *state = Some((v != 0) == latched);
                 }
             }
         }

@@ -101,10 +101,7 @@ pub fn text(o: &Output) -> String {
 
 /// The value of the counter `name` of a node's status, `None` when it has none.
 pub fn counter(s: &NodeStatus, name: &str) -> Option<u64> {
-    s.counters
-        .iter()
-        .find(|c| c.name() == name)
-        .map(|c| c.value)
+    s.counter(name)
 }
 
 /// Takes the samples of `sub` until one satisfies `pred` and returns it; after `patience`

@@ -60,7 +60,9 @@ impl LoopStats {
             return;
         }
         self.last_seq = Some(s.header.seq);
-        self.node = s.node().to_string();
+        if self.node != s.node() {
+            self.node = s.node().to_string();
+        }
         self.ticks = s.ticks;
         self.overruns = s.overruns;
         let us = |ns: u64| ns as f64 / 1e3;
@@ -73,10 +75,9 @@ impl LoopStats {
             self.compute_max_us = self.compute_max_us.max(us(s.compute_ns[3]));
             self.compute_p50s.push(s.compute_ns[0]);
         }
-        let counter = |name: &str| counter_of(s, name);
-        self.ticks_caught_up = counter("ticks_caught_up");
-        self.ticks_slipped = counter("ticks_slipped");
-        self.sim_ticks = counter("sim_ticks");
+        self.ticks_caught_up = s.counter("ticks_caught_up");
+        self.ticks_slipped = s.counter("ticks_slipped");
+        self.sim_ticks = s.counter("sim_ticks");
     }
 
     /// Sets the median of the windows' compute p50 (once, before reporting).
@@ -125,13 +126,6 @@ impl LoopStats {
         }
         (!parts.is_empty()).then(|| format!("{}: {}", self.node, parts.join(", ")))
     }
-}
-
-fn counter_of(s: &NodeStatus, name: &str) -> Option<u64> {
-    s.counters
-        .iter()
-        .find(|c| c.name() == name)
-        .map(|c| c.value)
 }
 
 #[cfg(test)]

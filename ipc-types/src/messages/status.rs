@@ -93,6 +93,13 @@ impl NodeStatus {
     pub fn set_node(&mut self, name: &str) {
         write_name(&mut self.node, name);
     }
+    /// The value of the counter `name`, `None` when the node has none of that name.
+    pub fn counter(&self, name: &str) -> Option<u64> {
+        self.counters
+            .iter()
+            .find(|c| c.name() == name)
+            .map(|c| c.value)
+    }
     /// The detail line.
     pub fn detail(&self) -> &str {
         read_name(&self.detail)
