@@ -2,6 +2,10 @@
 //! datagrams to one address in one `sendmmsg(2)`. For a loop that handles tens of small
 //! datagrams a tick (the simulated robot's CAN buses over UDP multicast), where one system call
 //! per datagram is most of the tick's time. Nothing here allocates after [`RecvBatch::new`].
+//!
+//! With [`enable_receive_timestamps`] on the socket, each datagram of a batch comes with the
+//! instant the kernel received it (`SO_TIMESTAMPNS`, on `CLOCK_REALTIME`): when a datagram
+//! arrived, not when the loop got round to it.
 
 use std::net::{Ipv4Addr, SocketAddrV4};
 use std::os::fd::RawFd;
@@ -12,6 +16,8 @@ pub struct RecvBatch<const N: usize, const B: usize> {
     lens: [usize; N],
     truncated: [bool; N],
     from: [Option<SocketAddrV4>; N],
+    /// The kernel's receive instant (`CLOCK_REALTIME`, ns), when the socket gives it.
+    stamps: [Option<u64>; N],
     count: usize,
 }
 
@@ -38,6 +44,7 @@ impl<const N: usize, const B: usize> RecvBatch<N, B> {
             lens: [0; N],
             truncated: [false; N],
             from: [None; N],
+            stamps: [None; N],
             count: 0,
         }
     }
@@ -61,6 +68,70 @@ impl<const N: usize, const B: usize> RecvBatch<N, B> {
         let data = (!self.truncated[i]).then(|| &self.bufs[i][..self.lens[i]]);
         (data, self.from[i])
     }
+
+    /// The instant the kernel received datagram `i` of the last [`recv_batch`], on
+    /// `CLOCK_REALTIME` (ns; [`crate::time::realtime_to_monotonic`] brings it to the stack's
+    /// clock): `None` without [`enable_receive_timestamps`] on the socket.
+    pub fn stamp(&self, i: usize) -> Option<u64> {
+        if i >= self.count {
+            return None;
+        }
+        self.stamps[i]
+    }
+}
+
+/// Asks the kernel to stamp every datagram received on `fd` with its arrival instant
+/// (`SO_TIMESTAMPNS`), which [`recv_batch`] then reports ([`RecvBatch::stamp`]). When no
+/// socket on the machine had asked for it before, the kernel turns its stamping on from a work
+/// queue, within milliseconds: a datagram that arrives before then is stamped when it is read.
+pub fn enable_receive_timestamps(fd: RawFd) -> std::io::Result<()> {
+    let on: libc::c_int = 1;
+    // SAFETY: SO_TIMESTAMPNS takes a c_int.
+    unsafe { set_socket_option(fd, libc::SO_TIMESTAMPNS, &on) }
+}
+
+/// `setsockopt(fd, SOL_SOCKET, name, value)`.
+///
+/// # Safety
+/// `T` must be the type the kernel reads for `name` (a plain C value, copied by the kernel).
+unsafe fn set_socket_option<T>(fd: RawFd, name: libc::c_int, value: &T) -> std::io::Result<()> {
+    // SAFETY: `value` is alive and `size_of::<T>()` bytes long for the call; the kernel copies
+    // it; the caller vouches for its type.
+    let r = unsafe {
+        libc::setsockopt(
+            fd,
+            libc::SOL_SOCKET,
+            name,
+            (value as *const T).cast(),
+            std::mem::size_of::<T>() as libc::socklen_t,
+        )
+    };
+    if r < 0 {
+        return Err(std::io::Error::last_os_error());
+    }
+    Ok(())
+}
+
+/// Room for one `SCM_TIMESTAMPNS` control message (a `cmsghdr` and a `timespec`, 32 bytes on
+/// 64-bit Linux), aligned for `cmsghdr`, with room to spare for another the socket may add.
+const CONTROL_WORDS: usize = 8;
+
+/// The `SCM_TIMESTAMPNS` stamp among the control messages of `hdr`, ns.
+fn receive_stamp(hdr: &libc::msghdr) -> Option<u64> {
+    // SAFETY: `hdr`'s control pointer and length are what the kernel left after the call: its
+    // control messages inside our buffer; CMSG_FIRSTHDR / CMSG_NXTHDR stay inside that length.
+    unsafe {
+        let mut c = libc::CMSG_FIRSTHDR(hdr);
+        while !c.is_null() {
+            if (*c).cmsg_level == libc::SOL_SOCKET && (*c).cmsg_type == libc::SCM_TIMESTAMPNS {
+                let ts = std::ptr::read_unaligned(libc::CMSG_DATA(c).cast::<libc::timespec>());
+                return (ts.tv_sec >= 0 && ts.tv_nsec >= 0)
+                    .then(|| ts.tv_sec as u64 * 1_000_000_000 + ts.tv_nsec as u64);
+            }
+            c = libc::CMSG_NXTHDR(hdr, c);
+        }
+    }
+    None
 }
 
 fn sockaddr_v4(a: &SocketAddrV4) -> libc::sockaddr_in {
@@ -105,6 +176,7 @@ pub fn recv_batch<const N: usize, const B: usize>(
         iov_base: batch.bufs[i].as_mut_ptr().cast(),
         iov_len: B,
     });
+    let mut control = [[0u64; CONTROL_WORDS]; N];
     // SAFETY: as above.
     let mut msgs: [libc::mmsghdr; N] = unsafe { std::mem::zeroed() };
     for i in 0..N {
@@ -112,11 +184,14 @@ pub fn recv_batch<const N: usize, const B: usize>(
         msgs[i].msg_hdr.msg_namelen = std::mem::size_of::<libc::sockaddr_in>() as libc::socklen_t;
         msgs[i].msg_hdr.msg_iov = &mut iov[i];
         msgs[i].msg_hdr.msg_iovlen = 1;
+        msgs[i].msg_hdr.msg_control = control[i].as_mut_ptr().cast();
+        msgs[i].msg_hdr.msg_controllen = std::mem::size_of::<[u64; CONTROL_WORDS]>() as _;
     }
     let n = loop {
-        // SAFETY: `msgs` holds N headers whose name and iovec pointers point into `names`,
-        // `iov` and the batch's buffers, all alive and unaliased for the call; the kernel writes
-        // at most `iov_len` bytes into each buffer and `msg_namelen` into each name.
+        // SAFETY: `msgs` holds N headers whose name, iovec and control pointers point into
+        // `names`, `iov`, `control` and the batch's buffers, all alive and unaliased for the
+        // call; the kernel writes at most `iov_len` bytes into each buffer, `msg_namelen` into
+        // each name and `msg_controllen` into each control buffer.
         let r = unsafe {
             libc::recvmmsg(
                 fd,
@@ -140,6 +215,7 @@ pub fn recv_batch<const N: usize, const B: usize>(
         batch.lens[i] = (m.msg_len as usize).min(B);
         batch.truncated[i] = m.msg_hdr.msg_flags & libc::MSG_TRUNC != 0;
         batch.from[i] = from_sockaddr(&names[i], m.msg_hdr.msg_namelen);
+        batch.stamps[i] = receive_stamp(&m.msg_hdr);
     }
     batch.count = n;
     Ok(n)
@@ -227,20 +303,9 @@ pub fn drop_datagrams_from(fd: RawFd, source: &SocketAddrV4) -> std::io::Result<
         len: prog.len() as u16,
         filter: prog.as_mut_ptr(),
     };
-    // SAFETY: `fprog` points at `prog`, alive for the call; the kernel copies the program.
-    let r = unsafe {
-        libc::setsockopt(
-            fd,
-            libc::SOL_SOCKET,
-            libc::SO_ATTACH_FILTER,
-            (&fprog as *const libc::sock_fprog).cast(),
-            std::mem::size_of::<libc::sock_fprog>() as libc::socklen_t,
-        )
-    };
-    if r < 0 {
-        return Err(std::io::Error::last_os_error());
-    }
-    Ok(())
+    // SAFETY: SO_ATTACH_FILTER takes a sock_fprog; it points at `prog`, alive for the call,
+    // and the kernel copies the program.
+    unsafe { set_socket_option(fd, libc::SO_ATTACH_FILTER, &fprog) }
 }
 
 #[cfg(test)]
@@ -364,9 +429,46 @@ mod tests {
     }
 
     #[test]
+    fn each_datagram_carries_the_instant_the_kernel_received_it() {
+        let (rx, tx, dest) = pair();
+        let mut batch = RecvBatch::<8, 8>::new();
+        // Not asked for: no stamps.
+        tx.send_to(&[1], dest).unwrap();
+        std::thread::sleep(std::time::Duration::from_millis(5));
+        assert_eq!(recv_batch(rx.as_raw_fd(), &mut batch, 8).unwrap(), 1);
+        assert_eq!(batch.stamp(0), None);
+        enable_receive_timestamps(rx.as_raw_fd()).unwrap();
+        // The kernel turns its receive stamping on from a work queue: until then a datagram is
+        // stamped when it is read (the first socket on the machine to ask for it waits).
+        std::thread::sleep(std::time::Duration::from_millis(100));
+        let off = crate::time::realtime_offset_ns();
+        let sent0 = crate::time::monotonic_ns();
+        tx.send_to(&[2], dest).unwrap();
+        let sent1 = crate::time::monotonic_ns();
+        // Taken well after it arrived: the stamp is the arrival, not the reading.
+        std::thread::sleep(std::time::Duration::from_millis(30));
+        tx.send_to(&[3], dest).unwrap();
+        let sent2 = crate::time::monotonic_ns();
+        std::thread::sleep(std::time::Duration::from_millis(5));
+        let read = crate::time::monotonic_ns();
+        assert_eq!(recv_batch(rx.as_raw_fd(), &mut batch, 8).unwrap(), 2);
+        let at = |i: usize| crate::time::realtime_to_monotonic(batch.stamp(i).unwrap(), off);
+        // Loopback delivers within the send call; 1 ms of slack for a clock step or a stall.
+        assert!(
+            at(0) + 1_000_000 >= sent0 && at(0) <= sent1 + 1_000_000,
+            "{sent0} <= {} <= {sent1}",
+            at(0)
+        );
+        assert!(at(1) > at(0) + 20_000_000, "the second 30 ms later");
+        assert!(at(1) <= sent2 + 1_000_000 && at(1) + 5_000_000 < read);
+        assert_eq!(batch.stamp(2), None, "past the batch");
+    }
+
+    #[test]
     fn a_bad_descriptor_is_an_error() {
         let mut batch = RecvBatch::<2, 8>::new();
         assert!(recv_batch(-1, &mut batch, 2).is_err());
+        assert!(enable_receive_timestamps(-1).is_err());
         assert!(send_batch(-1, &SocketAddrV4::new(Ipv4Addr::LOCALHOST, 9), &[&[1]]).is_err());
     }
 }
