@@ -221,6 +221,55 @@ fn worker_and_sims<T: CanTransport + 'static>(
     js
 }
 
+/// The simulated robot takes its frames once a tick and hands each to its drives at the
+/// instant it arrived: the kernel's receive stamp, on CLOCK_MONOTONIC, not the instant it was
+/// read; a transport without stamps (the in-process bus) gives the reader's instant.
+#[test]
+fn udp_multicast_frames_come_with_the_instant_they_arrived() {
+    use husky_can_driver::Outbox;
+    use husky_can_driver::frame::OUTBOX_CAPACITY;
+    let cfg = UdpMulticastConfig::loopback(DEFAULT_GROUP, 47314);
+    let mut a = UdpMulticastTransport::open("udp-a", cfg).unwrap();
+    let mut b = UdpMulticastTransport::open("udp-b", cfg).unwrap();
+    let mono = husky_os::time::monotonic_ns;
+    let mut inbox = Outbox::new();
+    let mut at = [0u64; OUTBOX_CAPACITY];
+    // The first call asks for the stamps; the kernel turns them on from a work queue
+    // (husky_os::net).
+    assert_eq!(
+        b.recv_waiting_stamped(&mut inbox, &mut at, mono()).unwrap(),
+        0
+    );
+    std::thread::sleep(Duration::from_millis(100));
+    let sent = [frame(0x080, &[]), frame(0x201, &[1, 2, 3, 4])];
+    let t0 = mono();
+    a.send(&sent[0]).unwrap();
+    let t1 = mono();
+    std::thread::sleep(Duration::from_millis(30));
+    let t2 = mono();
+    a.send(&sent[1]).unwrap();
+    let t3 = mono();
+    std::thread::sleep(Duration::from_millis(20));
+    let read = mono();
+    assert_eq!(
+        b.recv_waiting_stamped(&mut inbox, &mut at, read).unwrap(),
+        2
+    );
+    assert_eq!(inbox.frames(), &sent[..]);
+    // Loopback delivers within the send call; 1 ms of slack for a clock step or a stall.
+    let within = |t: u64, from: u64, to: u64| t + 1_000_000 >= from && t <= to + 1_000_000;
+    assert!(within(at[0], t0, t1), "{t0} <= {} <= {t1}", at[0]);
+    assert!(within(at[1], t2, t3), "{t2} <= {} <= {t3}", at[1]);
+    assert!(at[1] + 15_000_000 < read, "the arrival, not the reading");
+    // No stamps: the reader's instant.
+    let bus = InProcBus::new("stamps");
+    let (mut p, mut q) = (bus.endpoint(), bus.endpoint());
+    p.send(&sent[1]).unwrap();
+    let mut inbox = Outbox::new();
+    assert_eq!(q.recv_waiting_stamped(&mut inbox, &mut at, 42).unwrap(), 1);
+    assert_eq!(at[0], 42);
+}
+
 #[test]
 fn bus_worker_and_simulated_drives_as_threads_on_an_in_process_bus() {
     let cfg = one_bus("");

@@ -44,6 +44,23 @@ pub trait CanTransport: Send {
         }
         Ok(n)
     }
+    /// [`Self::recv_waiting`], with the instant each frame arrived on `CLOCK_MONOTONIC` (ns) in
+    /// `arrivals`, at the frame's index in `inbox`: the kernel's receive stamp where the
+    /// transport has one (`udp_multicast`), never later than `now_ns` (the instant of the
+    /// call), else `now_ns` (the default).
+    /// For a receiver that takes its frames once a tick and must know when each came (the
+    /// simulated drives' SYNC: docs/hil.md, "The race with the simulated robot").
+    fn recv_waiting_stamped(
+        &mut self,
+        inbox: &mut crate::frame::Outbox,
+        arrivals: &mut [u64; crate::frame::OUTBOX_CAPACITY],
+        now_ns: u64,
+    ) -> Result<usize, TransportError> {
+        let from = inbox.frames().len();
+        let n = self.recv_waiting(inbox)?;
+        arrivals[from..from + n].fill(now_ns);
+        Ok(n)
+    }
     /// Sends `frames` in order; stops at the first error. The default sends them one by one; a
     /// transport may send them in one system call.
     fn send_all(&mut self, frames: &[CanFrame]) -> Result<(), TransportError> {
@@ -102,6 +119,14 @@ impl<T: CanTransport + ?Sized> CanTransport for Box<T> {
     }
     fn recv_waiting(&mut self, inbox: &mut crate::frame::Outbox) -> Result<usize, TransportError> {
         (**self).recv_waiting(inbox)
+    }
+    fn recv_waiting_stamped(
+        &mut self,
+        inbox: &mut crate::frame::Outbox,
+        arrivals: &mut [u64; crate::frame::OUTBOX_CAPACITY],
+        now_ns: u64,
+    ) -> Result<usize, TransportError> {
+        (**self).recv_waiting_stamped(inbox, arrivals, now_ns)
     }
     fn send_all(&mut self, frames: &[CanFrame]) -> Result<(), TransportError> {
         (**self).send_all(frames)

@@ -26,7 +26,9 @@ use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 use rmp::Marker;
 use socket2::{Domain, Protocol, Socket, Type};
 
-use husky_os::net::{RecvBatch, drop_datagrams_from, recv_batch, send_batch};
+use husky_os::net::{
+    RecvBatch, drop_datagrams_from, enable_receive_timestamps, recv_batch, send_batch,
+};
 
 use super::{CanTransport, TransportError, wait_readable};
 use crate::frame::{CanFrame, CobId};
@@ -262,6 +264,9 @@ pub struct UdpMulticastTransport {
     dropped: u64,
     own_dropped: u64,
     own_filtered: bool,
+    /// The kernel stamps each datagram's arrival (`SO_TIMESTAMPNS`): asked for at the first
+    /// [`CanTransport::recv_waiting_stamped`] (None before), false when refused.
+    stamped: Option<bool>,
     buf: Box<[u8; MAX_DATAGRAM]>,
     /// [`CanTransport::recv_waiting`]'s datagrams (one `recvmmsg` takes up to 16).
     batch: RecvBatch<BATCH, MAX_PACKED>,
@@ -320,6 +325,7 @@ impl UdpMulticastTransport {
             tx,
             own,
             own_filtered,
+            stamped: None,
             dest: SocketAddrV4::new(cfg.group, cfg.port),
             name,
             dropped: 0,
@@ -347,6 +353,49 @@ impl UdpMulticastTransport {
             interface: Arc::clone(&self.name),
             op,
             source,
+        }
+    }
+
+    /// Every datagram waiting into `inbox` (module docs; [`CanTransport::recv_waiting`]), and
+    /// with `stamps` each frame's arrival: the kernel's stamp by the clocks' offset when there
+    /// is one, else the caller's `now`, never later than `now` (a stamp is not in the future).
+    fn receive(
+        &mut self,
+        inbox: &mut crate::frame::Outbox,
+        mut stamps: Option<(&mut [u64; crate::frame::OUTBOX_CAPACITY], u64, Option<i64>)>,
+    ) -> Result<usize, TransportError> {
+        let fd = self.rx.as_raw_fd();
+        let mut n = 0;
+        loop {
+            let room = crate::frame::OUTBOX_CAPACITY - inbox.frames().len();
+            let got = recv_batch(fd, &mut self.batch, room).map_err(|e| self.io("receive", e))?;
+            for i in 0..got {
+                let (data, from) = self.batch.get(i);
+                if from.map(SocketAddr::V4) == Some(self.own) {
+                    self.own_dropped += 1;
+                    continue;
+                }
+                match data.map(unpack) {
+                    Some(Ok(f)) => {
+                        if let Some((arrivals, now, offset)) = stamps.as_mut() {
+                            let at = match (self.batch.stamp(i), *offset) {
+                                (Some(rt), Some(off)) => {
+                                    husky_os::time::realtime_to_monotonic(rt, off).min(*now)
+                                }
+                                _ => *now,
+                            };
+                            arrivals[inbox.frames().len()] = at;
+                        }
+                        inbox.push(f);
+                        n += 1;
+                    }
+                    _ => self.dropped += 1,
+                }
+            }
+            // Fewer than asked: the socket is empty; a full inbox leaves the rest queued.
+            if got < room.min(BATCH) || inbox.frames().len() >= crate::frame::OUTBOX_CAPACITY {
+                return Ok(n);
+            }
         }
     }
 
@@ -399,30 +448,25 @@ impl CanTransport for UdpMulticastTransport {
     /// `recvmmsg`: up to 16 datagrams a call, our own looped-back ones dropped; a datagram over
     /// the packed size of a classic frame is not one of ours and is dropped (counted).
     fn recv_waiting(&mut self, inbox: &mut crate::frame::Outbox) -> Result<usize, TransportError> {
+        self.receive(inbox, None)
+    }
+
+    /// The kernel's receive stamps (`SO_TIMESTAMPNS`, asked for at the first call), brought to
+    /// `CLOCK_MONOTONIC` by the clocks' offset read once a call; `now_ns` for a datagram
+    /// without one (a socket that refused them: the reader's instant, as on a transport without
+    /// stamps).
+    fn recv_waiting_stamped(
+        &mut self,
+        inbox: &mut crate::frame::Outbox,
+        arrivals: &mut [u64; crate::frame::OUTBOX_CAPACITY],
+        now_ns: u64,
+    ) -> Result<usize, TransportError> {
         let fd = self.rx.as_raw_fd();
-        let mut n = 0;
-        loop {
-            let room = crate::frame::OUTBOX_CAPACITY - inbox.frames().len();
-            let got = recv_batch(fd, &mut self.batch, room).map_err(|e| self.io("receive", e))?;
-            for i in 0..got {
-                let (data, from) = self.batch.get(i);
-                if from.map(SocketAddr::V4) == Some(self.own) {
-                    self.own_dropped += 1;
-                    continue;
-                }
-                match data.map(unpack) {
-                    Some(Ok(f)) => {
-                        inbox.push(f);
-                        n += 1;
-                    }
-                    _ => self.dropped += 1,
-                }
-            }
-            // Fewer than asked: the socket is empty; a full inbox leaves the rest queued.
-            if got < room.min(BATCH) || inbox.frames().len() >= crate::frame::OUTBOX_CAPACITY {
-                return Ok(n);
-            }
-        }
+        let stamped = *self
+            .stamped
+            .get_or_insert_with(|| enable_receive_timestamps(fd).is_ok());
+        let offset = stamped.then(husky_os::time::realtime_offset_ns);
+        self.receive(inbox, Some((arrivals, now_ns, offset)))
     }
 
     /// `sendmmsg`: up to 16 frames a call, each its own datagram, in order.
