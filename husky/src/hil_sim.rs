@@ -47,16 +47,19 @@
 //! reach the buses at its wake-up; a bus polls its master at its own wake-up and, woken before
 //! the controller, cycles on the command of the tick before; its frames reach the drives when
 //! sent. With `--robot-race` ([`Jitter::with_robot`]) the simulated robot wakes too,
-//! `d_r` after the tick's instant, as `husky robot-sim` does: its drives take every frame sent
-//! before that at once, at the tick's instant (robot-sim's clock is its tick's deadline), a
-//! frame sent after it at the next tick, and the master's answers to their frames wait for the
-//! next tick too (robot-sim takes its frames once a tick). The drives' SYNC lock is meant to
-//! absorb a SYNC seen a tick late; what the race costs all the same is in docs/hil.md ("The
-//! race with the simulated robot"). The plant, the bridge and the Pixhawk stay on the grid; robot-sim's
-//! catch-up ticks (a wake more than a tick late) are not emulated (the delays are cut at a
-//! tick).
+//! `d_r` after the tick's instant, as `husky robot-sim` does: it takes every frame sent before
+//! that at once, a frame sent after it at the next tick, and its drives see each at the
+//! instant it was sent (robot-sim hands them the kernel's receive stamp) and poll at the
+//! tick's instant (robot-sim's clock is its tick's deadline); the master's answers to their
+//! frames wait for the next tick too (robot-sim takes its frames once a tick). The drives take
+//! a SYNC's set-points two ticks after it ([`crate::robot_sim::drive_sync_phase_ns`]), so a
+//! SYNC seen a tick late still starts its segment on time; what the race cost before that is
+//! in docs/hil.md ("The race with the simulated robot"). The plant, the bridge and the Pixhawk
+//! stay on the grid; robot-sim's catch-up ticks (a wake more than a tick late) are not
+//! emulated (the delays are cut at a tick).
 
 use husky_can_driver::cia402::DriveState;
+use husky_can_driver::frame::OUTBOX_CAPACITY;
 use husky_can_driver::master::{BusMaster, DriveProblem};
 use husky_can_driver::sim::{Motion, SimDrive};
 use husky_can_driver::units::JointScaling;
@@ -112,6 +115,8 @@ struct LockstepBus {
     drives: Vec<SimDrive>,
     joints: Vec<(usize, JointScaling)>,
     to_drives: Outbox,
+    /// When each frame in `to_drives` was sent (what robot-sim's kernel stamps as its arrival).
+    to_drives_sent: [u64; OUTBOX_CAPACITY],
     to_master: Outbox,
     cycles_seen: u64,
 }
@@ -179,31 +184,47 @@ impl LockstepBus {
 
     /// [`LockstepBus::run`] as the real-time processes race (with jitter): the master polls at
     /// its worker's wake-up `bus_ns`; the simulated robot, woken at `robot_ns`, takes every
-    /// frame sent before that at once and its drives see them at the tick's instant `grid_ns`
-    /// (robot-sim's clock is its tick's deadline), a frame sent after it at the next tick; the
-    /// drives' answers reach the master when sent, and what the master sends back waits for
-    /// the robot's next tick too (robot-sim takes its frames once a tick).
+    /// frame sent before that at once, a frame sent after it at the next tick, and its drives
+    /// see each at the instant it was sent (robot-sim hands them the kernel's receive stamp);
+    /// they poll at the tick's instant `grid_ns` (robot-sim's clock is its tick's deadline);
+    /// the drives' answers reach the master when sent, and what the master sends back waits
+    /// for the robot's next tick too (robot-sim takes its frames once a tick).
     fn run_raced(&mut self, grid_ns: u64, bus_ns: u64, robot_ns: u64) {
         let due = |m: &BusMaster| m.next_deadline_ns().is_none_or(|d| bus_ns >= d);
         if bus_ns <= robot_ns && due(&self.master) {
-            self.master.poll(bus_ns, &mut self.to_drives);
+            self.poll_master(bus_ns);
         }
-        for f in self.to_drives.frames() {
+        for (f, &sent) in self.to_drives.frames().iter().zip(&self.to_drives_sent) {
             for d in &mut self.drives {
-                d.handle_frame(f, grid_ns, &mut self.to_master);
+                d.handle_frame(f, sent, &mut self.to_master);
             }
         }
         self.to_drives.clear();
         for d in &mut self.drives {
             d.poll(grid_ns, &mut self.to_master);
         }
+        let from = self.to_drives.frames().len();
         for f in self.to_master.frames() {
             self.master.handle_frame(f, robot_ns, &mut self.to_drives);
         }
+        self.stamp_sent(from, robot_ns);
         self.to_master.clear();
         if bus_ns > robot_ns && due(&self.master) {
-            self.master.poll(bus_ns, &mut self.to_drives);
+            self.poll_master(bus_ns);
         }
+    }
+
+    /// The master's poll at `now_ns`, its frames stamped with it.
+    fn poll_master(&mut self, now_ns: u64) {
+        let from = self.to_drives.frames().len();
+        self.master.poll(now_ns, &mut self.to_drives);
+        self.stamp_sent(from, now_ns);
+    }
+
+    /// The frames of `to_drives` from `from` on were sent at `now_ns`.
+    fn stamp_sent(&mut self, from: usize, now_ns: u64) {
+        let to = self.to_drives.frames().len();
+        self.to_drives_sent[from.min(to)..to].fill(now_ns);
     }
 
     fn exchange(&mut self, now_ns: u64) {
@@ -280,6 +301,7 @@ impl HardwarePath {
                     .map(|d| (d.joint.get(), d.scaling))
                     .collect(),
                 to_drives: Outbox::new(),
+                to_drives_sent: [0; OUTBOX_CAPACITY],
                 to_master: Outbox::new(),
                 cycles_seen: 0,
             });

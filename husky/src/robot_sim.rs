@@ -73,12 +73,17 @@ const MAX_CATCH_UP_TICKS: u64 = 8;
 pub const INJECTED_FAULT_EMCY: u16 = 0x2310;
 
 /// The simulated drives' sync phase ([`husky_can_driver::sim::SimDriveParams::sync_phase_ns`]):
-/// one physics tick. The simulated robot sees every frame at its next tick, so a SYNC's
-/// set-points can reach a drive up to a tick after the SYNC; taken a tick after the drive's
-/// locked SYNC instant they are always there (docs/hil.md, "The drives' SYNC lock"). The
-/// lockstep hardware path (`husky sim --hil`) uses the same drives.
+/// two physics ticks (1 ms at 2 kHz). A drive locks its cycle to each SYNC's arrival (robot-sim
+/// hands it the kernel's receive stamp) and takes the set-points that came with it this long
+/// after, but robot-sim sees a frame only at its next wake-up: up to a tick after the frame
+/// arrived, plus that wake-up's lateness. Two ticks cover both; one tick did not, and a SYNC
+/// that came just after a wake-up then started its segment before the drive knew the new
+/// target (the reference's rate over that tick was the old segment's end, its position a step
+/// later: 4.9-7.9 % cone against 1.05 % in lockstep with `--robot-race`; docs/hil.md, "The race
+/// with the simulated robot"). The lockstep hardware path (`husky sim --hil`) uses the same
+/// drives.
 pub fn drive_sync_phase_ns(config: &Config) -> u64 {
-    (1e9 / config.sim.rate_hz).round() as u64
+    (2e9 / config.sim.rate_hz).round() as u64
 }
 
 /// The simulated autopilot as the robot sees it: the one place the Pixhawk side plugs in.
@@ -160,11 +165,15 @@ struct SimBus {
     joints: Vec<(usize, JointScaling)>,
     errors: u64,
     frames_rx: u64,
+    /// The arrival instant of each frame of the tick's inbox, ns.
+    arrivals: [u64; husky_can_driver::frame::OUTBOX_CAPACITY],
 }
 
 impl SimBus {
-    /// Every frame waiting on the bus (one batch of system calls), to every drive; the drives'
-    /// answers and polls out in one batch. `probe`: the latency probe and this bus's index in it.
+    /// Every frame waiting on the bus (one batch of system calls), to every drive at the
+    /// instant it arrived (the kernel's receive stamp: a drive sees its SYNC on the wire, not at
+    /// this loop's tick); the drives' answers and polls out in one batch, the polls at `now_ns`
+    /// (the tick's deadline). `probe`: the latency probe and this bus's index in it.
     fn pump(
         &mut self,
         now_ns: u64,
@@ -174,14 +183,19 @@ impl SimBus {
     ) {
         let mut probe = probe;
         inbox.clear();
-        if self.transport.recv_waiting(inbox).is_err() {
+        if self
+            .transport
+            .recv_waiting_stamped(inbox, &mut self.arrivals, monotonic_ns())
+            .is_err()
+        {
             self.errors += 1;
         }
-        for f in inbox.frames() {
+        for (i, f) in inbox.frames().iter().enumerate() {
+            let at = self.arrivals[i];
             self.frames_rx += 1;
             let before: u64 = self.drives.iter().map(SimDrive::rpdos_applied).sum();
             for d in &mut self.drives {
-                d.handle_frame(f, now_ns, out);
+                d.handle_frame(f, at, out);
             }
             if out.frames().len() + ANSWER_ROOM > husky_can_driver::frame::OUTBOX_CAPACITY {
                 self.send(out);
@@ -614,6 +628,7 @@ pub fn run(
                         .collect(),
                     errors: 0,
                     frames_rx: 0,
+                    arrivals: [0; husky_can_driver::frame::OUTBOX_CAPACITY],
                 });
             }
             let latency = match &opts.latency_out {

@@ -149,23 +149,25 @@ fn wake_up_jitter_of_the_controller_and_the_buses_costs_the_walk_nothing() {
 }
 
 /// The race between the buses' wake-ups and the simulated robot's (`husky sim --hil
-/// --jitter-us J --robot-race`): robot-sim's drives see a frame sent after its wake-up at its
-/// next tick, and the master's answers to their frames wait a tick too, as robot-sim's tick
-/// takes them. The path still boots (one exchange a tick), stands and walks, never passive
-/// after the stand, with no protocol error on either side; what the race costs the cone is in
-/// docs/hil.md ("The race with the simulated robot"). ~2 s.
+/// --jitter-us J --robot-race`): robot-sim takes a frame sent after its wake-up at its next
+/// tick, and the master's answers to their frames wait a tick too, as robot-sim's tick takes
+/// them. The path still boots (one exchange a tick), stands and walks, never passive after the
+/// stand, with no protocol error on either side, and the cone does not notice the race: its
+/// drives see each frame at its arrival (robot-sim's kernel stamp) and take a SYNC's set-points
+/// two ticks after it. With one tick the race took the cone from 1.05 to 6.15 % over the 10 s
+/// walk at 100 us (docs/hil.md, "The race with the simulated robot"). ~3 s.
 #[test]
-fn the_race_with_the_simulated_robot_boots_stands_and_walks_without_errors() {
+fn the_race_with_the_simulated_robot_costs_the_walk_nothing() {
     let config = Config::defaults();
     let sc = Scenario {
-        walk_s: 2.0,
+        walk_s: 3.0,
         ..Scenario::default()
     };
     let tick_ns = (1e9 / config.controller.rate_hz).round() as u64;
     let jitter = hil_sim::Jitter::new(100.0, tick_ns, config.sim.seed).with_robot();
     let mut passive_after_start = 0u64;
     let (mut first_x, mut last_x) = (None, 0.0);
-    let (summary, counts) = hil_sim::run(&config, &sc, Some(jitter), |row| {
+    let (raced, counts) = hil_sim::run(&config, &sc, Some(jitter), |row| {
         if row
             .out
             .telemetry
@@ -178,14 +180,14 @@ fn the_race_with_the_simulated_robot_boots_stands_and_walks_without_errors() {
         last_x = row.truth.position[0];
     })
     .expect("the hardware path comes up with the race");
-    eprintln!("{}\n{counts:?}", summary.table());
+    eprintln!("{}\n{counts:?}", raced.table());
     assert_eq!(passive_after_start, 0, "a Hold after the stand-up");
     assert!(counts.bring_up_s < hil_sim::BRING_UP_MAX_S, "{counts:?}");
     assert_eq!(counts.can_errors, 0, "{counts:?}");
     assert_eq!(counts.mavlink_errors, 0, "{counts:?}");
     let walked = last_x - first_x.expect("rows");
-    assert!(walked > 0.25, "walked {walked} m in 2 s at 0.2 m/s");
-    // The race is emulated: the same delays without it give another walk.
+    assert!(walked > 0.4, "walked {walked} m in 3 s at 0.2 m/s");
+    // The race is emulated: the same delays without it give another walk, as good.
     let (without, _) = hil_sim::run(
         &config,
         &sc,
@@ -194,8 +196,11 @@ fn the_race_with_the_simulated_robot_boots_stands_and_walks_without_errors() {
     )
     .expect("the hardware path comes up");
     assert_ne!(
-        summary.distance_m.to_bits(),
+        raced.distance_m.to_bits(),
         without.distance_m.to_bits(),
         "the race changed nothing"
     );
+    let (r, w) = (raced.cone_euclid_pct, without.cone_euclid_pct);
+    eprintln!("cone share (every loaded foot, Euclidean): raced {r:.3} %, without {w:.3} %");
+    assert!(r <= w + 0.5, "with the race {r} % against {w} % without it");
 }
