@@ -322,11 +322,16 @@ fn start_children(
     Ok(())
 }
 
-/// Stops the children in reverse order, then the recorder (last: it takes what the children
-/// published before they stopped). True when every one stopped cleanly.
+/// Stops the controller (the first child) first, then the others in reverse order (the
+/// drivers before the simulated robot), then the recorder (last: it takes what the children
+/// published before they stopped). True when every one stopped cleanly. The controller first:
+/// stopped after its plant, it saw its inputs go stale and held, a warning at the end of every
+/// run; stopped first, the drivers' command watchdogs hold the drives and fans until their own
+/// exit sequences stop them.
 fn stop_all(procs: &mut [Proc], recorder: Option<&mut Proc>) -> bool {
     let mut clean = true;
-    for p in procs.iter_mut().rev() {
+    let (first, rest) = procs.split_at_mut(procs.len().min(1));
+    for p in first.iter_mut().chain(rest.iter_mut().rev()) {
         if !p.stop() {
             crate::errln!(
                 "husky run: {} did not stop cleanly ({:?})",
