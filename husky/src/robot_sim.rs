@@ -360,8 +360,8 @@ pub(crate) fn feed_back_drives<'a>(
 /// wake-up's latency. A reference taken at the wake-up is the drive's trajectory sampled tens
 /// of microseconds off its instant, differently each tick: at 100 us of mean wake-up latency
 /// that took the hardware path's cone from 1.05 to 5.35 % in lockstep (docs/hil.md,
-/// "Wake-up jitter"). The drives see their frames at the deadline too, so their SYNC lock is
-/// on the same grid.
+/// "Wake-up jitter"). The drives poll at the deadline too; they see each frame at its arrival
+/// (`SimBus::pump`).
 fn physics_ticks(last_deadline_ns: Option<u64>, deadline_ns: u64, period_ns: u64) -> (u64, u64) {
     let due = last_deadline_ns.map_or(1, |last| {
         (deadline_ns.saturating_sub(last) + period_ns / 2) / period_ns.max(1)
@@ -430,9 +430,9 @@ impl FrontEnd for Robot {
     }
 
     fn tick(&mut self, plant: &mut Plant, tick: &Tick) {
-        // The simulated robot lives on its tick's grid, not on the host's wake-ups: the frames
-        // that came since the last tick are seen, and the physics steps, at the deadline
-        // (`physics_ticks`).
+        // The simulated robot lives on its tick's grid, not on the host's wake-ups: the drives
+        // poll, and the physics steps, at the deadline (`physics_ticks`); the frames that came
+        // since the last tick reach the drives at their arrival (`SimBus::pump`).
         let now_ns = tick.deadline_ns;
         if FAULT_REQUEST.swap(false, Ordering::AcqRel) {
             let fj = self.fault_joint;
