@@ -224,7 +224,7 @@ impl LockstepBus {
     /// The frames of `to_drives` from `from` on were sent at `now_ns`.
     fn stamp_sent(&mut self, from: usize, now_ns: u64) {
         let to = self.to_drives.frames().len();
-        self.to_drives_sent[from.min(to)..to].fill(now_ns);
+        self.to_drives_sent[from..to].fill(now_ns);
     }
 
     fn exchange(&mut self, now_ns: u64) {

@@ -4,25 +4,22 @@ const NS_PER_S: u64 = 1_000_000_000;
 
 /// `CLOCK_MONOTONIC` now, ns (0 if the clock could not be read, which Linux never does).
 pub fn monotonic_ns() -> u64 {
-    let mut ts = libc::timespec {
-        tv_sec: 0,
-        tv_nsec: 0,
-    };
-    // SAFETY: `ts` is a valid, writable timespec; CLOCK_MONOTONIC always exists on Linux.
-    if unsafe { libc::clock_gettime(libc::CLOCK_MONOTONIC, &mut ts) } != 0 {
-        return 0;
-    }
-    (ts.tv_sec as u64) * NS_PER_S + ts.tv_nsec as u64
+    clock_ns(libc::CLOCK_MONOTONIC)
 }
 
 /// `CLOCK_REALTIME` now, ns since the epoch (0 if the clock could not be read).
 pub fn realtime_ns() -> u64 {
+    clock_ns(libc::CLOCK_REALTIME)
+}
+
+/// `clock` now, ns (0 if it could not be read or is before its origin).
+fn clock_ns(clock: libc::clockid_t) -> u64 {
     let mut ts = libc::timespec {
         tv_sec: 0,
         tv_nsec: 0,
     };
-    // SAFETY: `ts` is a valid, writable timespec; CLOCK_REALTIME always exists on Linux.
-    if unsafe { libc::clock_gettime(libc::CLOCK_REALTIME, &mut ts) } != 0 || ts.tv_sec < 0 {
+    // SAFETY: `ts` is a valid, writable timespec; the clocks asked for always exist on Linux.
+    if unsafe { libc::clock_gettime(clock, &mut ts) } != 0 || ts.tv_sec < 0 {
         return 0;
     }
     (ts.tv_sec as u64) * NS_PER_S + ts.tv_nsec as u64
@@ -37,7 +34,7 @@ pub fn realtime_offset_ns() -> i64 {
     let a = monotonic_ns();
     let r = realtime_ns();
     let b = monotonic_ns();
-    r as i64 - (a / 2 + b / 2 + (a % 2 + b % 2) / 2) as i64
+    r as i64 - (a + (b - a) / 2) as i64
 }
 
 /// A `CLOCK_REALTIME` instant `realtime_ns` on `CLOCK_MONOTONIC`, by `offset_ns`
